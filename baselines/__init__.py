@@ -1,0 +1,1 @@
+"""Classical baselines: LQR (python-control) and Kalman filter / RTS smoother (filterpy)."""

@@ -1,0 +1,360 @@
+"""The in-house, vectorised Gaussian Belief Propagation engine.
+
+Data layout (chosen for batched NumPy, no per-factor Python loop in an iteration):
+
+* Every variable's belief is stored padded to the largest variable dimension Dv: ``eta`` (V, Dv),
+  ``lam`` (V, Dv, Dv). Padding coordinates carry an identity prior and are never coupled.
+* Unary *linear* factors never change their message, so they are folded once into a constant
+  prior on their variable. Every other factor passes messages.
+* All factor-to-variable messages live in two global arrays, ``msg_eta`` (S, Dv) and ``msg_lam``
+  (S, Dv, Dv), one row per (factor, slot); a batch of F factors with k slots owns F*k
+  consecutive rows. Beliefs are the prior plus a sparse incidence matrix times the messages.
+
+One factor-to-variable message (Ortiz et al., "A visual introduction to GBP", eqs. in canonical
+form), for a factor f with joint (eta_f, Lambda_f) and target slot j:
+
+    Lambda_{f->j} = Lambda_jj - Lambda_jo (Lambda_oo + blockdiag(Lambda_{o->f}))^+ Lambda_oj
+    eta_{f->j}    = eta_j     - Lambda_jo (Lambda_oo + blockdiag(Lambda_{o->f}))^+ (eta_o + eta_{o->f})
+
+with the variable-to-factor messages Lambda_{o->f} = belief_o - Lambda_{f->o} (likewise eta). A
+linear factor rho = J v - b with precision W has Lambda_f = J^T W J and eta_f = J^T W b; a
+nonlinear one is linearised at the current belief means v0: Lambda_f = J^T W J,
+eta_f = J^T W (J v0 - rho(v0)). Damping with factor beta (0 = none) replaces each new message by
+(1 - beta) new + beta old in both eta and Lambda; it leaves the fixed points unchanged.
+
+Schedules:
+
+* ``flood``: every message from the previous iteration's beliefs, all at once (synchronous).
+* ``sweep``: forward in time, then backward, updating beliefs after each time step; factors of one
+  step are processed together across robots. Within a step, factors whose variables all share the
+  step come first on the way forward and last on the way back. Exact on trees in one pass.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from unigbp_bench.solvers.linalg import RTOL, eliminate, psd_solve
+
+from unigbp_bench.graph import Graph, Solution
+
+SCHEDULES = ("sweep", "flood")
+
+
+class GBPDivergence(RuntimeError):
+    """GBP went wrong: non-finite numbers, an indefinite belief, or a growing change of the means.
+
+    Attributes
+    ----------
+    iteration : int
+        The iteration at which it was detected.
+    reason : str
+    """
+
+    def __init__(self, iteration: int, reason: str, hint: str):
+        self.iteration, self.reason, self.hint = iteration, reason, hint
+        super().__init__(f"GBP diverged at iteration {iteration}: {reason}. Try: {hint}")
+
+
+@dataclass
+class _Batch:
+    """Engine-side state of one message-passing factor batch.
+
+    The joint of a factor is laid out in padded slots of Dv coordinates each. For every target
+    slot j the joint is stored permuted so that the other slots come first (in ``others[j]``
+    order) and j last: ``Lp`` (F, k, D, D) and ``ep`` (F, k, D), D = k Dv. Eliminating the first
+    (k - 1) Dv coordinates of all k copies at once gives the k messages of every factor.
+    """
+
+    index: int  # position in graph.batches
+    ids: np.ndarray  # (F, k)
+    slots: np.ndarray  # (F, k) rows in the global message arrays
+    linear: bool
+    real: np.ndarray  # (D_real,) padded joint coordinates of the real ones
+    perms: np.ndarray  # (k, D) per target: padded joint coordinates, others first, target last
+    others: np.ndarray  # (k, k - 1)
+    Lp: np.ndarray = None
+    ep: np.ndarray = None
+
+
+class GBP:
+    """Vectorised GBP on a :class:`~unigbp_bench.graph.Graph`.
+
+    Parameters
+    ----------
+    graph : Graph
+    damping : float
+        Message damping beta in [0, 1).
+    relinearise_every : int
+        Re-linearise nonlinear factors at the current belief means every this many iterations.
+    rtol : float
+        Relative pivot tolerance of the eliminations (see :mod:`.linalg`).
+
+    Examples
+    --------
+    >>> engine = GBP(graph)
+    >>> sol = engine.solve(schedule="sweep", tol=1e-9)  # doctest: +SKIP
+    """
+
+    def __init__(self, graph: Graph, damping: float = 0.0, relinearise_every: int = 1,
+                 relin_step: float = 1.0, rtol: float = RTOL):
+        if not 0.0 <= damping < 1.0:
+            raise ValueError(f"damping must be in [0, 1), got {damping}")
+        if not 0.0 < relin_step <= 1.0:
+            raise ValueError(f"relin_step must be in (0, 1], got {relin_step}")
+        self.graph, self.damping, self.relinearise_every, self.rtol = graph, damping, relinearise_every, rtol
+        self.relin_step = relin_step
+        V = graph.n_variables
+        self.vdim = np.asarray(graph.dim, dtype=np.int64)
+        self.Dv = Dv = int(self.vdim.max())
+        self.offsets = graph.offsets
+        self.vstep = np.asarray(graph.step, dtype=np.int64)
+
+        self.prior_eta = np.zeros((V, Dv))
+        self.prior_lam = np.zeros((V, Dv, Dv))
+        pad = np.arange(Dv)[None, :] >= self.vdim[:, None]  # (V, Dv)
+        self.prior_lam[:, np.arange(Dv), np.arange(Dv)] = pad.astype(float)
+        self.real = ~pad
+
+        self.batches: list[_Batch] = []
+        n_slots = 0
+        x0 = graph.init
+        for bi, b in enumerate(graph.batches):
+            t = b.template
+            if t.arity == 1 and t.linear:
+                L, e = self._canonical(b, x0)
+                d = t.dims[0]
+                np.add.at(self.prior_lam[:, :d, :d], b.var_ids[:, 0], L)
+                np.add.at(self.prior_eta[:, :d], b.var_ids[:, 0], e)
+                continue
+            F, k = b.var_ids.shape
+            slots = n_slots + np.arange(F * k).reshape(F, k)
+            n_slots += F * k
+            real = np.concatenate([j * Dv + np.arange(d) for j, d in enumerate(t.dims)])
+            others = np.array([[o for o in range(k) if o != j] for j in range(k)], dtype=np.int64)
+            perms = np.array([np.concatenate([np.arange(o * Dv, (o + 1) * Dv) for o in [*others[j], j]])
+                              for j in range(k)])
+            eb = _Batch(bi, b.var_ids, slots, t.linear, real, perms, others.reshape(k, k - 1))
+            self._set_joint(eb, *self._canonical(b, x0))
+            self.batches.append(eb)
+
+        self.n_slots = n_slots
+        self.msg_eta = np.zeros((n_slots, Dv))
+        self.msg_lam = np.zeros((n_slots, Dv, Dv))
+        slot_var = np.zeros(n_slots, dtype=np.int64)
+        for eb in self.batches:
+            slot_var[eb.slots.ravel()] = eb.ids.ravel()
+        self.incidence = sp.csr_matrix((np.ones(n_slots), (slot_var, np.arange(n_slots))),
+                                       shape=(V, n_slots))
+        self._beliefs_from_messages()
+        self.means = self._init_padded(x0)
+        self.lin_point = self.means.copy()
+        self._schedule = self._sweep_order()
+
+    # --- set-up helpers ------------------------------------------------------------------
+    def _init_padded(self, flat: np.ndarray) -> np.ndarray:
+        out = np.zeros((self.graph.n_variables, self.Dv))
+        cols = self.offsets[:-1, None] + np.arange(self.Dv)
+        out[self.real] = flat[cols[self.real]]
+        return out
+
+    def _flat(self, padded: np.ndarray) -> np.ndarray:
+        return padded[self.real]
+
+    def _canonical(self, b, flat_values: np.ndarray):
+        """Joint (Lambda_f (F, D, D), eta_f (F, D)) of batch ``b`` linearised at ``flat_values``."""
+        t = b.template
+        xs = [self.graph.gather(flat_values, b.var_ids[:, j]) for j in range(t.arity)]
+        J = np.concatenate(t.jacobians(xs, b.params), axis=2)  # (F, d, D)
+        WJ = b.W @ J
+        L = np.swapaxes(J, 1, 2) @ WJ
+        if t.linear:
+            rhs = np.asarray(b.params["b"], dtype=np.float64)
+        else:
+            x0 = np.concatenate(xs, axis=1)
+            rhs = np.einsum("fdk,fk->fd", J, x0) - t.residual(xs, b.params)
+        e = np.einsum("fdk,fd->fk", WJ, rhs)
+        return L, e
+
+    def _set_joint(self, eb: _Batch, L: np.ndarray, e: np.ndarray):
+        """Store a factor joint (real coordinates) padded and permuted for every target slot."""
+        F, k = eb.ids.shape
+        D = k * self.Dv
+        Lpad = np.zeros((F, D, D))
+        Lpad[:, eb.real[:, None], eb.real[None, :]] = L
+        epad = np.zeros((F, D))
+        epad[:, eb.real] = e
+        eb.Lp = Lpad[:, eb.perms[:, :, None], eb.perms[:, None, :]]  # (F, k, D, D)
+        eb.ep = epad[:, eb.perms]  # (F, k, D)
+
+    def _sweep_order(self):
+        """[(batch, factor indices)] in forward order; reversed with inter/intra swapped going back."""
+        fwd = []
+        T = int(self.vstep.max()) + 1 if len(self.vstep) else 0
+        groups = {}
+        for eb in self.batches:
+            st = self.vstep[eb.ids]
+            t0, intra = st.min(axis=1), st.max(axis=1) == st.min(axis=1)
+            for t in np.unique(t0):
+                for flag in (True, False):
+                    sel = np.flatnonzero((t0 == t) & (intra == flag))
+                    if sel.size:
+                        groups.setdefault((int(t), flag), []).append((eb, sel))
+        for t in range(T):
+            fwd += groups.get((t, True), []) + groups.get((t, False), [])
+        bwd = []
+        for t in range(T - 1, -1, -1):
+            bwd += groups.get((t, False), []) + groups.get((t, True), [])
+        return fwd, bwd
+
+    # --- the message kernel --------------------------------------------------------------
+    def _beliefs_from_messages(self):
+        S, Dv = self.n_slots, self.Dv
+        summed = self.incidence @ self.msg_lam.reshape(S, Dv * Dv)
+        self.bel_lam = self.prior_lam + summed.reshape(-1, Dv, Dv)
+        self.bel_eta = self.prior_eta + self.incidence @ self.msg_eta
+
+    def _messages(self, eb: _Batch, sel):
+        """New messages of the factors ``sel`` of a batch to all their slots (damped)."""
+        ids, slots = eb.ids[sel], eb.slots[sel]
+        old_eta, old_lam = self.msg_eta[slots], self.msg_lam[slots]  # (F, k, Dv[, Dv])
+        inc_eta = self.bel_eta[ids] - old_eta
+        inc_lam = self.bel_lam[ids] - old_lam
+        M = eb.Lp[sel].copy()  # (F, k, D, D)
+        h = eb.ep[sel].copy()
+        F, k, D = h.shape
+        Dv = self.Dv
+        for p in range(k - 1):  # the incoming messages of the other slots, on the diagonal
+            o = eb.others[:, p]
+            M[:, :, p * Dv:(p + 1) * Dv, p * Dv:(p + 1) * Dv] += inc_lam[:, o]
+            h[:, :, p * Dv:(p + 1) * Dv] += inc_eta[:, o]
+        S, s = eliminate(M.reshape(F * k, D, D), h.reshape(F * k, D), (k - 1) * Dv, self.rtol)
+        new_lam = S.reshape(F, k, Dv, Dv)
+        new_eta = s.reshape(F, k, Dv)
+        if self.damping:
+            beta = self.damping
+            new_eta = (1 - beta) * new_eta + beta * old_eta
+            new_lam = (1 - beta) * new_lam + beta * old_lam
+        return slots, new_eta, new_lam, old_eta, old_lam
+
+    def _relinearise(self):
+        """Move the linearisation point towards the belief means (by ``relin_step``) and re-linearise."""
+        self.lin_point = self.lin_point + self.relin_step * (self.means - self.lin_point)
+        flat = self._flat(self.lin_point)
+        for eb in self.batches:
+            if not eb.linear:
+                self._set_joint(eb, *self._canonical(self.graph.batches[eb.index], flat))
+
+    def iterate_flood(self):
+        """One synchronous iteration: all messages from the current beliefs."""
+        updates = [self._messages(eb, slice(None)) for eb in self.batches]
+        for slots, ne, nl, _, _ in updates:
+            self.msg_eta[slots] = ne
+            self.msg_lam[slots] = nl
+        self._beliefs_from_messages()
+
+    def iterate_sweep(self):
+        """One forward-backward pass in time, beliefs updated after every step."""
+        for order in self._schedule:
+            for eb, sel in order:
+                slots, ne, nl, oe, ol = self._messages(eb, sel)
+                self.msg_eta[slots] = ne
+                self.msg_lam[slots] = nl
+                ids = eb.ids[sel].ravel()
+                np.add.at(self.bel_eta, ids, (ne - oe).reshape(-1, self.Dv))
+                np.add.at(self.bel_lam, ids, (nl - ol).reshape(-1, self.Dv, self.Dv))
+
+    # --- beliefs ---------------------------------------------------------------------------
+    def belief_means(self):
+        """(means (V, Dv), informed (V,), indefinite (V,)) of the current beliefs."""
+        mu, informed, indefinite = psd_solve(self.bel_lam, self.bel_eta, self.rtol)
+        mu = np.where(informed[:, None], mu, self.means)  # keep the last point where unknown
+        return mu, informed, indefinite
+
+    def covariances(self) -> list:
+        """Marginal covariances of the beliefs, one (d, d) array per variable."""
+        out = [None] * self.graph.n_variables
+        for d in np.unique(self.vdim):
+            sel = np.flatnonzero(self.vdim == d)
+            lam = self.bel_lam[sel][:, :d, :d]
+            try:
+                cov = np.linalg.solve(lam, np.broadcast_to(np.eye(d), lam.shape))
+            except np.linalg.LinAlgError:
+                raise GBPDivergence(-1, "a belief precision is singular (a variable no factor "
+                                    "determines)", "check the graph: every variable needs a prior "
+                                    "or a path to one") from None
+            for v, c in zip(sel, cov, strict=True):
+                out[v] = 0.5 * (c + c.T)
+        return out
+
+    # --- the driver ------------------------------------------------------------------------
+    def solve(self, schedule: str = "sweep", max_iters: int = 2000, tol: float = 1e-9,
+              covariances: bool = True, raise_on_divergence: bool = True, callback=None) -> Solution:
+        """Iterate until the belief means change by less than ``tol`` (max abs) or ``max_iters``.
+
+        Parameters
+        ----------
+        schedule : {"sweep", "flood"}
+        max_iters : int
+            Iterations (a sweep iteration is one forward-backward pass).
+        tol : float
+            Convergence threshold on max |mean change| between iterations.
+        covariances : bool
+            Also return marginal covariances.
+        callback : callable, optional
+            ``callback(iteration, flat_means)`` after each iteration (e.g. to record errors).
+
+        Raises
+        ------
+        GBPDivergence
+            Non-finite numbers, an indefinite belief precision, or a change of the means that
+            grows by orders of magnitude (the message names the iteration and what to try).
+        """
+        if schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
+        step = self.iterate_sweep if schedule == "sweep" else self.iterate_flood
+        hint = ("damping 0.5 (--damping 0.5)" if self.damping < 0.5 else "more damping (--damping 0.8)") + \
+            (", or the sweep schedule" if schedule == "flood" else "")
+        t_start = time.perf_counter()
+        history, converged, delta, it = [], False, np.inf, 0
+        scale = 1.0 + float(np.max(np.abs(self.means))) if self.means.size else 1.0
+        for it in range(1, max_iters + 1):
+            if (it - 1) % self.relinearise_every == 0:
+                self._relinearise()
+            step()
+            mu, informed, indefinite = self.belief_means()
+            if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(self.bel_lam))):
+                raise GBPDivergence(it, "non-finite belief", hint)
+            if np.any(indefinite):
+                if raise_on_divergence:
+                    raise GBPDivergence(it, f"{int(indefinite.sum())} belief precision(s) not positive "
+                                        "definite (the graph is not walk-summable under this schedule)", hint)
+            delta = float(np.max(np.abs(mu - self.means)[self.real])) if mu.size else 0.0
+            self.means = mu
+            history.append(delta)
+            if callback is not None:
+                callback(it, self._flat(mu))
+            if delta < tol and np.all(informed):
+                converged = True
+                break
+            if raise_on_divergence and it >= 10 and delta > 1e6 * scale and delta > 1e4 * min(history):
+                raise GBPDivergence(it, f"the change of the means grew to {delta:.3g}", hint)
+        cov = self.covariances() if covariances else None
+        return Solution(graph=self.graph, values=self._flat(self.means), cov=cov, iterations=it,
+                        converged=converged, final_change=delta, seconds=time.perf_counter() - t_start,
+                        solver=f"gbp-{schedule}", history=history)
+
+
+def solve_gbp(graph: Graph, schedule: str = "sweep", max_iters: int = 2000, tol: float = 1e-9,
+              damping: float = 0.0, relinearise_every: int = 1, relin_step: float = 1.0,
+              covariances: bool = True, callback=None) -> Solution:
+    """Build the engine and solve; the time reported includes building it."""
+    t0 = time.perf_counter()
+    engine = GBP(graph, damping=damping, relinearise_every=relinearise_every, relin_step=relin_step)
+    sol = engine.solve(schedule=schedule, max_iters=max_iters, tol=tol, covariances=covariances,
+                       callback=callback)
+    sol.seconds = time.perf_counter() - t0
+    return sol

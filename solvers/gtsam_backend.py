@@ -1,0 +1,191 @@
+"""The same graph IR as a GTSAM factor graph: the exact sparse reference every GBP answer meets.
+
+* A linear factor rho = sum_j J_j v_j - b with precision W becomes a ``JacobianFactor`` whitened by
+  hand: W = U^T U (U upper, Cholesky), rows U J_j and right-hand side U b, unit noise. With
+  ``hard_dynamics`` the dynamics factors keep J_j and b unwhitened under
+  ``noiseModel.Constrained.All(n)`` (exact equality constraints).
+* A nonlinear factor (the collision hinge) becomes a ``CustomFactor`` whose error and Jacobians are
+  the template's own (``unigbp_bench.factors``), with ``noiseModel.Gaussian.Information(W)``.
+* A purely linear graph is a ``GaussianFactorGraph`` solved once (sparse multifrontal Cholesky).
+  With nonlinear factors the linear ones are wrapped in ``LinearContainerFactor`` (linearised
+  about 0) and the ``NonlinearFactorGraph`` is solved by Gauss-Newton,
+  ``values.retract(graph.linearize(values).optimize())`` (REFERENCE-NOTES: ~20x faster than
+  GTSAM's optimizers around Python callbacks) with a backtracking line search on
+  ``graph.error`` (a full step can cycle between two hinge active sets: measured on exp2), or by
+  ``LevenbergMarquardtOptimizer``.
+
+GTSAM keys are the IR variable ids. ``gtsam.Marginals`` gives the covariances.
+"""
+
+from __future__ import annotations
+
+import time
+
+import gtsam
+import numpy as np
+
+from unigbp_bench.graph import Graph, Solution
+
+METHODS = ("gauss-newton", "lm")
+HARD_TEMPLATES = ("dynamics", "dynamics_known_input")
+
+
+def _jacobian_factor(keys, blocks, b, model):
+    args = []
+    for k, A in zip(keys, blocks, strict=True):
+        args += [int(k), np.ascontiguousarray(A)]
+    if len(keys) > 3:
+        raise ValueError(f"GTSAM JacobianFactor takes at most 3 keys, got {len(keys)}")
+    return gtsam.JacobianFactor(*args, np.ascontiguousarray(b), model)
+
+
+def linear_factors(graph: Graph, hard_dynamics: bool = False) -> list:
+    """JacobianFactors for every linear factor of ``graph`` (one Python loop over factors: GTSAM's API)."""
+    out = []
+    for batch in graph.batches:
+        t = batch.template
+        if not t.linear:
+            continue
+        d = t.dim
+        hard = hard_dynamics and t.name in HARD_TEMPLATES
+        b_all = np.asarray(batch.params["b"], dtype=np.float64)
+        if hard:
+            model = gtsam.noiseModel.Constrained.All(d)
+            for f in range(len(batch)):
+                out.append(_jacobian_factor(batch.var_ids[f], t.J, b_all[f], model))
+            continue
+        U = np.swapaxes(np.linalg.cholesky(batch.W), 1, 2)  # W = U^T U
+        unit = gtsam.noiseModel.Unit.Create(d)
+        UJ = [U @ Jj for Jj in t.J]  # each (F, d, d_j)
+        Ub = np.einsum("fij,fj->fi", U, b_all)
+        for f in range(len(batch)):
+            out.append(_jacobian_factor(batch.var_ids[f], [A[f] for A in UJ], Ub[f], unit))
+    return out
+
+
+def _custom_factors(graph: Graph) -> list:
+    out = []
+    for batch in graph.batches:
+        t = batch.template
+        if t.linear:
+            continue
+        for f in range(len(batch)):
+            params = {k: np.asarray(v)[f:f + 1] for k, v in batch.params.items()}
+
+            def error(this, values, H, t=t, params=params):
+                xs = [values.atVector(k)[None, :] for k in this.keys()]
+                if H is not None:
+                    for j, Jj in enumerate(t.jacobians(xs, params)):
+                        H[j] = Jj[0]
+                return t.residual(xs, params)[0]
+
+            model = gtsam.noiseModel.Gaussian.Information(np.ascontiguousarray(batch.W[f]))
+            out.append(gtsam.CustomFactor(model, [int(k) for k in batch.var_ids[f]], error))
+    return out
+
+
+def _values(graph: Graph, flat: np.ndarray) -> gtsam.Values:
+    vals = gtsam.Values()
+    o = graph.offsets
+    for v in range(graph.n_variables):
+        vals.insert(v, np.ascontiguousarray(flat[o[v]:o[v + 1]]))
+    return vals
+
+
+def _vector_values(graph: Graph, flat: np.ndarray) -> gtsam.VectorValues:
+    vv = gtsam.VectorValues()
+    o = graph.offsets
+    for v in range(graph.n_variables):
+        vv.insert(v, np.ascontiguousarray(flat[o[v]:o[v + 1]]))
+    return vv
+
+
+def _flat(graph: Graph, get) -> np.ndarray:
+    return np.concatenate([np.asarray(get(v), dtype=np.float64).ravel() for v in range(graph.n_variables)])
+
+
+def solve_gtsam(graph: Graph, hard_dynamics: bool = False, method: str = "gauss-newton",
+                max_iters: int = 100, tol: float = 1e-9, covariances: bool = True) -> Solution:
+    """Solve the IR with GTSAM.
+
+    Parameters
+    ----------
+    graph : Graph
+    hard_dynamics : bool
+        Dynamics as exact constraints (``noiseModel.Constrained``) instead of sigma_dynamics.
+    method : {"gauss-newton", "lm"}
+        Nonlinear graphs only: our Gauss-Newton loop, or GTSAM's Levenberg-Marquardt.
+    max_iters, tol : int, float
+        Nonlinear graphs: stop when max |delta| < tol.
+    covariances : bool
+        Marginal covariances of every variable from ``gtsam.Marginals``.
+
+    Returns
+    -------
+    Solution
+        ``iterations`` is 1 for a linear graph (one exact solve).
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    t0 = time.perf_counter()
+    lin = linear_factors(graph, hard_dynamics)
+    custom = _custom_factors(graph)
+    history = []
+    if not custom:
+        gfg = gtsam.GaussianFactorGraph()
+        for jf in lin:
+            gfg.add(jf)
+        vv = gfg.optimize()
+        values = _flat(graph, vv.at)
+        iterations, converged, change = 1, True, 0.0
+        marg = (lambda: gtsam.Marginals(gfg, vv)) if covariances else None
+    else:
+        zero = _values(graph, np.zeros(graph.offsets[-1]))
+        nfg = gtsam.NonlinearFactorGraph()
+        for jf in lin:
+            nfg.add(gtsam.LinearContainerFactor(jf, zero))
+        for cf in custom:
+            nfg.add(cf)
+        vals = _values(graph, graph.init)
+        converged, change, iterations = False, np.inf, 0
+        if method == "lm":
+            params = gtsam.LevenbergMarquardtParams()
+            params.setMaxIterations(max_iters)
+            params.setRelativeErrorTol(0.0)
+            params.setAbsoluteErrorTol(0.0)
+            params.setErrorTol(0.0)
+            opt = gtsam.LevenbergMarquardtOptimizer(nfg, vals, params)
+            vals = opt.optimize()
+            iterations = opt.iterations()
+            delta = nfg.linearize(vals).optimize()
+            change = float(np.max(np.abs(_flat(graph, delta.at))))
+            converged = change < tol
+        else:
+            energy = nfg.error(vals)
+            for it in range(1, max_iters + 1):
+                iterations = it
+                delta = nfg.linearize(vals).optimize()
+                step = _flat(graph, delta.at)
+                # backtracking on the true energy: a full step can cycle between hinge active sets
+                alpha = 1.0
+                while True:
+                    trial = vals.retract(_vector_values(graph, alpha * step))
+                    e_trial = nfg.error(trial)
+                    if e_trial <= energy or alpha < 1e-3:
+                        break
+                    alpha *= 0.5
+                vals, energy = trial, e_trial
+                change = float(np.max(np.abs(alpha * step)))
+                history.append(change)
+                if change < tol:
+                    converged = True
+                    break
+        values = _flat(graph, vals.atVector)
+        marg = (lambda: gtsam.Marginals(nfg, vals)) if covariances else None
+    cov = None
+    if marg is not None:
+        m = marg()
+        cov = [np.array(m.marginalCovariance(v)) for v in range(graph.n_variables)]
+    return Solution(graph=graph, values=values, cov=cov, iterations=iterations, converged=converged,
+                    final_change=change, seconds=time.perf_counter() - t0,
+                    solver="gtsam" + ("-hard" if hard_dynamics else ""), history=history)

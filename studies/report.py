@@ -1,0 +1,87 @@
+"""The main job: every shipped spec solved by GBP and by GTSAM, compared, in DIR/REPORT.md."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+from unigbp_bench.studies import shipped_specs
+
+from unigbp_bench import api, tables
+from unigbp_bench.io import atomic_savefig, atomic_write_text
+from unigbp_bench.spec import load_spec
+
+
+def compare(spec_path) -> tuple[dict, object, object]:
+    """Solve one spec with GTSAM and GBP; the comparison row and both solutions."""
+    spec = load_spec(spec_path)
+    graph = api.as_graph(spec)
+    ref = api.solve(graph, solver="gtsam", covariances=graph.is_tree())
+    gbp = api.solve(graph, solver="gbp", covariances=graph.is_tree())
+    xr, xg = ref.trajectories(), gbp.trajectories()
+    row = {
+        "spec": spec.name, "mode": spec.mode, "robots": spec.n_robots, "factors": graph.n_factors,
+        "collisions": spec.collisions, "gbp_schedule": gbp.solver.removeprefix("gbp-"),
+        "gbp_iterations": gbp.iterations, "gbp_converged": gbp.converged,
+        "max_dev_x": float(np.max(np.abs(xr["x"] - xg["x"]))),
+        "max_dev_u": float(np.max(np.abs(xr["u"] - xg["u"]))),
+        "max_dev_cov_x": (float(np.max(np.abs(xr["cov_x"] - xg["cov_x"]))) if graph.is_tree()
+                          else "n/a (loopy)"),
+        "min_distance_gbp": gbp.min_distance(), "min_distance_gtsam": ref.min_distance(),
+        "gbp_seconds": gbp.seconds, "gtsam_seconds": ref.seconds,
+    }
+    return row, gbp, ref
+
+
+def trajectory_figure(spec, gbp, ref, path: Path) -> Path:
+    """Planned positions, GBP (solid) over GTSAM (dashed), with the references (dotted)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 5))
+    xg, xr = gbp.stack("x"), ref.stack("x")
+    t = spec.dt * np.arange(xg.shape[1])
+    for i, rob in enumerate(spec.robots):
+        (line,) = ax.plot(xg[i, :, 0], xg[i, :, 1], lw=2, label=f"robot {i + 1}: GBP")
+        ax.plot(xr[i, :, 0], xr[i, :, 1], "--", color="k", lw=1, label="GTSAM" if i == 0 else None)
+        if rob.reference is not None:
+            rr = rob.reference(t)
+            ax.plot(rr[:, 0], rr[:, 1], ":", color=line.get_color(), lw=1,
+                    label="reference" if i == 0 else None)
+        ax.plot(*xg[i, 0, :2], "o", color=line.get_color())
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(f"{spec.name}: planned window, N = {spec.horizon}")
+    ax.legend(fontsize=8)
+    out = atomic_savefig(fig, path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return out
+
+
+def run_report(out: Path) -> int:
+    """Write ``out/REPORT.md``, ``out/solve.csv`` and one figure per shipped spec."""
+    rows, figs = [], []
+    specs = shipped_specs()
+    for name, path in tqdm(specs.items(), desc="report", unit="spec"):
+        row, gbp, ref = compare(path)
+        rows.append(row)
+        figs.append((name, trajectory_figure(load_spec(path), gbp, ref, out / f"{name}_trajectories.png")))
+    atomic_write_text(out / "solve.csv", tables.csv_text(rows))
+    atomic_write_text(out / "solve.tex", tables.latex(rows))
+    md = ["# unigbp_bench report", "",
+          "Every shipped spec compiled once into the graph IR and solved by the in-house GBP engine and "
+          "by GTSAM (exact sparse solve; Gauss-Newton with line search when there are collision factors).",
+          "Deviations are max absolute differences over all robots and steps; covariances are compared "
+          "where the graph is a tree (GBP is only exact in the means on loopy graphs).", "",
+          tables.markdown(rows), "Tables: [solve.csv](solve.csv), [solve.tex](solve.tex)", ""]
+    for name, fig in figs:
+        md += [f"## {name}", "", f"![{name}]({fig.name})", ""]
+    atomic_write_text(out / "REPORT.md", "\n".join(md))
+    print(tables.markdown(rows))
+    print(f"wrote {out / 'REPORT.md'}")
+    ok = all(r["gbp_converged"] for r in rows)
+    return 0 if ok else 1

@@ -1,0 +1,157 @@
+"""``unigbp-bench``: the command line, a thin layer over :mod:`unigbp_bench.api`.
+
+Exit codes: 0 success; 1 a result that is not what was asked (GBP did not converge or diverged,
+a study claim failed); 2 bad input (spec, option, file), reported on one line without a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+EPILOG = """\
+examples:
+  unigbp-bench specs                                  list the shipped specs
+  unigbp-bench solve exp1 --solver gbp --out exp1.npz solve a shipped spec with GBP
+  unigbp-bench solve my.toml --solver gtsam           the same graph, solved by GTSAM
+  unigbp-bench report --out results                   the main job: every shipped spec, both solvers
+
+A spec is a TOML file (see the README for every key) or the name of a shipped one.
+"""
+
+
+class UsageError(Exception):
+    """Bad command-line input: printed as one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2, and where to look
+        raise UsageError(f"error: {message} (see `{self.prog} --help`)")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return v
+
+
+def _fraction(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0.0 <= v < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {text}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="unigbp-bench", description="Gaussian Belief Propagation for multi-robot "
+                "planning, control and estimation, checked against GTSAM, LQR and Kalman/RTS.",
+                epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    s = sub.add_parser("solve", help="solve one planning window of a spec",
+                       description="Compile SPEC into a factor graph and solve it with GBP or GTSAM. "
+                       "Prints iterations, convergence, the final change of the means, seconds and the "
+                       "minimum inter-robot distance; --out writes x, u, r, cov_x as an .npz file.")
+    s.add_argument("spec", metavar="SPEC", help="a spec file, or a shipped spec name (exp1, exp2, exp3)")
+    s.add_argument("--solver", choices=("gbp", "gtsam"), default="gbp", help="default: gbp")
+    s.add_argument("--schedule", choices=("sweep", "flood"),
+                   help="GBP message schedule (default: the spec's, else sweep)")
+    s.add_argument("--max-iters", type=_positive_int, metavar="K", help="iteration limit")
+    s.add_argument("--tol", type=_positive_float, metavar="T",
+                   help="stop when the means change by less than T (default 1e-9)")
+    s.add_argument("--damping", type=_fraction, metavar="B", help="GBP message damping in [0, 1)")
+    s.add_argument("--hard-dynamics", action="store_true",
+                   help="GTSAM: dynamics as exact constraints (noiseModel.Constrained)")
+    s.add_argument("--out", metavar="FILE.npz", help="write the solution here")
+
+    sub.add_parser("specs", help="list the shipped specs")
+
+    r = sub.add_parser("report", help="the main job: solve every shipped spec with GBP and GTSAM",
+                       description="Solve every shipped spec with GBP and with GTSAM and write "
+                       "DIR/REPORT.md and DIR/solve.csv comparing them.")
+    r.add_argument("--out", metavar="DIR", default="results", help="output folder (default: results)")
+    return p
+
+
+def _cmd_solve(args) -> int:
+    from unigbp_bench import api
+    from unigbp_bench.solvers.gbp import GBPDivergence
+
+    graph = api.as_graph(args.spec)
+    try:
+        sol = api.solve(graph, solver=args.solver, schedule=args.schedule, max_iters=args.max_iters,
+                        tol=args.tol, damping=args.damping, hard_dynamics=args.hard_dynamics)
+    except GBPDivergence as e:
+        print(f"error: {args.spec}: {e}", file=sys.stderr)
+        return 1
+    print(api.summary(sol))
+    if args.out:
+        path = api.write_npz(sol, args.out)
+        print(f"  wrote           {path}" + ("" if sol.converged else "  (converged = False)"))
+    if not sol.converged:
+        print(f"warning: {args.spec}: not converged after {sol.iterations} iterations (final change "
+              f"{sol.final_change:.3g}); try --max-iters, --damping 0.5 or --schedule sweep", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _cmd_specs(args) -> int:
+    from unigbp_bench.spec import load_spec
+    from unigbp_bench.studies import shipped_specs
+
+    for name, path in shipped_specs().items():
+        spec = load_spec(path)
+        print(f"{name:8s} {spec.name:28s} {spec.mode:9s} {spec.n_robots} robots, N = {spec.horizon}, "
+              f"dt = {spec.dt:g}  ({path})")
+    return 0
+
+
+def _cmd_report(args) -> int:
+    from unigbp_bench.studies.report import run_report
+
+    return run_report(Path(args.out))
+
+
+def main(argv=None) -> int:
+    from unigbp_bench.io import OutputError
+    from unigbp_bench.spec import SpecError
+
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        if args.command is None:
+            parser.print_help()
+            return 2
+        handler = {"solve": _cmd_solve, "specs": _cmd_specs, "report": _cmd_report}[args.command]
+        return handler(args)
+    except (SpecError, UsageError) as e:
+        print(str(e), file=sys.stderr)
+        return 2
+    except OutputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: finished outputs are kept, nothing half-written was left", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,229 @@
+"""Factor templates: the maths of every factor, in one place (MODEL.md section 3).
+
+A factor on variables (v_1, ..., v_k) has a residual rho(v) in R^d and a precision W (d, d); its
+energy is 0.5 * rho^T W rho. A *template* gives the residual and its Jacobians for a whole batch
+of factors at once; both backends (the GBP engine and the GTSAM graph) call the same template code.
+
+Linear factors have rho = sum_j J_j v_j - b with constant blocks J_j (d, d_j), shared by the batch,
+and a target b (F, d) per factor. The collision hinge is the one nonlinear template.
+
+Batch conventions: ``xs[j]`` is (F, d_j), the values of slot j for the F factors of a batch;
+``params`` holds per-factor arrays with leading dimension F.
+
+| template            | slots              | residual                       | precision W            |
+|---------------------|--------------------|--------------------------------|------------------------|
+| start               | x_0                | x_0 - start                    | sigma_start^-2 I       |
+| dynamics            | x_k, u_k, x_{k+1}  | x_{k+1} - A_d x_k - B_d u_k    | sigma_dynamics^-2 I    |
+| dynamics_known_input| x_k, x_{k+1}       | x_{k+1} - A_d x_k - B_d u_k    | sigma_dynamics^-2 I    |
+| effort              | u_k                | u_k                            | R                      |
+| tracking            | x_k                | x_k - ref_k                    | Q (k < N), S (k = N)   |
+| reference_prior     | r_k                | r_k - seed_k                   | sigma_reference^-2 I   |
+| plan_tracking       | x_k, r_k           | x_k - r_k                      | Q (k < N), S (k = N)   |
+| sensor_prior        | y_k                | y_k - z_k                      | diag(measurement_std)^-2 |
+| measurement         | y_k, x_k           | y_k - x_k                      | sigma_measurement^-2 I |
+| collision           | x_i,k, x_j,k       | max(0, 1 - |p_i - p_j| / r*)   | sigma_collision^-2     |
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class Template:
+    """Base class: a residual and its Jacobians, batched over factors.
+
+    Attributes
+    ----------
+    name : str
+        The template's name (the IR and the reports use it).
+    kinds : tuple of str
+        The variable kind of each slot (``"x"``, ``"u"``, ``"r"``, ``"y"``).
+    dims : tuple of int
+        The dimension of each slot.
+    dim : int
+        The residual dimension d.
+    linear : bool
+        True when the Jacobians do not depend on the values.
+    """
+
+    name: str
+    kinds: tuple[str, ...]
+    dims: tuple[int, ...]
+    dim: int
+    linear: bool
+
+    @property
+    def arity(self) -> int:
+        return len(self.kinds)
+
+    def residual(self, xs: list[np.ndarray], params: dict) -> np.ndarray:
+        """Residuals rho, shape (F, d)."""
+        raise NotImplementedError
+
+    def jacobians(self, xs: list[np.ndarray], params: dict) -> list[np.ndarray]:
+        """d rho / d v_j for every slot j, each of shape (F, d, d_j)."""
+        raise NotImplementedError
+
+
+@dataclass(frozen=True, eq=False)
+class LinearTemplate(Template):
+    """rho = sum_j J_j v_j - b, with constant J_j (d, d_j) and a per-factor target ``params["b"]``."""
+
+    name: str
+    kinds: tuple[str, ...]
+    J: tuple[np.ndarray, ...]
+    linear: bool = field(default=True, init=False)
+
+    @property
+    def dims(self) -> tuple[int, ...]:
+        return tuple(Jj.shape[1] for Jj in self.J)
+
+    @property
+    def dim(self) -> int:
+        return self.J[0].shape[0]
+
+    def residual(self, xs, params):
+        rho = -np.asarray(params["b"], dtype=np.float64)
+        for Jj, xj in zip(self.J, xs, strict=True):
+            rho = rho + xj @ Jj.T
+        return rho
+
+    def jacobians(self, xs, params):
+        F = xs[0].shape[0]
+        return [np.broadcast_to(Jj, (F, *Jj.shape)) for Jj in self.J]
+
+
+def _unary(name: str, kind: str, dim: int) -> LinearTemplate:
+    return LinearTemplate(name, (kind,), (np.eye(dim),))
+
+
+def start(n: int) -> LinearTemplate:
+    """Start prior x_0 - start, b = start (n,)."""
+    return _unary("start", "x", n)
+
+
+def dynamics(A_d: np.ndarray, B_d: np.ndarray) -> LinearTemplate:
+    """Dynamics x_{k+1} - A_d x_k - B_d u_k on (x_k, u_k, x_{k+1}), b = 0 (paper eq. 18)."""
+    n = A_d.shape[0]
+    return LinearTemplate("dynamics", ("x", "u", "x"), (-A_d, -B_d, np.eye(n)))
+
+
+def dynamics_known_input(A_d: np.ndarray) -> LinearTemplate:
+    """Dynamics with the input known (clamped): x_{k+1} - A_d x_k - B_d u_k on (x_k, x_{k+1}).
+
+    The known B_d u_k is moved into the target: b = B_d u_k.
+    """
+    n = A_d.shape[0]
+    return LinearTemplate("dynamics_known_input", ("x", "x"), (-A_d, np.eye(n)))
+
+
+def effort(m: int) -> LinearTemplate:
+    """Control effort u_k, b = 0, precision R."""
+    return _unary("effort", "u", m)
+
+
+def tracking(n: int) -> LinearTemplate:
+    """Tracking-mode cost x_k - ref_k, b = ref_k, precision Q (k < N) or S (k = N)."""
+    return _unary("tracking", "x", n)
+
+
+def reference_prior(n: int) -> LinearTemplate:
+    """Planning-mode prior on the plan r_k - seed_k, b = seed_k."""
+    return _unary("reference_prior", "r", n)
+
+
+def plan_tracking(n: int) -> LinearTemplate:
+    """Planning-mode cost x_k - r_k on (x_k, r_k), b = 0, precision Q (k < N) or S (k = N)."""
+    return LinearTemplate("plan_tracking", ("x", "r"), (np.eye(n), -np.eye(n)))
+
+
+def sensor_prior(n: int) -> LinearTemplate:
+    """Sensor node prior y_k - z_k, b = z_k, precision diag(measurement_std)^-2."""
+    return _unary("sensor_prior", "y", n)
+
+
+def measurement(n: int) -> LinearTemplate:
+    """Measurement y_k - x_k on (y_k, x_k), b = 0, precision sigma_measurement^-2 I."""
+    return LinearTemplate("measurement", ("y", "x"), (np.eye(n), -np.eye(n)))
+
+
+@dataclass(frozen=True, eq=False)
+class Collision(Template):
+    """Inter-robot collision hinge on (x_i,k, x_j,k), paper eq. (24).
+
+    With p the position (the first two state components) and d = |p_i - p_j|:
+
+        h = max(0, 1 - d / r*)
+        dh/dp_i = -(p_i - p_j) / (r* d),   dh/dp_j = +(p_i - p_j) / (r* d)   (d < r*)
+        dh/dp_i = dh/dp_j = 0                                                (d >= r*)
+
+    and zero on every other component. At d = 0 the direction p_i - p_j is undefined; the
+    fallback is the unit vector ``fallback`` (default +x), i.e. the gradient's limit as robot i
+    approaches robot j from that side: robot i is pushed along +fallback, robot j along -fallback.
+    ``d_eps`` (m) is the distance below which the fallback is used.
+    """
+
+    n: int
+    radius: float
+    fallback: tuple[float, float] = (1.0, 0.0)
+    d_eps: float = 1e-12
+    name: str = field(default="collision", init=False)
+    linear: bool = field(default=False, init=False)
+
+    @property
+    def kinds(self):
+        return ("x", "x")
+
+    @property
+    def dims(self):
+        return (self.n, self.n)
+
+    @property
+    def dim(self):
+        return 1
+
+    def _geometry(self, xs):
+        diff = xs[0][:, :2] - xs[1][:, :2]
+        d = np.sqrt(np.einsum("fi,fi->f", diff, diff))
+        return diff, d
+
+    def residual(self, xs, params=None):
+        _, d = self._geometry(xs)
+        return np.maximum(0.0, 1.0 - d / self.radius)[:, None]
+
+    def jacobians(self, xs, params=None):
+        diff, d = self._geometry(xs)
+        F = d.shape[0]
+        tiny = d < self.d_eps
+        unit = np.where(tiny[:, None], np.asarray(self.fallback, dtype=np.float64),
+                        diff / np.where(tiny, 1.0, d)[:, None])
+        active = (d < self.radius)[:, None]
+        g = np.where(active, -unit / self.radius, 0.0)  # dh/dp_i, (F, 2)
+        Ji = np.zeros((F, 1, self.n))
+        Ji[:, 0, :2] = g
+        return [Ji, -Ji]
+
+
+def min_pair_distance(positions: np.ndarray) -> tuple[float, np.ndarray]:
+    """Smallest inter-robot distance.
+
+    Parameters
+    ----------
+    positions : ndarray, shape (robots, steps, 2)
+
+    Returns
+    -------
+    dmin : float
+        The smallest distance over all pairs and steps (inf for one robot).
+    per_step : ndarray, shape (steps,)
+        The smallest pair distance at each step.
+    """
+    R = positions.shape[0]
+    if R < 2:
+        return float("inf"), np.full(positions.shape[1], np.inf)
+    i, j = np.triu_indices(R, 1)
+    d = np.linalg.norm(positions[i] - positions[j], axis=-1)  # (pairs, steps)
+    per_step = d.min(axis=0)
+    return float(per_step.min()), per_step

@@ -1,0 +1,382 @@
+"""The graph IR: variables and batches of factors, compiled from a spec (or built by hand).
+
+Both backends compile from a :class:`Graph`, never from the spec, so that a study can build a graph
+of its own (the paper's eq. 25 graph, a graph with clamped inputs, ...) and solve it with either.
+
+* A variable is (robot, kind, step) with a dimension; its id is its index. All values of a graph
+  live in one stacked vector; variable v occupies ``values[offsets[v]:offsets[v + 1]]``.
+* A :class:`FactorBatch` is F factors of one template: their variable ids (F, k), precisions W
+  (F, d, d) and per-factor parameters. Schedules read time from the variables' steps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from unigbp_bench import factors as fac
+from unigbp_bench.spec import Spec
+
+KINDS = ("x", "u", "r", "y")
+
+
+@dataclass
+class FactorBatch:
+    """F factors sharing one template.
+
+    Attributes
+    ----------
+    template : factors.Template
+    var_ids : ndarray of int, shape (F, k)
+    W : ndarray, shape (F, d, d)
+        Precisions (SPD).
+    params : dict of ndarray
+        Per-factor parameters (leading dimension F), e.g. the target ``b`` (F, d) of a linear factor.
+    """
+
+    template: fac.Template
+    var_ids: np.ndarray
+    W: np.ndarray
+    params: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.var_ids = np.asarray(self.var_ids, dtype=np.int64).reshape(-1, self.template.arity)
+        F, d = self.var_ids.shape[0], self.template.dim
+        self.W = np.broadcast_to(np.asarray(self.W, dtype=np.float64), (F, d, d))
+
+    def __len__(self) -> int:
+        return self.var_ids.shape[0]
+
+    @property
+    def name(self) -> str:
+        return self.template.name
+
+
+@dataclass
+class Graph:
+    """Variables and factor batches; see the module docstring.
+
+    Attributes
+    ----------
+    robot, step, dim : ndarray of int, shape (V,)
+    kind : ndarray of str, shape (V,)
+    batches : list of FactorBatch
+    init : ndarray, shape (total_dim,)
+        Initial values (the linearisation point of nonlinear factors at iteration 0).
+    meta : dict
+        What the compiler knows (spec, horizon, mode, ...), for unpacking results.
+    """
+
+    robot: list = field(default_factory=list)
+    kind: list = field(default_factory=list)
+    step: list = field(default_factory=list)
+    dim: list = field(default_factory=list)
+    batches: list = field(default_factory=list)
+    init_parts: list = field(default_factory=list)
+    meta: dict = field(default_factory=dict)
+    _index: dict = field(default_factory=dict)
+
+    # --- building ------------------------------------------------------------------------
+    def add_variable(self, robot: int, kind: str, step: int, dim: int, init=None) -> int:
+        """Add a variable and return its id."""
+        key = (robot, kind, step)
+        if key in self._index:
+            raise ValueError(f"variable {key} exists already")
+        vid = len(self.dim)
+        self._index[key] = vid
+        self.robot.append(robot)
+        self.kind.append(kind)
+        self.step.append(step)
+        self.dim.append(dim)
+        self.init_parts.append(np.zeros(dim) if init is None else np.asarray(init, dtype=np.float64))
+        return vid
+
+    def add_batch(self, template: fac.Template, var_ids, W, **params) -> FactorBatch:
+        """Add F factors of one template (W broadcast to (F, d, d))."""
+        batch = FactorBatch(template, var_ids, W, dict(params))
+        dims = np.asarray(self.dim)[batch.var_ids]
+        if np.any(dims != np.asarray(template.dims)):
+            raise ValueError(f"{template.name}: variable dimensions {dims[0]} do not match the "
+                             f"template's {template.dims}")
+        if len(batch):
+            self.batches.append(batch)
+        return batch
+
+    # --- queries -------------------------------------------------------------------------
+    def id(self, robot: int, kind: str, step: int) -> int:
+        """The id of variable (robot, kind, step)."""
+        return self._index[(robot, kind, step)]
+
+    def has(self, robot: int, kind: str, step: int) -> bool:
+        return (robot, kind, step) in self._index
+
+    @property
+    def n_variables(self) -> int:
+        return len(self.dim)
+
+    @property
+    def n_factors(self) -> int:
+        return sum(len(b) for b in self.batches)
+
+    @property
+    def offsets(self) -> np.ndarray:
+        return np.concatenate([[0], np.cumsum(self.dim)]).astype(np.int64)
+
+    @property
+    def init(self) -> np.ndarray:
+        return np.concatenate(self.init_parts) if self.init_parts else np.zeros(0)
+
+    def block(self, values: np.ndarray, vid: int) -> np.ndarray:
+        o = self.offsets
+        return values[o[vid]:o[vid + 1]]
+
+    def gather(self, values: np.ndarray, ids: np.ndarray) -> np.ndarray:
+        """Values of variables ``ids`` (all of one dimension d), shape (len(ids), d)."""
+        o = self.offsets
+        d = self.dim[int(ids[0])] if len(ids) else 0
+        return values[o[ids][:, None] + np.arange(d)]
+
+    def is_tree(self) -> bool:
+        """True when the factor graph (variables + factors as nodes) has no cycle."""
+        parent = list(range(self.n_variables))
+
+        def find(a):
+            while parent[a] != a:
+                parent[a] = parent[parent[a]]
+                a = parent[a]
+            return a
+
+        for b in self.batches:
+            for row in b.var_ids:
+                roots = {find(int(v)) for v in row}
+                if len(roots) < len(row):
+                    return False
+                roots = list(roots)
+                for r in roots[1:]:
+                    parent[r] = roots[0]
+        return True
+
+    def linearised_system(self, values: np.ndarray | None = None):
+        """The dense Gauss-Newton system (H, g) at ``values``: H delta = g.
+
+        H = sum_f J_f^T W_f J_f and g = -sum_f J_f^T W_f rho_f; a small, independent reference
+        for tests (dense solve), not used by the solvers.
+        """
+        x = self.init if values is None else values
+        o = self.offsets
+        H = np.zeros((o[-1], o[-1]))
+        g = np.zeros(o[-1])
+        for b in self.batches:
+            xs = [self.gather(x, b.var_ids[:, j]) for j in range(b.template.arity)]
+            rho = b.template.residual(xs, b.params)
+            Js = b.template.jacobians(xs, b.params)
+            for f in range(len(b)):
+                idx = np.concatenate([np.arange(o[v], o[v + 1]) for v in b.var_ids[f]])
+                J = np.hstack([Jj[f] for Jj in Js])
+                H[np.ix_(idx, idx)] += J.T @ b.W[f] @ J
+                g[idx] -= J.T @ b.W[f] @ rho[f]
+        return H, g
+
+    def energy(self, values: np.ndarray) -> float:
+        """Total energy sum_f 0.5 rho^T W rho at ``values``."""
+        total = 0.0
+        for b in self.batches:
+            xs = [self.gather(values, b.var_ids[:, j]) for j in range(b.template.arity)]
+            rho = b.template.residual(xs, b.params)
+            total += 0.5 * float(np.einsum("fi,fij,fj->", rho, b.W, rho))
+        return total
+
+
+@dataclass
+class Solution:
+    """What a solver returns: values on a graph's variables, and how it got them.
+
+    Attributes
+    ----------
+    graph : Graph
+    values : ndarray, shape (total_dim,)
+        Means (GBP: belief means; GTSAM: the MAP estimate).
+    cov : list of ndarray or None
+        Marginal covariance of each variable (d, d); None when not computed.
+    iterations : int
+    converged : bool
+    final_change : float
+        The last change of the means (max abs).
+    seconds : float
+        Wall time of build + solve.
+    solver : str
+    history : list of float
+        The change of the means after each iteration.
+    """
+
+    graph: Graph
+    values: np.ndarray
+    cov: list | None
+    iterations: int
+    converged: bool
+    final_change: float
+    seconds: float
+    solver: str
+    history: list = field(default_factory=list)
+
+    def value(self, robot: int, kind: str, step: int) -> np.ndarray:
+        return self.graph.block(self.values, self.graph.id(robot, kind, step))
+
+    def stack(self, kind: str) -> np.ndarray:
+        """Values of one kind as (robots, steps, dim), for kinds that exist at every step."""
+        g = self.graph
+        R, steps = g.meta["robots"], g.meta["steps"][kind]
+        return np.array([[self.value(i, kind, k) for k in steps] for i in range(R)])
+
+    def stack_cov(self, kind: str) -> np.ndarray:
+        g = self.graph
+        if self.cov is None:
+            raise ValueError("covariances were not computed")
+        R, steps = g.meta["robots"], g.meta["steps"][kind]
+        return np.array([[self.cov[g.id(i, kind, k)] for k in steps] for i in range(R)])
+
+    def trajectories(self) -> dict:
+        """x (R, N+1, n), u (R, N, m), r (R, N+1, n; planning mode), cov_x (R, N+1, n, n)."""
+        out = {"x": self.stack("x"), "u": self.stack("u")}
+        if "r" in self.graph.meta["steps"]:
+            out["r"] = self.stack("r")
+        if self.cov is not None:
+            out["cov_x"] = self.stack_cov("x")
+        return out
+
+    def min_distance(self) -> float:
+        """Smallest inter-robot distance of the planned states (inf for one robot)."""
+        return fac.min_pair_distance(self.stack("x")[:, :, :2])[0]
+
+
+# --------------------------------------------------------------------------------------------
+# the spec compiler
+# --------------------------------------------------------------------------------------------
+
+
+def seed_trajectory(spec: Spec, robot: int, t0: float = 0.0, start=None, horizon=None) -> np.ndarray:
+    """Planning-mode seed (MODEL.md section 3), shape (N+1, n).
+
+    The robot's reference when it has one; otherwise the straight line from the start position
+    to the goal over the window, at the constant velocity this implies, with zero velocity at N.
+    """
+    N = spec.horizon if horizon is None else horizon
+    rob = spec.robots[robot]
+    t = t0 + spec.dt * np.arange(N + 1)
+    if rob.reference is not None:
+        return rob.reference(t)
+    p0 = (rob.start if start is None else np.asarray(start))[:2]
+    frac = np.arange(N + 1)[:, None] / N
+    pos = p0 + (rob.goal - p0) * frac
+    vel = np.tile((rob.goal - p0) / (N * spec.dt), (N + 1, 1))
+    vel[-1] = 0.0
+    return np.hstack([pos, vel])
+
+
+def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | None = None,
+                 measurements=None, known_inputs=None, collisions: bool | None = None) -> Graph:
+    """Compile a spec into the graph IR of one planning window (MODEL.md sections 2-3).
+
+    Parameters
+    ----------
+    spec : Spec
+    t0 : float
+        Window start time (s); references are evaluated at t0 + k dt.
+    starts : array (robots, n), optional
+        Start states (default: the spec's ``start``).
+    horizon : int, optional
+        N (default: the spec's ``time.horizon``).
+    measurements : dict, optional
+        ``{"z": (robots, N+1, n), "mask": (robots, N+1) bool}``: a sensor node y_k with its prior
+        and measurement factor for every step where the mask is set.
+    known_inputs : array (robots, N, m), optional
+        Clamp the inputs: no u variables; dynamics use ``dynamics_known_input`` with b = B_d u_k.
+    collisions : bool, optional
+        Add collision factors (default: the spec's ``collisions``).
+
+    Returns
+    -------
+    Graph
+    """
+    N = spec.horizon if horizon is None else int(horizon)
+    n, m, R = spec.n, spec.m, spec.n_robots
+    w = spec.weights
+    A_d, B_d = spec.A_d, spec.B_d
+    planning = spec.mode == "planning"
+    collide = spec.collisions if collisions is None else collisions
+    starts = np.array([r.start for r in spec.robots]) if starts is None else np.asarray(starts, float)
+    g = Graph()
+    ks = np.arange(N + 1)
+    steps = {"x": list(ks)}
+    if known_inputs is None:
+        steps["u"] = list(ks[:-1])
+    if planning:
+        steps["r"] = list(ks)
+    g.meta = {"spec": spec, "robots": R, "horizon": N, "t0": t0, "mode": spec.mode, "steps": steps,
+              "known_inputs": known_inputs}
+
+    refs = []
+    for i in range(R):
+        ref = seed_trajectory(spec, i, t0, starts[i], N) if planning else \
+            spec.robots[i].reference(t0 + spec.dt * ks)
+        refs.append(ref)
+        for k in ks:
+            g.add_variable(i, "x", int(k), n, init=ref[k])
+        if known_inputs is None:
+            for k in ks[:-1]:
+                g.add_variable(i, "u", int(k), m)
+        if planning:
+            for k in ks:
+                g.add_variable(i, "r", int(k), n, init=ref[k])
+    refs = np.array(refs)  # (R, N+1, n)
+    X = np.array([[g.id(i, "x", int(k)) for k in ks] for i in range(R)])  # (R, N+1)
+
+    eye = np.eye(n)
+    g.add_batch(fac.start(n), X[:, 0], w.sigma_start ** -2 * eye, b=starts)
+
+    W_dyn = w.sigma_dynamics ** -2 * eye
+    if known_inputs is None:
+        U = np.array([[g.id(i, "u", int(k)) for k in ks[:-1]] for i in range(R)])
+        ids = np.stack([X[:, :-1], U, X[:, 1:]], axis=-1).reshape(-1, 3)
+        g.add_batch(fac.dynamics(A_d, B_d), ids, W_dyn, b=np.zeros((len(ids), n)))
+        g.add_batch(fac.effort(m), U.reshape(-1), w.R, b=np.zeros((U.size, m)))
+    else:
+        known = np.asarray(known_inputs, dtype=np.float64).reshape(R, N, m)
+        ids = np.stack([X[:, :-1], X[:, 1:]], axis=-1).reshape(-1, 2)
+        g.add_batch(fac.dynamics_known_input(A_d), ids, W_dyn, b=(known @ B_d.T).reshape(-1, n))
+
+    W_track = np.broadcast_to(w.Q, (R, N + 1, n, n)).copy()
+    W_track[:, -1] = w.S
+    if planning:
+        Rv = np.array([[g.id(i, "r", int(k)) for k in ks] for i in range(R)])
+        sig = np.full(N + 1, w.sigma_reference)
+        sig[0] = sig[-1] = w.sigma_reference_ends
+        W_ref = np.tile((sig ** -2)[:, None, None] * eye, (R, 1, 1))
+        g.add_batch(fac.reference_prior(n), Rv.reshape(-1), W_ref, b=refs.reshape(-1, n))
+        g.add_batch(fac.plan_tracking(n), np.stack([X, Rv], axis=-1).reshape(-1, 2),
+                    W_track.reshape(-1, n, n), b=np.zeros((X.size, n)))
+    else:
+        g.add_batch(fac.tracking(n), X.reshape(-1), W_track.reshape(-1, n, n), b=refs.reshape(-1, n))
+
+    if measurements is not None:
+        z = np.asarray(measurements["z"], dtype=np.float64)
+        mask = np.asarray(measurements["mask"], dtype=bool)
+        Y, Xm, Z = [], [], []
+        for i in range(R):
+            for k in np.flatnonzero(mask[i]):
+                Y.append(g.add_variable(i, "y", int(k), n, init=z[i, k]))
+                Xm.append(X[i, k])
+                Z.append(z[i, k])
+        if Y:
+            W_sens = np.diag(spec.noise.measurement_std ** -2.0)
+            g.add_batch(fac.sensor_prior(n), Y, W_sens, b=np.array(Z))
+            g.add_batch(fac.measurement(n), np.stack([Y, Xm], axis=-1), w.sigma_measurement ** -2 * eye,
+                        b=np.zeros((len(Y), n)))
+
+    if collide and R > 1:
+        i, j = np.triu_indices(R, 1)
+        ids = np.stack([X[i][:, 1:], X[j][:, 1:]], axis=-1).reshape(-1, 2)
+        W_col = np.full((len(ids), 1, 1), w.sigma_collision ** -2)
+        g.add_batch(fac.Collision(n, w.safety_radius), ids, W_col)
+    return g

@@ -1,0 +1,541 @@
+"""Problem specs: a TOML file -> a typed, immutable, fully validated :class:`Spec`.
+
+The keys are the user interface described in MODEL.md section 8 and the README. Every key is
+checked; an unknown key, a wrong type or shape, a non-finite number, a non-positive step, sigma or
+radius, a weight that is not symmetric positive definite, a horizon below 1, or a robot without
+what its mode needs, is refused with a :class:`SpecError` whose message is one line naming the file
+and the key, for example::
+
+    error: exp1.toml: weights.Q: expected 4 values, got 3
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+MODES = ("tracking", "planning")
+SCHEDULES = ("sweep", "flood")
+MODEL_TYPES = ("double_integrator", "linear")
+REFERENCE_TYPES = ("circle", "line", "state")
+
+#: Defaults of the optional keys (the README's table is generated from the same values).
+DEFAULTS: dict[str, Any] = {
+    "collisions": "planning mode with 2+ robots",
+    "time.duration": "horizon * dt",
+    "model.type": "double_integrator",
+    "weights.S": "Q",
+    "weights.sigma_start": 1e-3,
+    "weights.sigma_dynamics": 1e-2,
+    "weights.sigma_measurement": 1e-2,
+    "weights.sigma_reference": 5.0,
+    "weights.sigma_reference_ends": 1e-2,
+    "weights.sigma_collision": 1e-2,
+    "weights.safety_radius": 1.32,
+    "weights.robot_radius": 0.6,
+    "noise.measurement_std": 0.01,
+    "noise.process_std": 0.0,
+    "noise.seed": 0,
+    "solver.schedule": "sweep",
+    "solver.max_iters": 2000,
+    "solver.tol": 1e-9,
+    "solver.damping": 0.0,
+    "solver.relinearise_every": 1,
+    "solver.relin_step": 0.5,
+}
+
+
+class SpecError(ValueError):
+    """A spec is malformed. ``str(err)`` is the one-line message shown to the user."""
+
+    def __init__(self, source: str, key: str, message: str):
+        self.source, self.key, self.message = source, key, message
+        where = f"{source}: {key}: " if key else f"{source}: "
+        super().__init__(f"error: {where}{message}")
+
+
+# --------------------------------------------------------------------------------------------
+# the typed spec
+# --------------------------------------------------------------------------------------------
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=np.float64)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True)
+class Reference:
+    """A robot's reference trajectory (MODEL.md section 4).
+
+    ``type`` is ``"circle"`` (``center``, ``radius``, ``omega``, ``phase``), ``"line"``
+    (``start``, ``end``, ``duration``) or ``"state"`` (a constant state ``value``).
+    """
+
+    type: str
+    center: np.ndarray | None = None
+    radius: float = 0.0
+    omega: float = 0.0
+    phase: float = 0.0
+    start: np.ndarray | None = None
+    end: np.ndarray | None = None
+    duration: float = 0.0
+    value: np.ndarray | None = None
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        """States [px, py, vx, vy] (or the constant state) at times ``t`` (s); shape (len(t), n)."""
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        if self.type == "circle":
+            ang = self.omega * t + self.phase
+            c, s = np.cos(ang), np.sin(ang)
+            p = self.center + self.radius * np.stack([c, s], axis=1)
+            v = self.radius * self.omega * np.stack([-s, c], axis=1)
+            return np.hstack([p, v])
+        if self.type == "line":
+            frac = np.minimum(t / self.duration, 1.0)[:, None]
+            p = self.start + (self.end - self.start) * frac
+            moving = (t < self.duration)[:, None]
+            v = np.where(moving, (self.end - self.start) / self.duration, 0.0)
+            return np.hstack([p, v])
+        return np.tile(self.value, (t.size, 1))
+
+
+@dataclass(frozen=True)
+class Robot:
+    """One robot: its start state (n,), and a reference and/or a goal position (2,)."""
+
+    start: np.ndarray
+    reference: Reference | None = None
+    goal: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Weights:
+    """Costs (Q, R, S are precisions) and factor standard deviations, MODEL.md section 3."""
+
+    Q: np.ndarray
+    R: np.ndarray
+    S: np.ndarray
+    sigma_start: float
+    sigma_dynamics: float
+    sigma_measurement: float
+    sigma_reference: float
+    sigma_reference_ends: float
+    sigma_collision: float
+    safety_radius: float
+    robot_radius: float
+
+
+@dataclass(frozen=True)
+class Noise:
+    """The simulated plant and sensors: standard deviations (n,), and the random seed."""
+
+    measurement_std: np.ndarray
+    process_std: np.ndarray
+    seed: int
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """GBP settings a spec may fix (CLI options override them)."""
+
+    schedule: str = "sweep"
+    max_iters: int = 2000
+    tol: float = 1e-9
+    damping: float = 0.0
+    relinearise_every: int = 1
+    relin_step: float = 0.5
+
+
+@dataclass(frozen=True)
+class Spec:
+    """A validated problem spec. Build one with :func:`load_spec` or :func:`parse_spec`."""
+
+    name: str
+    mode: str
+    dt: float
+    horizon: int
+    duration: float
+    A: np.ndarray  # continuous-time (n, n)
+    B: np.ndarray  # continuous-time (n, m)
+    weights: Weights
+    noise: Noise
+    robots: tuple[Robot, ...]
+    collisions: bool
+    solver: SolverSettings = field(default_factory=SolverSettings)
+    source: str = "<spec>"
+
+    @property
+    def n(self) -> int:
+        """State dimension."""
+        return self.A.shape[0]
+
+    @property
+    def m(self) -> int:
+        """Input dimension."""
+        return self.B.shape[1]
+
+    @property
+    def n_robots(self) -> int:
+        return len(self.robots)
+
+    @property
+    def A_d(self) -> np.ndarray:
+        """Forward-Euler discrete state matrix I + dt A (paper eq. 18)."""
+        return np.eye(self.n) + self.dt * self.A
+
+    @property
+    def B_d(self) -> np.ndarray:
+        """Forward-Euler discrete input matrix dt B."""
+        return self.dt * self.B
+
+
+def double_integrator() -> tuple[np.ndarray, np.ndarray]:
+    """The planar double integrator of MODEL.md section 1: x = [px, py, vx, vy], u = [ax, ay]."""
+    A = np.zeros((4, 4))
+    A[0, 2] = A[1, 3] = 1.0
+    B = np.zeros((4, 2))
+    B[2, 0] = B[3, 1] = 1.0
+    return A, B
+
+
+# --------------------------------------------------------------------------------------------
+# validation
+# --------------------------------------------------------------------------------------------
+
+
+class _Checker:
+    """Reads values out of a TOML table, raising :class:`SpecError` with the dotted key."""
+
+    def __init__(self, source: str):
+        self.source = source
+
+    def fail(self, key: str, message: str):
+        raise SpecError(self.source, key, message)
+
+    def table(self, doc: dict, key: str, allowed: set[str], required: bool = False) -> dict:
+        name = key.rsplit(".", 1)[-1]
+        if name not in doc:
+            if required:
+                self.fail(key, "missing section")
+            return {}
+        value = doc[name]
+        if not isinstance(value, dict):
+            self.fail(key, f"expected a table, got {_kind(value)}")
+        self.no_unknown(value, key, allowed)
+        return value
+
+    def no_unknown(self, doc: dict, prefix: str, allowed: set[str]) -> None:
+        for k in doc:
+            if k not in allowed:
+                hint = _closest(k, allowed)
+                dotted = f"{prefix}.{k}" if prefix else k
+                self.fail(dotted, "unknown key" + (f" (did you mean '{hint}'?)" if hint else ""))
+
+    def number(self, doc: dict, key: str, default=None, positive=False, nonneg=False) -> float:
+        name = key.rsplit(".", 1)[-1]
+        if name not in doc:
+            if default is None:
+                self.fail(key, "missing key")
+            return float(default)
+        v = doc[name]
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            self.fail(key, f"expected a number, got {_kind(v)}")
+        v = float(v)
+        if not math.isfinite(v):
+            self.fail(key, f"expected a finite number, got {v}")
+        if positive and v <= 0:
+            self.fail(key, f"must be > 0, got {v:g}")
+        if nonneg and v < 0:
+            self.fail(key, f"must be >= 0, got {v:g}")
+        return v
+
+    def integer(self, doc: dict, key: str, default=None, minimum=None) -> int:
+        name = key.rsplit(".", 1)[-1]
+        if name not in doc:
+            if default is None:
+                self.fail(key, "missing key")
+            return int(default)
+        v = doc[name]
+        if isinstance(v, bool) or not isinstance(v, int):
+            self.fail(key, f"expected an integer, got {_kind(v)}")
+        if minimum is not None and v < minimum:
+            self.fail(key, f"must be >= {minimum}, got {v}")
+        return v
+
+    def choice(self, doc: dict, key: str, options: tuple[str, ...], default=None) -> str:
+        name = key.rsplit(".", 1)[-1]
+        if name not in doc:
+            if default is None:
+                self.fail(key, "missing key (one of " + ", ".join(repr(o) for o in options) + ")")
+            return default
+        v = doc[name]
+        if not isinstance(v, str) or v not in options:
+            self.fail(key, f"expected one of {', '.join(repr(o) for o in options)}, got {v!r}")
+        return v
+
+    def vector(self, doc: dict, key: str, size: int, default=None, positive=False, nonneg=False,
+               scalar_ok=False) -> np.ndarray:
+        name = key.rsplit(".", 1)[-1]
+        if name not in doc:
+            if default is None:
+                self.fail(key, "missing key")
+            return np.broadcast_to(np.asarray(default, dtype=np.float64), (size,)).copy()
+        v = doc[name]
+        if scalar_ok and isinstance(v, int | float) and not isinstance(v, bool):
+            v = [v] * size
+        if not isinstance(v, list):
+            self.fail(key, f"expected a list of {size} numbers, got {_kind(v)}")
+        if len(v) != size:
+            self.fail(key, f"expected {size} values, got {len(v)}")
+        out = np.empty(size)
+        for i, x in enumerate(v):
+            if isinstance(x, bool) or not isinstance(x, int | float):
+                self.fail(f"{key}[{i}]", f"expected a number, got {_kind(x)}")
+            if not math.isfinite(x):
+                self.fail(f"{key}[{i}]", f"expected a finite number, got {x}")
+            out[i] = x
+        if positive and np.any(out <= 0):
+            self.fail(key, f"all values must be > 0, got {_fmt(out)}")
+        if nonneg and np.any(out < 0):
+            self.fail(key, f"all values must be >= 0, got {_fmt(out)}")
+        return out
+
+    def matrix(self, doc: dict, key: str, rows: int | None, cols: int | None) -> np.ndarray:
+        name = key.rsplit(".", 1)[-1]
+        if name not in doc:
+            self.fail(key, "missing key")
+        v = doc[name]
+        if not isinstance(v, list) or not v or not all(isinstance(r, list) for r in v):
+            self.fail(key, f"expected a nested list (matrix), got {_kind(v)}")
+        if rows is not None and len(v) != rows:
+            self.fail(key, f"expected {rows} rows, got {len(v)}")
+        width = cols if cols is not None else len(v[0])
+        if width == 0:
+            self.fail(key, "expected at least one column")
+        return np.vstack([self.vector({"row": r}, f"{key}[{i}]", width) for i, r in enumerate(v)])
+
+    def weight(self, doc: dict, key: str, size: int) -> np.ndarray:
+        """A precision weight: a list is a diagonal, a nested list a full SPD matrix."""
+        name = key.rsplit(".", 1)[-1]
+        v = doc.get(name)
+        if isinstance(v, list) and v and all(isinstance(r, list) for r in v):
+            M = self.matrix(doc, key, size, size)
+            if not np.allclose(M, M.T, rtol=1e-12, atol=0.0):
+                self.fail(key, "matrix is not symmetric")
+            eig = np.linalg.eigvalsh(0.5 * (M + M.T))
+            if eig[0] <= 1e-14 * max(abs(eig[-1]), 1e-300):
+                self.fail(key, f"matrix is not positive definite (smallest eigenvalue {eig[0]:.3g})")
+            return 0.5 * (M + M.T)
+        diag = self.vector(doc, key, size)
+        if np.any(diag <= 0):
+            self.fail(key, f"not positive definite: diagonal values must be > 0, got {_fmt(diag)}")
+        return np.diag(diag)
+
+
+def _kind(v) -> str:
+    if isinstance(v, bool):
+        return "a boolean"
+    if isinstance(v, int | float):
+        return f"the number {v}"
+    if isinstance(v, str):
+        return f"the string {v!r}"
+    if isinstance(v, list):
+        return f"a list of {len(v)}"
+    if isinstance(v, dict):
+        return "a table"
+    return type(v).__name__
+
+
+def _fmt(a: np.ndarray) -> str:
+    return "[" + ", ".join(f"{x:g}" for x in a) + "]"
+
+
+def _closest(word: str, options: set[str]) -> str | None:
+    import difflib
+
+    hits = difflib.get_close_matches(word, sorted(options), n=1, cutoff=0.75)
+    return hits[0] if hits else None
+
+
+_TOP = {"name", "mode", "collisions", "time", "model", "weights", "noise", "solver", "robots"}
+_TIME = {"dt", "horizon", "duration"}
+_MODEL = {"type", "A", "B"}
+_WEIGHTS = {"Q", "R", "S", "sigma_start", "sigma_dynamics", "sigma_measurement", "sigma_reference",
+            "sigma_reference_ends", "sigma_collision", "safety_radius", "robot_radius"}
+_NOISE = {"measurement_std", "process_std", "seed"}
+_SOLVER = {"schedule", "max_iters", "tol", "damping", "relinearise_every", "relin_step"}
+_ROBOT = {"start", "reference", "goal"}
+_REF_KEYS = {"circle": {"type", "center", "radius", "omega", "phase"},
+             "line": {"type", "from", "to", "duration"},
+             "state": {"type", "value"}}
+
+
+def parse_spec(doc: dict, source: str = "<spec>") -> Spec:
+    """Validate a parsed TOML document and build the :class:`Spec`.
+
+    Parameters
+    ----------
+    doc : dict
+        The document as :mod:`tomllib` returns it.
+    source : str
+        The file name used in error messages.
+
+    Raises
+    ------
+    SpecError
+        On the first rule the document breaks.
+    """
+    c = _Checker(source)
+    if not isinstance(doc, dict):
+        c.fail("", "expected a TOML document")
+    c.no_unknown(doc, "", _TOP)
+
+    name = doc.get("name", Path(source).stem)
+    if not isinstance(name, str) or not name.strip():
+        c.fail("name", f"expected a non-empty string, got {_kind(name)}")
+    mode = c.choice(doc, "mode", MODES)
+
+    time = c.table(doc, "time", _TIME, required=True)
+    dt = c.number(time, "time.dt", positive=True)
+    horizon = c.integer(time, "time.horizon", minimum=1)
+    duration = c.number(time, "time.duration", default=horizon * dt, positive=True)
+
+    model = c.table(doc, "model", _MODEL)
+    mtype = c.choice(model, "model.type", MODEL_TYPES, default="double_integrator")
+    if mtype == "double_integrator":
+        for k in ("A", "B"):
+            if k in model:
+                c.fail(f"model.{k}", "only allowed with model.type = \"linear\"")
+        A, B = double_integrator()
+    else:
+        A = c.matrix(model, "model.A", None, None)
+        if A.shape[0] != A.shape[1]:
+            c.fail("model.A", f"expected a square matrix, got {A.shape[0]} x {A.shape[1]}")
+        if A.shape[0] < 2:
+            c.fail("model.A", "the state needs at least 2 components (px, py come first)")
+        B = c.matrix(model, "model.B", A.shape[0], None)
+    n, m = B.shape
+
+    w = c.table(doc, "weights", _WEIGHTS, required=True)
+    Q = c.weight(w, "weights.Q", n)
+    R = c.weight(w, "weights.R", m)
+    S = c.weight(w, "weights.S", n) if "S" in w else Q.copy()
+    sig = {k: c.number(w, f"weights.{k}", default=DEFAULTS[f"weights.{k}"], positive=True)
+           for k in ("sigma_start", "sigma_dynamics", "sigma_measurement", "sigma_reference",
+                     "sigma_reference_ends", "sigma_collision", "safety_radius", "robot_radius")}
+    if sig["robot_radius"] >= sig["safety_radius"]:
+        c.fail("weights.robot_radius",
+               f"must be smaller than weights.safety_radius ({sig['safety_radius']:g}), got "
+               f"{sig['robot_radius']:g}")
+    weights = Weights(Q=_frozen(Q), R=_frozen(R), S=_frozen(S), **sig)
+
+    nz = c.table(doc, "noise", _NOISE)
+    noise = Noise(
+        measurement_std=_frozen(c.vector(nz, "noise.measurement_std", n, DEFAULTS["noise.measurement_std"],
+                                         positive=True, scalar_ok=True)),
+        process_std=_frozen(c.vector(nz, "noise.process_std", n, DEFAULTS["noise.process_std"],
+                                     nonneg=True, scalar_ok=True)),
+        seed=c.integer(nz, "noise.seed", default=0, minimum=0),
+    )
+
+    sv = c.table(doc, "solver", _SOLVER)
+    damping = c.number(sv, "solver.damping", default=0.0, nonneg=True)
+    if damping >= 1.0:
+        c.fail("solver.damping", f"must be in [0, 1), got {damping:g}")
+    solver = SolverSettings(
+        schedule=c.choice(sv, "solver.schedule", SCHEDULES, default="sweep"),
+        max_iters=c.integer(sv, "solver.max_iters", default=DEFAULTS["solver.max_iters"], minimum=1),
+        tol=c.number(sv, "solver.tol", default=DEFAULTS["solver.tol"], positive=True),
+        damping=damping,
+        relinearise_every=c.integer(sv, "solver.relinearise_every", default=1, minimum=1),
+        relin_step=c.number(sv, "solver.relin_step", default=DEFAULTS["solver.relin_step"], positive=True),
+    )
+    if solver.relin_step > 1.0:
+        c.fail("solver.relin_step", f"must be in (0, 1], got {solver.relin_step:g}")
+
+    if "robots" not in doc:
+        c.fail("robots", "missing: give at least one [[robots]] table")
+    rlist = doc["robots"]
+    if not isinstance(rlist, list) or not rlist or not all(isinstance(r, dict) for r in rlist):
+        c.fail("robots", f"expected one or more [[robots]] tables, got {_kind(rlist)}")
+    robots = tuple(_robot(c, r, f"robots[{i}]", n, mode) for i, r in enumerate(rlist))
+
+    if "collisions" in doc:
+        collisions = doc["collisions"]
+        if not isinstance(collisions, bool):
+            c.fail("collisions", f"expected true or false, got {_kind(collisions)}")
+    else:
+        collisions = mode == "planning" and len(robots) > 1
+
+    return Spec(name=name, mode=mode, dt=dt, horizon=horizon, duration=duration, A=_frozen(A),
+                B=_frozen(B), weights=weights, noise=noise, robots=robots, collisions=collisions,
+                solver=solver, source=source)
+
+
+def _robot(c: _Checker, r: dict, key: str, n: int, mode: str) -> Robot:
+    c.no_unknown(r, key, _ROBOT)
+    start = c.vector(r, f"{key}.start", n)
+    ref = None
+    if "reference" in r:
+        ref = _reference(c, r["reference"], f"{key}.reference", n)
+    goal = c.vector(r, f"{key}.goal", 2) if "goal" in r else None
+    if mode == "tracking" and ref is None:
+        c.fail(f"{key}.reference", "missing: a tracking-mode robot needs a reference")
+    if mode == "planning" and ref is None and goal is None:
+        c.fail(f"{key}.goal", "missing: a planning-mode robot needs a reference or a goal")
+    if ref is not None and ref.type != "state" and n != 4:
+        c.fail(f"{key}.reference.type",
+               f"'{ref.type}' gives [px, py, vx, vy] and needs n = 4 states, the model has {n}; "
+               "use type = \"state\"")
+    if ref is None and goal is not None and n != 4:
+        c.fail(f"{key}.goal", f"a goal seeds [px, py, vx, vy] and needs n = 4 states, the model has {n}")
+    return Robot(start=_frozen(start), reference=ref, goal=None if goal is None else _frozen(goal))
+
+
+def _reference(c: _Checker, ref, key: str, n: int) -> Reference:
+    if not isinstance(ref, dict):
+        c.fail(key, f"expected an inline table, got {_kind(ref)}")
+    rtype = c.choice(ref, f"{key}.type", REFERENCE_TYPES)
+    c.no_unknown(ref, key, _REF_KEYS[rtype])
+    if rtype == "circle":
+        return Reference(type="circle", center=_frozen(c.vector(ref, f"{key}.center", 2)),
+                         radius=c.number(ref, f"{key}.radius", positive=True),
+                         omega=c.number(ref, f"{key}.omega"),
+                         phase=c.number(ref, f"{key}.phase", default=0.0))
+    if rtype == "line":
+        return Reference(type="line", start=_frozen(c.vector(ref, f"{key}.from", 2)),
+                         end=_frozen(c.vector(ref, f"{key}.to", 2)),
+                         duration=c.number(ref, f"{key}.duration", positive=True))
+    return Reference(type="state", value=_frozen(c.vector(ref, f"{key}.value", n)))
+
+
+def load_spec(path: str | Path) -> Spec:
+    """Read and validate a spec file; a bare name (``exp1``) finds a shipped spec.
+
+    Raises
+    ------
+    SpecError
+        When the file is missing, is not TOML, or breaks a rule (one-line message).
+    """
+    from unigbp_bench.studies import find_spec
+
+    p = find_spec(path)
+    try:
+        text = p.read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        raise SpecError(str(path), "", "no such file (and no shipped spec of that name; "
+                        "`unigbp-bench specs` lists them)") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise SpecError(str(path), "", f"cannot read: {e}") from None
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SpecError(p.name, "", f"not valid TOML: {e}") from None
+    return parse_spec(doc, source=p.name)

@@ -37,9 +37,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from unigbp_bench.solvers.linalg import RTOL, eliminate, psd_solve
 
 from unigbp_bench.graph import Graph, Solution
+from unigbp_bench.solvers.linalg import RTOL, eliminate, psd_solve
 
 SCHEDULES = ("sweep", "flood")
 
@@ -90,6 +90,12 @@ class GBP:
         Message damping beta in [0, 1).
     relinearise_every : int
         Re-linearise nonlinear factors at the current belief means every this many iterations.
+    relin_step : float
+        Move the linearisation point this fraction of the way to the belief means, in (0, 1].
+    line_search : bool
+        Accept a new linearisation point only where the graph's true energy does not grow
+        (halving the step up to 3 times; else keep the point). A global test: without it the
+        rule is purely local, and a full step can cycle between hinge active sets.
     rtol : float
         Relative pivot tolerance of the eliminations (see :mod:`.linalg`).
 
@@ -100,13 +106,14 @@ class GBP:
     """
 
     def __init__(self, graph: Graph, damping: float = 0.0, relinearise_every: int = 1,
-                 relin_step: float = 1.0, rtol: float = RTOL):
+                 relin_step: float = 0.5, line_search: bool = True, rtol: float = RTOL):
         if not 0.0 <= damping < 1.0:
             raise ValueError(f"damping must be in [0, 1), got {damping}")
         if not 0.0 < relin_step <= 1.0:
             raise ValueError(f"relin_step must be in (0, 1], got {relin_step}")
         self.graph, self.damping, self.relinearise_every, self.rtol = graph, damping, relinearise_every, rtol
-        self.relin_step = relin_step
+        self.relin_step, self.line_search = relin_step, line_search
+        self.nonlinear = any(not b.template.linear for b in graph.batches)
         V = graph.n_variables
         self.vdim = np.asarray(graph.dim, dtype=np.int64)
         self.Dv = Dv = int(self.vdim.max())
@@ -151,7 +158,7 @@ class GBP:
                                        shape=(V, n_slots))
         self._beliefs_from_messages()
         self.means = self._init_padded(x0)
-        self.lin_point = self.means.copy()
+        self.lin_point = self.means.copy()  # where the nonlinear factors are linearised
         self._schedule = self._sweep_order()
 
     # --- set-up helpers ------------------------------------------------------------------
@@ -241,8 +248,23 @@ class GBP:
         return slots, new_eta, new_lam, old_eta, old_lam
 
     def _relinearise(self):
-        """Move the linearisation point towards the belief means (by ``relin_step``) and re-linearise."""
-        self.lin_point = self.lin_point + self.relin_step * (self.means - self.lin_point)
+        """Move the linearisation point towards the belief means and re-linearise.
+
+        The step is ``relin_step`` times (means - point). With ``line_search`` the step is halved
+        (at most 3 times) until the graph's true energy at the new point is no larger than at the
+        old one; when none is, the smallest step is taken (as the GTSAM Gauss-Newton loop does).
+        """
+        if not self.nonlinear:
+            return
+        step = self.means - self.lin_point
+        alpha = self.relin_step
+        if self.line_search:
+            e0 = self.graph.energy(self._flat(self.lin_point))
+            for _ in range(3):
+                if self.graph.energy(self._flat(self.lin_point + alpha * step)) <= e0:
+                    break
+                alpha *= 0.5
+        self.lin_point = self.lin_point + alpha * step
         flat = self._flat(self.lin_point)
         for eb in self.batches:
             if not eb.linear:
@@ -337,7 +359,9 @@ class GBP:
             history.append(delta)
             if callback is not None:
                 callback(it, self._flat(mu))
-            if delta < tol and np.all(informed):
+            # a nonlinear fixed point also needs the linearisation point to have caught up
+            lag = float(np.max(np.abs(mu - self.lin_point)[self.real])) if self.nonlinear else 0.0
+            if delta < tol and lag < tol and np.all(informed):
                 converged = True
                 break
             if raise_on_divergence and it >= 10 and delta > 1e6 * scale and delta > 1e4 * min(history):
@@ -349,11 +373,12 @@ class GBP:
 
 
 def solve_gbp(graph: Graph, schedule: str = "sweep", max_iters: int = 2000, tol: float = 1e-9,
-              damping: float = 0.0, relinearise_every: int = 1, relin_step: float = 1.0,
-              covariances: bool = True, callback=None) -> Solution:
+              damping: float = 0.0, relinearise_every: int = 1, relin_step: float = 0.5,
+              line_search: bool = True, covariances: bool = True, callback=None) -> Solution:
     """Build the engine and solve; the time reported includes building it."""
     t0 = time.perf_counter()
-    engine = GBP(graph, damping=damping, relinearise_every=relinearise_every, relin_step=relin_step)
+    engine = GBP(graph, damping=damping, relinearise_every=relinearise_every, relin_step=relin_step,
+                 line_search=line_search)
     sol = engine.solve(schedule=schedule, max_iters=max_iters, tol=tol, covariances=covariances,
                        callback=callback)
     sol.seconds = time.perf_counter() - t0

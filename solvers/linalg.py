@@ -24,9 +24,9 @@ def eliminate(M: np.ndarray, h: np.ndarray, n_elim: int, rtol: float = RTOL):
     Parameters
     ----------
     M : ndarray, shape (F, D, D)
-        Precisions (symmetric PSD). Overwritten.
+        Precisions (symmetric PSD).
     h : ndarray, shape (F, D)
-        Information vectors. Overwritten.
+        Information vectors.
     n_elim : int
         How many leading coordinates to eliminate.
 
@@ -37,16 +37,21 @@ def eliminate(M: np.ndarray, h: np.ndarray, n_elim: int, rtol: float = RTOL):
     s : ndarray, shape (F, D - n_elim)
         h_k - M_ke M_ee^+ h_e.
     """
-    diag0 = np.diagonal(M, axis1=1, axis2=2)[:, :n_elim].copy()
+    F, D, _ = M.shape
+    A = np.empty((F, D, D + 1))  # [M | h]: one rank-1 update per pivot updates both
+    A[:, :, :D] = M
+    A[:, :, D] = h
+    thresh = rtol * np.diagonal(M, axis1=1, axis2=2)[:, :n_elim]
+    inv = np.zeros(F)
     for p in range(n_elim):
-        piv = M[:, p, p]
-        ok = piv > rtol * diag0[:, p]
-        inv = np.where(ok, 1.0 / np.where(ok, piv, 1.0), 0.0)
-        col = M[:, p + 1:, p] * inv[:, None]
-        M[:, p + 1:, p + 1:] -= col[:, :, None] * M[:, None, p, p + 1:]
-        h[:, p + 1:] -= col * h[:, p, None]
-    S = M[:, n_elim:, n_elim:]
-    return 0.5 * (S + np.swapaxes(S, 1, 2)), h[:, n_elim:]
+        piv = A[:, p, p]
+        ok = piv > thresh[:, p]
+        inv.fill(0.0)
+        np.divide(1.0, piv, out=inv, where=ok)
+        col = A[:, p + 1:, p] * inv[:, None]
+        A[:, p + 1:, p + 1:] -= col[:, :, None] * A[:, None, p, p + 1:]
+    S = A[:, n_elim:, n_elim:D]
+    return 0.5 * (S + np.swapaxes(S, 1, 2)), A[:, n_elim:, D]
 
 
 def psd_solve(M: np.ndarray, h: np.ndarray, rtol: float = RTOL):

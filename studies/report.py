@@ -6,11 +6,11 @@ from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
-from unigbp_bench.studies import shipped_specs
 
 from unigbp_bench import api, tables
 from unigbp_bench.io import atomic_savefig, atomic_write_text
 from unigbp_bench.spec import load_spec
+from unigbp_bench.studies import shipped_specs
 
 
 def compare(spec_path) -> tuple[dict, object, object]:

@@ -32,7 +32,8 @@ def as_graph(problem) -> Graph:
 
 def solve(problem, solver: str = "gbp", *, schedule: str | None = None, max_iters: int | None = None,
           tol: float | None = None, damping: float | None = None, relinearise_every: int | None = None,
-          relin_step: float | None = None, covariances: bool = True, hard_dynamics: bool = False,
+          relin_step: float | None = None, line_search: bool | None = None, covariances: bool = True,
+          hard_dynamics: bool = False,
           method: str = "gauss-newton") -> Solution:
     """Solve one planning window with GBP or GTSAM.
 
@@ -47,7 +48,7 @@ def solve(problem, solver: str = "gbp", *, schedule: str | None = None, max_iter
     max_iters, tol : int, float, optional
         GBP: iterations and the convergence threshold on the change of the means. GTSAM:
         Gauss-Newton iterations (nonlinear graphs only) and the threshold on the step.
-    damping, relinearise_every, relin_step : optional
+    damping, relinearise_every, relin_step, line_search : optional
         GBP only; see :class:`unigbp_bench.solvers.GBP`.
     covariances : bool
         Compute marginal covariances.
@@ -72,7 +73,8 @@ def solve(problem, solver: str = "gbp", *, schedule: str | None = None, max_iter
                          max_iters=pick(max_iters, "max_iters", 2000), tol=pick(tol, "tol", 1e-9),
                          damping=pick(damping, "damping", 0.0),
                          relinearise_every=pick(relinearise_every, "relinearise_every", 1),
-                         relin_step=pick(relin_step, "relin_step", 1.0), covariances=covariances)
+                         relin_step=pick(relin_step, "relin_step", 0.5),
+                         line_search=pick(line_search, "line_search", True), covariances=covariances)
     if solver == "gtsam":
         from unigbp_bench.solvers.gtsam_backend import solve_gtsam
 

@@ -11,6 +11,7 @@ and the key, for example::
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -47,6 +48,7 @@ DEFAULTS: dict[str, Any] = {
     "solver.damping": 0.0,
     "solver.relinearise_every": 1,
     "solver.relin_step": 0.5,
+    "solver.line_search": True,
 }
 
 
@@ -151,6 +153,7 @@ class SolverSettings:
     damping: float = 0.0
     relinearise_every: int = 1
     relin_step: float = 0.5
+    line_search: bool = True
 
 
 @dataclass(frozen=True)
@@ -290,6 +293,15 @@ class _Checker:
         v = doc[name]
         if scalar_ok and isinstance(v, int | float) and not isinstance(v, bool):
             v = [v] * size
+        out = self.numbers(v, key, size)
+        if positive and np.any(out <= 0):
+            self.fail(key, f"all values must be > 0, got {_fmt(out)}")
+        if nonneg and np.any(out < 0):
+            self.fail(key, f"all values must be >= 0, got {_fmt(out)}")
+        return out
+
+    def numbers(self, v, key: str, size: int) -> np.ndarray:
+        """A raw TOML value that must be a list of ``size`` finite numbers."""
         if not isinstance(v, list):
             self.fail(key, f"expected a list of {size} numbers, got {_kind(v)}")
         if len(v) != size:
@@ -301,10 +313,6 @@ class _Checker:
             if not math.isfinite(x):
                 self.fail(f"{key}[{i}]", f"expected a finite number, got {x}")
             out[i] = x
-        if positive and np.any(out <= 0):
-            self.fail(key, f"all values must be > 0, got {_fmt(out)}")
-        if nonneg and np.any(out < 0):
-            self.fail(key, f"all values must be >= 0, got {_fmt(out)}")
         return out
 
     def matrix(self, doc: dict, key: str, rows: int | None, cols: int | None) -> np.ndarray:
@@ -319,7 +327,7 @@ class _Checker:
         width = cols if cols is not None else len(v[0])
         if width == 0:
             self.fail(key, "expected at least one column")
-        return np.vstack([self.vector({"row": r}, f"{key}[{i}]", width) for i, r in enumerate(v)])
+        return np.vstack([self.numbers(r, f"{key}[{i}]", width) for i, r in enumerate(v)])
 
     def weight(self, doc: dict, key: str, size: int) -> np.ndarray:
         """A precision weight: a list is a diagonal, a nested list a full SPD matrix."""
@@ -360,7 +368,7 @@ def _fmt(a: np.ndarray) -> str:
 def _closest(word: str, options: set[str]) -> str | None:
     import difflib
 
-    hits = difflib.get_close_matches(word, sorted(options), n=1, cutoff=0.75)
+    hits = difflib.get_close_matches(word, sorted(options), n=1, cutoff=0.6)
     return hits[0] if hits else None
 
 
@@ -370,7 +378,7 @@ _MODEL = {"type", "A", "B"}
 _WEIGHTS = {"Q", "R", "S", "sigma_start", "sigma_dynamics", "sigma_measurement", "sigma_reference",
             "sigma_reference_ends", "sigma_collision", "safety_radius", "robot_radius"}
 _NOISE = {"measurement_std", "process_std", "seed"}
-_SOLVER = {"schedule", "max_iters", "tol", "damping", "relinearise_every", "relin_step"}
+_SOLVER = {"schedule", "max_iters", "tol", "damping", "relinearise_every", "relin_step", "line_search"}
 _ROBOT = {"start", "reference", "goal"}
 _REF_KEYS = {"circle": {"type", "center", "radius", "omega", "phase"},
              "line": {"type", "from", "to", "duration"},
@@ -457,6 +465,10 @@ def parse_spec(doc: dict, source: str = "<spec>") -> Spec:
         relinearise_every=c.integer(sv, "solver.relinearise_every", default=1, minimum=1),
         relin_step=c.number(sv, "solver.relin_step", default=DEFAULTS["solver.relin_step"], positive=True),
     )
+    if "line_search" in sv:
+        if not isinstance(sv["line_search"], bool):
+            c.fail("solver.line_search", f"expected true or false, got {_kind(sv['line_search'])}")
+        solver = dataclasses.replace(solver, line_search=sv["line_search"])
     if solver.relin_step > 1.0:
         c.fail("solver.relin_step", f"must be in (0, 1], got {solver.relin_step:g}")
 

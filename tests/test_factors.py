@@ -1,0 +1,102 @@
+"""Every factor template's Jacobian against central finite differences, across batch sizes."""
+
+import numpy as np
+import pytest
+
+from unigbp_bench import factors as fac
+from unigbp_bench.spec import double_integrator
+
+
+def numeric_jacobians(t, xs, params, eps=1e-6):
+    out = []
+    for j, xj in enumerate(xs):
+        F, dj = xj.shape
+        J = np.zeros((F, t.dim, dj))
+        for c in range(dj):
+            xp = [x.copy() for x in xs]
+            xm = [x.copy() for x in xs]
+            xp[j][:, c] += eps
+            xm[j][:, c] -= eps
+            J[:, :, c] = (t.residual(xp, params) - t.residual(xm, params)) / (2 * eps)
+        out.append(J)
+    return out
+
+
+A, B = double_integrator()
+A_d, B_d = np.eye(4) + 0.1 * A, 0.1 * B
+LINEAR = [fac.start(4), fac.dynamics(A_d, B_d), fac.dynamics_known_input(A_d), fac.effort(2),
+          fac.tracking(4), fac.reference_prior(4), fac.plan_tracking(4), fac.sensor_prior(4),
+          fac.measurement(4), fac.dynamics(np.eye(3) + 0.2 * np.ones((3, 3)), np.ones((3, 1)))]
+
+
+@pytest.mark.parametrize("template", LINEAR, ids=lambda t: f"{t.name}-{t.dims}")
+@pytest.mark.parametrize("F", [1, 7])
+def test_linear_jacobians_match_finite_differences(template, F, rng):
+    xs = [rng.normal(size=(F, d)) for d in template.dims]
+    params = {"b": rng.normal(size=(F, template.dim))}
+    for Jn, Ja in zip(numeric_jacobians(template, xs, params), template.jacobians(xs, params), strict=True):
+        np.testing.assert_allclose(Ja, Jn, atol=1e-8)
+
+
+def test_dynamics_residual_is_the_euler_step(rng):
+    t = fac.dynamics(A_d, B_d)
+    x, u = rng.normal(size=(3, 4)), rng.normal(size=(3, 2))
+    x1 = x @ A_d.T + u @ B_d.T
+    np.testing.assert_allclose(t.residual([x, u, x1], {"b": np.zeros((3, 4))}), 0.0, atol=1e-14)
+    # p_{k+1} = p_k + dt v_k, v_{k+1} = v_k + dt a_k: the double integrator by hand
+    np.testing.assert_allclose(x1[:, :2], x[:, :2] + 0.1 * x[:, 2:], atol=1e-15)
+    np.testing.assert_allclose(x1[:, 2:], x[:, 2:] + 0.1 * u, atol=1e-15)
+
+
+def _pair(rng, F, dist, n=4):
+    xi = rng.normal(size=(F, n))
+    ang = rng.uniform(0, 2 * np.pi, F)
+    xj = xi.copy()
+    xj[:, :2] -= dist[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1)
+    xj[:, 2:] = rng.normal(size=(F, n - 2))
+    return [xi, xj]
+
+
+@pytest.mark.parametrize("F", [1, 5, 40])
+@pytest.mark.parametrize("side", ["inside", "outside"])
+def test_collision_jacobian_both_sides_of_r_star(F, side, rng):
+    r_star = 1.32
+    t = fac.Collision(4, r_star)
+    lo, hi = (0.05, 0.95) if side == "inside" else (1.05, 3.0)
+    xs = _pair(rng, F, rng.uniform(lo, hi, F) * r_star)
+    Ja = t.jacobians(xs)
+    for Jn, J in zip(numeric_jacobians(t, xs, None), Ja, strict=True):
+        np.testing.assert_allclose(J, Jn, atol=1e-7)
+    h = t.residual(xs)[:, 0]
+    d = np.linalg.norm(xs[0][:, :2] - xs[1][:, :2], axis=1)
+    np.testing.assert_allclose(h, np.maximum(0, 1 - d / r_star), atol=1e-15)
+    if side == "outside":
+        assert np.all(h == 0) and np.all(Ja[0] == 0) and np.all(Ja[1] == 0)
+    else:
+        assert np.all(Ja[0][:, 0, 2:] == 0), "the hinge never depends on velocities"
+
+
+def test_collision_at_zero_distance_uses_the_fallback_direction():
+    t = fac.Collision(4, 1.32)
+    x = np.array([[1.0, 2.0, 0.3, -0.1]])
+    xs = [x, x.copy()]
+    np.testing.assert_allclose(t.residual(xs), [[1.0]])
+    Ji, Jj = t.jacobians(xs)
+    np.testing.assert_allclose(Ji[0, 0], [-1 / 1.32, 0, 0, 0])
+    np.testing.assert_allclose(Jj[0, 0], [1 / 1.32, 0, 0, 0])
+    # it is the limit of the true gradient as robot i approaches j from the +x side
+    eps = 1e-9
+    xs_near = [x + [eps, 0, 0, 0], x.copy()]
+    np.testing.assert_allclose(t.jacobians(xs_near)[0], Ji, atol=1e-12)
+    # a GN step along the fallback separates the robots: h decreases to first order
+    step = 0.1 * np.array([[1.0, 0, 0, 0]])
+    assert t.residual([x + step, x - step])[0, 0] < 1.0
+
+
+def test_min_pair_distance_closed_form():
+    pos = np.zeros((3, 2, 2))
+    pos[1, :, 0] = [3.0, 1.0]
+    pos[2, :, 1] = [5.0, 4.0]
+    dmin, per_step = fac.min_pair_distance(pos)
+    np.testing.assert_allclose(per_step, [3.0, 1.0])
+    assert dmin == 1.0

@@ -49,16 +49,18 @@ def linear_factors(graph: Graph, hard_dynamics: bool = False) -> list:
         d = t.dim
         hard = hard_dynamics and t.name in HARD_TEMPLATES
         b_all = np.asarray(batch.params["b"], dtype=np.float64)
+        F = len(batch)
+        Js = t.jacobians([np.zeros((F, dj)) for dj in t.dims], batch.params)  # each (F, d, d_j)
         if hard:
             model = gtsam.noiseModel.Constrained.All(d)
-            for f in range(len(batch)):
-                out.append(_jacobian_factor(batch.var_ids[f], t.J, b_all[f], model))
+            for f in range(F):
+                out.append(_jacobian_factor(batch.var_ids[f], [J[f] for J in Js], b_all[f], model))
             continue
         U = np.swapaxes(np.linalg.cholesky(batch.W), 1, 2)  # W = U^T U
         unit = gtsam.noiseModel.Unit.Create(d)
-        UJ = [U @ Jj for Jj in t.J]  # each (F, d, d_j)
+        UJ = [U @ Jj for Jj in Js]
         Ub = np.einsum("fij,fj->fi", U, b_all)
-        for f in range(len(batch)):
+        for f in range(F):
             out.append(_jacobian_factor(batch.var_ids[f], [A[f] for A in UJ], Ub[f], unit))
     return out
 

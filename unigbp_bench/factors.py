@@ -95,6 +95,30 @@ class LinearTemplate(Template):
         return [np.broadcast_to(Jj, (F, *Jj.shape)) for Jj in self.J]
 
 
+@dataclass(frozen=True, eq=False)
+class FrozenLinear(Template):
+    """A linear factor with its own Jacobian per factor: rho = sum_j J_j[f] v_j - b[f].
+
+    ``params["J0"], params["J1"], ...`` are (F, d, d_j); ``params["b"]`` is (F, d). What a nonlinear
+    factor becomes when linearised once and frozen (:meth:`unigbp_bench.graph.Graph.linearised`).
+    """
+
+    name: str
+    kinds: tuple[str, ...]
+    dims: tuple[int, ...]
+    dim: int
+    linear: bool = field(default=True, init=False)
+
+    def residual(self, xs, params):
+        rho = -np.asarray(params["b"], dtype=np.float64)
+        for j, xj in enumerate(xs):
+            rho = rho + np.einsum("fij,fj->fi", params[f"J{j}"], xj)
+        return rho
+
+    def jacobians(self, xs, params):
+        return [params[f"J{j}"] for j in range(len(xs))]
+
+
 def _unary(name: str, kind: str, dim: int) -> LinearTemplate:
     return LinearTemplate(name, (kind,), (np.eye(dim),))
 

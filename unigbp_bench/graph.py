@@ -178,6 +178,30 @@ class Graph:
                 g[idx] -= J.T @ b.W[f] @ rho[f]
         return H, g
 
+    def linearised(self, values: np.ndarray) -> Graph:
+        """A copy whose nonlinear batches are replaced by their linearisation at ``values``.
+
+        Each becomes a :class:`~unigbp_bench.factors.FrozenLinear` batch with per-factor Jacobians:
+        rho(v) ~ rho(v0) + J (v - v0) = J v - b with b = J v0 - rho(v0). Used to study GBP on loopy
+        *linear* graphs (e.g. the collision hinge frozen at the solution).
+        """
+        out = Graph(robot=list(self.robot), kind=list(self.kind), step=list(self.step), dim=list(self.dim),
+                    init_parts=[p.copy() for p in self.init_parts], meta=dict(self.meta),
+                    _index=dict(self._index))
+        for b in self.batches:
+            t = b.template
+            if t.linear:
+                out.batches.append(b)
+                continue
+            xs = [self.gather(values, b.var_ids[:, j]) for j in range(t.arity)]
+            Js = t.jacobians(xs, b.params)
+            rhs = sum(np.einsum("fij,fj->fi", Jj, xj) for Jj, xj in zip(Js, xs, strict=True))
+            rhs = rhs - t.residual(xs, b.params)
+            frozen = fac.FrozenLinear(f"{t.name}_linearised", t.kinds, t.dims, t.dim)
+            params = {"b": rhs, **{f"J{j}": np.array(Jj) for j, Jj in enumerate(Js)}}
+            out.batches.append(FactorBatch(frozen, b.var_ids, b.W, params))
+        return out
+
     def energy(self, values: np.ndarray) -> float:
         """Total energy sum_f 0.5 rho^T W rho at ``values``."""
         total = 0.0
@@ -275,7 +299,8 @@ def seed_trajectory(spec: Spec, robot: int, t0: float = 0.0, start=None, horizon
 
 
 def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | None = None,
-                 measurements=None, known_inputs=None, collisions: bool | None = None) -> Graph:
+                 measurements=None, known_inputs=None, collisions: bool | None = None,
+                 objective: bool = True) -> Graph:
     """Compile a spec into the graph IR of one planning window (MODEL.md sections 2-3).
 
     Parameters
@@ -294,6 +319,9 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
         Clamp the inputs: no u variables; dynamics use ``dynamics_known_input`` with b = B_d u_k.
     collisions : bool, optional
         Add collision factors (default: the spec's ``collisions``).
+    objective : bool
+        Add the control objective (effort, tracking, reference priors). ``False`` leaves the pure
+        estimation graph: start prior, dynamics and measurements (MODEL.md T1).
 
     Returns
     -------
@@ -311,7 +339,7 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
     steps = {"x": list(ks)}
     if known_inputs is None:
         steps["u"] = list(ks[:-1])
-    if planning:
+    if planning and objective:
         steps["r"] = list(ks)
     g.meta = {"spec": spec, "robots": R, "horizon": N, "t0": t0, "mode": spec.mode, "steps": steps,
               "known_inputs": known_inputs}
@@ -326,7 +354,7 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
         if known_inputs is None:
             for k in ks[:-1]:
                 g.add_variable(i, "u", int(k), m)
-        if planning:
+        if planning and objective:
             for k in ks:
                 g.add_variable(i, "r", int(k), n, init=ref[k])
     refs = np.array(refs)  # (R, N+1, n)
@@ -340,7 +368,8 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
         U = np.array([[g.id(i, "u", int(k)) for k in ks[:-1]] for i in range(R)])
         ids = np.stack([X[:, :-1], U, X[:, 1:]], axis=-1).reshape(-1, 3)
         g.add_batch(fac.dynamics(A_d, B_d), ids, W_dyn, b=np.zeros((len(ids), n)))
-        g.add_batch(fac.effort(m), U.reshape(-1), w.R, b=np.zeros((U.size, m)))
+        if objective:
+            g.add_batch(fac.effort(m), U.reshape(-1), w.R, b=np.zeros((U.size, m)))
     else:
         known = np.asarray(known_inputs, dtype=np.float64).reshape(R, N, m)
         ids = np.stack([X[:, :-1], X[:, 1:]], axis=-1).reshape(-1, 2)
@@ -348,7 +377,7 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
 
     W_track = np.broadcast_to(w.Q, (R, N + 1, n, n)).copy()
     W_track[:, -1] = w.S
-    if planning:
+    if planning and objective:
         Rv = np.array([[g.id(i, "r", int(k)) for k in ks] for i in range(R)])
         sig = np.full(N + 1, w.sigma_reference)
         sig[0] = sig[-1] = w.sigma_reference_ends
@@ -356,7 +385,7 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
         g.add_batch(fac.reference_prior(n), Rv.reshape(-1), W_ref, b=refs.reshape(-1, n))
         g.add_batch(fac.plan_tracking(n), np.stack([X, Rv], axis=-1).reshape(-1, 2),
                     W_track.reshape(-1, n, n), b=np.zeros((X.size, n)))
-    else:
+    elif objective:
         g.add_batch(fac.tracking(n), X.reshape(-1), W_track.reshape(-1, n, n), b=refs.reshape(-1, n))
 
     if measurements is not None:

@@ -62,8 +62,13 @@ def trajectory_figure(spec, gbp, ref, path: Path) -> Path:
     return out
 
 
-def run_report(out: Path) -> int:
-    """Write ``out/REPORT.md``, ``out/solve.csv`` and one figure per shipped spec."""
+def run_report(out: Path, seeds: int = 2) -> int:
+    """Write ``out/REPORT.md``: every shipped spec solved by both backends (``solve.csv``, one figure
+    per spec) and the theorem study (``verify.md``, ``verify.json``). 0 when everything is ok."""
+    from unigbp_bench.studies.verify import claim_rows, run_claims, write_outputs
+
+    claims = run_claims(seeds)
+    write_outputs(claims, out)
     rows, figs = [], []
     specs = shipped_specs()
     for name, path in tqdm(specs.items(), desc="report", unit="spec"):
@@ -80,8 +85,11 @@ def run_report(out: Path) -> int:
           tables.markdown(rows), "Tables: [solve.csv](solve.csv), [solve.tex](solve.tex)", ""]
     for name, fig in figs:
         md += [f"## {name}", "", f"![{name}]({fig.name})", ""]
+    md += ["## Theorem 1, claim by claim", "", tables.markdown(claim_rows(claims), digits=3),
+           "The walkthrough, with figures: [verify.md](verify.md); every number: [verify.json](verify.json).", ""]
     atomic_write_text(out / "REPORT.md", "\n".join(md))
     print(tables.markdown(rows))
+    print(tables.markdown(claim_rows(claims), digits=3))
     print(f"wrote {out / 'REPORT.md'}")
-    ok = all(r["gbp_converged"] for r in rows)
+    ok = all(r["gbp_converged"] for r in rows) and all(c.ok for c in claims)
     return 0 if ok else 1

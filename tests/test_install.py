@@ -65,3 +65,4 @@ def test_main_job_writes_the_report(tmp_path):
     assert len(rows) == 3
     for r in rows:
         assert float(r["max_dev_x"]) < 1e-5 and r["gbp_converged"] == "True"
+    assert "verify.md" in text and (tmp_path / "verify.json").is_file()

@@ -15,6 +15,7 @@ examples:
   unigbp-bench specs                                  list the shipped specs
   unigbp-bench solve exp1 --solver gbp --out exp1.npz solve a shipped spec with GBP
   unigbp-bench solve my.toml --solver gtsam           the same graph, solved by GTSAM
+  unigbp-bench verify --out results                   Theorem 1, claim by claim (T0-T4)
   unigbp-bench report --out results                   the main job: every shipped spec, both solvers
 
 A spec is a TOML file (see the README for every key) or the name of a shipped one.
@@ -84,9 +85,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("specs", help="list the shipped specs")
 
-    r = sub.add_parser("report", help="the main job: solve every shipped spec with GBP and GTSAM",
-                       description="Solve every shipped spec with GBP and with GTSAM and write "
-                       "DIR/REPORT.md and DIR/solve.csv comparing them.")
+    v = sub.add_parser("verify", help="check Theorem 1 claim by claim (T0-T4)",
+                       description="Check each claim of MODEL.md section 5 (T0-T4) on the shipped specs and on "
+                       "K random specs per mode, with GBP and GTSAM against the LQR and Kalman/RTS baselines. "
+                       "Prints a table; writes DIR/verify.json and DIR/verify.md (a walkthrough with figures). "
+                       "Exit code 0 when every claim is ok, 1 otherwise.")
+    v.add_argument("--out", metavar="DIR", default="results", help="output folder (default: results)")
+    v.add_argument("--seeds", type=_positive_int, default=2, metavar="K",
+                   help="random specs per mode (default: 2)")
+
+    r = sub.add_parser("report", help="the main job: every shipped spec with GBP and GTSAM, and verify",
+                       description="Solve every shipped spec with GBP and with GTSAM, run the theorem study "
+                       "(as `verify`), and write DIR/REPORT.md linking every table and figure.")
     r.add_argument("--out", metavar="DIR", default="results", help="output folder (default: results)")
     return p
 
@@ -124,6 +134,12 @@ def _cmd_specs(args) -> int:
     return 0
 
 
+def _cmd_verify(args) -> int:
+    from unigbp_bench.studies.verify import run_verify
+
+    return run_verify(Path(args.out), seeds=args.seeds)
+
+
 def _cmd_report(args) -> int:
     from unigbp_bench.studies.report import run_report
 
@@ -140,7 +156,8 @@ def main(argv=None) -> int:
         if args.command is None:
             parser.print_help()
             return 2
-        handler = {"solve": _cmd_solve, "specs": _cmd_specs, "report": _cmd_report}[args.command]
+        handler = {"solve": _cmd_solve, "specs": _cmd_specs, "verify": _cmd_verify,
+                   "report": _cmd_report}[args.command]
         return handler(args)
     except (SpecError, UsageError) as e:
         print(str(e), file=sys.stderr)

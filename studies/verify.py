@@ -1,0 +1,519 @@
+"""``unigbp-bench verify``: Theorem 1 of the paper, claim by claim (MODEL.md section 5, T0-T4).
+
+Each claim is a :class:`Claim` with a kind:
+
+* ``must-hold``: ok when the largest deviation is <= the tolerance (checked with GBP and GTSAM);
+* ``must-fail``: ok when the claim is shown false (deviation > tolerance);
+* ``report``: a measured series, ok when it ran.
+
+``run_verify`` writes ``verify.json`` and ``verify.md`` (a walkthrough with figures) and returns the
+claims; the CLI exits 0 when every claim is ok.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from unigbp_bench import factors as fac
+from unigbp_bench import tables
+from unigbp_bench.baselines.kalman import kalman_filter, naive_filterpy_rts, rts_smoother, spec_noise
+from unigbp_bench.baselines.lqr import dlqr_gain, finite_horizon_lqr, spec_lqr
+from unigbp_bench.graph import Graph, compile_spec
+from unigbp_bench.io import atomic_savefig, atomic_write_text
+from unigbp_bench.randspec import random_spec
+from unigbp_bench.solvers.gbp import solve_gbp
+from unigbp_bench.solvers.gtsam_backend import solve_gtsam
+from unigbp_bench.spec import Spec, load_spec
+
+TOL = 1e-8
+
+
+@dataclass
+class Claim:
+    """One checked claim; see the module docstring for ``kind``."""
+
+    id: str
+    statement: str
+    kind: str
+    max_abs_deviation: float
+    tolerance: float | None
+    cases: int
+    detail: dict = field(default_factory=dict)
+    ok: bool = False
+
+    def __post_init__(self):
+        if self.kind == "must-hold":
+            self.ok = bool(self.max_abs_deviation <= self.tolerance)
+        elif self.kind == "must-fail":
+            self.ok = bool(self.max_abs_deviation > self.tolerance)
+        else:
+            self.ok = bool(np.isfinite(self.max_abs_deviation))
+
+    def as_dict(self) -> dict:
+        return {"id": self.id, "statement": self.statement, "kind": self.kind, "ok": self.ok,
+                "max_abs_deviation": _num(self.max_abs_deviation), "tolerance": self.tolerance,
+                "cases": self.cases, "detail": _jsonable(self.detail)}
+
+
+def _num(v):
+    v = float(v)
+    return v if np.isfinite(v) else str(v)
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, np.floating | float):
+        return _num(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
+
+
+def _dev(a, b) -> float:
+    return float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+
+
+def _with(spec: Spec, **weights) -> Spec:
+    """A copy of a spec with some weights (or ``measurement_std``, ``collisions``) replaced."""
+    noise = spec.noise
+    if "measurement_std" in weights:
+        ms = np.broadcast_to(np.asarray(weights.pop("measurement_std"), float), (spec.n,)).copy()
+        noise = dataclasses.replace(noise, measurement_std=ms)
+    top = {k: weights.pop(k) for k in ("collisions", "horizon") if k in weights}
+    return dataclasses.replace(spec, weights=dataclasses.replace(spec.weights, **weights), noise=noise, **top)
+
+
+class Cases:
+    """The specs every claim runs on: the shipped ones and ``seeds`` random ones per mode."""
+
+    def __init__(self, seeds: int):
+        self.shipped = {name: load_spec(name) for name in ("exp1", "exp2", "exp3")}
+        rng = np.random.default_rng(20240601)
+        self.random = {}
+        for s in range(seeds):
+            for mode in ("tracking", "planning"):
+                robots = 1 + s % 3
+                self.random[f"random-{mode}-{s}"] = random_spec(
+                    rng, robots=robots, mode=mode, horizon=int(rng.integers(8, 30)), full_weights=bool(s % 2))
+
+    def tracking(self) -> dict[str, Spec]:
+        out = {"exp1": self.shipped["exp1"]}
+        out.update({k: v for k, v in self.random.items() if v.mode == "tracking"})
+        return out
+
+    def linear(self) -> dict[str, Spec]:
+        """Every spec, collision factors off: trees."""
+        out = {k: _with(v, collisions=False) for k, v in self.shipped.items()}
+        out.update({k: _with(v, collisions=False) for k, v in self.random.items()})
+        return out
+
+
+# --------------------------------------------------------------------------------------------
+# T0: backend agreement
+# --------------------------------------------------------------------------------------------
+
+
+def t0_claims(cases: Cases) -> list[Claim]:
+    mean_dev, cov_dev, detail = {}, {}, {}
+    for name, spec in cases.linear().items():
+        g = compile_spec(spec)
+        ref = solve_gtsam(g)
+        for schedule in ("sweep", "flood") if name == "exp1" else ("sweep",):
+            sol = solve_gbp(g, schedule=schedule, tol=1e-11, max_iters=5000)
+            key = f"{name}/{schedule}"
+            mean_dev[key] = _dev(sol.values, ref.values)
+            cov_dev[key] = max(_dev(a, b) for a, b in zip(sol.cov, ref.cov, strict=True))
+            detail[key] = {"iterations": sol.iterations, "converged": sol.converged}
+    # loopy linear graphs: the collision hinge frozen at the GTSAM solution
+    loopy, loopy_dev = {}, {}
+    for name in ("exp2", "exp3"):
+        g_nl = compile_spec(cases.shipped[name])
+        sol_nl = solve_gtsam(g_nl, covariances=False)
+        g = g_nl.linearised(sol_nl.values)
+        ref = solve_gtsam(g)
+        sol = solve_gbp(g, schedule="sweep", tol=1e-11, max_iters=5000)
+        loopy_dev[name] = _dev(sol.values, ref.values)
+        mean_dev[f"{name}-frozen-hinge/sweep"] = loopy_dev[name]
+        ratios = []
+        for v in range(g.n_variables):
+            if g.kind[v] == "x":
+                ratios.append(np.diag(sol.cov[v])[:2] / np.diag(ref.cov[v])[:2])
+        ratios = np.array(ratios)
+        col = next(b for b in g_nl.batches if b.name == "collision")
+        h = col.template.residual([g_nl.gather(sol_nl.values, col.var_ids[:, j]) for j in range(2)], {})
+        active = int(np.sum(h > 0))
+        loopy[name] = {"min_variance_ratio_gbp_over_true": float(ratios.min()),
+                       "median_variance_ratio": float(np.median(ratios)), "active_hinges": active,
+                       "gbp_iterations": sol.iterations, "gbp_converged": sol.converged,
+                       "mean_deviation": loopy_dev[name]}
+    worst_ratio = min(v["min_variance_ratio_gbp_over_true"] for v in loopy.values())
+    return [
+        Claim("T0-means", "Converged GBP means equal GTSAM's MAP on every linear graph (trees and the "
+              "loopy frozen-hinge graphs)", "must-hold", max(mean_dev.values()), TOL, len(mean_dev),
+              {"max_abs_deviation_per_case": mean_dev, "gbp_runs": detail}),
+        Claim("T0-covariances-tree", "On trees GBP marginal covariances equal gtsam.Marginals",
+              "must-hold", max(cov_dev.values()), TOL, len(cov_dev), {"max_abs_deviation_per_case": cov_dev}),
+        Claim("T0-covariances-loopy", "On loopy graphs (two robots, active collision hinges linearised at "
+              "the solution) GBP position variances are overconfident: report GBP / true",
+              "report", 1.0 - worst_ratio, None, len(loopy),
+              {"per_spec": loopy, "note": "max_abs_deviation = 1 - min(var_gbp / var_true)"}),
+    ]
+
+
+# --------------------------------------------------------------------------------------------
+# T1: estimation = Kalman filter + RTS smoother
+# --------------------------------------------------------------------------------------------
+
+
+def simulate_measurements(spec: Spec, robot: int, u: np.ndarray, rng) -> tuple[np.ndarray, np.ndarray]:
+    """True states (N+1, n) from the spec's start under inputs u with process noise sigma_dynamics,
+    and measurements z = x + N(0, R_meas)."""
+    Q_proc, R_meas, _ = spec_noise(spec)
+    N = u.shape[0]
+    x = np.zeros((N + 1, spec.n))
+    x[0] = spec.robots[robot].start
+    for k in range(N):
+        x[k + 1] = spec.A_d @ x[k] + spec.B_d @ u[k] + rng.multivariate_normal(np.zeros(spec.n), Q_proc)
+    z = x + rng.multivariate_normal(np.zeros(spec.n), R_meas, size=N + 1)
+    return x, z
+
+
+def t1_claims(cases: Cases) -> list[Claim]:
+    rng = np.random.default_rng(7)
+    devs = {"gbp": {}, "gtsam": {}}
+    naive_dev = {}
+    for name, spec in cases.tracking().items():
+        R = spec.n_robots
+        u = solve_gtsam(compile_spec(spec), covariances=False).stack("u")  # plausible inputs
+        z = np.array([simulate_measurements(spec, i, u[i], rng)[1] for i in range(R)])
+        g = compile_spec(spec, objective=False, known_inputs=u,
+                         measurements={"z": z, "mask": np.ones(z.shape[:2], bool)})
+        Q_proc, R_meas, P0 = spec_noise(spec)
+        sols = {"gbp": solve_gbp(g, tol=1e-12), "gtsam": solve_gtsam(g)}
+        for i in range(R):
+            run = kalman_filter(spec.A_d, spec.B_d, u[i], z[i], spec.robots[i].start, P0, Q_proc, R_meas)
+            xs, Ps = rts_smoother(spec.A_d, run)
+            for solver, sol in sols.items():
+                x_map, cov_map = sol.stack("x")[i], sol.stack_cov("x")[i]
+                devs[solver][f"{name}/robot{i}"] = {"means": _dev(x_map, xs), "covariances": _dev(cov_map, Ps),
+                                                   "covariances_relative": _dev(cov_map, Ps) / np.abs(Ps).max()}
+            naive_dev[f"{name}/robot{i}"] = _dev(naive_filterpy_rts(run)[0], sols["gtsam"].stack("x")[i])
+    worst = max(max(d["means"], d["covariances"]) for per in devs.values() for d in per.values())
+    return [
+        Claim("T1-rts", "With inputs known and a measurement at every step, MAP means and marginal "
+              "covariances of x equal Kalman filter + RTS smoother", "must-hold", worst, TOL,
+              len(devs["gbp"]), devs),
+        Claim("T1-filterpy-naive", "filterpy's rts_smoother equals the MAP (it ignores B u: filterpy issue "
+              "#164)", "must-fail", max(naive_dev.values()), TOL, len(naive_dev),
+              {"max_abs_deviation_per_case": naive_dev}),
+    ]
+
+
+# --------------------------------------------------------------------------------------------
+# T2: control = finite-horizon LQR
+# --------------------------------------------------------------------------------------------
+
+
+def _lqr_inputs(spec: Spec, lqr_of_robot) -> np.ndarray:
+    """LQR inputs of every robot from the optimal start under the spec's start prior."""
+    W_s = spec.weights.sigma_start ** -2 * np.eye(spec.n)
+    out = []
+    for i, rob in enumerate(spec.robots):
+        lqr = lqr_of_robot(i)
+        out.append(lqr.rollout(lqr.optimal_start(rob.start, W_s))[1])
+    return np.array(out)
+
+
+def t2_claims(cases: Cases) -> list[Claim]:
+    soft = {"gbp": {}, "gtsam": {}}
+    for name, spec0 in cases.tracking().items():
+        for sd in (spec0.weights.sigma_dynamics, 1e-3, 0.3, 3.0):
+            spec = _with(spec0, sigma_dynamics=sd)
+            g = compile_spec(spec)
+            u_lqr = _lqr_inputs(spec, lambda i, s=spec: spec_lqr(s, i, soft=True))
+            soft["gbp"][f"{name}/sigma_dyn={sd:g}"] = _dev(solve_gbp(g, covariances=False).stack("u"), u_lqr)
+            soft["gtsam"][f"{name}/sigma_dyn={sd:g}"] = _dev(solve_gtsam(g, covariances=False).stack("u"), u_lqr)
+    hard = {"gtsam": {}, "gbp_sigma_dynamics_1e-5": {}}
+    for name, spec in cases.tracking().items():
+        u_lqr = _lqr_inputs(spec, lambda i, s=spec: spec_lqr(s, i, soft=False))
+        hard["gtsam"][name] = _dev(solve_gtsam(compile_spec(spec), hard_dynamics=True, covariances=False)
+                                   .stack("u"), u_lqr)
+        near = compile_spec(_with(spec, sigma_dynamics=1e-5))
+        hard["gbp_sigma_dynamics_1e-5"][name] = _dev(solve_gbp(near, covariances=False).stack("u"), u_lqr)
+    spec = cases.shipped["exp1"]
+    K_inf = dlqr_gain(spec.A_d, spec.B_d, spec.weights.Q, spec.weights.R)
+    series = {}
+    for N in (5, 10, 20, 50, 100, 200, 400):
+        lqr = finite_horizon_lqr(spec.A_d, spec.B_d, spec.weights.Q, spec.weights.R, spec.weights.S,
+                                 np.zeros((N + 1, spec.n)))
+        series[N] = _dev(lqr.K[0], K_inf)
+    w_soft = max(max(v.values()) for v in soft.values())
+    return [
+        Claim("T2-lqr-soft", "Tracking mode, no measurements: the MAP inputs equal the finite-horizon "
+              "tracking LQR with the dynamics residual as a second input weighted sigma_dynamics^-2, for "
+              "any sigma_dynamics", "must-hold", w_soft, TOL, len(soft["gbp"]), soft),
+        Claim("T2-lqr-hard", "With hard dynamics (GTSAM noiseModel.Constrained) the MAP inputs equal the "
+              "plain finite-horizon LQR", "must-hold", max(hard["gtsam"].values()), TOL, len(hard["gtsam"]),
+              {**hard, "note": "GBP has no hard constraints; its row is sigma_dynamics = 1e-5 "
+               "(soft), shown for scale, not part of ok"}),
+        Claim("T2-dlqr-limit", "As N grows the first finite-horizon gain tends to python-control's dlqr "
+              "gain (exp1 weights)", "report", series[max(series)], None, len(series),
+              {"max_abs_gain_difference_by_N": series}),
+    ]
+
+
+# --------------------------------------------------------------------------------------------
+# T3: the paper's own graph (eq. 25)
+# --------------------------------------------------------------------------------------------
+
+
+def paper_eq25_graph(spec: Spec) -> Graph:
+    """The paper's eq. (25) graph: r_k tied to x_k by Q (all k) and to ref_k by Q (k < N), S at N.
+
+    Built directly on the IR (not by the spec compiler): start, dynamics, effort as usual.
+    """
+    n, m, N, R = spec.n, spec.m, spec.horizon, spec.n_robots
+    w = spec.weights
+    g = Graph()
+    ks = np.arange(N + 1)
+    g.meta = {"spec": spec, "robots": R, "horizon": N, "mode": "paper-eq25",
+              "steps": {"x": list(ks), "u": list(ks[:-1]), "r": list(ks)}}
+    refs = np.array([rob.reference(spec.dt * ks) for rob in spec.robots])
+    for i in range(R):
+        for k in ks:
+            g.add_variable(i, "x", int(k), n, init=refs[i, k])
+        for k in ks[:-1]:
+            g.add_variable(i, "u", int(k), m)
+        for k in ks:
+            g.add_variable(i, "r", int(k), n, init=refs[i, k])
+    X = np.array([[g.id(i, "x", int(k)) for k in ks] for i in range(R)])
+    U = np.array([[g.id(i, "u", int(k)) for k in ks[:-1]] for i in range(R)])
+    Rv = np.array([[g.id(i, "r", int(k)) for k in ks] for i in range(R)])
+    g.add_batch(fac.start(n), X[:, 0], w.sigma_start ** -2 * np.eye(n),
+                b=np.array([rob.start for rob in spec.robots]))
+    g.add_batch(fac.dynamics(spec.A_d, spec.B_d), np.stack([X[:, :-1], U, X[:, 1:]], -1).reshape(-1, 3),
+                w.sigma_dynamics ** -2 * np.eye(n), b=np.zeros((U.size, n)))
+    g.add_batch(fac.effort(m), U.reshape(-1), w.R, b=np.zeros((U.size, m)))
+    g.add_batch(fac.plan_tracking(n), np.stack([X, Rv], -1).reshape(-1, 2), w.Q, b=np.zeros((X.size, n)))
+    W_ref = np.broadcast_to(w.Q, (R, N + 1, n, n)).copy()
+    W_ref[:, -1] = w.S
+    g.add_batch(fac.reference_prior(n), Rv.reshape(-1), W_ref.reshape(-1, n, n), b=refs.reshape(-1, n))
+    return g
+
+
+def t3_claims(cases: Cases) -> list[Claim]:
+    corrected = {"gbp": {}, "gtsam": {}}
+    literal = {}
+    for name, spec in cases.tracking().items():
+        g = paper_eq25_graph(spec)
+        Q, S = spec.weights.Q, spec.weights.S
+        Q_eff = 0.5 * Q  # (Q^-1 + Q^-1)^-1
+        S_eff = np.linalg.solve(np.linalg.solve(Q, np.eye(spec.n)) + np.linalg.solve(S, np.eye(spec.n)),
+                                np.eye(spec.n))  # (Q^-1 + S^-1)^-1
+        u_fixed = _lqr_inputs(spec, lambda i, s=spec, Qe=Q_eff, Se=S_eff: spec_lqr(s, i, Q=Qe, S=Se))
+        u_paper = _lqr_inputs(spec, lambda i, s=spec: spec_lqr(s, i))
+        sols = {"gbp": solve_gbp(g, covariances=False), "gtsam": solve_gtsam(g, covariances=False)}
+        for solver, sol in sols.items():
+            corrected[solver][name] = _dev(sol.stack("u"), u_fixed)
+        literal[name] = _dev(sols["gtsam"].stack("u"), u_paper)
+    return [
+        Claim("T3-corrected", "The MAP of the paper's eq. (25) graph equals LQR with tracking weight Q/2 "
+              "for k < N and (Q^-1 + S^-1)^-1 at k = N", "must-hold",
+              max(max(v.values()) for v in corrected.values()), TOL, len(corrected["gbp"]), corrected),
+        Claim("T3-paper-literal", "The MAP of the paper's eq. (25) graph equals LQR with Q and S (the paper's "
+              "eq. 28)", "must-fail", max(literal.values()), TOL, len(literal),
+              {"max_abs_input_gap_per_case": literal, "paper_geometry_gap": literal["exp1"]}),
+    ]
+
+
+# --------------------------------------------------------------------------------------------
+# T4: joint estimation + control is not "KF, then LQR"
+# --------------------------------------------------------------------------------------------
+
+
+def t4_claims(cases: Cases) -> list[Claim]:
+    spec0 = _with(cases.shipped["exp1"], horizon=50, sigma_measurement=1e-5, sigma_start=0.05)
+    rob = spec0.robots[0]
+    rng = np.random.default_rng(3)
+    prior_mean = rob.start + np.array([0.05, -0.05, 0.02, 0.0])  # the belief from the past
+    series, by_solver = {}, {"gbp": {}, "gtsam": {}}
+    for std in (1.0, 0.3, 0.1, 0.03, 0.01, 3e-3, 1e-3):
+        spec = _with(spec0, measurement_std=std)
+        Q_proc, R_meas, P0 = spec_noise(spec)
+        z0 = rob.start + rng.multivariate_normal(np.zeros(spec.n), R_meas)
+        z = np.zeros((spec.n_robots, spec.horizon + 1, spec.n))
+        mask = np.zeros(z.shape[:2], bool)
+        z[0, 0], mask[0, 0] = z0, True
+        starts = np.array([prior_mean] + [r.start for r in spec.robots[1:]])
+        g = compile_spec(spec, starts=starts, measurements={"z": z, "mask": mask})
+        # certainty equivalence: the KF update of the prior with z0, then the LQR from that estimate
+        x_hat = prior_mean + P0 @ np.linalg.solve(P0 + R_meas, z0 - prior_mean)
+        u_ce = spec_lqr(spec, 0).policy(0, x_hat)[:spec.m]
+        gaps = {}
+        for solver, sol in (("gbp", solve_gbp(g, covariances=False)),
+                            ("gtsam", solve_gtsam(g, covariances=False))):
+            gaps[solver] = float(np.linalg.norm(sol.value(0, "u", 0) - u_ce))
+            by_solver[solver][f"{1 / std ** 2:.3g}"] = gaps[solver]
+        series[f"{1 / std ** 2:.3g}"] = gaps["gtsam"]
+    precisions = sorted(series, key=float)
+    return [Claim("T4-joint-gap", "Joint estimation + control MAP: |u_0(joint) - u_0(KF estimate, then LQR)| "
+                  "as the measurement precision grows (exp1 robot 1, N = 50, a 5 cm prior error)", "report",
+                  series[precisions[0]], None, len(series),
+                  {"gap_by_measurement_precision": by_solver,
+                   "note": "max_abs_deviation = the gap at the lowest precision; it shrinks as precision grows"})]
+
+
+# --------------------------------------------------------------------------------------------
+# the runner
+# --------------------------------------------------------------------------------------------
+
+STAGES = (("T0 backend agreement", t0_claims), ("T1 estimation = RTS", t1_claims),
+          ("T2 control = LQR", t2_claims), ("T3 the paper's graph", t3_claims),
+          ("T4 joint gap", t4_claims))
+
+
+def run_claims(seeds: int = 2, progress: bool = True) -> list[Claim]:
+    cases = Cases(seeds)
+    claims = []
+    for _label, stage in tqdm(STAGES, desc="verify", unit="stage", disable=not progress):
+        claims += stage(cases)
+    return claims
+
+
+def claim_rows(claims: list[Claim]) -> list[dict]:
+    rows = []
+    for c in claims:
+        solvers = [k for k in ("gbp", "gtsam") if k in c.detail]
+        per = "; ".join(f"{s}: {_worst(c.detail[s]):.2e}" for s in solvers)
+        rows.append({"id": c.id, "kind": c.kind, "ok": c.ok, "max |deviation|": c.max_abs_deviation,
+                     "tolerance": "-" if c.tolerance is None else c.tolerance, "cases": c.cases,
+                     "by solver": per or "-"})
+    return rows
+
+
+def _worst(d) -> float:
+    if isinstance(d, dict):
+        return max((_worst(v) for v in d.values()), default=0.0)
+    return float(d)
+
+
+def _error_curves(path: Path):
+    """GBP's max error against the GTSAM solution, per iteration and schedule, on exp1."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    g = compile_spec(load_spec("exp1"))
+    ref = solve_gtsam(g, covariances=False)
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for schedule in ("flood", "sweep"):
+        err: list[float] = []
+        solve_gbp(g, schedule=schedule, tol=1e-13, max_iters=400, covariances=False,
+                  callback=lambda it, mu, err=err: err.append(_dev(mu, ref.values)))
+        ax.semilogy(np.arange(1, len(err) + 1), np.maximum(err, 1e-16), "o-" if schedule == "sweep" else "-",
+                    label=schedule)
+    ax.axhline(TOL, color="k", ls=":", label="tolerance 1e-8")
+    ax.set_xlabel("iteration (sweep: one forward-backward pass)")
+    ax.set_ylabel("max |GBP - GTSAM|")
+    ax.set_title("exp1 (N = 200, 2 robots): GBP error by schedule")
+    ax.legend()
+    atomic_savefig(fig, path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+
+def _series_figure(claims: list[Claim], path: Path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    c2 = next(c for c in claims if c.id == "T2-dlqr-limit")
+    c4 = next(c for c in claims if c.id == "T4-joint-gap")
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.5))
+    s2 = c2.detail["max_abs_gain_difference_by_N"]
+    a.loglog(list(s2), list(s2.values()), "o-")
+    a.set_xlabel("horizon N")
+    a.set_ylabel("max |K_0(N) - K_dlqr|")
+    a.set_title("T2: the first gain tends to dlqr")
+    for solver, s4 in c4.detail["gap_by_measurement_precision"].items():
+        b.loglog([float(k) for k in s4], list(s4.values()), "o-" if solver == "gtsam" else "x--", label=solver)
+    b.set_xlabel("measurement precision (1 / std^2)")
+    b.set_ylabel("|u_0 joint - u_0 KF+LQR|")
+    b.set_title("T4: joint MAP vs certainty equivalence")
+    b.legend()
+    atomic_savefig(fig, path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+
+WALKTHROUGH = {
+    "T0": "**T0, backend agreement.** The linear part of every graph is one sparse SPD system that GTSAM "
+          "solves exactly. GBP passes messages until its belief means stop changing; on trees (no collision "
+          "factors) it is exact, covariances included. On loopy graphs only the means are guaranteed.",
+    "T1": "**T1, estimation.** Clamp the inputs, drop the control costs, put a measurement on every step: "
+          "the graph is a linear-Gaussian state-space model and its MAP is the Kalman filter followed by "
+          "the RTS smoother. filterpy's own smoother drops B u and is wrong here.",
+    "T2": "**T2, control.** Without measurements the tracking graph's MAP inputs are the finite-horizon LQR's. "
+          "Soft dynamics are a second input with weight sigma_dynamics^-2; hard dynamics the plain LQR.",
+    "T3": "**T3, the paper's own graph.** Eq. (25) ties r_k to x_k by Q and to the reference by Q: "
+          "marginalising r halves the weight. The corrected weights hold to solver precision; the paper's "
+          "literal eq. (28) does not.",
+    "T4": "**T4, one window for estimation and control.** The tracking costs also pull the state estimate, so "
+          "the joint MAP is not 'KF, then LQR'; the gap shrinks as measurements grow precise.",
+}
+
+
+def write_outputs(claims: list[Claim], out: Path) -> None:
+    out = Path(out)
+    atomic_write_text(out / "verify.json", json.dumps({"claims": [c.as_dict() for c in claims]}, indent=2))
+    _error_curves(out / "verify_gbp_error.png")
+    _series_figure(claims, out / "verify_series.png")
+    rows = claim_rows(claims)
+    md = ["# Theorem 1, claim by claim", "",
+          "Generated by `unigbp-bench verify`. Each claim of MODEL.md section 5 is checked on the shipped "
+          "specs and on random specs: `must-hold` claims pass when the largest deviation is within the "
+          "tolerance, for GBP and for GTSAM; `must-fail` claims pass when the statement is shown false; "
+          "`report` claims are measured series.", "", tables.markdown(rows, digits=3), ""]
+    for key, text in WALKTHROUGH.items():
+        md += [text, ""]
+        for c in claims:
+            if c.id.startswith(key):
+                verdict = "holds" if c.kind == "must-hold" and c.ok else \
+                    "shown false, as expected" if c.kind == "must-fail" and c.ok else \
+                    "measured" if c.kind == "report" else "FAILED"
+                tol = "" if c.tolerance is None else f" (tolerance {c.tolerance:g})"
+                md.append(f"- `{c.id}`: {c.statement}. Largest deviation {c.max_abs_deviation:.3g}{tol} "
+                          f"over {c.cases} cases: **{verdict}**.")
+        if key == "T0":
+            md += ["", "![GBP error per iteration](verify_gbp_error.png)"]
+        if key == "T4":
+            md += ["", "![T2 gain limit and T4 gap](verify_series.png)"]
+        md.append("")
+    md.append("Full numbers per case and solver: [verify.json](verify.json).")
+    atomic_write_text(out / "verify.md", "\n".join(md) + "\n")
+
+
+def run_verify(out: Path, seeds: int = 2, progress: bool = True) -> int:
+    """Run every claim, print the table, write the outputs; 0 when every claim is ok."""
+    claims = run_claims(seeds, progress)
+    write_outputs(claims, out)
+    print(tables.markdown(claim_rows(claims), digits=3))
+    failed = [c.id for c in claims if not c.ok]
+    print(f"wrote {Path(out) / 'verify.md'} and verify.json")
+    if failed:
+        print("claims not ok: " + ", ".join(failed))
+        return 1
+    return 0

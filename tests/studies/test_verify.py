@@ -1,0 +1,74 @@
+"""The theorem study: the verify.json contract, and every claim ok on a fresh install."""
+
+import json
+
+import numpy as np
+import pytest
+
+from unigbp_bench import cli
+from unigbp_bench.spec import load_spec
+from unigbp_bench.studies.verify import Claim, paper_eq25_graph
+
+REQUIRED = {"T0-means": "must-hold", "T0-covariances-tree": "must-hold", "T0-covariances-loopy": "report",
+            "T1-rts": "must-hold", "T1-filterpy-naive": "must-fail", "T2-lqr-soft": "must-hold",
+            "T2-lqr-hard": "must-hold", "T2-dlqr-limit": "report", "T3-corrected": "must-hold",
+            "T3-paper-literal": "must-fail", "T4-joint-gap": "report"}
+
+
+def test_claim_kinds_decide_ok():
+    assert Claim("a", "", "must-hold", 1e-9, 1e-8, 1).ok
+    assert not Claim("a", "", "must-hold", 1e-7, 1e-8, 1).ok
+    assert Claim("a", "", "must-fail", 0.4, 1e-8, 1).ok
+    assert not Claim("a", "", "must-fail", 1e-12, 1e-8, 1).ok
+    assert Claim("a", "", "report", 0.3, None, 1).ok and not Claim("a", "", "report", np.nan, None, 1).ok
+
+
+@pytest.fixture(scope="module")
+def verify_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("verify")
+    rc = cli.main(["verify", "--out", str(out), "--seeds", "1"])
+    return rc, out
+
+
+def test_verify_exits_0_and_writes_the_contract(verify_run):
+    rc, out = verify_run
+    assert rc == 0
+    doc = json.loads((out / "verify.json").read_text())
+    claims = {c["id"]: c for c in doc["claims"]}
+    assert set(REQUIRED) <= set(claims)
+    for cid, kind in REQUIRED.items():
+        c = claims[cid]
+        assert set(c) == {"id", "statement", "kind", "ok", "max_abs_deviation", "tolerance", "cases", "detail"}
+        assert c["kind"] == kind and c["ok"] is True and c["cases"] >= 1
+        if kind != "report":
+            assert c["tolerance"] == 1e-8
+    # every must-hold claim past T0 names both solvers
+    for cid in ("T1-rts", "T2-lqr-soft", "T3-corrected"):
+        assert {"gbp", "gtsam"} <= set(claims[cid]["detail"])
+    # the paper's literal statement fails by order 0.1-1 on its own geometry (MODEL.md T3)
+    assert claims["T3-paper-literal"]["detail"]["paper_geometry_gap"] > 0.1
+    # T4: the gap shrinks as the measurement precision grows
+    gaps = claims["T4-joint-gap"]["detail"]["gap_by_measurement_precision"]["gtsam"]
+    ordered = [gaps[k] for k in sorted(gaps, key=float)]
+    assert ordered[0] > 10 * ordered[-1]
+    text = (out / "verify.md").read_text()
+    assert "verify_gbp_error.png" in text and (out / "verify_gbp_error.png").stat().st_size > 0
+    for cid in REQUIRED:
+        assert f"`{cid}`" in text
+
+
+def test_eq25_graph_halves_the_tracking_weight():
+    """By hand: with a single step the eq. 25 graph marginalises to weight Q/2 on x - ref (dense check)."""
+    spec = load_spec("exp1")
+    g = paper_eq25_graph(spec)
+    assert g.n_factors == sum(len(b) for b in g.batches)
+    kinds = {b.name for b in g.batches}
+    assert kinds == {"start", "dynamics", "effort", "plan_tracking", "reference_prior"}
+    H, rhs = g.linearised_system(np.zeros_like(g.init))
+    # the Schur complement onto x_1 of robot 0 from its r_1 block: Q - Q (2Q)^-1 Q = Q / 2
+    o = g.offsets
+    x1, r1 = g.id(0, "x", 1), g.id(0, "r", 1)
+    Hrr = H[o[r1]:o[r1 + 1], o[r1]:o[r1 + 1]]
+    Hxr = H[o[x1]:o[x1 + 1], o[r1]:o[r1 + 1]]
+    Q = spec.weights.Q
+    np.testing.assert_allclose(Q - Hxr @ np.linalg.solve(Hrr, Hxr.T), Q / 2, atol=1e-12)

@@ -264,8 +264,11 @@ class GBP:
                 if self.graph.energy(self._flat(self.lin_point + alpha * step)) <= e0:
                     break
                 alpha *= 0.5
-        self.lin_point = self.lin_point + alpha * step
-        flat = self._flat(self.lin_point)
+        self._relinearise_at(self.lin_point + alpha * step)
+
+    def _relinearise_at(self, point: np.ndarray):
+        self.lin_point = point
+        flat = self._flat(point)
         for eb in self.batches:
             if not eb.linear:
                 self._set_joint(eb, *self._canonical(self.graph.batches[eb.index], flat))
@@ -289,12 +292,78 @@ class GBP:
                 np.add.at(self.bel_eta, ids, (ne - oe).reshape(-1, self.Dv))
                 np.add.at(self.bel_lam, ids, (nl - ol).reshape(-1, self.Dv, self.Dv))
 
+    # --- changing a running graph (the closed loop) ---------------------------------------
+    def set_prior(self, vids, lam: np.ndarray, eta: np.ndarray):
+        """Replace the constant prior (the sum of unary linear factors) of variables ``vids``.
+
+        ``lam`` (len(vids), d, d) and ``eta`` (len(vids), d) in canonical form; beliefs follow.
+        """
+        vids = np.atleast_1d(np.asarray(vids, dtype=np.int64))
+        d = int(self.vdim[vids[0]])
+        self.prior_lam[vids, :d, :d] = lam
+        self.prior_eta[vids, :d] = eta
+        self._beliefs_from_messages()
+
+    def factor_keys(self, shift: int = 0) -> list:
+        """Per message-passing batch: a key per factor, (template, ((robot, kind, step - shift), ...))."""
+        g = self.graph
+        rob, kind, step = np.asarray(g.robot), np.asarray(g.kind), self.vstep
+        out = []
+        for eb in self.batches:
+            name = g.batches[eb.index].name
+            ids = eb.ids
+            out.append([(name, tuple(zip(rob[row].tolist(), kind[row].tolist(), (step[row] - shift).tolist(),
+                                         strict=True))) for row in ids])
+        return out
+
+    def warm_start(self, prev: GBP, shift: int = 1):
+        """Start from a previous window's state, ``shift`` steps earlier (receding horizon).
+
+        Messages of factors present in both windows, and the means and linearisation point of
+        shared variables, are copied; the rest start empty / at the graph's initial values.
+        """
+        rows = {}
+        for eb, keys in zip(prev.batches, prev.factor_keys(shift), strict=True):
+            for f, key in enumerate(keys):
+                rows[key] = eb.slots[f]
+        dst, src = [], []
+        for eb, keys in zip(self.batches, self.factor_keys(0), strict=True):
+            for f, key in enumerate(keys):
+                old = rows.get(key)
+                if old is not None:
+                    dst.append(eb.slots[f])
+                    src.append(old)
+        if dst:
+            dst, src = np.concatenate(dst), np.concatenate(src)
+            self.msg_eta[dst] = prev.msg_eta[src]
+            self.msg_lam[dst] = prev.msg_lam[src]
+        pg, g = prev.graph, self.graph
+        new, old = [], []
+        for v in range(g.n_variables):
+            key = (g.robot[v], g.kind[v], g.step[v] + shift)
+            if key in pg._index:
+                new.append(v)
+                old.append(pg._index[key])
+        if new:
+            self.means[new] = prev.means[old]
+            self.lin_point[new] = prev.lin_point[old]
+        self._relinearise_at(self.lin_point)
+        self._beliefs_from_messages()
+
     # --- beliefs ---------------------------------------------------------------------------
     def belief_means(self):
         """(means (V, Dv), informed (V,), indefinite (V,)) of the current beliefs."""
         mu, informed, indefinite = psd_solve(self.bel_lam, self.bel_eta, self.rtol)
         mu = np.where(informed[:, None], mu, self.means)  # keep the last point where unknown
         return mu, informed, indefinite
+
+    def covariance(self, vids) -> np.ndarray:
+        """Marginal covariances (len(vids), d, d) of some variables of one dimension d."""
+        vids = np.atleast_1d(np.asarray(vids, dtype=np.int64))
+        d = int(self.vdim[vids[0]])
+        lam = self.bel_lam[vids][:, :d, :d]
+        cov = np.linalg.solve(lam, np.broadcast_to(np.eye(d), lam.shape))
+        return 0.5 * (cov + np.swapaxes(cov, 1, 2))
 
     def covariances(self) -> list:
         """Marginal covariances of the beliefs, one (d, d) array per variable."""

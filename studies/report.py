@@ -65,10 +65,12 @@ def trajectory_figure(spec, gbp, ref, path: Path) -> Path:
 def run_report(out: Path, seeds: int = 2) -> int:
     """Write ``out/REPORT.md``: every shipped spec solved by both backends (``solve.csv``, one figure
     per spec) and the theorem study (``verify.md``, ``verify.json``). 0 when everything is ok."""
+    from unigbp_bench.studies.experiments import STUDIES, run_study
     from unigbp_bench.studies.verify import claim_rows, run_claims, write_outputs
 
     claims = run_claims(seeds)
     write_outputs(claims, out)
+    studies = [run_study(name, out, seeds=1) for name in STUDIES]
     rows, figs = [], []
     specs = shipped_specs()
     for name, path in tqdm(specs.items(), desc="report", unit="spec"):
@@ -87,6 +89,17 @@ def run_report(out: Path, seeds: int = 2) -> int:
         md += [f"## {name}", "", f"![{name}]({fig.name})", ""]
     md += ["## Theorem 1, claim by claim", "", tables.markdown(claim_rows(claims), digits=3),
            "The walkthrough, with figures: [verify.md](verify.md); every number: [verify.json](verify.json).", ""]
+    md += ["## The paper's experiments in closed loop", ""]
+    for sm in studies:
+        title = STUDIES[sm["study"]]["title"]
+        md.append(f"- [{title}]({sm['study']}/metrics.md): GBP minimum inter-robot distance "
+                  f"{sm['gbp_min_distance']:.3f} m (2 x robot radius {sm['two_radii']:g} m), longest time inside "
+                  f"r* {sm['gbp_time_below_r_star']:.1f} s.")
+    if "equivalence_noise_free" in studies[0]:
+        eq = studies[0]["equivalence_noise_free"]
+        md.append(f"- T2 in closed loop (exp1, noise-free): max abs du GBP vs LQR = {eq['sweep/converged']:.2g} "
+                  f"converged, {eq['flood/2']:.3g} with 2 flood iterations per half step (the paper's budget).")
+    md.append("")
     atomic_write_text(out / "REPORT.md", "\n".join(md))
     print(tables.markdown(rows))
     print(tables.markdown(claim_rows(claims), digits=3))

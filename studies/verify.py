@@ -398,7 +398,7 @@ def claim_rows(claims: list[Claim]) -> list[dict]:
     for c in claims:
         solvers = [k for k in ("gbp", "gtsam") if k in c.detail]
         per = "; ".join(f"{s}: {_worst(c.detail[s]):.2e}" for s in solvers)
-        rows.append({"id": c.id, "kind": c.kind, "ok": c.ok, "max |deviation|": c.max_abs_deviation,
+        rows.append({"id": c.id, "kind": c.kind, "ok": c.ok, "max abs deviation": c.max_abs_deviation,
                      "tolerance": "-" if c.tolerance is None else c.tolerance, "cases": c.cases,
                      "by solver": per or "-"})
     return rows

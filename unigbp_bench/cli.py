@@ -16,7 +16,8 @@ examples:
   unigbp-bench solve exp1 --solver gbp --out exp1.npz solve a shipped spec with GBP
   unigbp-bench solve my.toml --solver gtsam           the same graph, solved by GTSAM
   unigbp-bench verify --out results                   Theorem 1, claim by claim (T0-T4)
-  unigbp-bench report --out results                   the main job: every shipped spec, both solvers
+  unigbp-bench study exp1 --seeds 3 --out results     the paper's experiment 1 in closed loop
+  unigbp-bench report --out results                   the main job: solve, verify and every study
 
 A spec is a TOML file (see the README for every key) or the name of a shipped one.
 """
@@ -94,6 +95,15 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--seeds", type=_positive_int, default=2, metavar="K",
                    help="random specs per mode (default: 2)")
 
+    st = sub.add_parser("study", help="the paper's experiments in closed loop (exp1, exp2, exp3, all)",
+                        description="Run the GBP controller and the classical KF -> LQR stacks in closed loop "
+                        "on a simulated plant with noisy sensors, K seeds each, and write DIR/<study>/metrics.csv, "
+                        "metrics.md (with the paper's Table I beside ours), trajectories.npz and figures.")
+    st.add_argument("name", choices=("exp1", "exp2", "exp3", "all"), metavar="STUDY",
+                    help="exp1 (circles, tracking), exp2 (circles, planning), exp3 (crossing lines), or all")
+    st.add_argument("--seeds", type=_positive_int, default=1, metavar="K", help="noise seeds (default: 1)")
+    st.add_argument("--out", metavar="DIR", default="results", help="output folder (default: results)")
+
     r = sub.add_parser("report", help="the main job: every shipped spec with GBP and GTSAM, and verify",
                        description="Solve every shipped spec with GBP and with GTSAM, run the theorem study "
                        "(as `verify`), and write DIR/REPORT.md linking every table and figure.")
@@ -140,6 +150,13 @@ def _cmd_verify(args) -> int:
     return run_verify(Path(args.out), seeds=args.seeds)
 
 
+def _cmd_study(args) -> int:
+    from unigbp_bench.studies.experiments import STUDIES, run_studies
+
+    names = list(STUDIES) if args.name == "all" else [args.name]
+    return run_studies(names, Path(args.out), seeds=args.seeds)
+
+
 def _cmd_report(args) -> int:
     from unigbp_bench.studies.report import run_report
 
@@ -156,7 +173,7 @@ def main(argv=None) -> int:
         if args.command is None:
             parser.print_help()
             return 2
-        handler = {"solve": _cmd_solve, "specs": _cmd_specs, "verify": _cmd_verify,
+        handler = {"solve": _cmd_solve, "specs": _cmd_specs, "verify": _cmd_verify, "study": _cmd_study,
                    "report": _cmd_report}[args.command]
         return handler(args)
     except (SpecError, UsageError) as e:

@@ -300,7 +300,7 @@ def seed_trajectory(spec: Spec, robot: int, t0: float = 0.0, start=None, horizon
 
 def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | None = None,
                  measurements=None, known_inputs=None, collisions: bool | None = None,
-                 objective: bool = True) -> Graph:
+                 objective: bool = True, start_cov=None) -> Graph:
     """Compile a spec into the graph IR of one planning window (MODEL.md sections 2-3).
 
     Parameters
@@ -319,6 +319,9 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
         Clamp the inputs: no u variables; dynamics use ``dynamics_known_input`` with b = B_d u_k.
     collisions : bool, optional
         Add collision factors (default: the spec's ``collisions``).
+    start_cov : array (robots, n, n), optional
+        Covariance of each start prior (default sigma_start^2 I); the closed loop passes the previous
+        window's belief here.
     objective : bool
         Add the control objective (effort, tracking, reference priors). ``False`` leaves the pure
         estimation graph: start prior, dynamics and measurements (MODEL.md T1).
@@ -361,7 +364,12 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
     X = np.array([[g.id(i, "x", int(k)) for k in ks] for i in range(R)])  # (R, N+1)
 
     eye = np.eye(n)
-    g.add_batch(fac.start(n), X[:, 0], w.sigma_start ** -2 * eye, b=starts)
+    if start_cov is None:
+        W_start = w.sigma_start ** -2 * eye
+    else:
+        W_start = np.linalg.solve(np.asarray(start_cov, dtype=np.float64), np.broadcast_to(eye, (R, n, n)))
+        W_start = 0.5 * (W_start + np.swapaxes(W_start, 1, 2))
+    g.add_batch(fac.start(n), X[:, 0], W_start, b=starts)
 
     W_dyn = w.sigma_dynamics ** -2 * eye
     if known_inputs is None:

@@ -1,0 +1,175 @@
+"""The paper's three experiments in closed loop: ``unigbp-bench study {exp1,exp2,exp3,all}``.
+
+exp1: circles, tracking (GBP vs LQR); exp2: circles, planning with collision factors; exp3: crossing
+lines, planning. Each runs the GBP controller and the classical KF -> LQR stacks on the same noise
+draws for K seeds, and writes to ``DIR/<study>/``:
+
+* ``metrics.csv``, ``metrics.md``: MODEL.md section 7 per robot and controller, mean and standard
+  deviation over seeds; for exp1 the paper's Table I row beside ours, labelled as the paper's;
+* ``trajectories.npz``: ``t`` (K+1,), ``ref`` (R, K+1, n) and per controller C: ``C_x_true``
+  (R, K+1, n), ``C_u`` (R, K, m), ``C_x_est`` (R, K+1, n) (seed 0), to recompute every metric;
+* figures: trajectories vs reference, inputs, tracking error, inter-robot distance, closest approach.
+
+exp1 also checks MODEL.md T2 in closed loop: with noise-free sensing the GBP inputs equal the
+finite-horizon LQR's, measured per iteration budget and schedule (``equivalence.json``).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from unigbp_bench import tables
+from unigbp_bench.io import atomic_savez, atomic_write_text
+from unigbp_bench.spec import Spec, load_spec
+from unigbp_bench.studies.closed_loop import LoopSettings, Run, n_steps, noise_free, references, run_controller
+
+STUDIES = {
+    "exp1": {"spec": "exp1", "controllers": ("gbp", "lqr", "dlqr"),
+             "settings": LoopSettings(policy="receding", window=50, iters=None, schedule="sweep"),
+             "title": "Experiment 1: circles, tracking"},
+    "exp2": {"spec": "exp2", "controllers": ("gbp", "lqr", "dlqr"),
+             "settings": LoopSettings(policy="receding", window=50, iters=2, schedule="sweep"),
+             "title": "Experiment 2: circles, planning with collision factors"},
+    "exp3": {"spec": "exp3", "controllers": ("gbp", "lqr", "dlqr"),
+             "settings": LoopSettings(policy="receding", window=50, iters=2, schedule="sweep"),
+             "title": "Experiment 3: crossing lines, planning with collision factors"},
+}
+
+#: The paper's Table I (Experiment 1), reported beside ours; the paper does not define its metrics.
+PAPER_TABLE_I = {
+    "gbp": {"rmse": 0.1370, "max_error": 1.0207, "iae": 0.4096, "total_effort": 33.2126, "avg_effort": 2.3438},
+    "lqr": {"rmse": 0.1362, "max_error": 1.0219, "iae": 0.5377, "total_effort": 38.3474, "avg_effort": 2.7097},
+}
+
+METRICS = ("rmse", "max_error", "iae", "total_effort", "avg_effort", "min_distance", "time_below_r_star",
+           "estimate_rmse", "seconds_per_step")
+
+
+def metrics(run: Run, spec: Spec, ref: np.ndarray) -> list[dict]:
+    """MODEL.md section 7 for every robot of one run.
+
+    e_k = |p_true,k - p_ref,k| over k = 0..K: RMSE = sqrt(mean e^2), max error, IAE = sum e dt;
+    total effort = sum_k |u_k| dt, average effort = mean_k |u_k|; the robot's smallest distance to
+    any other robot, the time (s) any other robot is closer than r*, the RMSE of the position
+    estimate against the truth, and the controller's wall seconds per control step.
+    """
+    dt, R = spec.dt, spec.n_robots
+    e = np.linalg.norm(run.x_true[:, :, :2] - ref[:, :, :2], axis=-1)
+    un = np.linalg.norm(run.u, axis=-1)
+    est = np.linalg.norm(run.x_est[:, :, :2] - run.x_true[:, :, :2], axis=-1)
+    rows = []
+    for i in range(R):
+        if R > 1:
+            others = [j for j in range(R) if j != i]
+            d = np.linalg.norm(run.x_true[others, :, :2] - run.x_true[i, None, :, :2], axis=-1).min(axis=0)
+            dmin, below = float(d.min()), float(np.sum(d < spec.weights.safety_radius) * dt)
+        else:
+            dmin, below = float("inf"), 0.0
+        rows.append({"rmse": float(np.sqrt(np.mean(e[i] ** 2))), "max_error": float(e[i].max()),
+                     "iae": float(e[i].sum() * dt), "total_effort": float(un[i].sum() * dt),
+                     "avg_effort": float(un[i].mean()), "min_distance": dmin, "time_below_r_star": below,
+                     "estimate_rmse": float(np.sqrt(np.mean(est[i] ** 2))),
+                     "seconds_per_step": run.seconds_per_step})
+    return rows
+
+
+def equivalence_check(spec: Spec, window: int, seed: int = 0) -> dict:
+    """T2 in closed loop: max |u_GBP - u_LQR| over the run with noise-free sensing, per budget."""
+    nf = noise_free(spec)
+    lqr = run_controller(nf, "lqr", LoopSettings(window=window), seed)
+    out = {}
+    for schedule, budgets in (("flood", (1, 2, 5, 20, None)), ("sweep", (1, None))):
+        for iters in budgets:
+            s = LoopSettings(window=window, iters=iters, schedule=schedule)
+            g = run_controller(nf, "gbp", s, seed)
+            out[f"{schedule}/{'converged' if iters is None else iters}"] = float(np.abs(g.u - lqr.u).max())
+    return out
+
+
+def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True) -> dict:
+    """Run one study; returns its summary (also written to ``out/<name>/``)."""
+    cfg = STUDIES[name]
+    spec = load_spec(cfg["spec"])
+    s = cfg["settings"]
+    K = n_steps(spec)
+    ref = references(spec, K)
+    folder = Path(out) / name
+    per = {c: [] for c in cfg["controllers"]}
+    first = {}
+    total = seeds * len(cfg["controllers"]) * K
+    with tqdm(total=total, desc=name, unit="step", disable=not progress, mininterval=1.0) as bar:
+        for seed in range(seeds):
+            for c in cfg["controllers"]:
+                run = run_controller(spec, c, s, seed, progress=bar)
+                per[c].append(metrics(run, spec, ref))
+                if seed == 0:
+                    first[c] = run
+    rows = []
+    for c, runs in per.items():
+        for i in range(spec.n_robots):
+            row = {"controller": c, "robot": i + 1}
+            for key in METRICS:
+                vals = np.array([r[i][key] for r in runs])
+                row[key] = float(vals.mean())
+                row[f"{key}_std"] = float(vals.std())
+            rows.append(row)
+    arrays = {"t": spec.dt * np.arange(K + 1), "ref": ref}
+    for c, run in first.items():
+        arrays.update({f"{c}_x_true": run.x_true, f"{c}_u": run.u, f"{c}_x_est": run.x_est})
+    atomic_savez(folder / "trajectories.npz", **arrays)
+    atomic_write_text(folder / "metrics.csv", tables.csv_text(rows))
+    summary = {"study": name, "spec": spec.name, "seeds": seeds, "steps": K, "settings": s.__dict__}
+    if name == "exp1":
+        summary["equivalence_noise_free"] = equivalence_check(spec, s.window)
+        atomic_write_text(folder / "equivalence.json", json.dumps(summary["equivalence_noise_free"], indent=2))
+    gbp_min = min(r["min_distance"] for r in rows if r["controller"] == "gbp")
+    summary["gbp_min_distance"] = gbp_min
+    summary["gbp_time_below_r_star"] = max(r["time_below_r_star"] for r in rows if r["controller"] == "gbp")
+    summary["two_radii"] = 2 * spec.weights.robot_radius
+    from unigbp_bench.studies.figures import study_figures
+
+    figs = study_figures(spec, arrays, folder, cfg["controllers"])
+    atomic_write_text(folder / "metrics.md", _metrics_md(name, cfg, spec, rows, summary, figs))
+    return summary
+
+
+def _metrics_md(name, cfg, spec, rows, summary, figs) -> str:
+    s = cfg["settings"]
+    budget = (f"converged each step (tol {s.tol:g})" if s.iters is None
+              else f"{s.iters} {s.schedule} iterations per half step")
+    short = [{"controller": r["controller"], "robot": r["robot"],
+              **{k: f"{r[k]:.4g} ± {r[k + '_std']:.2g}" for k in METRICS}} for r in rows]
+    md = [f"# {cfg['title']}", "",
+          f"Spec `{spec.name}`, {summary['steps']} control steps of {spec.dt:g} s, {summary['seeds']} seed(s) "
+          f"(mean ± std). GBP: {s.policy} window N = {s.window}, {budget}. Classical: filterpy KF, then "
+          "`lqr` (finite-horizon tracking LQR over the same window) or `dlqr` (python-control gain with "
+          "reference feed-forward). Same noise draws for every controller.", "",
+          tables.markdown(short), ""]
+    if name == "exp1":
+        paper = [{"controller": f"{c} (paper's Table I)", **v} for c, v in PAPER_TABLE_I.items()]
+        md += ["The paper's Table I, as printed (its metrics are not defined and its public code computes none "
+               "of them; ours are MODEL.md section 7, per robot):", "", tables.markdown(paper), ""]
+        eq = summary["equivalence_noise_free"]
+        md += ["**T2 in closed loop.** Noise-free sensing: max |u_GBP - u_LQR| over the whole run, per "
+               "GBP iteration budget (per half step) and schedule:", "",
+               tables.markdown([{"schedule/budget": k, "max abs du (m/s^2)": v} for k, v in eq.items()], digits=3), ""]
+    if spec.n_robots > 1:
+        md += [f"GBP minimum inter-robot distance: {summary['gbp_min_distance']:.4f} m (2 x robot radius = "
+               f"{summary['two_radii']:g} m, r* = {spec.weights.safety_radius:g} m); longest time inside r*: "
+               f"{summary['gbp_time_below_r_star']:.2f} s.", ""]
+        if summary["gbp_min_distance"] < summary["two_radii"]:
+            why = "" if spec.collisions else " (this spec has no collision factors: nothing tells them apart)"
+            md += [f"**The GBP robots collide in this run{why}.**", ""]
+    md += [f"![{f.stem}]({f.name})" for f in figs]
+    return "\n".join(md) + "\n"
+
+
+def run_studies(names, out: Path, seeds: int = 1, progress: bool = True) -> int:
+    summaries = [run_study(n, out, seeds, progress) for n in names]
+    for sm in summaries:
+        print(f"{sm['study']}: wrote {Path(out) / sm['study']}/metrics.md")
+    return 0

@@ -1,0 +1,89 @@
+"""The closed loop: the plant equation, T2 in closed loop, and metrics recomputed from trajectories.npz."""
+
+import csv
+import dataclasses
+
+import numpy as np
+import pytest
+
+from unigbp_bench import cli
+from unigbp_bench.spec import load_spec
+from unigbp_bench.studies.closed_loop import LoopSettings, n_steps, noise_free, references, run_controller
+from unigbp_bench.studies.experiments import METRICS
+
+
+def short(name="exp1", seconds=3.0):
+    spec = load_spec(name)
+    return dataclasses.replace(spec, duration=seconds)
+
+
+@pytest.mark.parametrize("policy,window", [("receding", 12), ("full", None)])
+def test_converged_gbp_equals_finite_horizon_lqr_without_noise(policy, window):
+    spec = noise_free(short())
+    s = LoopSettings(policy=policy, window=window or 12, iters=None, schedule="sweep", tol=1e-11)
+    gbp = run_controller(spec, "gbp", s, seed=0)
+    lqr = run_controller(spec, "lqr", s, seed=0)
+    assert np.abs(gbp.u - lqr.u).max() < 1e-8
+    assert np.abs(gbp.x_est - gbp.x_true).max() < 1e-5
+
+
+def test_few_flood_iterations_do_not_reach_the_lqr():
+    spec = noise_free(short())
+    lqr = run_controller(spec, "lqr", LoopSettings(window=12), seed=0)
+    gbp = run_controller(spec, "gbp", LoopSettings(window=12, iters=1, schedule="flood"), seed=0)
+    assert np.abs(gbp.u - lqr.u).max() > 1e-2
+
+
+def test_same_seed_same_noise_for_every_controller():
+    spec = dataclasses.replace(short(), noise=dataclasses.replace(load_spec("exp1").noise,
+                                                                  process_std=np.full(4, 1e-3)))
+    a = run_controller(spec, "dlqr", LoopSettings(window=10), seed=3)
+    b = run_controller(spec, "dlqr", LoopSettings(window=10), seed=3)
+    c = run_controller(spec, "dlqr", LoopSettings(window=10), seed=4)
+    np.testing.assert_array_equal(a.x_true, b.x_true)
+    assert np.abs(a.x_true - c.x_true).max() > 1e-6
+
+
+@pytest.fixture(scope="module")
+def exp3_study(tmp_path_factory):
+    out = tmp_path_factory.mktemp("study")
+    assert cli.main(["study", "exp3", "--out", str(out)]) == 0
+    return out / "exp3"
+
+
+def test_plant_equation_holds_on_the_true_states(exp3_study):
+    spec = load_spec("exp3")
+    z = np.load(exp3_study / "trajectories.npz")
+    assert spec.noise.process_std.max() == 0.0
+    for c in ("gbp", "lqr", "dlqr"):
+        x, u = z[f"{c}_x_true"], z[f"{c}_u"]
+        assert x.shape == (2, n_steps(spec) + 1, 4) and u.shape == (2, n_steps(spec), 2)
+        np.testing.assert_allclose(x[:, 1:], x[:, :-1] @ spec.A_d.T + u @ spec.B_d.T, atol=1e-9, rtol=0)
+        np.testing.assert_array_equal(x[:, 0], [r.start for r in spec.robots])
+
+
+def test_metrics_recomputed_from_trajectories(exp3_study):
+    spec = load_spec("exp3")
+    z = np.load(exp3_study / "trajectories.npz")
+    rows = list(csv.DictReader((exp3_study / "metrics.csv").open()))
+    np.testing.assert_allclose(z["ref"], references(spec, n_steps(spec)))
+    dt = spec.dt
+    for row in rows:
+        c, i = row["controller"], int(row["robot"]) - 1
+        x, u, xe = z[f"{c}_x_true"], z[f"{c}_u"], z[f"{c}_x_est"]
+        e = np.hypot(*(x[i, :, :2] - z["ref"][i, :, :2]).T)
+        d = np.hypot(*(x[1 - i, :, :2] - x[i, :, :2]).T)
+        expect = {"rmse": np.sqrt(np.mean(e ** 2)), "max_error": e.max(), "iae": e.sum() * dt,
+                  "total_effort": np.hypot(*u[i].T).sum() * dt, "avg_effort": np.hypot(*u[i].T).mean(),
+                  "min_distance": d.min(), "time_below_r_star": np.sum(d < 1.32) * dt,
+                  "estimate_rmse": np.sqrt(np.mean(np.sum((xe[i, :, :2] - x[i, :, :2]) ** 2, axis=1)))}
+        for key, value in expect.items():
+            assert float(row[key]) == pytest.approx(value, rel=1e-12, abs=1e-12), (c, key)
+        assert set(METRICS) <= set(row)
+    gbp_min = min(float(r["min_distance"]) for r in rows if r["controller"] == "gbp")
+    lqr_min = min(float(r["min_distance"]) for r in rows if r["controller"] == "lqr")
+    assert gbp_min > 2 * spec.weights.robot_radius, "GBP planning keeps the robots apart"
+    assert lqr_min < 2 * spec.weights.robot_radius, "the LQR tracks the crossing lines into each other"
+    md = (exp3_study / "metrics.md").read_text()
+    for fig in ("trajectories", "inputs", "error", "distance", "closest_approach"):
+        assert (exp3_study / f"{fig}.png").stat().st_size > 0 and f"{fig}.png" in md

@@ -104,6 +104,13 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--seeds", type=_positive_int, default=1, metavar="K", help="noise seeds (default: 1)")
     st.add_argument("--out", metavar="DIR", default="results", help="output folder (default: results)")
 
+    b = sub.add_parser("bench", help="GBP vs GTSAM timings, as ratios in one run",
+                       description="Time GBP and GTSAM side by side on the same graphs (median of several runs "
+                       "after a warm-up): linear-200, paper-2000, collision-200, closed-loop-exp1 and scale "
+                       "(2..128 robots). Writes DIR/bench.json, bench.md and bench.png (time vs graph size).")
+    b.add_argument("--out", metavar="DIR", default="results", help="output folder (default: results)")
+    b.add_argument("--quick", action="store_true", help="fewer repeats and cases (about 20 s)")
+
     r = sub.add_parser("report", help="the main job: every shipped spec with GBP and GTSAM, and verify",
                        description="Solve every shipped spec with GBP and with GTSAM, run the theorem study "
                        "(as `verify`), and write DIR/REPORT.md linking every table and figure.")
@@ -157,6 +164,12 @@ def _cmd_study(args) -> int:
     return run_studies(names, Path(args.out), seeds=args.seeds)
 
 
+def _cmd_bench(args) -> int:
+    from unigbp_bench.studies.bench import run_bench
+
+    return run_bench(Path(args.out), quick=args.quick)
+
+
 def _cmd_report(args) -> int:
     from unigbp_bench.studies.report import run_report
 
@@ -174,7 +187,7 @@ def main(argv=None) -> int:
             parser.print_help()
             return 2
         handler = {"solve": _cmd_solve, "specs": _cmd_specs, "verify": _cmd_verify, "study": _cmd_study,
-                   "report": _cmd_report}[args.command]
+                   "bench": _cmd_bench, "report": _cmd_report}[args.command]
         return handler(args)
     except (SpecError, UsageError) as e:
         print(str(e), file=sys.stderr)

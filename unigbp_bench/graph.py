@@ -279,6 +279,30 @@ class Solution:
 # --------------------------------------------------------------------------------------------
 
 
+def near_pairs(positions: np.ndarray, radius: float) -> np.ndarray:
+    """Robot pairs closer than ``radius`` at each step, by a k-d tree per step (not all R^2 pairs).
+
+    Parameters
+    ----------
+    positions : ndarray (robots, N+1, 2)
+    radius : float
+
+    Returns
+    -------
+    ndarray of int (P, 3)
+        Rows (i, j, k), i < j, k >= 1: the collision factors worth having.
+    """
+    from scipy.spatial import cKDTree
+
+    rows = []
+    for k in range(1, positions.shape[1]):
+        pairs = cKDTree(positions[:, k]).query_pairs(radius, output_type="ndarray")
+        if len(pairs):
+            pairs = np.sort(pairs, axis=1)
+            rows.append(np.column_stack([pairs, np.full(len(pairs), k)]))
+    return np.concatenate(rows) if rows else np.zeros((0, 3), dtype=np.int64)
+
+
 def seed_trajectory(spec: Spec, robot: int, t0: float = 0.0, start=None, horizon=None) -> np.ndarray:
     """Planning-mode seed (MODEL.md section 3), shape (N+1, n).
 
@@ -300,7 +324,7 @@ def seed_trajectory(spec: Spec, robot: int, t0: float = 0.0, start=None, horizon
 
 def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | None = None,
                  measurements=None, known_inputs=None, collisions: bool | None = None,
-                 objective: bool = True, start_cov=None) -> Graph:
+                 objective: bool = True, start_cov=None, collision_pairs=None) -> Graph:
     """Compile a spec into the graph IR of one planning window (MODEL.md sections 2-3).
 
     Parameters
@@ -319,6 +343,9 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
         Clamp the inputs: no u variables; dynamics use ``dynamics_known_input`` with b = B_d u_k.
     collisions : bool, optional
         Add collision factors (default: the spec's ``collisions``).
+    collision_pairs : array of int (P, 3), optional
+        Only these collision factors, as rows (i, j, k) with i < j, k >= 1 (e.g. from
+        :func:`near_pairs`); default: every pair at every step k = 1..N.
     start_cov : array (robots, n, n), optional
         Covariance of each start prior (default sigma_start^2 I); the closed loop passes the previous
         window's belief here.
@@ -412,8 +439,12 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
                         b=np.zeros((len(Y), n)))
 
     if collide and R > 1:
-        i, j = np.triu_indices(R, 1)
-        ids = np.stack([X[i][:, 1:], X[j][:, 1:]], axis=-1).reshape(-1, 2)
+        if collision_pairs is None:
+            i, j = np.triu_indices(R, 1)
+            ids = np.stack([X[i][:, 1:], X[j][:, 1:]], axis=-1).reshape(-1, 2)
+        else:
+            P = np.asarray(collision_pairs, dtype=np.int64).reshape(-1, 3)
+            ids = np.stack([X[P[:, 0], P[:, 2]], X[P[:, 1], P[:, 2]]], axis=-1)
         W_col = np.full((len(ids), 1, 1), w.sigma_collision ** -2)
         g.add_batch(fac.Collision(n, w.safety_radius), ids, W_col)
     return g

@@ -1,0 +1,38 @@
+"""The bench contract (timings are reported, never asserted: speed is measured by `bench`, not tests)."""
+
+import json
+
+from unigbp_bench import cli
+from unigbp_bench.graph import compile_spec, near_pairs
+from unigbp_bench.studies.bench import scale_spec
+
+
+def test_quick_bench_writes_every_field(tmp_path):
+    assert cli.main(["bench", "--quick", "--out", str(tmp_path)]) == 0
+    doc = json.loads((tmp_path / "bench.json").read_text())
+    ids = [c["id"] for c in doc["cases"]]
+    assert ids == ["linear-200", "scale"]
+    for c in doc["cases"]:
+        assert {"id", "factors", "variables", "gbp_seconds", "gtsam_seconds", "ratio", "iterations",
+                "max_abs_deviation"} <= set(c)
+    lin = doc["cases"][0]
+    assert lin["max_abs_deviation"] < 1e-8 and lin["ratio"] == lin["gbp_seconds"] / lin["gtsam_seconds"]
+    assert (tmp_path / "bench.png").stat().st_size > 0 and "bench.png" in (tmp_path / "bench.md").read_text()
+
+
+def test_spatial_query_keeps_only_near_pairs():
+    spec = scale_spec(16)
+    g_all = compile_spec(spec)
+    import numpy as np
+
+    from unigbp_bench.graph import seed_trajectory
+
+    pos = np.array([seed_trajectory(spec, i) for i in range(16)])[:, :, :2]
+    pairs = near_pairs(pos, 2.0)
+    # brute force over all pairs and steps
+    i, j = np.triu_indices(16, 1)
+    d = np.linalg.norm(pos[i, 1:] - pos[j, 1:], axis=-1)
+    assert len(pairs) == int(np.sum(d < 2.0))
+    g = compile_spec(spec, collision_pairs=pairs)
+    col = [b for b in g.batches if b.name == "collision"][0]
+    assert len(col) == len(pairs) < sum(len(b) for b in g_all.batches if b.name == "collision")

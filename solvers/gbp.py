@@ -159,6 +159,7 @@ class GBP:
         self._beliefs_from_messages()
         self.means = self._init_padded(x0)
         self.lin_point = self.means.copy()  # where the nonlinear factors are linearised
+        self._lost = None  # a list while counting pivots that lost information
         self._schedule = self._sweep_order()
 
     # --- set-up helpers ------------------------------------------------------------------
@@ -238,7 +239,7 @@ class GBP:
             o = eb.others[:, p]
             M[:, :, p * Dv:(p + 1) * Dv, p * Dv:(p + 1) * Dv] += inc_lam[:, o]
             h[:, :, p * Dv:(p + 1) * Dv] += inc_eta[:, o]
-        S, s = eliminate(M.reshape(F * k, D, D), h.reshape(F * k, D), (k - 1) * Dv, self.rtol)
+        S, s = eliminate(M.reshape(F * k, D, D), h.reshape(F * k, D), (k - 1) * Dv, self.rtol, self._lost)
         new_lam = S.reshape(F, k, Dv, Dv)
         new_eta = s.reshape(F, k, Dv)
         if self.damping:
@@ -251,7 +252,7 @@ class GBP:
         """Move the linearisation point towards the belief means and re-linearise.
 
         The step is ``relin_step`` times (means - point). With ``line_search`` the step is halved
-        (at most 3 times) until the graph's true energy at the new point is no larger than at the
+        (at most 3 times) until the true energy (:meth:`energy`) at the new point is no larger than at the
         old one; when none is, the smallest step is taken (as the GTSAM Gauss-Newton loop does).
         """
         if not self.nonlinear:
@@ -259,9 +260,9 @@ class GBP:
         step = self.means - self.lin_point
         alpha = self.relin_step
         if self.line_search:
-            e0 = self.graph.energy(self._flat(self.lin_point))
+            e0 = self.energy(self.lin_point)
             for _ in range(3):
-                if self.graph.energy(self._flat(self.lin_point + alpha * step)) <= e0:
+                if self.energy(self.lin_point + alpha * step) <= e0:
                     break
                 alpha *= 0.5
         self._relinearise_at(self.lin_point + alpha * step)
@@ -357,6 +358,40 @@ class GBP:
         mu = np.where(informed[:, None], mu, self.means)  # keep the last point where unknown
         return mu, informed, indefinite
 
+    def _factor_terms(self, padded: np.ndarray):
+        """(batch, xs, rho, W rho) of every message-passing batch at padded values."""
+        flat = self._flat(padded)
+        for eb in self.batches:
+            b = self.graph.batches[eb.index]
+            xs = [self.graph.gather(flat, b.var_ids[:, j]) for j in range(b.template.arity)]
+            rho = b.template.residual(xs, b.params)
+            yield b, xs, rho, np.einsum("fij,fj->fi", b.W, rho)
+
+    def energy(self, padded: np.ndarray) -> float:
+        """The energy the engine minimises at padded values, up to a constant: its (possibly updated)
+        priors 0.5 x^T Lambda x - eta^T x, plus 0.5 rho^T W rho of every message-passing factor."""
+        x = np.where(self.real, padded, 0.0)
+        total = float(0.5 * np.einsum("vi,vij,vj->", x, self.prior_lam, x) - np.einsum("vi,vi->", self.prior_eta, x))
+        for _b, _xs, rho, Wr in self._factor_terms(padded):
+            total += 0.5 * float(np.einsum("fi,fi->", rho, Wr))
+        return total
+
+    def _check_fixed_point(self, it: int, hint: str):
+        """At convergence no elimination may have dropped a direction that had information.
+
+        Early on a zeroed pivot is a variable no message has reached; at a fixed point every
+        variable is informed, so a zeroed pivot means float64 lost a weak direction next to a
+        stiff one (measured: sigma_dynamics = 1e-7 next to R = 1) and the messages settled on a
+        wrong answer. One more iteration counts them.
+        """
+        self._lost = []
+        self.iterate_flood()
+        if sum(self._lost):
+            raise GBPDivergence(it, f"the means settled, but {sum(self._lost)} elimination pivot(s) lost their "
+                                "information: the precisions are too far apart for float64 message passing",
+                                "sigmas >= 1e-6 next to unit weights, or --solver gtsam --hard-dynamics")
+        self._lost = None
+
     def covariance(self, vids) -> np.ndarray:
         """Marginal covariances (len(vids), d, d) of some variables of one dimension d."""
         vids = np.atleast_1d(np.asarray(vids, dtype=np.int64))
@@ -435,6 +470,8 @@ class GBP:
                 break
             if raise_on_divergence and it >= 10 and delta > 1e6 * scale and delta > 1e4 * min(history):
                 raise GBPDivergence(it, f"the change of the means grew to {delta:.3g}", hint)
+        if converged:
+            self._check_fixed_point(it, hint)
         cov = self.covariances() if covariances else None
         return Solution(graph=self.graph, values=self._flat(self.means), cov=cov, iterations=it,
                         converged=converged, final_change=delta, seconds=time.perf_counter() - t_start,

@@ -27,6 +27,10 @@ import numpy as np
 from unigbp_bench.graph import Graph, Solution
 
 METHODS = ("gauss-newton", "lm")
+
+
+class SolverError(RuntimeError):
+    """GTSAM refused the problem (e.g. an indeterminate or too ill-conditioned system); one line."""
 HARD_TEMPLATES = ("dynamics", "dynamics_known_input")
 
 
@@ -94,6 +98,15 @@ def _values(graph: Graph, flat: np.ndarray) -> gtsam.Values:
     return vals
 
 
+def _optimize(gfg):
+    try:
+        return gfg.optimize()
+    except RuntimeError as e:
+        first = " ".join(str(e).split())[:160]
+        raise SolverError(f"GTSAM could not solve the linear system ({first}); the precisions may be too far "
+                          "apart (sigmas below ~1e-6 next to unit weights), or a variable is undetermined") from None
+
+
 def _vector_values(graph: Graph, flat: np.ndarray) -> gtsam.VectorValues:
     vv = gtsam.VectorValues()
     o = graph.offsets
@@ -137,7 +150,7 @@ def solve_gtsam(graph: Graph, hard_dynamics: bool = False, method: str = "gauss-
         gfg = gtsam.GaussianFactorGraph()
         for jf in lin:
             gfg.add(jf)
-        vv = gfg.optimize()
+        vv = _optimize(gfg)
         values = _flat(graph, vv.at)
         iterations, converged, change = 1, True, 0.0
         marg = (lambda: gtsam.Marginals(gfg, vv)) if covariances else None
@@ -166,7 +179,7 @@ def solve_gtsam(graph: Graph, hard_dynamics: bool = False, method: str = "gauss-
             energy = nfg.error(vals)
             for it in range(1, max_iters + 1):
                 iterations = it
-                delta = nfg.linearize(vals).optimize()
+                delta = _optimize(nfg.linearize(vals))
                 step = _flat(graph, delta.at)
                 # backtracking on the true energy: a full step can cycle between hinge active sets
                 alpha = 1.0

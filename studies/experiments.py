@@ -16,6 +16,7 @@ finite-horizon LQR's, measured per iteration budget and schedule (``equivalence.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -90,10 +91,41 @@ def equivalence_check(spec: Spec, window: int, seed: int = 0) -> dict:
     return out
 
 
-def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True) -> dict:
-    """Run one study; returns its summary (also written to ``out/<name>/``)."""
+def _cache_key(spec: Spec, s: LoopSettings, what: str) -> str:
+    import hashlib
+
+    from unigbp_bench import __version__
+
+    text = json.dumps({"spec": spec.fingerprint(), "settings": dataclasses.asdict(s), "what": what,
+                       "version": __version__}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def cached_run(spec: Spec, controller: str, s: LoopSettings, seed: int, cache: Path, progress=None) -> Run:
+    """``run_controller``, or its stored result when the same spec, settings, controller and seed ran
+    before (a content hash names the file): an interrupted study resumes without redoing finished runs."""
+    f = cache / f"{controller}-seed{seed}-{_cache_key(spec, s, f'{controller}/{seed}')}.npz"
+    if f.exists():
+        z = np.load(f)
+        if progress is not None:
+            progress.update(n_steps(spec))
+        return Run(controller, z["x_true"], z["u"], z["x_est"], float(z["seconds_per_step"]),
+                   int(z["gbp_iterations"]))
+    run = run_controller(spec, controller, s, seed, progress)
+    atomic_savez(f, x_true=run.x_true, u=run.u, x_est=run.x_est, seconds_per_step=run.seconds_per_step,
+                 gbp_iterations=run.gbp_iterations)
+    return run
+
+
+def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, duration: float | None = None) -> dict:
+    """Run one study; returns its summary (also written to ``out/<name>/``).
+
+    ``duration`` (s) shortens the closed-loop run (default: the spec's ``time.duration``).
+    """
     cfg = STUDIES[name]
     spec = load_spec(cfg["spec"])
+    if duration is not None:
+        spec = dataclasses.replace(spec, duration=duration)
     s = cfg["settings"]
     K = n_steps(spec)
     ref = references(spec, K)
@@ -104,7 +136,7 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True) -> di
     with tqdm(total=total, desc=name, unit="step", disable=not progress, mininterval=1.0) as bar:
         for seed in range(seeds):
             for c in cfg["controllers"]:
-                run = run_controller(spec, c, s, seed, progress=bar)
+                run = cached_run(spec, c, s, seed, folder / ".cache", progress=bar)
                 per[c].append(metrics(run, spec, ref))
                 if seed == 0:
                     first[c] = run
@@ -124,7 +156,12 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True) -> di
     atomic_write_text(folder / "metrics.csv", tables.csv_text(rows))
     summary = {"study": name, "spec": spec.name, "seeds": seeds, "steps": K, "settings": s.__dict__}
     if name == "exp1":
-        summary["equivalence_noise_free"] = equivalence_check(spec, s.window)
+        f = folder / ".cache" / f"equivalence-{_cache_key(spec, s, 'equivalence')}.json"
+        if f.exists():
+            summary["equivalence_noise_free"] = json.loads(f.read_text())
+        else:
+            summary["equivalence_noise_free"] = equivalence_check(spec, s.window)
+            atomic_write_text(f, json.dumps(summary["equivalence_noise_free"]))
         atomic_write_text(folder / "equivalence.json", json.dumps(summary["equivalence_noise_free"], indent=2))
     gbp_min = min(r["min_distance"] for r in rows if r["controller"] == "gbp")
     summary["gbp_min_distance"] = gbp_min
@@ -168,8 +205,8 @@ def _metrics_md(name, cfg, spec, rows, summary, figs) -> str:
     return "\n".join(md) + "\n"
 
 
-def run_studies(names, out: Path, seeds: int = 1, progress: bool = True) -> int:
-    summaries = [run_study(n, out, seeds, progress) for n in names]
+def run_studies(names, out: Path, seeds: int = 1, progress: bool = True, duration: float | None = None) -> int:
+    summaries = [run_study(n, out, seeds, progress, duration) for n in names]
     for sm in summaries:
         print(f"{sm['study']}: wrote {Path(out) / sm['study']}/metrics.md")
     return 0

@@ -66,9 +66,9 @@ def run_report(out: Path, seeds: int = 2) -> int:
     """Write ``out/REPORT.md``: every shipped spec solved by both backends (``solve.csv``, one figure
     per spec) and the theorem study (``verify.md``, ``verify.json``). 0 when everything is ok."""
     from unigbp_bench.studies.experiments import STUDIES, run_study
-    from unigbp_bench.studies.verify import claim_rows, run_claims, write_outputs
+    from unigbp_bench.studies.verify import cached_claims, claim_rows, write_outputs
 
-    claims = run_claims(seeds)
+    claims = cached_claims(out, seeds)
     write_outputs(claims, out)
     studies = [run_study(name, out, seeds=1) for name in STUDIES]
     rows, figs = [], []

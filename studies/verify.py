@@ -506,9 +506,26 @@ def write_outputs(claims: list[Claim], out: Path) -> None:
     atomic_write_text(out / "verify.md", "\n".join(md) + "\n")
 
 
+def cached_claims(out: Path, seeds: int = 2, progress: bool = True) -> list[Claim]:
+    """:func:`run_claims`, or the stored claims of an earlier run with the same specs, seeds and version."""
+    import hashlib
+
+    from unigbp_bench import __version__
+
+    fps = [load_spec(n).fingerprint() for n in ("exp1", "exp2", "exp3")]
+    key = hashlib.sha256(json.dumps([fps, seeds, __version__]).encode()).hexdigest()[:20]
+    f = Path(out) / ".cache" / f"verify-{key}.json"
+    if f.exists():
+        raw = json.loads(f.read_text())
+        return [Claim(**{k: v for k, v in c.items() if k != "ok"}) for c in raw]
+    claims = run_claims(seeds, progress)
+    atomic_write_text(f, json.dumps([_jsonable(dataclasses.asdict(c)) for c in claims]))
+    return claims
+
+
 def run_verify(out: Path, seeds: int = 2, progress: bool = True) -> int:
     """Run every claim, print the table, write the outputs; 0 when every claim is ok."""
-    claims = run_claims(seeds, progress)
+    claims = cached_claims(out, seeds, progress)
     write_outputs(claims, out)
     print(tables.markdown(claim_rows(claims), digits=3))
     failed = [c.id for c in claims if not c.ok]

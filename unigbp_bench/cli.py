@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
+
+from unigbp_bench.io import ensure_writable
 
 EPILOG = """\
 examples:
@@ -102,6 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("name", choices=("exp1", "exp2", "exp3", "all"), metavar="STUDY",
                     help="exp1 (circles, tracking), exp2 (circles, planning), exp3 (crossing lines), or all")
     st.add_argument("--seeds", type=_positive_int, default=1, metavar="K", help="noise seeds (default: 1)")
+    st.add_argument("--duration", type=_positive_float, metavar="S",
+                    help="closed-loop length in seconds (default: the spec's time.duration)")
     st.add_argument("--out", metavar="DIR", default="results", help="output folder (default: results)")
 
     b = sub.add_parser("bench", help="GBP vs GTSAM timings, as ratios in one run",
@@ -121,12 +124,13 @@ def build_parser() -> argparse.ArgumentParser:
 def _cmd_solve(args) -> int:
     from unigbp_bench import api
     from unigbp_bench.solvers.gbp import GBPDivergence
+    from unigbp_bench.solvers.gtsam_backend import SolverError
 
     graph = api.as_graph(args.spec)
     try:
         sol = api.solve(graph, solver=args.solver, schedule=args.schedule, max_iters=args.max_iters,
                         tol=args.tol, damping=args.damping, hard_dynamics=args.hard_dynamics)
-    except GBPDivergence as e:
+    except (GBPDivergence, SolverError) as e:
         print(f"error: {args.spec}: {e}", file=sys.stderr)
         return 1
     print(api.summary(sol))
@@ -154,26 +158,26 @@ def _cmd_specs(args) -> int:
 def _cmd_verify(args) -> int:
     from unigbp_bench.studies.verify import run_verify
 
-    return run_verify(Path(args.out), seeds=args.seeds)
+    return run_verify(ensure_writable(args.out), seeds=args.seeds)
 
 
 def _cmd_study(args) -> int:
     from unigbp_bench.studies.experiments import STUDIES, run_studies
 
     names = list(STUDIES) if args.name == "all" else [args.name]
-    return run_studies(names, Path(args.out), seeds=args.seeds)
+    return run_studies(names, ensure_writable(args.out), seeds=args.seeds, duration=args.duration)
 
 
 def _cmd_bench(args) -> int:
     from unigbp_bench.studies.bench import run_bench
 
-    return run_bench(Path(args.out), quick=args.quick)
+    return run_bench(ensure_writable(args.out), quick=args.quick)
 
 
 def _cmd_report(args) -> int:
     from unigbp_bench.studies.report import run_report
 
-    return run_report(Path(args.out))
+    return run_report(ensure_writable(args.out))
 
 
 def main(argv=None) -> int:

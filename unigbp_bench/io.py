@@ -23,6 +23,18 @@ def _prepare(path: Path) -> Path:
     return path
 
 
+def ensure_writable(folder) -> Path:
+    """Create ``folder`` if needed and check a file can be written there, before any long work."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as e:
+        raise OutputError(f"cannot write in {folder}: {e.strerror}; choose another --out") from None
+    return folder
+
+
 def atomic_write_bytes(path, data: bytes) -> Path:
     """Write ``data`` to ``path`` atomically (temporary file in the same folder + rename)."""
     path = _prepare(path)

@@ -24,6 +24,7 @@ MODES = ("tracking", "planning")
 SCHEDULES = ("sweep", "flood")
 MODEL_TYPES = ("double_integrator", "linear")
 REFERENCE_TYPES = ("circle", "line", "state")
+MAX_HORIZON = 1_000_000  # steps in one window: beyond this a graph does not fit in memory anyway
 
 #: Defaults of the optional keys (the README's table is generated from the same values).
 DEFAULTS: dict[str, Any] = {
@@ -173,6 +174,22 @@ class Spec:
     collisions: bool
     solver: SolverSettings = field(default_factory=SolverSettings)
     source: str = "<spec>"
+
+    def fingerprint(self) -> str:
+        """A content hash of everything that defines the problem (not the file name)."""
+        import hashlib
+        import json
+
+        def plain(v):
+            if dataclasses.is_dataclass(v):
+                return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v) if f.name != "source"}
+            if isinstance(v, np.ndarray):
+                return [float(x) for x in v.ravel()] + [list(v.shape)]
+            if isinstance(v, tuple | list):
+                return [plain(x) for x in v]
+            return v
+
+        return hashlib.sha256(json.dumps(plain(self), sort_keys=True).encode()).hexdigest()
 
     @property
     def n(self) -> int:
@@ -337,7 +354,10 @@ class _Checker:
             M = self.matrix(doc, key, size, size)
             if not np.allclose(M, M.T, rtol=1e-12, atol=0.0):
                 self.fail(key, "matrix is not symmetric")
-            eig = np.linalg.eigvalsh(0.5 * (M + M.T))
+            with np.errstate(all="ignore"):
+                eig = np.linalg.eigvalsh(0.5 * (M + M.T))
+            if not np.all(np.isfinite(eig)) or abs(eig[-1]) > 1e200:
+                self.fail(key, "matrix entries are too large")
             if eig[0] <= 1e-14 * max(abs(eig[-1]), 1e-300):
                 self.fail(key, f"matrix is not positive definite (smallest eigenvalue {eig[0]:.3g})")
             return 0.5 * (M + M.T)
@@ -413,6 +433,8 @@ def parse_spec(doc: dict, source: str = "<spec>") -> Spec:
     time = c.table(doc, "time", _TIME, required=True)
     dt = c.number(time, "time.dt", positive=True)
     horizon = c.integer(time, "time.horizon", minimum=1)
+    if horizon > MAX_HORIZON:
+        c.fail("time.horizon", f"must be <= {MAX_HORIZON}, got {horizon}")
     duration = c.number(time, "time.duration", default=horizon * dt, positive=True)
 
     model = c.table(doc, "model", _MODEL)
@@ -544,8 +566,12 @@ def load_spec(path: str | Path) -> Spec:
     except FileNotFoundError:
         raise SpecError(str(path), "", "no such file (and no shipped spec of that name; "
                         "`unigbp-bench specs` lists them)") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise SpecError(str(path), "", f"cannot read: {e}") from None
+    except IsADirectoryError:
+        raise SpecError(p.name, "", "is a folder, not a spec file") from None
+    except UnicodeDecodeError as e:
+        raise SpecError(p.name, "", f"not UTF-8 text (byte {e.start})") from None
+    except OSError as e:
+        raise SpecError(p.name, "", f"cannot read: {e.strerror}") from None
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:

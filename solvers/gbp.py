@@ -44,6 +44,10 @@ from unigbp_bench.solvers.linalg import RTOL, eliminate, psd_solve
 SCHEDULES = ("sweep", "flood")
 
 
+#: The stiffest precision the engine accepts (see ``unigbp_bench.spec.MIN_SIGMA``).
+MAX_PRECISION = 1e12
+
+
 class GBPDivergence(RuntimeError):
     """GBP went wrong: non-finite numbers, an indefinite belief, or a growing change of the means.
 
@@ -76,8 +80,24 @@ class _Batch:
     real: np.ndarray  # (D_real,) padded joint coordinates of the real ones
     perms: np.ndarray  # (k, D) per target: padded joint coordinates, others first, target last
     others: np.ndarray  # (k, k - 1)
+    dims: tuple = ()
     Lp: np.ndarray = None
     ep: np.ndarray = None
+    L: np.ndarray = None  # the joint in real coordinates (F, D_real, D_real), for the energy
+    e: np.ndarray = None
+
+
+@dataclass
+class _Absorbed:
+    """A linear factor that absorbed its leaf variable (see ``GBP.__init__``)."""
+
+    index: int  # position in graph.batches
+    leaf: int  # the leaf's slot
+    keep: list  # the other slots
+    L: np.ndarray  # the factor's own joint (F, D, D), real coordinates
+    e: np.ndarray
+    batch: _Batch | None = None  # the message-passing batch on the kept slots (None: it became a prior)
+    reduced: tuple = None  # the Schur complement onto the kept slots
 
 
 class GBP:
@@ -114,38 +134,65 @@ class GBP:
         self.graph, self.damping, self.relinearise_every, self.rtol = graph, damping, relinearise_every, rtol
         self.relin_step, self.line_search = relin_step, line_search
         self.nonlinear = any(not b.template.linear for b in graph.batches)
+        for b in graph.batches:
+            stiff = float(np.max(np.linalg.eigvalsh(b.W))) if len(b) else 0.0
+            if stiff > MAX_PRECISION * (1 + 1e-9):
+                raise GBPDivergence(0, f"factor '{b.name}' has precision {stiff:.3g} > {MAX_PRECISION:g}: float64 "
+                                    "message passing would lose the weaker directions next to it (silently)",
+                                    "sigmas >= 1e-6; exact constraints belong to GTSAM (--hard-dynamics)")
         V = graph.n_variables
         self.vdim = np.asarray(graph.dim, dtype=np.int64)
         self.Dv = Dv = int(self.vdim.max())
         self.offsets = graph.offsets
         self.vstep = np.asarray(graph.step, dtype=np.int64)
 
-        self.prior_eta = np.zeros((V, Dv))
-        self.prior_lam = np.zeros((V, Dv, Dv))
         pad = np.arange(Dv)[None, :] >= self.vdim[:, None]  # (V, Dv)
-        self.prior_lam[:, np.arange(Dv), np.arange(Dv)] = pad.astype(float)
         self.real = ~pad
-
-        self.batches: list[_Batch] = []
-        n_slots = 0
+        # unary linear factors: a constant prior per variable (set_prior may replace it)
+        self.unary_eta = np.zeros((V, Dv))
+        self.unary_lam = np.zeros((V, Dv, Dv))
+        self.unary_lam[:, np.arange(Dv), np.arange(Dv)] = pad.astype(float)
         x0 = graph.init
+        multi = []
         for bi, b in enumerate(graph.batches):
             t = b.template
             if t.arity == 1 and t.linear:
                 L, e = self._canonical(b, x0)
                 d = t.dims[0]
-                np.add.at(self.prior_lam[:, :d, :d], b.var_ids[:, 0], L)
-                np.add.at(self.prior_eta[:, :d], b.var_ids[:, 0], e)
-                continue
-            F, k = b.var_ids.shape
-            slots = n_slots + np.arange(F * k).reshape(F, k)
-            n_slots += F * k
-            real = np.concatenate([j * Dv + np.arange(d) for j, d in enumerate(t.dims)])
-            others = np.array([[o for o in range(k) if o != j] for j in range(k)], dtype=np.int64)
-            perms = np.array([np.concatenate([np.arange(o * Dv, (o + 1) * Dv) for o in [*others[j], j]])
-                              for j in range(k)])
-            eb = _Batch(bi, b.var_ids, slots, t.linear, real, perms, others.reshape(k, k - 1))
-            self._set_joint(eb, *self._canonical(b, x0))
+                np.add.at(self.unary_lam[:, :d, :d], b.var_ids[:, 0], L)
+                np.add.at(self.unary_eta[:, :d], b.var_ids[:, 0], e)
+            else:
+                multi.append(bi)
+        # leaves: variables in exactly one multi-variable factor (u, r, y). A linear factor absorbs
+        # its leaf once (the leaf's message to it is its constant prior): dynamics (x, u, x) passes
+        # messages as (x, x); plan_tracking (x, r) and measurement (y, x) become priors on x.
+        uses = np.zeros(V, dtype=np.int64)
+        for bi in multi:
+            np.add.at(uses, graph.batches[bi].var_ids.ravel(), 1)
+        self.is_leaf = np.zeros(V, dtype=bool)
+        self.absorbed: list[_Absorbed] = []
+        self.batches: list[_Batch] = []
+        n_slots = 0
+        for bi in multi:
+            b = graph.batches[bi]
+            t = b.template
+            L, e = self._canonical(b, x0)
+            leaf = next((j for j in range(t.arity) if np.all(uses[b.var_ids[:, j]] == 1)), None)
+            if t.linear and leaf is not None:
+                ab = _Absorbed(bi, leaf, [j for j in range(t.arity) if j != leaf], L, e)
+                self.is_leaf[b.var_ids[:, leaf]] = True
+                self.absorbed.append(ab)
+                if len(ab.keep) == 1:
+                    continue
+                ids, dims = b.var_ids[:, ab.keep], tuple(t.dims[j] for j in ab.keep)
+            else:
+                ids, dims = b.var_ids, t.dims
+            eb = self._new_batch(bi, ids, dims, t.linear, n_slots)
+            n_slots += eb.slots.size
+            if leaf is not None and t.linear:
+                ab.batch = eb
+            else:
+                self._set_joint(eb, L, e)
             self.batches.append(eb)
 
         self.n_slots = n_slots
@@ -156,13 +203,87 @@ class GBP:
             slot_var[eb.slots.ravel()] = eb.ids.ravel()
         self.incidence = sp.csr_matrix((np.ones(n_slots), (slot_var, np.arange(n_slots))),
                                        shape=(V, n_slots))
-        self._beliefs_from_messages()
+        self._absorb_leaves()  # sets the priors and beliefs
         self.means = self._init_padded(x0)
         self.lin_point = self.means.copy()  # where the nonlinear factors are linearised
         self._lost = None  # a list while counting pivots that lost information
         self._schedule = self._sweep_order()
 
     # --- set-up helpers ------------------------------------------------------------------
+    def _new_batch(self, index: int, ids: np.ndarray, dims: tuple, linear: bool, first_slot: int) -> _Batch:
+        F, k = ids.shape
+        Dv = self.Dv
+        slots = first_slot + np.arange(F * k).reshape(F, k)
+        real = np.concatenate([j * Dv + np.arange(d) for j, d in enumerate(dims)])
+        others = np.array([[o for o in range(k) if o != j] for j in range(k)], dtype=np.int64)
+        perms = np.array([np.concatenate([np.arange(o * Dv, (o + 1) * Dv) for o in [*others[j], j]])
+                          for j in range(k)])
+        return _Batch(index, ids, slots, linear, real, perms, others.reshape(k, k - 1), dims)
+
+    def _leaf_joint(self, ab: _Absorbed, incoming=None):
+        """The absorbed factor's joint with its leaf's prior (and optional incoming messages on the
+        kept slots), permuted so that the kept slots come first and the leaf last."""
+        b = self.graph.batches[ab.index]
+        dims = b.template.dims
+        offs = np.concatenate([[0], np.cumsum(dims)])
+        order = np.concatenate([np.arange(offs[j], offs[j + 1]) for j in [*ab.keep, ab.leaf]])
+        M = ab.L[:, order[:, None], order[None, :]].copy()
+        h = ab.e[:, order].copy()
+        leaf_ids, dl = b.var_ids[:, ab.leaf], dims[ab.leaf]
+        M[:, -dl:, -dl:] += self.unary_lam[leaf_ids, :dl, :dl]
+        h[:, -dl:] += self.unary_eta[leaf_ids, :dl]
+        if incoming is not None:
+            pos = 0
+            for j, (lam, eta) in zip(ab.keep, incoming, strict=True):
+                d = dims[j]
+                M[:, pos:pos + d, pos:pos + d] += lam[:, :d, :d]
+                h[:, pos:pos + d] += eta[:, :d]
+                pos += d
+        return M, h, dl
+
+    def _absorb_leaves(self):
+        """Eliminate every absorbed leaf from its factor (with the leaf's current prior) and rebuild
+        the priors: unary factors plus the absorbed factors that became unary."""
+        self.prior_lam, self.prior_eta = self.unary_lam.copy(), self.unary_eta.copy()
+        for ab in self.absorbed:
+            M, h, dl = self._leaf_joint(ab)
+            n = M.shape[1]
+            perm = np.r_[n - dl:n, 0:n - dl]  # the leaf first: eliminate it
+            S, s = eliminate(M[:, perm[:, None], perm[None, :]], h[:, perm], dl, self.rtol)
+            ab.reduced = (S, s)
+            if ab.batch is not None:
+                self._set_joint(ab.batch, S, s)
+            else:
+                kept = self.graph.batches[ab.index].var_ids[:, ab.keep[0]]
+                d = S.shape[1]
+                np.add.at(self.prior_lam[:, :d, :d], kept, S)
+                np.add.at(self.prior_eta[:, :d], kept, s)
+        self._beliefs_from_messages()
+
+    def _recover_leaves(self):
+        """Beliefs and means of the absorbed leaves, from their factor and its other variables."""
+        for ab in self.absorbed:
+            b = self.graph.batches[ab.index]
+            if ab.batch is not None:
+                eb = ab.batch
+                inc = [(self.bel_lam[eb.ids[:, p]] - self.msg_lam[eb.slots[:, p]],
+                        self.bel_eta[eb.ids[:, p]] - self.msg_eta[eb.slots[:, p]]) for p in range(len(ab.keep))]
+            else:
+                kept = b.var_ids[:, ab.keep[0]]
+                S, s = ab.reduced
+                d = S.shape[1]
+                lam, eta = self.bel_lam[kept].copy(), self.bel_eta[kept].copy()
+                lam[:, :d, :d] -= S
+                eta[:, :d] -= s
+                inc = [(lam, eta)]
+            M, h, dl = self._leaf_joint(ab, inc)
+            Sl, sl = eliminate(M, h, M.shape[1] - dl, self.rtol)
+            leaf = b.var_ids[:, ab.leaf]
+            self.bel_lam[leaf, :dl, :dl] = Sl
+            self.bel_eta[leaf, :dl] = sl
+            mu, informed, _ = psd_solve(Sl, sl, self.rtol)
+            self.means[leaf, :dl] = np.where(informed[:, None], mu, self.means[leaf, :dl])
+
     def _init_padded(self, flat: np.ndarray) -> np.ndarray:
         out = np.zeros((self.graph.n_variables, self.Dv))
         cols = self.offsets[:-1, None] + np.arange(self.Dv)
@@ -191,6 +312,7 @@ class GBP:
         """Store a factor joint (real coordinates) padded and permuted for every target slot."""
         F, k = eb.ids.shape
         D = k * self.Dv
+        eb.L, eb.e = L, e
         Lpad = np.zeros((F, D, D))
         Lpad[:, eb.real[:, None], eb.real[None, :]] = L
         epad = np.zeros((F, D))
@@ -301,9 +423,9 @@ class GBP:
         """
         vids = np.atleast_1d(np.asarray(vids, dtype=np.int64))
         d = int(self.vdim[vids[0]])
-        self.prior_lam[vids, :d, :d] = lam
-        self.prior_eta[vids, :d] = eta
-        self._beliefs_from_messages()
+        self.unary_lam[vids, :d, :d] = lam
+        self.unary_eta[vids, :d] = eta
+        self._absorb_leaves()
 
     def factor_keys(self, shift: int = 0) -> list:
         """Per message-passing batch: a key per factor, (template, ((robot, kind, step - shift), ...))."""
@@ -355,25 +477,25 @@ class GBP:
     def belief_means(self):
         """(means (V, Dv), informed (V,), indefinite (V,)) of the current beliefs."""
         mu, informed, indefinite = psd_solve(self.bel_lam, self.bel_eta, self.rtol)
-        mu = np.where(informed[:, None], mu, self.means)  # keep the last point where unknown
+        # keep the last point where unknown; leaves are recovered from their factor (_recover_leaves)
+        mu = np.where((informed & ~self.is_leaf)[:, None], mu, self.means)
         return mu, informed, indefinite
 
-    def _factor_terms(self, padded: np.ndarray):
-        """(batch, xs, rho, W rho) of every message-passing batch at padded values."""
-        flat = self._flat(padded)
-        for eb in self.batches:
-            b = self.graph.batches[eb.index]
-            xs = [self.graph.gather(flat, b.var_ids[:, j]) for j in range(b.template.arity)]
-            rho = b.template.residual(xs, b.params)
-            yield b, xs, rho, np.einsum("fij,fj->fi", b.W, rho)
-
     def energy(self, padded: np.ndarray) -> float:
-        """The energy the engine minimises at padded values, up to a constant: its (possibly updated)
-        priors 0.5 x^T Lambda x - eta^T x, plus 0.5 rho^T W rho of every message-passing factor."""
-        x = np.where(self.real, padded, 0.0)
+        """The energy GBP minimises at padded values, up to a constant, with the leaves minimised out:
+        the priors 0.5 x^T Lambda x - eta^T x, the linear joints 0.5 x_f^T Lambda_f x_f - eta_f^T x_f,
+        and 0.5 rho^T W rho of every nonlinear factor."""
+        x = np.where(self.real & ~self.is_leaf[:, None], padded, 0.0)
         total = float(0.5 * np.einsum("vi,vij,vj->", x, self.prior_lam, x) - np.einsum("vi,vi->", self.prior_eta, x))
-        for _b, _xs, rho, Wr in self._factor_terms(padded):
-            total += 0.5 * float(np.einsum("fi,fi->", rho, Wr))
+        for eb in self.batches:
+            xf = np.concatenate([x[eb.ids[:, p], :d] for p, d in enumerate(eb.dims)], axis=1)
+            if eb.linear:
+                total += float(0.5 * np.einsum("fi,fij,fj->", xf, eb.L, xf) - np.einsum("fi,fi->", eb.e, xf))
+            else:
+                b = self.graph.batches[eb.index]
+                offs = np.concatenate([[0], np.cumsum(eb.dims)])
+                rho = b.template.residual([xf[:, offs[p]:offs[p + 1]] for p in range(len(eb.dims))], b.params)
+                total += 0.5 * float(np.einsum("fi,fij,fj->", rho, b.W, rho))
         return total
 
     def _check_fixed_point(self, it: int, hint: str):
@@ -452,6 +574,7 @@ class GBP:
                 self._relinearise()
             step()
             mu, informed, indefinite = self.belief_means()
+            informed, indefinite = informed | self.is_leaf, indefinite & ~self.is_leaf
             if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(self.bel_lam))):
                 raise GBPDivergence(it, "non-finite belief", hint)
             if np.any(indefinite):
@@ -462,7 +585,8 @@ class GBP:
             self.means = mu
             history.append(delta)
             if callback is not None:
-                callback(it, self._flat(mu))
+                self._recover_leaves()
+                callback(it, self._flat(self.means))
             # a nonlinear fixed point also needs the linearisation point to have caught up
             lag = float(np.max(np.abs(mu - self.lin_point)[self.real])) if self.nonlinear else 0.0
             if delta < tol and lag < tol and np.all(informed):
@@ -472,6 +596,7 @@ class GBP:
                 raise GBPDivergence(it, f"the change of the means grew to {delta:.3g}", hint)
         if converged:
             self._check_fixed_point(it, hint)
+        self._recover_leaves()
         cov = self.covariances() if covariances else None
         return Solution(graph=self.graph, values=self._flat(self.means), cov=cov, iterations=it,
                         converged=converged, final_change=delta, seconds=time.perf_counter() - t_start,

@@ -240,7 +240,7 @@ def run_controller(spec: Spec, controller: str, s: LoopSettings, seed: int, prog
     return run_classical(spec, controller, s, w, v, progress)
 
 
-def noise_free(spec: Spec, std: float = 1e-7) -> Spec:
+def noise_free(spec: Spec, std: float = 1e-6) -> Spec:
     """A copy with (almost) perfect sensing and no process noise, for the T2-in-closed-loop check."""
     noise = dataclasses.replace(spec.noise, measurement_std=np.full(spec.n, std), process_std=np.zeros(spec.n))
     return dataclasses.replace(spec, noise=noise, weights=dataclasses.replace(spec.weights, sigma_measurement=std))

@@ -25,29 +25,44 @@ def two_robot_spec(starts, goals, **weights):
     return ub.parse_spec(doc, "hard.toml")
 
 
-@pytest.mark.parametrize("sigma", [1e-8, 1e-4, 1e4])
+def _tracking_doc(sigma):
+    return {"mode": "tracking", "time": {"dt": 0.1, "horizon": 30},
+            "weights": {"Q": [10.0, 10, 1, 1], "R": [1.0, 1], "sigma_dynamics": sigma, "sigma_start": min(sigma, 1.0)},
+            "robots": [{"start": [0.0, 0, 0, 0],
+                        "reference": {"type": "circle", "center": [0.0, 0], "radius": 1.0, "omega": 0.5}}]}
+
+
+@pytest.mark.parametrize("sigma", [1e-6, 1e-4, 1.0, 1e4])
 def test_extreme_precisions_agree_with_gtsam_or_fail_loudly(sigma):
-    """sigma_dynamics / sigma_start from 1e-8 (precision 1e16) to 1e4 (1e-8)."""
-    spec = ub.parse_spec({"mode": "tracking", "time": {"dt": 0.1, "horizon": 30},
-                          "weights": {"Q": [10.0, 10, 1, 1], "R": [1.0, 1], "sigma_dynamics": sigma,
-                                      "sigma_start": min(sigma, 1.0)},
-                          "robots": [{"start": [0.0, 0, 0, 0], "reference": {"type": "circle", "center": [0.0, 0],
-                                                                              "radius": 1.0, "omega": 0.5}}]},
-                         "x.toml")
-    g = ub.compile_spec(spec)
+    """sigma_dynamics and sigma_start from 1e-6 (precision 1e12) to 1e4 (1e-8)."""
+    g = ub.compile_spec(ub.parse_spec(_tracking_doc(sigma), "x.toml"))
     try:
         ref = solve_gtsam(g, covariances=False)
-    except SolverError as e:  # GTSAM's Cholesky refuses precisions 1e16 apart: say so, on one line
+    except SolverError as e:  # GTSAM's Cholesky refuses some of these: say so, on one line
         assert "\n" not in str(e) and "precisions" in str(e)
-        ref = None
+        ref = solve_gtsam(g, covariances=False, hard_dynamics=True) if sigma < 1e-5 else None
     try:
         sol = solve_gbp(g, covariances=False, tol=1e-10)
     except GBPDivergence as e:
         assert "iteration" in str(e) and "Try:" in str(e)
         return
-    assert sol.converged and ref is not None, "GBP may only claim an answer GTSAM can check"
-    scale = 1.0 + np.abs(ref.values).max()
-    assert np.abs(sol.values - ref.values).max() < 1e-7 * scale
+    assert sol.converged and ref is not None
+    # against GTSAM, or (where its Cholesky gives up) against the sigma -> 0 limit, hard dynamics
+    tol = 1e-7 if sigma >= 1e-5 else 1e-4
+    assert np.abs(sol.values - ref.values).max() < tol * (1.0 + np.abs(ref.values).max())
+
+
+@pytest.mark.parametrize("sigma", [1e-7, 1e-8])
+def test_precisions_float64_cannot_resolve_are_refused(sigma, tmp_path, capsys):
+    """Measured: at sigma_dynamics = 1e-7 (1e14) next to R = 1, float64 eliminations return inputs off
+    by 2.4 while looking converged. The spec refuses such sigmas; a hand-built graph is refused too."""
+    with pytest.raises(ub.SpecError, match="weights.sigma_(start|dynamics): must be >= 1e-06"):
+        ub.parse_spec(_tracking_doc(sigma), "x.toml")
+    ok = ub.compile_spec(ub.parse_spec(_tracking_doc(1e-2), "x.toml"))
+    dyn = next(b for b in ok.batches if b.name == "dynamics")
+    dyn.W = np.broadcast_to(sigma ** -2 * np.eye(4), dyn.W.shape)
+    with pytest.raises(GBPDivergence, match="precision .* > 1e\\+12"):
+        solve_gbp(ok)
 
 
 def test_robot_starting_inside_the_safety_radius():

@@ -40,7 +40,8 @@ def check(doc, source="fuzz.toml"):
     return spec
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# derandomize: CI runs the same examples every time (run with --hypothesis-seed=random to explore)
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
 @given(base=st.sampled_from(BASES), data=st.data(), op=st.sampled_from(["replace", "delete", "add"]))
 def test_mutations_of_valid_specs(base, data, op):
     doc = copy.deepcopy(base)
@@ -58,14 +59,14 @@ def test_mutations_of_valid_specs(base, data, op):
     check(doc)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=200, deadline=None, derandomize=True)
 @given(st.dictionaries(st.sampled_from(["name", "mode", "time", "weights", "robots", "model", "noise",
                                         "solver", "collisions", "x"]), values, max_size=8))
 def test_random_documents(doc):
     check(doc)
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=100, deadline=None, derandomize=True)
 @given(st.binary(max_size=200))
 def test_random_bytes_as_a_file(tmp_path_factory, blob):
     f = tmp_path_factory.mktemp("fuzz") / "blob.toml"

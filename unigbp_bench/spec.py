@@ -24,6 +24,8 @@ MODES = ("tracking", "planning")
 SCHEDULES = ("sweep", "flood")
 MODEL_TYPES = ("double_integrator", "linear")
 REFERENCE_TYPES = ("circle", "line", "state")
+MIN_SIGMA = 1e-6  # precision <= 1e12: beyond it float64 message passing loses the weak directions
+MAX_PRECISION = MIN_SIGMA ** -2
 MAX_HORIZON = 1_000_000  # steps in one window: beyond this a graph does not fit in memory anyway
 
 #: Defaults of the optional keys (the README's table is generated from the same values).
@@ -59,7 +61,9 @@ class SpecError(ValueError):
     def __init__(self, source: str, key: str, message: str):
         self.source, self.key, self.message = source, key, message
         where = f"{source}: {key}: " if key else f"{source}: "
-        super().__init__(f"error: {where}{message}")
+        # one line, whatever a document's keys or values contain
+        text = f"error: {where}{message}".replace("\r", "\\r").replace("\n", "\\n")
+        super().__init__(text)
 
 
 # --------------------------------------------------------------------------------------------
@@ -460,6 +464,14 @@ def parse_spec(doc: dict, source: str = "<spec>") -> Spec:
     sig = {k: c.number(w, f"weights.{k}", default=DEFAULTS[f"weights.{k}"], positive=True)
            for k in ("sigma_start", "sigma_dynamics", "sigma_measurement", "sigma_reference",
                      "sigma_reference_ends", "sigma_collision", "safety_radius", "robot_radius")}
+    for k, v in sig.items():
+        if k.startswith("sigma") and v < MIN_SIGMA:
+            c.fail(f"weights.{k}", f"must be >= {MIN_SIGMA:g} (precision <= {MAX_PRECISION:g}, what float64 "
+                   f"GBP resolves next to unit weights), got {v:g}; for exact dynamics use GTSAM --hard-dynamics")
+    for name, M in (("Q", Q), ("R", R), ("S", S)):
+        if np.linalg.eigvalsh(M)[-1] > MAX_PRECISION:
+            c.fail(f"weights.{name}", f"largest eigenvalue must be <= {MAX_PRECISION:g}, got "
+                   f"{np.linalg.eigvalsh(M)[-1]:g}")
     if sig["robot_radius"] >= sig["safety_radius"]:
         c.fail("weights.robot_radius",
                f"must be smaller than weights.safety_radius ({sig['safety_radius']:g}), got "
@@ -468,8 +480,9 @@ def parse_spec(doc: dict, source: str = "<spec>") -> Spec:
 
     nz = c.table(doc, "noise", _NOISE)
     noise = Noise(
-        measurement_std=_frozen(c.vector(nz, "noise.measurement_std", n, DEFAULTS["noise.measurement_std"],
-                                         positive=True, scalar_ok=True)),
+        measurement_std=_frozen(_at_least(c, c.vector(nz, "noise.measurement_std", n,
+                                                       DEFAULTS["noise.measurement_std"], positive=True,
+                                                       scalar_ok=True), "noise.measurement_std")),
         process_std=_frozen(c.vector(nz, "noise.process_std", n, DEFAULTS["noise.process_std"],
                                      nonneg=True, scalar_ok=True)),
         seed=c.integer(nz, "noise.seed", default=0, minimum=0),
@@ -511,6 +524,12 @@ def parse_spec(doc: dict, source: str = "<spec>") -> Spec:
     return Spec(name=name, mode=mode, dt=dt, horizon=horizon, duration=duration, A=_frozen(A),
                 B=_frozen(B), weights=weights, noise=noise, robots=robots, collisions=collisions,
                 solver=solver, source=source)
+
+
+def _at_least(c: _Checker, v: np.ndarray, key: str) -> np.ndarray:
+    if np.any(v < MIN_SIGMA):
+        c.fail(key, f"all values must be >= {MIN_SIGMA:g} (precision <= {MAX_PRECISION:g}), got {_fmt(v)}")
+    return v
 
 
 def _robot(c: _Checker, r: dict, key: str, n: int, mode: str) -> Robot:

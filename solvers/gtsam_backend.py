@@ -90,12 +90,12 @@ def _custom_factors(graph: Graph) -> list:
     return out
 
 
-def _values(graph: Graph, flat: np.ndarray) -> gtsam.Values:
-    vals = gtsam.Values()
+def _filled(container, graph: Graph, flat: np.ndarray):
+    """A gtsam Values / VectorValues holding each variable's block of the stacked vector."""
     o = graph.offsets
     for v in range(graph.n_variables):
-        vals.insert(v, np.ascontiguousarray(flat[o[v]:o[v + 1]]))
-    return vals
+        container.insert(v, np.ascontiguousarray(flat[o[v]:o[v + 1]]))
+    return container
 
 
 def _optimize(gfg):
@@ -105,14 +105,6 @@ def _optimize(gfg):
         first = " ".join(str(e).split())[:160]
         raise SolverError(f"GTSAM could not solve the linear system ({first}); the precisions may be too far "
                           "apart (sigmas below ~1e-6 next to unit weights), or a variable is undetermined") from None
-
-
-def _vector_values(graph: Graph, flat: np.ndarray) -> gtsam.VectorValues:
-    vv = gtsam.VectorValues()
-    o = graph.offsets
-    for v in range(graph.n_variables):
-        vv.insert(v, np.ascontiguousarray(flat[o[v]:o[v + 1]]))
-    return vv
 
 
 def _flat(graph: Graph, get) -> np.ndarray:
@@ -155,13 +147,13 @@ def solve_gtsam(graph: Graph, hard_dynamics: bool = False, method: str = "gauss-
         iterations, converged, change = 1, True, 0.0
         marg = (lambda: gtsam.Marginals(gfg, vv)) if covariances else None
     else:
-        zero = _values(graph, np.zeros(graph.offsets[-1]))
+        zero = _filled(gtsam.Values(), graph, np.zeros(graph.offsets[-1]))
         nfg = gtsam.NonlinearFactorGraph()
         for jf in lin:
             nfg.add(gtsam.LinearContainerFactor(jf, zero))
         for cf in custom:
             nfg.add(cf)
-        vals = _values(graph, graph.init)
+        vals = _filled(gtsam.Values(), graph, graph.init)
         converged, change, iterations = False, np.inf, 0
         if method == "lm":
             params = gtsam.LevenbergMarquardtParams()
@@ -184,7 +176,7 @@ def solve_gtsam(graph: Graph, hard_dynamics: bool = False, method: str = "gauss-
                 # backtracking on the true energy: a full step can cycle between hinge active sets
                 alpha = 1.0
                 while True:
-                    trial = vals.retract(_vector_values(graph, alpha * step))
+                    trial = vals.retract(_filled(gtsam.VectorValues(), graph, alpha * step))
                     e_trial = nfg.error(trial)
                     if e_trial <= energy or alpha < 1e-3:
                         break

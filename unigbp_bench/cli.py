@@ -33,34 +33,28 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(f"error: {message} (see `{self.prog} --help`)")
 
 
-def _positive_int(text: str) -> int:
+def _number(text: str, cast, ok, rule: str):
+    """An option value: ``cast(text)``, refused with ``rule`` unless ``ok(value)``."""
     try:
-        v = int(text)
+        v = cast(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+        kind = "a whole number" if cast is int else "a number"
+        raise argparse.ArgumentTypeError(f"expected {kind}, got {text!r}") from None
+    if not ok(v):
+        raise argparse.ArgumentTypeError(f"{rule}, got {text}")
     return v
+
+
+def _positive_int(text: str) -> int:
+    return _number(text, int, lambda v: v >= 1, "must be >= 1")
 
 
 def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not v > 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
-    return v
+    return _number(text, float, lambda v: 0 < v < float("inf"), "must be a finite number > 0")
 
 
 def _fraction(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 0.0 <= v < 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {text}")
-    return v
+    return _number(text, float, lambda v: 0.0 <= v < 1.0, "must be in [0, 1)")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -398,6 +398,8 @@ def claim_rows(claims: list[Claim]) -> list[dict]:
     for c in claims:
         solvers = [k for k in ("gbp", "gtsam") if k in c.detail]
         per = "; ".join(f"{s}: {_worst(c.detail[s]):.2e}" for s in solvers)
+        if c.id.startswith("T0") and c.kind == "must-hold":
+            per = "gbp vs gtsam"
         rows.append({"id": c.id, "kind": c.kind, "ok": c.ok, "max abs deviation": c.max_abs_deviation,
                      "tolerance": "-" if c.tolerance is None else c.tolerance, "cases": c.cases,
                      "by solver": per or "-"})

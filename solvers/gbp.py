@@ -28,6 +28,11 @@ Schedules:
 * ``sweep``: forward in time, then backward, updating beliefs after each time step; factors of one
   step are processed together across robots. Within a step, factors whose variables all share the
   step come first on the way forward and last on the way back. Exact on trees in one pass.
+
+Leaves: a variable in exactly one multi-variable linear factor (u in the dynamics, r in the planning
+tracking factor, y in the measurement) sends it a constant message, its prior. The factor absorbs it
+once (Schur complement with the leaf's prior); factors left with one variable become priors. The
+leaves' beliefs are recovered from their factor after solving (``_recover_leaves``).
 """
 
 from __future__ import annotations
@@ -113,9 +118,9 @@ class GBP:
     relin_step : float
         Move the linearisation point this fraction of the way to the belief means, in (0, 1].
     line_search : bool
-        Accept a new linearisation point only where the graph's true energy does not grow
-        (halving the step up to 3 times; else keep the point). A global test: without it the
-        rule is purely local, and a full step can cycle between hinge active sets.
+        Halve the step to a new linearisation point (up to 3 times) until the true energy does
+        not grow, else take the smallest. A global test: without it the rule is purely local, and
+        a full step can cycle between hinge active sets (measured on exp2).
     rtol : float
         Relative pivot tolerance of the eliminations (see :mod:`.linalg`).
 
@@ -519,7 +524,11 @@ class GBP:
         vids = np.atleast_1d(np.asarray(vids, dtype=np.int64))
         d = int(self.vdim[vids[0]])
         lam = self.bel_lam[vids][:, :d, :d]
-        cov = np.linalg.solve(lam, np.broadcast_to(np.eye(d), lam.shape))
+        try:
+            cov = np.linalg.solve(lam, np.broadcast_to(np.eye(d), lam.shape))
+        except np.linalg.LinAlgError:
+            raise GBPDivergence(-1, "a belief precision is singular (a variable no factor determines)",
+                                "check the graph: every variable needs a prior or a path to one") from None
         return 0.5 * (cov + np.swapaxes(cov, 1, 2))
 
     def covariances(self) -> list:
@@ -527,15 +536,9 @@ class GBP:
         out = [None] * self.graph.n_variables
         for d in np.unique(self.vdim):
             sel = np.flatnonzero(self.vdim == d)
-            lam = self.bel_lam[sel][:, :d, :d]
-            try:
-                cov = np.linalg.solve(lam, np.broadcast_to(np.eye(d), lam.shape))
-            except np.linalg.LinAlgError:
-                raise GBPDivergence(-1, "a belief precision is singular (a variable no factor "
-                                    "determines)", "check the graph: every variable needs a prior "
-                                    "or a path to one") from None
-            for v, c in zip(sel, cov, strict=True):
-                out[v] = 0.5 * (c + c.T)
+            out_d = self.covariance(sel)
+            for v, c in zip(sel, out_d, strict=True):
+                out[v] = c
         return out
 
     # --- the driver ------------------------------------------------------------------------

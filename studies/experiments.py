@@ -26,10 +26,11 @@ from tqdm import tqdm
 from unigbp_bench import tables
 from unigbp_bench.io import atomic_savez, atomic_write_text
 from unigbp_bench.spec import Spec, load_spec
+from unigbp_bench.studies import tuning
 from unigbp_bench.studies.closed_loop import LoopSettings, Run, n_steps, noise_free, references, run_controller
 
 STUDIES = {
-    "exp1": {"spec": "exp1", "controllers": ("gbp", "lqr", "dlqr"),
+    "exp1": {"spec": "exp1", "controllers": ("gbp", "lqr", "dlqr"), "tune": True,
              "settings": LoopSettings(policy="receding", window=50, iters=None, schedule="sweep"),
              "title": "Experiment 1: circles, tracking"},
     "exp2": {"spec": "exp2", "controllers": ("gbp", "lqr", "dlqr"),
@@ -130,16 +131,25 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
     K = n_steps(spec)
     ref = references(spec, K)
     folder = Path(out) / name
-    per = {c: [] for c in cfg["controllers"]}
+    cache = folder / ".cache"
+    controllers = {c: (spec, c) for c in cfg["controllers"]}
+    tuned = None
+    if cfg.get("tune") and tuning.available():
+        f = cache / f"optuna-{_cache_key(spec, s, 'optuna')}.json"
+        tuned = json.loads(f.read_text()) if f.exists() else tuning.tune_dlqr(spec, s)
+        atomic_write_text(f, json.dumps(tuned))
+        controllers["dlqr-optuna"] = (tuning.scaled(spec, tuned["q_scale"], tuned["r_scale"]), "dlqr")
+    per = {c: [] for c in controllers}
     first = {}
-    total = seeds * len(cfg["controllers"]) * K
+    total = seeds * len(controllers) * K
     with tqdm(total=total, desc=name, unit="step", disable=not progress, mininterval=1.0) as bar:
         for seed in range(seeds):
-            for c in cfg["controllers"]:
-                run = cached_run(spec, c, s, seed, folder / ".cache", progress=bar)
-                per[c].append(metrics(run, spec, ref))
+            for label, (cspec, c) in controllers.items():
+                run = cached_run(cspec, c, s, seed, cache, progress=bar)
+                run.controller = label
+                per[label].append(metrics(run, spec, ref))
                 if seed == 0:
-                    first[c] = run
+                    first[label] = run
     rows = []
     for c, runs in per.items():
         for i in range(spec.n_robots):
@@ -154,7 +164,9 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
         arrays.update({f"{c}_x_true": run.x_true, f"{c}_u": run.u, f"{c}_x_est": run.x_est})
     atomic_savez(folder / "trajectories.npz", **arrays)
     atomic_write_text(folder / "metrics.csv", tables.csv_text(rows))
-    summary = {"study": name, "spec": spec.name, "seeds": seeds, "steps": K, "settings": s.__dict__}
+    summary = {"study": name, "spec": spec.name, "seeds": seeds, "steps": K, "settings": s.__dict__,
+               "optuna": tuned, "optuna_available": tuning.available(),
+               "noisy_gap_gbp_vs_lqr": float(np.abs(first["gbp"].u - first["lqr"].u).max())}
     if name == "exp1":
         f = folder / ".cache" / f"equivalence-{_cache_key(spec, s, 'equivalence')}.json"
         if f.exists():
@@ -169,7 +181,7 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
     summary["two_radii"] = 2 * spec.weights.robot_radius
     from unigbp_bench.studies.figures import study_figures
 
-    figs = study_figures(spec, arrays, folder, cfg["controllers"])
+    figs = study_figures(spec, arrays, folder, list(controllers))
     atomic_write_text(folder / "metrics.md", _metrics_md(name, cfg, spec, rows, summary, figs))
     return summary
 
@@ -193,7 +205,16 @@ def _metrics_md(name, cfg, spec, rows, summary, figs) -> str:
         eq = summary["equivalence_noise_free"]
         md += ["**T2 in closed loop.** Noise-free sensing: max |u_GBP - u_LQR| over the whole run, per "
                "GBP iteration budget (per half step) and schedule:", "",
-               tables.markdown([{"schedule/budget": k, "max abs du (m/s^2)": v} for k, v in eq.items()], digits=3), ""]
+               tables.markdown([{"schedule/budget": k, "max abs du (m/s^2)": v} for k, v in eq.items()], digits=3),
+               f"With the spec's noise the converged gap is {summary['noisy_gap_gbp_vs_lqr']:.3g} m/s^2: T4's "
+               "(the joint window lets the tracking costs pull the state estimate; the KF does not).", ""]
+        if summary["optuna"]:
+            t = summary["optuna"]
+            md += [f"**dlqr-optuna**: the dlqr stack with Q x {t['q_scale']:.3g} and R x {t['r_scale']:.3g}, tuned by "
+                   f"Optuna ({t['trials']} trials, TPE, {t['objective']} {t['seed']}: {t['rmse_untuned']:.4g} -> "
+                   f"{t['rmse_tuned']:.4g}). The paper's objective and search space are not published.", ""]
+        elif not summary["optuna_available"]:
+            md += ["(The Optuna-tuned LQR row needs the optional extra: `pip install \".[tune]\"`.)", ""]
     if spec.n_robots > 1:
         md += [f"GBP minimum inter-robot distance: {summary['gbp_min_distance']:.4f} m (2 x robot radius = "
                f"{summary['two_radii']:g} m, r* = {spec.weights.safety_radius:g} m); longest time inside r*: "

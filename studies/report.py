@@ -13,12 +13,12 @@ from unigbp_bench.spec import load_spec
 from unigbp_bench.studies import shipped_specs
 
 
-def compare(spec_path) -> tuple[dict, object, object]:
+def compare(spec) -> tuple[dict, object, object]:
     """Solve one spec with GTSAM and GBP; the comparison row and both solutions."""
-    spec = load_spec(spec_path)
     graph = api.as_graph(spec)
-    ref = api.solve(graph, solver="gtsam", covariances=graph.is_tree())
-    gbp = api.solve(graph, solver="gbp", covariances=graph.is_tree())
+    tree = graph.is_tree()
+    ref = api.solve(graph, solver="gtsam", covariances=tree)
+    gbp = api.solve(graph, solver="gbp", covariances=tree)
     xr, xg = ref.trajectories(), gbp.trajectories()
     row = {
         "spec": spec.name, "mode": spec.mode, "robots": spec.n_robots, "factors": graph.n_factors,
@@ -26,8 +26,7 @@ def compare(spec_path) -> tuple[dict, object, object]:
         "gbp_iterations": gbp.iterations, "gbp_converged": gbp.converged,
         "max_dev_x": float(np.max(np.abs(xr["x"] - xg["x"]))),
         "max_dev_u": float(np.max(np.abs(xr["u"] - xg["u"]))),
-        "max_dev_cov_x": (float(np.max(np.abs(xr["cov_x"] - xg["cov_x"]))) if graph.is_tree()
-                          else "n/a (loopy)"),
+        "max_dev_cov_x": float(np.max(np.abs(xr["cov_x"] - xg["cov_x"]))) if tree else "n/a (loopy)",
         "min_distance_gbp": gbp.min_distance(), "min_distance_gtsam": ref.min_distance(),
         "gbp_seconds": gbp.seconds, "gtsam_seconds": ref.seconds,
     }
@@ -74,9 +73,10 @@ def run_report(out: Path, seeds: int = 2) -> int:
     rows, figs = [], []
     specs = shipped_specs()
     for name, path in tqdm(specs.items(), desc="report", unit="spec"):
-        row, gbp, ref = compare(path)
+        spec = load_spec(path)
+        row, gbp, ref = compare(spec)
         rows.append(row)
-        figs.append((name, trajectory_figure(load_spec(path), gbp, ref, out / f"{name}_trajectories.png")))
+        figs.append((name, trajectory_figure(spec, gbp, ref, out / f"{name}_trajectories.png")))
     atomic_write_text(out / "solve.csv", tables.csv_text(rows))
     atomic_write_text(out / "solve.tex", tables.latex(rows))
     md = ["# unigbp_bench report", "",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -72,11 +73,20 @@ def run_report(out: Path, seeds: int = 2) -> int:
     studies = [run_study(name, out, seeds=1) for name in STUDIES]
     rows, figs = [], []
     specs = shipped_specs()
+    from unigbp_bench import __version__
+
     for name, path in tqdm(specs.items(), desc="report", unit="spec"):
         spec = load_spec(path)
-        row, gbp, ref = compare(spec)
-        rows.append(row)
-        figs.append((name, trajectory_figure(spec, gbp, ref, out / f"{name}_trajectories.png")))
+        fig = out / f"{name}_trajectories.png"
+        cached = out / ".cache" / f"compare-{name}-{spec.fingerprint()[:16]}-{__version__}.json"
+        if cached.exists() and fig.exists():  # the same spec solved before: resume, do not redo
+            rows.append(json.loads(cached.read_text()))
+        else:
+            row, gbp, ref = compare(spec)
+            trajectory_figure(spec, gbp, ref, fig)
+            atomic_write_text(cached, json.dumps(row))
+            rows.append(row)
+        figs.append((name, fig))
     atomic_write_text(out / "solve.csv", tables.csv_text(rows))
     atomic_write_text(out / "solve.tex", tables.latex(rows))
     md = ["# unigbp_bench report", "",

@@ -66,3 +66,10 @@ def test_main_job_writes_the_report(tmp_path):
     for r in rows:
         assert float(r["max_dev_x"]) < 1e-5 and r["gbp_converged"] == "True"
     assert "verify.md" in text and (tmp_path / "verify.json").is_file()
+    # a second run finds every result in place and redoes nothing: the same tables, in seconds
+    import time
+
+    t0 = time.perf_counter()
+    assert cli.main(["report", "--out", str(tmp_path)]) == 0
+    assert time.perf_counter() - t0 < 15
+    assert list(csv.DictReader((tmp_path / "solve.csv").open())) == rows

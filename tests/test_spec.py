@@ -20,6 +20,8 @@ def exp1_doc():
 
 def test_shipped_specs_load_and_match_the_paper_geometry():
     assert set(shipped_specs()) >= {"exp1", "exp2", "exp3"}
+    assert [load_spec(n).name for n in ("exp1", "exp2", "exp3")] == [
+        "exp1-circles-tracking", "exp2-circles-planning", "exp3-crossing-lines"]
     s1 = load_spec("exp1")
     assert (s1.mode, s1.n_robots, s1.dt, s1.horizon, s1.collisions) == ("tracking", 2, 0.1, 200, False)
     np.testing.assert_array_equal(s1.weights.Q, np.diag([10.0, 10, 1, 1]))
@@ -94,6 +96,9 @@ BAD = [
     ("weights.R", [[1.0, 2.0], [2.0, 1.0]], "weights.R", "positive definite"),
     ("weights.S", [[1.0, 2.0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], "weights.S", "symmetric"),
     ("weights.Q", "big", "weights.Q", "expected a list"),
+    ("weights.R", [1e13, 1.0], "weights.R", "largest eigenvalue must be <= 1e+12"),
+    ("weights.sigma_dynamics", 1e-7, "weights.sigma_dynamics", "must be >= 1e-06"),
+    ("noise.measurement_std", 1e-8, "noise.measurement_std", "must be >= 1e-06"),
     ("weights.Qq", [1.0], "weights.Qq", "unknown key (did you mean 'Q'?)"),
     ("weights.sigma_dynamics", 0.0, "weights.sigma_dynamics", "> 0"),
     ("weights.sigma_start", -1e-3, "weights.sigma_start", "> 0"),

@@ -468,10 +468,10 @@ def parse_spec(doc: dict, source: str = "<spec>") -> Spec:
         if k.startswith("sigma") and v < MIN_SIGMA:
             c.fail(f"weights.{k}", f"must be >= {MIN_SIGMA:g} (precision <= {MAX_PRECISION:g}, what float64 "
                    f"GBP resolves next to unit weights), got {v:g}; for exact dynamics use GTSAM --hard-dynamics")
-    for name, M in (("Q", Q), ("R", R), ("S", S)):
-        if np.linalg.eigvalsh(M)[-1] > MAX_PRECISION:
-            c.fail(f"weights.{name}", f"largest eigenvalue must be <= {MAX_PRECISION:g}, got "
-                   f"{np.linalg.eigvalsh(M)[-1]:g}")
+    for wname, M in (("Q", Q), ("R", R), ("S", S)):
+        top = np.linalg.eigvalsh(M)[-1]
+        if top > MAX_PRECISION:
+            c.fail(f"weights.{wname}", f"largest eigenvalue must be <= {MAX_PRECISION:g}, got {top:g}")
     if sig["robot_radius"] >= sig["safety_radius"]:
         c.fail("weights.robot_radius",
                f"must be smaller than weights.safety_radius ({sig['safety_radius']:g}), got "

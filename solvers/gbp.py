@@ -208,6 +208,7 @@ class GBP:
             slot_var[eb.slots.ravel()] = eb.ids.ravel()
         self.incidence = sp.csr_matrix((np.ones(n_slots), (slot_var, np.arange(n_slots))),
                                        shape=(V, n_slots))
+        self.active = self.real & ~self.is_leaf[:, None]  # coordinates the messages determine
         self._absorb_leaves()  # sets the priors and beliefs
         self.means = self._init_padded(x0)
         self.lin_point = self.means.copy()  # where the nonlinear factors are linearised
@@ -490,7 +491,7 @@ class GBP:
         """The energy GBP minimises at padded values, up to a constant, with the leaves minimised out:
         the priors 0.5 x^T Lambda x - eta^T x, the linear joints 0.5 x_f^T Lambda_f x_f - eta_f^T x_f,
         and 0.5 rho^T W rho of every nonlinear factor."""
-        x = np.where(self.real & ~self.is_leaf[:, None], padded, 0.0)
+        x = np.where(self.active, padded, 0.0)
         total = float(0.5 * np.einsum("vi,vij,vj->", x, self.prior_lam, x) - np.einsum("vi,vi->", self.prior_eta, x))
         for eb in self.batches:
             xf = np.concatenate([x[eb.ids[:, p], :d] for p, d in enumerate(eb.dims)], axis=1)
@@ -508,8 +509,10 @@ class GBP:
 
         Early on a zeroed pivot is a variable no message has reached; at a fixed point every
         variable is informed, so a zeroed pivot means float64 lost a weak direction next to a
-        stiff one (measured: sigma_dynamics = 1e-7 next to R = 1) and the messages settled on a
-        wrong answer. One more iteration counts them.
+        stiff one and the messages settled on a wrong answer. One more flood iteration counts them.
+        (It is a backstop: cancellation without a zeroed pivot goes unseen, which is why
+        precisions above ``MAX_PRECISION`` are refused up front; measured there: sigma_dynamics =
+        1e-7 next to R = 1 gave inputs off by 2.4 that looked converged.)
         """
         self._lost = []
         self.iterate_flood()
@@ -584,14 +587,14 @@ class GBP:
                 if raise_on_divergence:
                     raise GBPDivergence(it, f"{int(indefinite.sum())} belief precision(s) not positive "
                                         "definite (the graph is not walk-summable under this schedule)", hint)
-            delta = float(np.max(np.abs(mu - self.means)[self.real])) if mu.size else 0.0
+            delta = float(np.max(np.abs(mu - self.means)[self.active])) if self.active.any() else 0.0
             self.means = mu
             history.append(delta)
             if callback is not None:
                 self._recover_leaves()
                 callback(it, self._flat(self.means))
             # a nonlinear fixed point also needs the linearisation point to have caught up
-            lag = float(np.max(np.abs(mu - self.lin_point)[self.real])) if self.nonlinear else 0.0
+            lag = float(np.max(np.abs(mu - self.lin_point)[self.active])) if self.nonlinear else 0.0
             if delta < tol and lag < tol and np.all(informed):
                 converged = True
                 break

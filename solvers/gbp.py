@@ -1,38 +1,52 @@
 """The in-house, vectorised Gaussian Belief Propagation engine.
 
-Data layout (chosen for batched NumPy, no per-factor Python loop in an iteration):
+What a factor graph of robots looks like to the engine, after two set-up steps:
 
-* Every variable's belief is stored padded to the largest variable dimension Dv: ``eta`` (V, Dv),
-  ``lam`` (V, Dv, Dv). Padding coordinates carry an identity prior and are never coupled.
-* Unary *linear* factors never change their message, so they are folded once into a constant
-  prior on their variable. Every other factor passes messages.
-* All factor-to-variable messages live in two global arrays, ``msg_eta`` (S, Dv) and ``msg_lam``
-  (S, Dv, Dv), one row per (factor, slot); a batch of F factors with k slots owns F*k
-  consecutive rows. Beliefs are the prior plus a sparse incidence matrix times the messages.
+1. **Unary linear factors** never change their message: they are folded once into a constant prior
+   on their variable (canonical form: Lambda, eta).
+2. **Leaves** (a variable in exactly one multi-variable linear factor: u in the dynamics, r in the
+   planning tracking factor, y in the measurement) send that factor a constant message, their prior.
+   The factor absorbs its leaf once, in square-root form: its whitened rows [U J | U b] are stacked
+   with the leaf prior's square root and triangularised (Householder QR) on the leaf's columns.
+   The top rows are the leaf's conditional given the other slots (its belief is recovered from it
+   at the end: ``b(leaf, rest) = p(leaf | rest) b(rest)``); the rows below are the factor on the
+   remaining slots. Dynamics (x, u, x) becomes a pairwise factor on (x_k, x_{k+1}); the tracking
+   and measurement factors become priors on x_k. No precision is subtracted from another: a stiff
+   factor (sigma_dynamics = 1e-6, precision 1e12) next to a unit one keeps every digit.
 
-One factor-to-variable message (Ortiz et al., "A visual introduction to GBP", eqs. in canonical
-form), for a factor f with joint (eta_f, Lambda_f) and target slot j:
+What is left is, for every robot, a **chain** in time (its states x_0..x_N and the pairwise
+factors between consecutive steps), plus **cross factors**: any other factor, e.g. the collision
+hinge between two robots' states of one step, which makes the graph loopy.
 
-    Lambda_{f->j} = Lambda_jj - Lambda_jo (Lambda_oo + blockdiag(Lambda_{o->f}))^+ Lambda_oj
-    eta_{f->j}    = eta_j     - Lambda_jo (Lambda_oo + blockdiag(Lambda_{o->f}))^+ (eta_o + eta_{o->f})
+Schedules (``GBPSettings.schedule``; the rule each one uses, and what it costs):
 
-with the variable-to-factor messages Lambda_{o->f} = belief_o - Lambda_{f->o} (likewise eta). A
-linear factor rho = J v - b with precision W has Lambda_f = J^T W J and eta_f = J^T W b; a
-nonlinear one is linearised at the current belief means v0: Lambda_f = J^T W J,
-eta_f = J^T W (J v0 - rho(v0)). Damping with factor beta (0 = none) replaces each new message by
-(1 - beta) new + beta old in both eta and Lambda; it leaves the fixed points unchanged.
+* ``sweep`` / ``robots`` (the same schedule): one iteration is an *internal* step, every robot's chain
+  solved exactly by one forward-backward pass of square-root messages (:mod:`.chain`, batched over
+  robots, compiled), with the cross factors' latest messages as extra priors; then an *external*
+  step, every cross factor's new messages from the new beliefs (synchronous, damped). Exact in one
+  iteration on trees; loopy BP across robots otherwise. A robot's beliefs depend only on its own
+  factors and the messages it receives: the schedule a distributed team runs.
+* ``cluster``: the robots' states of one step stacked into one chain node (a junction tree of the
+  time chain), cross factors of one step inside a node: one exact pass solves the linearised graph.
+  Nonlinear factors by Gauss-Newton: re-linearise at the last point, solve exactly, backtrack on
+  the true energy. Costs (R n)^3 per step: for small teams.
+* ``flood``: every factor-to-variable message from the previous beliefs, all at once, in canonical
+  form (the textbook schedule and the paper's). With information-form Schur complements:
 
-Schedules:
+      Lambda_{f->j} = Lambda_jj - Lambda_jo (Lambda_oo + blockdiag(Lambda_{o->f}))^+ Lambda_oj
+      eta_{f->j}    = eta_j     - Lambda_jo (Lambda_oo + blockdiag(Lambda_{o->f}))^+ (eta_o + eta_{o->f})
 
-* ``flood``: every message from the previous iteration's beliefs, all at once (synchronous).
-* ``sweep``: forward in time, then backward, updating beliefs after each time step; factors of one
-  step are processed together across robots. Within a step, factors whose variables all share the
-  step come first on the way forward and last on the way back. Exact on trees in one pass.
+  with variable-to-factor messages Lambda_{o->f} = belief_o - Lambda_{f->o} (likewise eta).
 
-Leaves: a variable in exactly one multi-variable linear factor (u in the dynamics, r in the planning
-tracking factor, y in the measurement) sends it a constant message, its prior. The factor absorbs it
-once (Schur complement with the leaf's prior); factors left with one variable become priors. The
-leaves' beliefs are recovered from their factor after solving (``_recover_leaves``).
+Nonlinear factors (the hinge) are linearised at a linearisation point that moves towards the belief
+means every ``relinearise_every`` iterations by ``relin_step`` of the way; with ``line_search`` the
+move is halved (up to 10 times) until the true energy does not grow, else the smallest is taken.
+``cluster`` takes full Gauss-Newton steps (relin_step 1) with the same backtracking.
+
+**The verdict.** ``converged`` needs the means to settle (change and lag below ``tol``) *and* the
+first-order optimality of the energy: its gradient relative to the size of its terms (the
+componentwise backward error of the normal equations) below ``residual_tol``. An answer the
+residual contradicts is reported unconverged, with the residual.
 """
 
 from __future__ import annotations
@@ -43,11 +57,15 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from unigbp_bench.graph import Graph, Solution
+from unigbp_bench.graph import Covariances, Graph, Solution
+from unigbp_bench.settings import GBPSettings
+from unigbp_bench.solvers.chain import chain_pass, psd_sqrt_batch, triangularise_batch, upper_inverse
 from unigbp_bench.solvers.linalg import RTOL, eliminate, psd_solve
 
-SCHEDULES = ("sweep", "flood")
+CHAIN_SCHEDULES = ("sweep", "robots")
 
+#: Line search: at most this many halvings of a step to a new linearisation point.
+HALVINGS = 10
 
 #: The stiffest precision the engine accepts (see ``unigbp_bench.spec.MIN_SIGMA``).
 MAX_PRECISION = 1e12
@@ -61,6 +79,7 @@ class GBPDivergence(RuntimeError):
     iteration : int
         The iteration at which it was detected.
     reason : str
+    hint : str
     """
 
     def __init__(self, iteration: int, reason: str, hint: str):
@@ -68,41 +87,81 @@ class GBPDivergence(RuntimeError):
         super().__init__(f"GBP diverged at iteration {iteration}: {reason}. Try: {hint}")
 
 
+def whitened_rows(graph: Graph, b, flat_values: np.ndarray):
+    """Whitened rows of batch ``b`` linearised at ``flat_values``: rho ~ A v - c with W = U^T U.
+
+    Returns ``A`` (F, d, D) (all slots side by side) and ``c`` (F, d): ``A = U J``,
+    ``c = U (J v0 - rho(v0))`` (``U b`` for a linear factor).
+    """
+    t = b.template
+    xs = [graph.gather(flat_values, b.var_ids[:, j]) for j in range(t.arity)]
+    J = np.concatenate(t.jacobians(xs, b.params), axis=2)  # (F, d, D)
+    U = np.swapaxes(np.linalg.cholesky(b.W), 1, 2)
+    if t.linear:
+        rhs = np.asarray(b.params["b"], dtype=np.float64)
+    else:
+        rhs = np.einsum("fdk,fk->fd", J, np.concatenate(xs, axis=1)) - t.residual(xs, b.params)
+    return U @ J, np.einsum("fij,fj->fi", U, rhs)
+
+
 @dataclass
 class _Batch:
-    """Engine-side state of one message-passing factor batch.
+    """One message-passing factor batch (two or more slots once its leaf is absorbed).
 
-    The joint of a factor is laid out in padded slots of Dv coordinates each. For every target
-    slot j the joint is stored permuted so that the other slots come first (in ``others[j]``
-    order) and j last: ``Lp`` (F, k, D, D) and ``ep`` (F, k, D), D = k Dv. Eliminating the first
-    (k - 1) Dv coordinates of all k copies at once gives the k messages of every factor.
+    ``A``, ``c``: whitened rows at the current linearisation; ``L = A^T A``, ``e = A^T c`` the joint
+    in canonical form. For flooding, the joint is also stored padded to Dv per slot and permuted so
+    that for every target slot j the other slots come first (``others[j]``) and j last: ``Lp``
+    (F, k, D, D), ``ep`` (F, k, D); eliminating the first (k - 1) Dv coordinates of all k copies at
+    once gives the k messages of every factor.
     """
 
     index: int  # position in graph.batches
     ids: np.ndarray  # (F, k)
     slots: np.ndarray  # (F, k) rows in the global message arrays
     linear: bool
+    dims: tuple
     real: np.ndarray  # (D_real,) padded joint coordinates of the real ones
-    perms: np.ndarray  # (k, D) per target: padded joint coordinates, others first, target last
+    perms: np.ndarray  # (k, D)
     others: np.ndarray  # (k, k - 1)
-    dims: tuple = ()
+    chain: bool = False  # a pairwise factor between consecutive nodes of a robot's chain
+    A: np.ndarray = None
+    c: np.ndarray = None
+    L: np.ndarray = None
+    e: np.ndarray = None
     Lp: np.ndarray = None
     ep: np.ndarray = None
-    L: np.ndarray = None  # the joint in real coordinates (F, D_real, D_real), for the energy
-    e: np.ndarray = None
 
 
 @dataclass
 class _Absorbed:
-    """A linear factor that absorbed its leaf variable (see ``GBP.__init__``)."""
+    """A linear factor that absorbed its leaf variable (see the module docstring)."""
 
     index: int  # position in graph.batches
     leaf: int  # the leaf's slot
     keep: list  # the other slots
-    L: np.ndarray  # the factor's own joint (F, D, D), real coordinates
-    e: np.ndarray
+    rows: np.ndarray  # (F, d, D_all + 1) whitened rows [A | c] in the batch's slot order
     batch: _Batch | None = None  # the message-passing batch on the kept slots (None: it became a prior)
-    reduced: tuple = None  # the Schur complement onto the kept slots
+    cond: np.ndarray = None  # (F, d_leaf, d_leaf + D_keep + 1): the leaf's conditional [R_ll | H | d]
+
+
+@dataclass
+class _Chains:
+    """Chains of nodes for the exact kernel: node (c, k) stacks the variables ``vids[c, k, :]``.
+
+    Per-robot chains (``sweep``/``robots``) have one variable per node; ``cluster`` has one chain
+    whose node k stacks every robot's state at step k.
+    """
+
+    vids: np.ndarray  # (C, T1, q)
+    nv: int  # dimension of one variable
+    rows: np.ndarray  # (C, T, p, 2 n + 1), n = q nv: the chain factors' whitened rows
+    place: list  # per chain batch: (batch, c (F,), k (F,), a (F,), first row, swap (F,))
+    cross_place: list = None  # cluster: per cross batch (c (F,), k (F,), a (F, 2))
+    out: tuple = None  # the last chain_pass outputs
+
+    @property
+    def n(self) -> int:
+        return self.vids.shape[2] * self.nv
 
 
 class GBP:
@@ -111,45 +170,33 @@ class GBP:
     Parameters
     ----------
     graph : Graph
-    damping : float
-        Message damping beta in [0, 1).
-    relinearise_every : int
-        Re-linearise nonlinear factors at the current belief means every this many iterations.
-    relin_step : float
-        Move the linearisation point this fraction of the way to the belief means, in (0, 1].
-    line_search : bool
-        Halve the step to a new linearisation point (up to 3 times) until the true energy does
-        not grow, else take the smallest. A global test: without it the rule is purely local, and
-        a full step can cycle between hinge active sets (measured on exp2).
-    rtol : float
-        Relative pivot tolerance of the eliminations (see :mod:`.linalg`).
+    settings : GBPSettings, optional
+        The engine's options (default: ``GBPSettings()``); keywords override single fields.
 
     Examples
     --------
-    >>> engine = GBP(graph)
-    >>> sol = engine.solve(schedule="sweep", tol=1e-9)  # doctest: +SKIP
+    >>> engine = GBP(graph, schedule="cluster")                # doctest: +SKIP
+    >>> sol = engine.solve(tol=1e-9)                           # doctest: +SKIP
     """
 
-    def __init__(self, graph: Graph, damping: float = 0.0, relinearise_every: int = 1,
-                 relin_step: float = 0.5, line_search: bool = True, rtol: float = RTOL):
-        if not 0.0 <= damping < 1.0:
-            raise ValueError(f"damping must be in [0, 1), got {damping}")
-        if not 0.0 < relin_step <= 1.0:
-            raise ValueError(f"relin_step must be in (0, 1], got {relin_step}")
-        self.graph, self.damping, self.relinearise_every, self.rtol = graph, damping, relinearise_every, rtol
-        self.relin_step, self.line_search = relin_step, line_search
+    def __init__(self, graph: Graph, settings: GBPSettings | None = None, **overrides):
+        t0 = time.perf_counter()
+        self.settings = (settings or GBPSettings()).replace(**overrides)
+        self.graph, self.rtol = graph, RTOL
+        self._chains = self._cluster = None
         self.nonlinear = any(not b.template.linear for b in graph.batches)
         for b in graph.batches:
             stiff = float(np.max(np.linalg.eigvalsh(b.W))) if len(b) else 0.0
             if stiff > MAX_PRECISION * (1 + 1e-9):
-                raise GBPDivergence(0, f"factor '{b.name}' has precision {stiff:.3g} > {MAX_PRECISION:g}: float64 "
-                                    "message passing would lose the weaker directions next to it (silently)",
+                raise GBPDivergence(0, f"factor '{b.name}' has precision {stiff:.3g} > {MAX_PRECISION:g}, beyond the "
+                                    "range float64 message passing is checked for",
                                     "sigmas >= 1e-6; exact constraints belong to GTSAM (--hard-dynamics)")
         V = graph.n_variables
         self.vdim = np.asarray(graph.dim, dtype=np.int64)
-        self.Dv = Dv = int(self.vdim.max())
+        self.Dv = Dv = int(self.vdim.max()) if V else 1
         self.offsets = graph.offsets
         self.vstep = np.asarray(graph.step, dtype=np.int64)
+        self.vrobot = np.asarray(graph.robot, dtype=np.int64)
 
         pad = np.arange(Dv)[None, :] >= self.vdim[:, None]  # (V, Dv)
         self.real = ~pad
@@ -162,15 +209,12 @@ class GBP:
         for bi, b in enumerate(graph.batches):
             t = b.template
             if t.arity == 1 and t.linear:
-                L, e = self._canonical(b, x0)
+                A, c = whitened_rows(graph, b, x0)
                 d = t.dims[0]
-                np.add.at(self.unary_lam[:, :d, :d], b.var_ids[:, 0], L)
-                np.add.at(self.unary_eta[:, :d], b.var_ids[:, 0], e)
+                np.add.at(self.unary_lam[:, :d, :d], b.var_ids[:, 0], np.swapaxes(A, 1, 2) @ A)
+                np.add.at(self.unary_eta[:, :d], b.var_ids[:, 0], np.einsum("fdk,fd->fk", A, c))
             else:
                 multi.append(bi)
-        # leaves: variables in exactly one multi-variable factor (u, r, y). A linear factor absorbs
-        # its leaf once (the leaf's message to it is its constant prior): dynamics (x, u, x) passes
-        # messages as (x, x); plan_tracking (x, r) and measurement (y, x) become priors on x.
         uses = np.zeros(V, dtype=np.int64)
         for bi in multi:
             np.add.at(uses, graph.batches[bi].var_ids.ravel(), 1)
@@ -181,10 +225,11 @@ class GBP:
         for bi in multi:
             b = graph.batches[bi]
             t = b.template
-            L, e = self._canonical(b, x0)
-            leaf = next((j for j in range(t.arity) if np.all(uses[b.var_ids[:, j]] == 1)), None)
-            if t.linear and leaf is not None:
-                ab = _Absorbed(bi, leaf, [j for j in range(t.arity) if j != leaf], L, e)
+            leaf = next((j for j in range(t.arity) if np.all(uses[b.var_ids[:, j]] == 1)), None) if t.linear else None
+            if leaf is not None:
+                A, c = whitened_rows(graph, b, x0)
+                keep = [j for j in range(t.arity) if j != leaf]
+                ab = _Absorbed(bi, leaf, keep, np.concatenate([A, c[:, :, None]], axis=2))
                 self.is_leaf[b.var_ids[:, leaf]] = True
                 self.absorbed.append(ab)
                 if len(ab.keep) == 1:
@@ -194,26 +239,31 @@ class GBP:
                 ids, dims = b.var_ids, t.dims
             eb = self._new_batch(bi, ids, dims, t.linear, n_slots)
             n_slots += eb.slots.size
-            if leaf is not None and t.linear:
+            if leaf is not None:
                 ab.batch = eb
             else:
-                self._set_joint(eb, L, e)
+                self._set_rows(eb, *whitened_rows(graph, b, x0))
             self.batches.append(eb)
 
         self.n_slots = n_slots
         self.msg_eta = np.zeros((n_slots, Dv))
         self.msg_lam = np.zeros((n_slots, Dv, Dv))
+        self._chains = self._find_chains()  # marks the chain batches
+        self.cross = [eb for eb in self.batches if not eb.chain]
         slot_var = np.zeros(n_slots, dtype=np.int64)
+        cross_slot = np.zeros(n_slots, dtype=bool)
         for eb in self.batches:
             slot_var[eb.slots.ravel()] = eb.ids.ravel()
-        self.incidence = sp.csr_matrix((np.ones(n_slots), (slot_var, np.arange(n_slots))),
-                                       shape=(V, n_slots))
+            cross_slot[eb.slots.ravel()] = not eb.chain
+        self.incidence = sp.csr_matrix((np.ones(n_slots), (slot_var, np.arange(n_slots))), shape=(V, n_slots))
+        self.incidence_cross = sp.csr_matrix((cross_slot.astype(float), (slot_var, np.arange(n_slots))),
+                                             shape=(V, n_slots))
         self.active = self.real & ~self.is_leaf[:, None]  # coordinates the messages determine
-        self._absorb_leaves()  # sets the priors and beliefs
         self.means = self._init_padded(x0)
         self.lin_point = self.means.copy()  # where the nonlinear factors are linearised
-        self._lost = None  # a list while counting pivots that lost information
-        self._schedule = self._sweep_order()
+        self.informed = np.zeros(V, dtype=bool)
+        self._absorb_leaves()  # sets the priors and beliefs
+        self.build_seconds = time.perf_counter() - t0
 
     # --- set-up helpers ------------------------------------------------------------------
     def _new_batch(self, index: int, ids: np.ndarray, dims: tuple, linear: bool, first_slot: int) -> _Batch:
@@ -224,71 +274,151 @@ class GBP:
         others = np.array([[o for o in range(k) if o != j] for j in range(k)], dtype=np.int64)
         perms = np.array([np.concatenate([np.arange(o * Dv, (o + 1) * Dv) for o in [*others[j], j]])
                           for j in range(k)])
-        return _Batch(index, ids, slots, linear, real, perms, others.reshape(k, k - 1), dims)
+        return _Batch(index, ids, slots, linear, dims, real, perms, others.reshape(k, k - 1))
 
-    def _leaf_joint(self, ab: _Absorbed, incoming=None):
-        """The absorbed factor's joint with its leaf's prior (and optional incoming messages on the
-        kept slots), permuted so that the kept slots come first and the leaf last."""
-        b = self.graph.batches[ab.index]
-        dims = b.template.dims
-        offs = np.concatenate([[0], np.cumsum(dims)])
-        order = np.concatenate([np.arange(offs[j], offs[j + 1]) for j in [*ab.keep, ab.leaf]])
-        M = ab.L[:, order[:, None], order[None, :]].copy()
-        h = ab.e[:, order].copy()
-        leaf_ids, dl = b.var_ids[:, ab.leaf], dims[ab.leaf]
-        M[:, -dl:, -dl:] += self.unary_lam[leaf_ids, :dl, :dl]
-        h[:, -dl:] += self.unary_eta[leaf_ids, :dl]
-        if incoming is not None:
-            pos = 0
-            for j, (lam, eta) in zip(ab.keep, incoming, strict=True):
-                d = dims[j]
-                M[:, pos:pos + d, pos:pos + d] += lam[:, :d, :d]
-                h[:, pos:pos + d] += eta[:, :d]
-                pos += d
-        return M, h, dl
+    def _set_rows(self, eb: _Batch, A: np.ndarray, c: np.ndarray):
+        """Store a batch's whitened rows and its joint in canonical form (real coordinates)."""
+        eb.A, eb.c = A, c
+        At = np.swapaxes(A, 1, 2)
+        eb.L, eb.e = At @ A, np.einsum("fkd,fd->fk", At, c)
+        eb.Lp = eb.ep = None  # the padded copies are made when flooding needs them
+        if eb.chain:
+            for ch in (self._chains, self._cluster):
+                if ch is not None:
+                    self._place_rows(ch, eb)
+
+    def _padded(self, eb: _Batch):
+        if eb.Lp is None:
+            F, k = eb.ids.shape
+            D = k * self.Dv
+            Lpad = np.zeros((F, D, D))
+            Lpad[:, eb.real[:, None], eb.real[None, :]] = eb.L
+            epad = np.zeros((F, D))
+            epad[:, eb.real] = eb.e
+            eb.Lp = Lpad[:, eb.perms[:, :, None], eb.perms[:, None, :]]  # (F, k, D, D)
+            eb.ep = epad[:, eb.perms]
+        return eb.Lp, eb.ep
+
+    def _find_chains(self) -> _Chains | None:
+        """Per-robot chains of the non-leaf variables, and which batches are chain factors.
+
+        Every robot's non-leaf variables, in step order, must have distinct steps and one dimension
+        (shared by all robots) and the same count: else there is no chain layout (only ``flood`` runs).
+        A linear two-slot batch is a chain factor when each of its factors links consecutive nodes
+        of one robot.
+        """
+        V = self.graph.n_variables
+        free = np.flatnonzero(~self.is_leaf)
+        if free.size == 0:
+            return None
+        rob, st = self.vrobot[free], self.vstep[free]
+        order = np.lexsort((st, rob))
+        free, rob, st = free[order], rob[order], st[order]
+        robots, counts = np.unique(rob, return_counts=True)
+        dims = self.vdim[free]
+        if np.any(dims != dims[0]) or np.any(counts != counts[0]):
+            return None
+        if np.any((rob[1:] == rob[:-1]) & (st[1:] == st[:-1])):
+            return None
+        C, T1 = robots.size, int(counts[0])
+        vids = free.reshape(C, T1, 1)
+        node = np.full(V, -1, dtype=np.int64)
+        node[free] = np.tile(np.arange(T1), C)
+        chain_of = np.full(V, -1, dtype=np.int64)
+        chain_of[free] = np.repeat(np.arange(C), T1)
+        for eb in self.batches:
+            if eb.linear and eb.ids.shape[1] == 2:
+                a, b = eb.ids[:, 0], eb.ids[:, 1]
+                eb.chain = bool(np.all((chain_of[a] == chain_of[b]) & (chain_of[a] >= 0)
+                                       & (np.abs(node[a] - node[b]) == 1)))
+        self._node, self._chain_of = node, chain_of
+        return self._make_chains(vids, chain_of, node, np.zeros(V, dtype=np.int64))
+
+    def _make_chains(self, vids, chain_of, node, sub) -> _Chains:
+        """A chain system over nodes ``vids``; variable v sits in chain ``chain_of[v]``, node
+        ``node[v]``, sub-block ``sub[v]``. Chain batches' rows are placed in ``rows``."""
+        C, T1, q = vids.shape
+        nv = int(self.vdim[vids[0, 0, 0]])
+        place, p = [], 0
+        for eb in self.batches:
+            if not eb.chain:
+                continue
+            a, b = eb.ids[:, 0], eb.ids[:, 1]
+            swap = node[a] > node[b]
+            place.append((eb, chain_of[a], np.minimum(node[a], node[b]), sub[a], p, swap))
+            p += eb.A.shape[1] * q if eb.A is not None else self.graph.batches[eb.index].template.dim * q
+        ch = _Chains(vids=vids, nv=nv, rows=np.zeros((C, max(T1 - 1, 0), p, 2 * q * nv + 1)), place=place)
+        for eb in self.batches:
+            if eb.chain and eb.A is not None:
+                self._place_rows(ch, eb)
+        return ch
+
+    def _place_rows(self, ch: _Chains, eb: _Batch):
+        for pb, c, k, a, first, swap in ch.place:
+            if pb is not eb:
+                continue
+            nv, n = ch.nv, ch.n
+            d = eb.A.shape[1]
+            left = np.where(swap[:, None, None], eb.A[:, :, nv:], eb.A[:, :, :nv])
+            right = np.where(swap[:, None, None], eb.A[:, :, :nv], eb.A[:, :, nv:])
+            r0 = first + a * d  # (F,) first row of each factor
+            rr = r0[:, None] + np.arange(d)  # (F, d)
+            cl = a[:, None] * nv + np.arange(nv)  # (F, nv)
+            ch.rows[c[:, None, None], k[:, None, None], rr[:, :, None], cl[:, None, :]] = left
+            ch.rows[c[:, None, None], k[:, None, None], rr[:, :, None], n + cl[:, None, :]] = right
+            ch.rows[c[:, None], k[:, None], rr, 2 * n] = eb.c
+
+    def _cluster_chains(self) -> _Chains:
+        """One chain whose node k stacks every robot's state of step k (the ``cluster`` schedule)."""
+        if self._cluster is None:
+            if self._chains is None:
+                raise ValueError("schedule 'cluster' needs every robot's variables to form a chain in time; "
+                                 "use schedule='flood'")
+            vids = np.swapaxes(self._chains.vids[:, :, 0], 0, 1)[None]  # (1, T1, R)
+            V = self.graph.n_variables
+            sub = np.zeros(V, dtype=np.int64)
+            sub[vids[0].ravel()] = np.tile(np.arange(vids.shape[2]), vids.shape[1])
+            self._sub = sub
+            ch = self._make_chains(vids, np.where(self._node >= 0, 0, -1), self._node, sub)
+            ch.cross_place = []
+            for eb in self.cross:
+                nodes = self._node[eb.ids]
+                if np.any(nodes < 0) or np.any(nodes != nodes[:, :1]):
+                    raise ValueError(f"schedule 'cluster': factor '{self.graph.batches[eb.index].name}' links "
+                                     "variables of different steps; use schedule='sweep' or 'flood'")
+                ch.cross_place.append((nodes[:, 0], sub[eb.ids]))
+            self._cluster = ch
+        return self._cluster
 
     def _absorb_leaves(self):
-        """Eliminate every absorbed leaf from its factor (with the leaf's current prior) and rebuild
-        the priors: unary factors plus the absorbed factors that became unary."""
+        """Absorb every leaf into its factor (square-root form, with the leaf's current prior) and
+        rebuild the priors: unary factors plus the absorbed factors that became unary."""
         self.prior_lam, self.prior_eta = self.unary_lam.copy(), self.unary_eta.copy()
         for ab in self.absorbed:
-            M, h, dl = self._leaf_joint(ab)
-            n = M.shape[1]
-            perm = np.r_[n - dl:n, 0:n - dl]  # the leaf first: eliminate it
-            S, s = eliminate(M[:, perm[:, None], perm[None, :]], h[:, perm], dl, self.rtol)
-            ab.reduced = (S, s)
-            if ab.batch is not None:
-                self._set_joint(ab.batch, S, s)
-            else:
-                kept = self.graph.batches[ab.index].var_ids[:, ab.keep[0]]
-                d = S.shape[1]
-                np.add.at(self.prior_lam[:, :d, :d], kept, S)
-                np.add.at(self.prior_eta[:, :d], kept, s)
-        self._beliefs_from_messages()
-
-    def _recover_leaves(self):
-        """Beliefs and means of the absorbed leaves, from their factor and its other variables."""
-        for ab in self.absorbed:
             b = self.graph.batches[ab.index]
-            if ab.batch is not None:
-                eb = ab.batch
-                inc = [(self.bel_lam[eb.ids[:, p]] - self.msg_lam[eb.slots[:, p]],
-                        self.bel_eta[eb.ids[:, p]] - self.msg_eta[eb.slots[:, p]]) for p in range(len(ab.keep))]
+            dims = b.template.dims
+            offs = np.concatenate([[0], np.cumsum(dims)])
+            cols = np.concatenate([np.arange(offs[j], offs[j + 1]) for j in [ab.leaf, *ab.keep]] + [[offs[-1]]])
+            leaf_ids, dl = b.var_ids[:, ab.leaf], dims[ab.leaf]
+            F, d = ab.rows.shape[:2]
+            M = np.zeros((F, d + dl, cols.size))
+            M[:, :d] = ab.rows[:, :, cols]
+            sq = psd_sqrt_batch(np.ascontiguousarray(self.unary_lam[leaf_ids, :dl, :dl]),
+                                np.ascontiguousarray(self.unary_eta[leaf_ids, :dl]))
+            M[:, d:, :dl] = sq[:, :, :dl]
+            M[:, d:, -1] = sq[:, :, dl]
+            triangularise_batch(M, dl)
+            ab.cond = M[:, :dl].copy()
+            A, c = M[:, dl:, dl:-1], M[:, dl:, -1]
+            if ab.batch is None:
+                j = ab.keep[0]
+                dk = dims[j]
+                At = np.swapaxes(A, 1, 2)
+                np.add.at(self.prior_lam[:, :dk, :dk], b.var_ids[:, j], At @ A)
+                np.add.at(self.prior_eta[:, :dk], b.var_ids[:, j], np.einsum("fkd,fd->fk", At, c))
             else:
-                kept = b.var_ids[:, ab.keep[0]]
-                S, s = ab.reduced
-                d = S.shape[1]
-                lam, eta = self.bel_lam[kept].copy(), self.bel_eta[kept].copy()
-                lam[:, :d, :d] -= S
-                eta[:, :d] -= s
-                inc = [(lam, eta)]
-            M, h, dl = self._leaf_joint(ab, inc)
-            Sl, sl = eliminate(M, h, M.shape[1] - dl, self.rtol)
-            leaf = b.var_ids[:, ab.leaf]
-            self.bel_lam[leaf, :dl, :dl] = Sl
-            self.bel_eta[leaf, :dl] = sl
-            mu, informed, _ = psd_solve(Sl, sl, self.rtol)
-            self.means[leaf, :dl] = np.where(informed[:, None], mu, self.means[leaf, :dl])
+                self._set_rows(ab.batch, np.ascontiguousarray(A), np.ascontiguousarray(c))
+        self._beliefs_from_messages()
 
     def _init_padded(self, flat: np.ndarray) -> np.ndarray:
         out = np.zeros((self.graph.n_variables, self.Dv))
@@ -299,127 +429,169 @@ class GBP:
     def _flat(self, padded: np.ndarray) -> np.ndarray:
         return padded[self.real]
 
-    def _canonical(self, b, flat_values: np.ndarray):
-        """Joint (Lambda_f (F, D, D), eta_f (F, D)) of batch ``b`` linearised at ``flat_values``."""
-        t = b.template
-        xs = [self.graph.gather(flat_values, b.var_ids[:, j]) for j in range(t.arity)]
-        J = np.concatenate(t.jacobians(xs, b.params), axis=2)  # (F, d, D)
-        WJ = b.W @ J
-        L = np.swapaxes(J, 1, 2) @ WJ
-        if t.linear:
-            rhs = np.asarray(b.params["b"], dtype=np.float64)
-        else:
-            x0 = np.concatenate(xs, axis=1)
-            rhs = np.einsum("fdk,fk->fd", J, x0) - t.residual(xs, b.params)
-        e = np.einsum("fdk,fd->fk", WJ, rhs)
-        return L, e
-
-    def _set_joint(self, eb: _Batch, L: np.ndarray, e: np.ndarray):
-        """Store a factor joint (real coordinates) padded and permuted for every target slot."""
-        F, k = eb.ids.shape
-        D = k * self.Dv
-        eb.L, eb.e = L, e
-        Lpad = np.zeros((F, D, D))
-        Lpad[:, eb.real[:, None], eb.real[None, :]] = L
-        epad = np.zeros((F, D))
-        epad[:, eb.real] = e
-        eb.Lp = Lpad[:, eb.perms[:, :, None], eb.perms[:, None, :]]  # (F, k, D, D)
-        eb.ep = epad[:, eb.perms]  # (F, k, D)
-
-    def _sweep_order(self):
-        """[(batch, factor indices)] in forward order; reversed with inter/intra swapped going back."""
-        fwd = []
-        T = int(self.vstep.max()) + 1 if len(self.vstep) else 0
-        groups = {}
-        for eb in self.batches:
-            st = self.vstep[eb.ids]
-            t0, intra = st.min(axis=1), st.max(axis=1) == st.min(axis=1)
-            for t in np.unique(t0):
-                for flag in (True, False):
-                    sel = np.flatnonzero((t0 == t) & (intra == flag))
-                    if sel.size:
-                        groups.setdefault((int(t), flag), []).append((eb, sel))
-        for t in range(T):
-            fwd += groups.get((t, True), []) + groups.get((t, False), [])
-        bwd = []
-        for t in range(T - 1, -1, -1):
-            bwd += groups.get((t, False), []) + groups.get((t, True), [])
-        return fwd, bwd
-
-    # --- the message kernel --------------------------------------------------------------
-    def _beliefs_from_messages(self):
+    # --- message passing -----------------------------------------------------------------
+    def _beliefs_from_messages(self, incidence=None):
         S, Dv = self.n_slots, self.Dv
-        summed = self.incidence @ self.msg_lam.reshape(S, Dv * Dv)
-        self.bel_lam = self.prior_lam + summed.reshape(-1, Dv, Dv)
-        self.bel_eta = self.prior_eta + self.incidence @ self.msg_eta
+        inc = self.incidence if incidence is None else incidence
+        self.bel_lam = self.prior_lam + (inc @ self.msg_lam.reshape(S, Dv * Dv)).reshape(-1, Dv, Dv)
+        self.bel_eta = self.prior_eta + inc @ self.msg_eta
 
-    def _messages(self, eb: _Batch, sel):
+    def _messages(self, eb: _Batch, sel=slice(None)):
         """New messages of the factors ``sel`` of a batch to all their slots (damped)."""
+        Lp, ep = self._padded(eb)
         ids, slots = eb.ids[sel], eb.slots[sel]
         old_eta, old_lam = self.msg_eta[slots], self.msg_lam[slots]  # (F, k, Dv[, Dv])
         inc_eta = self.bel_eta[ids] - old_eta
         inc_lam = self.bel_lam[ids] - old_lam
-        M = eb.Lp[sel].copy()  # (F, k, D, D)
-        h = eb.ep[sel].copy()
+        M = Lp[sel].copy()  # (F, k, D, D)
+        h = ep[sel].copy()
         F, k, D = h.shape
         Dv = self.Dv
         for p in range(k - 1):  # the incoming messages of the other slots, on the diagonal
             o = eb.others[:, p]
             M[:, :, p * Dv:(p + 1) * Dv, p * Dv:(p + 1) * Dv] += inc_lam[:, o]
             h[:, :, p * Dv:(p + 1) * Dv] += inc_eta[:, o]
-        S, s = eliminate(M.reshape(F * k, D, D), h.reshape(F * k, D), (k - 1) * Dv, self.rtol, self._lost)
+        S, s = eliminate(M.reshape(F * k, D, D), h.reshape(F * k, D), (k - 1) * Dv, self.rtol)
         new_lam = S.reshape(F, k, Dv, Dv)
         new_eta = s.reshape(F, k, Dv)
-        if self.damping:
-            beta = self.damping
+        beta = self.settings.damping
+        if beta:
             new_eta = (1 - beta) * new_eta + beta * old_eta
             new_lam = (1 - beta) * new_lam + beta * old_lam
-        return slots, new_eta, new_lam, old_eta, old_lam
+        self.msg_eta[slots] = new_eta
+        self.msg_lam[slots] = new_lam
 
-    def _relinearise(self):
-        """Move the linearisation point towards the belief means and re-linearise.
+    def iterate_flood(self):
+        """One synchronous iteration: every message from the previous beliefs; returns the means."""
+        for eb in self.batches:
+            self._messages(eb)
+        self._beliefs_from_messages()
+        return self.belief_means()
 
-        The step is ``relin_step`` times (means - point). With ``line_search`` the step is halved
-        (at most 3 times) until the true energy (:meth:`energy`) at the new point is no larger than at the
-        old one; when none is, the smallest step is taken (as the GTSAM Gauss-Newton loop does).
+    def _run_chains(self, ch: _Chains, ulam: np.ndarray, ueta: np.ndarray):
+        """One exact pass over chain system ``ch`` with node unaries (C, T1, n, n), (C, T1, n)."""
+        ch.out = chain_pass(ulam, ueta, ch.rows)
+        mean, bel, _, _, informed = ch.out
+        C, T1, q = ch.vids.shape
+        nv = ch.nv
+        ids = ch.vids.reshape(-1)
+        self.means[ids, :nv] = mean.reshape(-1, nv)
+        self.informed[ids] = np.repeat(informed.reshape(-1), q)
+        if q == 1:
+            R, d = bel[..., :nv].reshape(-1, nv, nv), bel[..., nv].reshape(-1, nv)
+            Rt = np.swapaxes(R, 1, 2)
+            self.bel_lam[ids, :nv, :nv] = Rt @ R
+            self.bel_eta[ids, :nv] = np.einsum("fij,fj->fi", Rt, d)
+        else:  # cluster: marginal beliefs of each robot from the stacked node's covariance
+            cov = self._node_cov(ch)  # (C, T1, n, n)
+            blk = np.stack([cov[:, :, a * nv:(a + 1) * nv, a * nv:(a + 1) * nv] for a in range(q)], axis=2)
+            blk = blk.reshape(-1, nv, nv)
+            lam = np.linalg.solve(blk, np.broadcast_to(np.eye(nv), blk.shape))
+            self.bel_lam[ids, :nv, :nv] = 0.5 * (lam + np.swapaxes(lam, 1, 2))
+            self.bel_eta[ids, :nv] = np.einsum("fij,fj->fi", self.bel_lam[ids, :nv, :nv], mean.reshape(-1, nv))
+
+    def _node_cov(self, ch: _Chains) -> np.ndarray:
+        bel = ch.out[1]
+        Rinv = upper_inverse(bel[..., :ch.n])
+        return Rinv @ np.swapaxes(Rinv, -1, -2)
+
+    def iterate_chains(self):
+        """Internal step (every robot's chain, exactly) then external step (cross messages)."""
+        ch = self._chains
+        if self.cross:
+            self._beliefs_from_messages(self.incidence_cross)
+            prior_lam, prior_eta = self.bel_lam, self.bel_eta  # priors + the cross factors' messages
+        else:
+            prior_lam, prior_eta = self.prior_lam, self.prior_eta
+        ids = ch.vids[:, :, 0]
+        nv = ch.nv
+        self._run_chains(ch, prior_lam[ids][..., :nv, :nv], prior_eta[ids][..., :nv])
+        for eb in self.cross:
+            self._messages(eb)
+        return self.means.copy(), self.informed.copy(), np.zeros(self.graph.n_variables, dtype=bool)
+
+    def iterate_cluster(self):
+        """One exact pass over the stacked chain, cross factors (linearised) inside the nodes."""
+        ch = self._cluster_chains()
+        C, T1, q = ch.vids.shape
+        nv, n = ch.nv, ch.n
+        ulam = np.zeros((C, T1, n, n))
+        ueta = np.zeros((C, T1, n))
+        for a in range(q):
+            ids = ch.vids[:, :, a]
+            ulam[:, :, a * nv:(a + 1) * nv, a * nv:(a + 1) * nv] = self.prior_lam[ids][..., :nv, :nv]
+            ueta[:, :, a * nv:(a + 1) * nv] = self.prior_eta[ids][..., :nv]
+        for eb, (k, sub) in zip(self.cross, ch.cross_place, strict=True):
+            for i in range(2):
+                ri = sub[:, i, None] * nv + np.arange(nv)
+                np.add.at(ueta, (0, k[:, None], ri), eb.e[:, i * nv:(i + 1) * nv])
+                for j in range(2):
+                    rj = sub[:, j, None] * nv + np.arange(nv)
+                    np.add.at(ulam, (0, k[:, None, None], ri[:, :, None], rj[:, None, :]),
+                              eb.L[:, i * nv:(i + 1) * nv, j * nv:(j + 1) * nv])
+        self._run_chains(ch, ulam, ueta)
+        return self.means.copy(), self.informed.copy(), np.zeros(self.graph.n_variables, dtype=bool)
+
+    # --- nonlinear factors ---------------------------------------------------------------
+    def _relinearise(self, step_fraction: float):
+        """Move the linearisation point ``step_fraction`` of the way to the belief means.
+
+        With ``line_search`` the move is halved (up to ``HALVINGS`` times) until the true energy
+        (:meth:`energy`) does not grow; when no trial passes, the smallest step is taken, as
+        Gauss-Newton with backtracking does: linearised just outside r* the hinge has no gradient,
+        and any step that brings two robots into contact raises the energy at first. A step below
+        ``tol`` is taken as it is (energies cannot tell it apart). Returns the fraction taken.
         """
-        if not self.nonlinear:
-            return
         step = self.means - self.lin_point
-        alpha = self.relin_step
-        if self.line_search:
-            e0 = self.energy(self.lin_point)
-            for _ in range(3):
-                if self.energy(self.lin_point + alpha * step) <= e0:
+        alpha = step_fraction
+        small = float(np.max(np.abs(step))) * alpha < self.settings.tol
+        if self.settings.line_search and not small:
+            change = self._energy_change(self.lin_point, step)
+            for _ in range(HALVINGS):
+                if change(alpha) <= 0.0:
                     break
                 alpha *= 0.5
         self._relinearise_at(self.lin_point + alpha * step)
+        return alpha
+
+    def _energy_change(self, padded: np.ndarray, step: np.ndarray):
+        """``alpha -> energy(padded + alpha step) - energy(padded)``, computed as a difference (the
+        quadratic part exactly as alpha g.s + alpha^2 s.H.s / 2, the nonlinear factors' residuals
+        evaluated), so that steps far below the energy's own size are still told apart."""
+        x, s = np.where(self.active, padded, 0.0), np.where(self.active, step, 0.0)
+        gs = float(np.einsum("vi,vij,vj->", s, self.prior_lam, x) - np.einsum("vi,vi->", self.prior_eta, s))
+        sHs = float(np.einsum("vi,vij,vj->", s, self.prior_lam, s))
+        nonlin = []
+        for eb in self.batches:
+            xf, sf = (np.concatenate([v[eb.ids[:, p], :d] for p, d in enumerate(eb.dims)], axis=1) for v in (x, s))
+            if eb.linear:
+                As = np.einsum("fij,fj->fi", eb.A, sf)
+                gs += float(np.einsum("fi,fi->", np.einsum("fij,fj->fi", eb.A, xf) - eb.c, As))
+                sHs += float(np.einsum("fi,fi->", As, As))
+            else:
+                b = self.graph.batches[eb.index]
+                offs = np.concatenate([[0], np.cumsum(eb.dims)])
+
+                def energy_at(v, b=b, offs=offs):
+                    rho = b.template.residual([v[:, offs[p]:offs[p + 1]] for p in range(len(offs) - 1)], b.params)
+                    return 0.5 * np.einsum("fi,fij,fj->f", rho, b.W, rho)
+
+                nonlin.append((energy_at, xf, sf, energy_at(xf)))
+
+        def change(alpha: float) -> float:
+            total = alpha * gs + 0.5 * alpha * alpha * sHs
+            for energy_at, xf, sf, e0 in nonlin:
+                total += float(np.sum(energy_at(xf + alpha * sf) - e0))
+            return total
+
+        return change
 
     def _relinearise_at(self, point: np.ndarray):
         self.lin_point = point
         flat = self._flat(point)
         for eb in self.batches:
             if not eb.linear:
-                self._set_joint(eb, *self._canonical(self.graph.batches[eb.index], flat))
-
-    def iterate_flood(self):
-        """One synchronous iteration: all messages from the current beliefs."""
-        updates = [self._messages(eb, slice(None)) for eb in self.batches]
-        for slots, ne, nl, _, _ in updates:
-            self.msg_eta[slots] = ne
-            self.msg_lam[slots] = nl
-        self._beliefs_from_messages()
-
-    def iterate_sweep(self):
-        """One forward-backward pass in time, beliefs updated after every step."""
-        for order in self._schedule:
-            for eb, sel in order:
-                slots, ne, nl, oe, ol = self._messages(eb, sel)
-                self.msg_eta[slots] = ne
-                self.msg_lam[slots] = nl
-                ids = eb.ids[sel].ravel()
-                np.add.at(self.bel_eta, ids, (ne - oe).reshape(-1, self.Dv))
-                np.add.at(self.bel_lam, ids, (nl - ol).reshape(-1, self.Dv, self.Dv))
+                self._set_rows(eb, *whitened_rows(self.graph, self.graph.batches[eb.index], flat))
 
     # --- changing a running graph (the closed loop) ---------------------------------------
     def set_prior(self, vids, lam: np.ndarray, eta: np.ndarray):
@@ -436,13 +608,12 @@ class GBP:
     def factor_keys(self, shift: int = 0) -> list:
         """Per message-passing batch: a key per factor, (template, ((robot, kind, step - shift), ...))."""
         g = self.graph
-        rob, kind, step = np.asarray(g.robot), np.asarray(g.kind), self.vstep
+        rob, kind, step = self.vrobot, np.asarray(g.kind), self.vstep
         out = []
         for eb in self.batches:
             name = g.batches[eb.index].name
-            ids = eb.ids
             out.append([(name, tuple(zip(rob[row].tolist(), kind[row].tolist(), (step[row] - shift).tolist(),
-                                         strict=True))) for row in ids])
+                                         strict=True))) for row in eb.ids])
         return out
 
     def warm_start(self, prev: GBP, shift: int = 1):
@@ -467,15 +638,13 @@ class GBP:
             self.msg_eta[dst] = prev.msg_eta[src]
             self.msg_lam[dst] = prev.msg_lam[src]
         pg, g = prev.graph, self.graph
-        new, old = [], []
-        for v in range(g.n_variables):
-            key = (g.robot[v], g.kind[v], g.step[v] + shift)
-            if key in pg._index:
-                new.append(v)
-                old.append(pg._index[key])
-        if new:
-            self.means[new] = prev.means[old]
-            self.lin_point[new] = prev.lin_point[old]
+        kind = np.asarray(g.kind)
+        old = np.array([pg._index.get((r, k, s + shift), -1) for r, k, s in
+                        zip(self.vrobot.tolist(), kind.tolist(), self.vstep.tolist(), strict=True)], dtype=np.int64)
+        new = np.flatnonzero(old >= 0)
+        if new.size:
+            self.means[new] = prev.means[old[new]]
+            self.lin_point[new] = prev.lin_point[old[new]]
         self._relinearise_at(self.lin_point)
         self._beliefs_from_messages()
 
@@ -489,14 +658,15 @@ class GBP:
 
     def energy(self, padded: np.ndarray) -> float:
         """The energy GBP minimises at padded values, up to a constant, with the leaves minimised out:
-        the priors 0.5 x^T Lambda x - eta^T x, the linear joints 0.5 x_f^T Lambda_f x_f - eta_f^T x_f,
-        and 0.5 rho^T W rho of every nonlinear factor."""
+        the priors 0.5 x^T Lambda x - eta^T x, 0.5 |A x_f - c|^2 of every linear message batch, and
+        0.5 rho^T W rho of every nonlinear factor."""
         x = np.where(self.active, padded, 0.0)
         total = float(0.5 * np.einsum("vi,vij,vj->", x, self.prior_lam, x) - np.einsum("vi,vi->", self.prior_eta, x))
         for eb in self.batches:
             xf = np.concatenate([x[eb.ids[:, p], :d] for p, d in enumerate(eb.dims)], axis=1)
             if eb.linear:
-                total += float(0.5 * np.einsum("fi,fij,fj->", xf, eb.L, xf) - np.einsum("fi,fi->", eb.e, xf))
+                r = np.einsum("fij,fj->fi", eb.A, xf) - eb.c
+                total += 0.5 * float(np.einsum("fi,fi->", r, r))
             else:
                 b = self.graph.batches[eb.index]
                 offs = np.concatenate([[0], np.cumsum(eb.dims)])
@@ -504,28 +674,107 @@ class GBP:
                 total += 0.5 * float(np.einsum("fi,fij,fj->", rho, b.W, rho))
         return total
 
-    def _check_fixed_point(self, it: int, hint: str):
-        """At convergence no elimination may have dropped a direction that had information.
+    def residual(self) -> float:
+        """First-order optimality of the current means: max_i |g_i| / s_i over the coordinates the
+        messages determine, with g the gradient of the energy (nonlinear factors at their
+        linearisation) and s_i the same sum taken in absolute values, |Lambda||x| + |eta| for the
+        priors and |A|^T (|A||x| + |c|) for every batch (the componentwise backward error of the
+        normal equations: ~1e-16 at an exact answer in float64, whatever the precisions)."""
+        x = np.where(self.active, self.means, 0.0)
+        g = np.einsum("vij,vj->vi", self.prior_lam, x) - self.prior_eta
+        s = np.einsum("vij,vj->vi", np.abs(self.prior_lam), np.abs(x)) + np.abs(self.prior_eta)
+        for eb in self.batches:
+            xf = np.concatenate([x[eb.ids[:, p], :d] for p, d in enumerate(eb.dims)], axis=1)
+            r = np.einsum("fij,fj->fi", eb.A, xf) - eb.c
+            size = np.einsum("fij,fj->fi", np.abs(eb.A), np.abs(xf)) + np.abs(eb.c)
+            gf = np.einsum("fij,fi->fj", eb.A, r)
+            sf = np.einsum("fij,fi->fj", np.abs(eb.A), size)
+            pos = 0
+            for p, d in enumerate(eb.dims):
+                np.add.at(g[:, :d], eb.ids[:, p], gf[:, pos:pos + d])
+                np.add.at(s[:, :d], eb.ids[:, p], sf[:, pos:pos + d])
+                pos += d
+        ratio = np.abs(g)[self.active] / np.maximum(s[self.active], np.finfo(float).tiny)
+        return float(ratio.max()) if ratio.size else 0.0
 
-        Early on a zeroed pivot is a variable no message has reached; at a fixed point every
-        variable is informed, so a zeroed pivot means float64 lost a weak direction next to a
-        stiff one and the messages settled on a wrong answer. One more flood iteration counts them.
-        (It is a backstop: cancellation without a zeroed pivot goes unseen, which is why
-        precisions above ``MAX_PRECISION`` are refused up front; measured there: sigma_dynamics =
-        1e-7 next to R = 1 gave inputs off by 2.4 that looked converged.)
-        """
-        self._lost = []
-        self.iterate_flood()
-        if sum(self._lost):
-            raise GBPDivergence(it, f"the means settled, but {sum(self._lost)} elimination pivot(s) lost their "
-                                "information: the precisions are too far apart for float64 message passing",
-                                "sigmas >= 1e-6 next to unit weights, or --solver gtsam --hard-dynamics")
-        self._lost = None
+    def _recover_leaves(self, covariances: bool = False):
+        """Leaf beliefs from their factor: b(leaf, rest) = p(leaf | rest) b(rest), with the
+        conditional [R_ll | H | d] of the absorption: mean R_ll^-1 (d - H mu_rest), covariance
+        R_ll^-1 (I + H Sigma_rest H^T) R_ll^-T. Returns {leaf id: covariance} when asked."""
+        out = {}
+        for ab in self.absorbed:
+            b = self.graph.batches[ab.index]
+            dims = b.template.dims
+            dl = dims[ab.leaf]
+            keep_ids = b.var_ids[:, ab.keep]
+            mu_rest = np.concatenate([self.means[keep_ids[:, p], :dims[j]] for p, j in enumerate(ab.keep)], axis=1)
+            Rll, H, d = ab.cond[:, :, :dl], ab.cond[:, :, dl:-1], ab.cond[:, :, -1]
+            Rinv = upper_inverse(Rll)
+            leaf = b.var_ids[:, ab.leaf]
+            self.means[leaf, :dl] = np.einsum("fij,fj->fi", Rinv, d - np.einsum("fij,fj->fi", H, mu_rest))
+            if covariances:
+                S = self._joint_cov(keep_ids, ab)
+                inner = np.eye(dl) + H @ S @ np.swapaxes(H, 1, 2)
+                cov = Rinv @ inner @ np.swapaxes(Rinv, 1, 2)
+                out.update(zip(leaf.tolist(), 0.5 * (cov + np.swapaxes(cov, 1, 2)), strict=True))
+        return out
+
+    def _joint_cov(self, keep_ids: np.ndarray, ab: _Absorbed) -> np.ndarray:
+        """The belief covariance over a factor's kept slots: one variable's marginal, or for a chain
+        factor the pairwise belief (x_k, x_{k+1}) of the last chain pass, or the factor belief of
+        flooding (its joint plus the incoming variable-to-factor messages)."""
+        if keep_ids.shape[1] == 1:
+            return self.covariance(keep_ids[:, 0])
+        eb = ab.batch
+        sched = self._last_schedule
+        if sched in CHAIN_SCHEDULES + ("cluster",) and eb.chain:
+            ch = self._chains if sched in CHAIN_SCHEDULES else self._cluster
+            return self._pair_cov(ch, eb)
+        M = eb.L.copy()
+        pos = 0
+        for p, d in enumerate(eb.dims):
+            inc = self.bel_lam[eb.ids[:, p], :d, :d] - self.msg_lam[eb.slots[:, p], :d, :d]
+            M[:, pos:pos + d, pos:pos + d] += inc
+            pos += d
+        cov = np.linalg.solve(M, np.broadcast_to(np.eye(M.shape[1]), M.shape))
+        return 0.5 * (cov + np.swapaxes(cov, 1, 2))
+
+    def _pair_cov(self, ch: _Chains, eb: _Batch) -> np.ndarray:
+        """Pairwise belief covariance of a chain factor's two slots, from the last pass: QR of
+        [filtered belief at k | 0; the edge's rows; 0 | unary (+) message from the right at k+1]."""
+        _, _, fwd, right, _ = ch.out
+        n, nv = ch.n, ch.nv
+        pb = next(pl for pl in ch.place if pl[0] is eb)
+        _, c, k, a, _, swap = pb
+        rows = ch.rows[c, k]  # (F, p, 2n + 1)
+        F = c.size
+        M = np.zeros((F, 2 * n + rows.shape[1], 2 * n + 1))
+        M[:, :n, :n] = fwd[c, k][:, :, :n]
+        M[:, :n, -1] = fwd[c, k][:, :, n]
+        M[:, n:n + rows.shape[1]] = rows
+        M[:, n + rows.shape[1]:, n:2 * n] = right[c, k + 1][:, :, :n]
+        M[:, n + rows.shape[1]:, -1] = right[c, k + 1][:, :, n]
+        triangularise_batch(M, 2 * n)
+        Rinv = upper_inverse(M[:, :2 * n, :2 * n])
+        S = Rinv @ np.swapaxes(Rinv, 1, 2)
+        lo = a[:, None] * nv + np.arange(nv)
+        idx = np.concatenate([lo, n + lo], axis=1)  # robot a's block at k, then at k + 1
+        S = S[np.arange(F)[:, None, None], idx[:, :, None], idx[:, None, :]]
+        # the factor's slot order: (k, k + 1) unless swapped
+        perm = np.where(swap[:, None], np.r_[nv:2 * nv, 0:nv][None], np.arange(2 * nv)[None])
+        return S[np.arange(F)[:, None, None], perm[:, :, None], perm[:, None, :]]
 
     def covariance(self, vids) -> np.ndarray:
-        """Marginal covariances (len(vids), d, d) of some variables of one dimension d."""
+        """Marginal covariances (len(vids), d, d) of some non-leaf variables of one dimension d."""
         vids = np.atleast_1d(np.asarray(vids, dtype=np.int64))
         d = int(self.vdim[vids[0]])
+        if self._last_schedule == "cluster" and self._cluster is not None:
+            ch = self._cluster
+            cov = self._node_cov(ch)
+            nv = ch.nv
+            k, a = self._node[vids], self._sub[vids]
+            lo = a[:, None] * nv + np.arange(nv)
+            return cov[0, k[:, None, None], lo[:, :, None], lo[:, None, :]]
         lam = self.bel_lam[vids][:, :d, :d]
         try:
             cov = np.linalg.solve(lam, np.broadcast_to(np.eye(d), lam.shape))
@@ -534,32 +783,38 @@ class GBP:
                                 "check the graph: every variable needs a prior or a path to one") from None
         return 0.5 * (cov + np.swapaxes(cov, 1, 2))
 
-    def covariances(self) -> list:
-        """Marginal covariances of the beliefs, one (d, d) array per variable."""
-        out = [None] * self.graph.n_variables
+    def covariances(self) -> Covariances:
+        """Marginal covariances of every variable's belief."""
+        blocks = {}
+        leaf_cov = self._recover_leaves(covariances=True)
         for d in np.unique(self.vdim):
             sel = np.flatnonzero(self.vdim == d)
-            out_d = self.covariance(sel)
-            for v, c in zip(sel, out_d, strict=True):
-                out[v] = c
-        return out
+            out = np.zeros((sel.size, d, d))
+            free = ~self.is_leaf[sel]
+            if free.any():
+                out[free] = self.covariance(sel[free])
+            for i in np.flatnonzero(~free):
+                out[i] = leaf_cov[int(sel[i])]
+            blocks[int(d)] = out
+        return Covariances(self.vdim, blocks)
 
     # --- the driver ------------------------------------------------------------------------
-    def solve(self, schedule: str = "sweep", max_iters: int = 2000, tol: float = 1e-9,
-              covariances: bool = True, raise_on_divergence: bool = True, callback=None) -> Solution:
-        """Iterate until the belief means change by less than ``tol`` (max abs) or ``max_iters``.
+    _last_schedule = None
+
+    def solve(self, covariances: bool = True, raise_on_divergence: bool = True, callback=None,
+              **overrides) -> Solution:
+        """Iterate until converged (see the module docstring) or ``max_iters``.
 
         Parameters
         ----------
-        schedule : {"sweep", "flood"}
-        max_iters : int
-            Iterations (a sweep iteration is one forward-backward pass).
-        tol : float
-            Convergence threshold on max |mean change| between iterations.
         covariances : bool
             Also return marginal covariances.
+        raise_on_divergence : bool
+            Raise :class:`GBPDivergence` on an indefinite belief or a growing change.
         callback : callable, optional
             ``callback(iteration, flat_means)`` after each iteration (e.g. to record errors).
+        **overrides
+            Fields of :class:`GBPSettings` for this solve (e.g. ``schedule="flood"``).
 
         Raises
         ------
@@ -567,56 +822,79 @@ class GBP:
             Non-finite numbers, an indefinite belief precision, or a change of the means that
             grows by orders of magnitude (the message names the iteration and what to try).
         """
-        if schedule not in SCHEDULES:
-            raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
-        step = self.iterate_sweep if schedule == "sweep" else self.iterate_flood
-        hint = ("damping 0.5 (--damping 0.5)" if self.damping < 0.5 else "more damping (--damping 0.8)") + \
-            (", or the sweep schedule" if schedule == "flood" else "")
+        saved = self.settings
+        self.settings = saved.replace(**overrides)  # for this solve only
+        try:
+            return self._solve(covariances, raise_on_divergence, callback)
+        finally:
+            self.settings = saved
+
+    def _solve(self, covariances: bool, raise_on_divergence: bool, callback) -> Solution:
+        s = self.settings
         t_start = time.perf_counter()
+        if s.schedule != "flood" and self._chains is None:
+            raise ValueError(f"schedule {s.schedule!r} needs every robot's variables to form a chain in time "
+                             "(one variable per step); use schedule='flood'")
+        step = {"sweep": self.iterate_chains, "robots": self.iterate_chains, "cluster": self.iterate_cluster,
+                "flood": self.iterate_flood}[s.schedule]
+        if s.schedule == "cluster":
+            self._cluster_chains()
+        self._last_schedule = s.schedule
+        exact = (s.schedule in CHAIN_SCHEDULES and not self.cross) or (s.schedule == "cluster" and not self.nonlinear)
+        relin_fraction = 1.0 if s.schedule == "cluster" else s.relin_step
+        hint = ("damping 0.5 (--damping 0.5)" if s.damping < 0.5 else "more damping (--damping 0.8)") + \
+            (", or the cluster schedule" if s.schedule != "cluster" else "")
         history, converged, delta, it = [], False, np.inf, 0
         scale = 1.0 + float(np.max(np.abs(self.means))) if self.means.size else 1.0
-        for it in range(1, max_iters + 1):
-            if (it - 1) % self.relinearise_every == 0:
-                self._relinearise()
-            step()
-            mu, informed, indefinite = self.belief_means()
+        for it in range(1, s.max_iters + 1):
+            if self.nonlinear and it > 1 and (it - 1) % s.relinearise_every == 0:
+                self._relinearise(relin_fraction)
+            before = self.means.copy()
+            mu, informed, indefinite = step()
             informed, indefinite = informed | self.is_leaf, indefinite & ~self.is_leaf
             if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(self.bel_lam))):
                 raise GBPDivergence(it, "non-finite belief", hint)
-            if np.any(indefinite):
-                if raise_on_divergence:
-                    raise GBPDivergence(it, f"{int(indefinite.sum())} belief precision(s) not positive "
-                                        "definite (the graph is not walk-summable under this schedule)", hint)
-            delta = float(np.max(np.abs(mu - self.means)[self.active])) if self.active.any() else 0.0
+            if np.any(indefinite) and raise_on_divergence:
+                raise GBPDivergence(it, f"{int(indefinite.sum())} belief precision(s) not positive "
+                                    "definite (the graph is not walk-summable under this schedule)", hint)
+            delta = float(np.max(np.abs(mu - before)[self.active])) if self.active.any() else 0.0
             self.means = mu
             history.append(delta)
             if callback is not None:
                 self._recover_leaves()
                 callback(it, self._flat(self.means))
+            if exact and np.all(informed):
+                converged, delta = True, 0.0
+                break
             # a nonlinear fixed point also needs the linearisation point to have caught up
             lag = float(np.max(np.abs(mu - self.lin_point)[self.active])) if self.nonlinear else 0.0
-            if delta < tol and lag < tol and np.all(informed):
+            if delta < s.tol and lag < s.tol and np.all(informed):
                 converged = True
                 break
             if raise_on_divergence and it >= 10 and delta > 1e6 * scale and delta > 1e4 * min(history):
                 raise GBPDivergence(it, f"the change of the means grew to {delta:.3g}", hint)
-        if converged:
-            self._check_fixed_point(it, hint)
+        t_iter = time.perf_counter()
+        residual = self.residual()
+        if converged and not residual <= s.residual_tol:
+            converged = False
         self._recover_leaves()
         cov = self.covariances() if covariances else None
+        t_end = time.perf_counter()
         return Solution(graph=self.graph, values=self._flat(self.means), cov=cov, iterations=it,
-                        converged=converged, final_change=delta, seconds=time.perf_counter() - t_start,
-                        solver=f"gbp-{schedule}", history=history)
+                        converged=converged, final_change=delta, seconds=t_end - t_start,
+                        solver=f"gbp-{s.schedule}", history=history, residual=residual,
+                        phases={"build": self.build_seconds, "iterate": t_iter - t_start, "unpack": t_end - t_iter})
 
 
-def solve_gbp(graph: Graph, schedule: str = "sweep", max_iters: int = 2000, tol: float = 1e-9,
-              damping: float = 0.0, relinearise_every: int = 1, relin_step: float = 0.5,
-              line_search: bool = True, covariances: bool = True, callback=None) -> Solution:
-    """Build the engine and solve; the time reported includes building it."""
+def solve_gbp(graph: Graph, settings: GBPSettings | None = None, *, covariances: bool = True, callback=None,
+              **overrides) -> Solution:
+    """Build the engine and solve; the time reported includes building it.
+
+    ``overrides`` are fields of :class:`~unigbp_bench.settings.GBPSettings` (e.g. ``schedule``,
+    ``tol``, ``max_iters``, ``damping``) applied to ``settings``.
+    """
     t0 = time.perf_counter()
-    engine = GBP(graph, damping=damping, relinearise_every=relinearise_every, relin_step=relin_step,
-                 line_search=line_search)
-    sol = engine.solve(schedule=schedule, max_iters=max_iters, tol=tol, covariances=covariances,
-                       callback=callback)
+    engine = GBP(graph, settings, **overrides)
+    sol = engine.solve(covariances=covariances, callback=callback)
     sol.seconds = time.perf_counter() - t0
     return sol

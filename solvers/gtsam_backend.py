@@ -6,7 +6,8 @@
   ``noiseModel.Constrained.All(n)`` (exact equality constraints).
 * A nonlinear factor (the collision hinge) becomes a ``CustomFactor`` whose error and Jacobians are
   the template's own (``unigbp_bench.factors``), with ``noiseModel.Gaussian.Information(W)``.
-* A purely linear graph is a ``GaussianFactorGraph`` solved once (sparse multifrontal Cholesky).
+* A purely linear graph is a ``GaussianFactorGraph`` solved once (sparse multifrontal Cholesky; QR,
+  ``EliminateQR``, when a precision exceeds ``QR_ABOVE`` or Cholesky refuses).
   With nonlinear factors the linear ones are wrapped in ``LinearContainerFactor`` (linearised
   about 0) and the ``NonlinearFactorGraph`` is solved by Gauss-Newton,
   ``values.retract(graph.linearize(values).optimize())`` (REFERENCE-NOTES: ~20x faster than
@@ -24,9 +25,13 @@ import time
 import gtsam
 import numpy as np
 
-from unigbp_bench.graph import Graph, Solution
+from unigbp_bench.graph import Covariances, Graph, Solution
+from unigbp_bench.settings import GTSAMSettings
 
-METHODS = ("gauss-newton", "lm")
+#: Graphs with a factor precision above this are eliminated by QR (GTSAM's ``EliminateQR``): its
+#: default Cholesky squares the condition number and refuses (or loses) the soft directions next to
+#: sigma_dynamics <= 1e-4 ("Indeterminate linear system").
+QR_ABOVE = 1e8
 
 
 class SolverError(RuntimeError):
@@ -98,9 +103,14 @@ def _filled(container, graph: Graph, flat: np.ndarray):
     return container
 
 
-def _optimize(gfg):
+def _optimize(gfg, qr: bool = False):
     try:
-        return gfg.optimize()
+        if not qr:
+            try:
+                return gfg.optimize()
+            except RuntimeError:
+                pass  # Cholesky refused: QR below
+        return gfg.optimize(gtsam.EliminateQR)
     except RuntimeError as e:
         first = " ".join(str(e).split())[:160]
         raise SolverError(f"GTSAM could not solve the linear system ({first}); the precisions may be too far "
@@ -111,38 +121,39 @@ def _flat(graph: Graph, get) -> np.ndarray:
     return np.concatenate([np.asarray(get(v), dtype=np.float64).ravel() for v in range(graph.n_variables)])
 
 
-def solve_gtsam(graph: Graph, hard_dynamics: bool = False, method: str = "gauss-newton",
-                max_iters: int = 100, tol: float = 1e-9, covariances: bool = True) -> Solution:
+def solve_gtsam(graph: Graph, settings: GTSAMSettings | None = None, *, covariances: bool = True,
+                **overrides) -> Solution:
     """Solve the IR with GTSAM.
 
     Parameters
     ----------
     graph : Graph
-    hard_dynamics : bool
-        Dynamics as exact constraints (``noiseModel.Constrained``) instead of sigma_dynamics.
-    method : {"gauss-newton", "lm"}
-        Nonlinear graphs only: our Gauss-Newton loop, or GTSAM's Levenberg-Marquardt.
-    max_iters, tol : int, float
-        Nonlinear graphs: stop when max |delta| < tol.
+    settings : GTSAMSettings, optional
+        Method, iterations, tolerance, hard dynamics (default ``GTSAMSettings()``); keywords
+        override single fields (e.g. ``hard_dynamics=True``, ``method="lm"``).
     covariances : bool
         Marginal covariances of every variable from ``gtsam.Marginals``.
 
     Returns
     -------
     Solution
-        ``iterations`` is 1 for a linear graph (one exact solve).
+        ``iterations`` is 1 for a linear graph (one exact solve); ``phases`` has ``build``,
+        ``optimize`` and ``unpack`` seconds.
     """
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    s = (settings or GTSAMSettings()).replace(**overrides)
     t0 = time.perf_counter()
-    lin = linear_factors(graph, hard_dynamics)
+    lin = linear_factors(graph, s.hard_dynamics)
     custom = _custom_factors(graph)
+    stiff = max((float(np.max(b.W)) for b in graph.batches if len(b)), default=0.0)
+    qr = stiff > QR_ABOVE
     history = []
     if not custom:
         gfg = gtsam.GaussianFactorGraph()
         for jf in lin:
             gfg.add(jf)
-        vv = _optimize(gfg)
+        t_build = time.perf_counter()
+        vv = _optimize(gfg, qr)
+        t_opt = time.perf_counter()
         values = _flat(graph, vv.at)
         iterations, converged, change = 1, True, 0.0
         marg = (lambda: gtsam.Marginals(gfg, vv)) if covariances else None
@@ -154,24 +165,25 @@ def solve_gtsam(graph: Graph, hard_dynamics: bool = False, method: str = "gauss-
         for cf in custom:
             nfg.add(cf)
         vals = _filled(gtsam.Values(), graph, graph.init)
+        t_build = time.perf_counter()
         converged, change, iterations = False, np.inf, 0
-        if method == "lm":
+        if s.method == "lm":
             params = gtsam.LevenbergMarquardtParams()
-            params.setMaxIterations(max_iters)
+            params.setMaxIterations(s.max_iters)
             params.setRelativeErrorTol(0.0)
             params.setAbsoluteErrorTol(0.0)
             params.setErrorTol(0.0)
             opt = gtsam.LevenbergMarquardtOptimizer(nfg, vals, params)
             vals = opt.optimize()
             iterations = opt.iterations()
-            delta = nfg.linearize(vals).optimize()
+            delta = _optimize(nfg.linearize(vals), qr)
             change = float(np.max(np.abs(_flat(graph, delta.at))))
-            converged = change < tol
+            converged = change < s.tol
         else:
             energy = nfg.error(vals)
-            for it in range(1, max_iters + 1):
+            for it in range(1, s.max_iters + 1):
                 iterations = it
-                delta = _optimize(nfg.linearize(vals))
+                delta = _optimize(nfg.linearize(vals), qr)
                 step = _flat(graph, delta.at)
                 # backtracking on the true energy: a full step can cycle between hinge active sets
                 alpha = 1.0
@@ -184,15 +196,23 @@ def solve_gtsam(graph: Graph, hard_dynamics: bool = False, method: str = "gauss-
                 vals, energy = trial, e_trial
                 change = float(np.max(np.abs(alpha * step)))
                 history.append(change)
-                if change < tol:
+                if change < s.tol:
                     converged = True
                     break
+        t_opt = time.perf_counter()
         values = _flat(graph, vals.atVector)
         marg = (lambda: gtsam.Marginals(nfg, vals)) if covariances else None
     cov = None
     if marg is not None:
-        m = marg()
-        cov = [np.array(m.marginalCovariance(v)) for v in range(graph.n_variables)]
+        try:
+            m = marg()
+        except RuntimeError as e:
+            first = " ".join(str(e).split())[:160]
+            raise SolverError(f"GTSAM could not compute the marginal covariances ({first}); solve without "
+                              "covariances, or with GBP") from None
+        cov = Covariances.from_list([np.array(m.marginalCovariance(v)) for v in range(graph.n_variables)])
+    t_end = time.perf_counter()
     return Solution(graph=graph, values=values, cov=cov, iterations=iterations, converged=converged,
-                    final_change=change, seconds=time.perf_counter() - t0,
-                    solver="gtsam" + ("-hard" if hard_dynamics else ""), history=history)
+                    final_change=change, seconds=t_end - t0,
+                    solver="gtsam" + ("-hard" if s.hard_dynamics else ""), history=history,
+                    phases={"build": t_build - t0, "optimize": t_opt - t_build, "unpack": t_end - t_opt})

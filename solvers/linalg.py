@@ -18,7 +18,7 @@ import numpy as np
 RTOL = 1e-12
 
 
-def eliminate(M: np.ndarray, h: np.ndarray, n_elim: int, rtol: float = RTOL, lost: list | None = None):
+def eliminate(M: np.ndarray, h: np.ndarray, n_elim: int, rtol: float = RTOL):
     """Marginalise the first ``n_elim`` coordinates of canonical Gaussians.
 
     Parameters
@@ -36,10 +36,6 @@ def eliminate(M: np.ndarray, h: np.ndarray, n_elim: int, rtol: float = RTOL, los
         The Schur complement M_kk - M_ke M_ee^+ M_ek (symmetrised).
     s : ndarray, shape (F, D - n_elim)
         h_k - M_ke M_ee^+ h_e.
-
-    With ``lost`` (a list), the number of pivots zeroed although their coordinate started with
-    information (diagonal > 0) is appended: early in GBP that is a variable no message has reached;
-    at convergence it means float64 lost a weak direction next to a stiff one.
     """
     F, D, _ = M.shape
     A = np.empty((F, D, D + 1))  # [M | h]: one rank-1 update per pivot updates both
@@ -47,18 +43,13 @@ def eliminate(M: np.ndarray, h: np.ndarray, n_elim: int, rtol: float = RTOL, los
     A[:, :, D] = h
     thresh = rtol * np.diagonal(M, axis1=1, axis2=2)[:, :n_elim]
     inv = np.zeros(F)
-    n_lost = 0
     for p in range(n_elim):
         piv = A[:, p, p]
         ok = piv > thresh[:, p]
-        if lost is not None:
-            n_lost += int(np.count_nonzero(~ok & (thresh[:, p] > 0)))
         inv.fill(0.0)
         np.divide(1.0, piv, out=inv, where=ok)
         col = A[:, p + 1:, p] * inv[:, None]
         A[:, p + 1:, p + 1:] -= col[:, :, None] * A[:, None, p, p + 1:]
-    if lost is not None:
-        lost.append(n_lost)
     S = A[:, n_elim:, n_elim:D]
     return 0.5 * (S + np.swapaxes(S, 1, 2)), A[:, n_elim:, D]
 

@@ -31,6 +31,7 @@ import numpy as np
 from unigbp_bench.baselines.kalman import make_filter, spec_noise
 from unigbp_bench.baselines.lqr import dlqr_gain, dlqr_tracking_input, finite_horizon_lqr, reference_feedforward
 from unigbp_bench.graph import compile_spec, seed_trajectory
+from unigbp_bench.settings import GBPSettings
 from unigbp_bench.solvers.gbp import GBP
 from unigbp_bench.spec import Spec
 
@@ -50,16 +51,20 @@ class LoopSettings:
         Receding-horizon window N (steps).
     iters : int or None
         GBP iterations per half step; None: iterate to ``tol`` (at most ``max_iters``).
-    schedule : {"sweep", "flood"}
-    tol, max_iters : float, int
+    schedule, tol, max_iters : optional
+        Override the spec's ``[solver]`` settings (None: the spec's; see :meth:`gbp_settings`).
     """
 
     policy: str = "receding"
     window: int = 50
     iters: int | None = None
-    schedule: str = "sweep"
-    tol: float = 1e-9
-    max_iters: int = 500
+    schedule: str | None = None
+    tol: float | None = None
+    max_iters: int | None = None
+
+    def gbp_settings(self, spec: Spec) -> GBPSettings:
+        """The GBP controller's settings: the spec's ``[solver]`` table with this loop's overrides."""
+        return spec.solver.replace(schedule=self.schedule, tol=self.tol, max_iters=self.max_iters)
 
 
 @dataclass
@@ -112,8 +117,8 @@ class Plant:
 
 def _gbp_solve(engine: GBP, s: LoopSettings) -> int:
     if s.iters is None:
-        return engine.solve(schedule=s.schedule, max_iters=s.max_iters, tol=s.tol, covariances=False).iterations
-    engine.solve(schedule=s.schedule, max_iters=s.iters, tol=0.0, covariances=False)
+        return engine.solve(covariances=False).iterations
+    engine.solve(max_iters=s.iters, tol=0.0, covariances=False)
     return s.iters
 
 
@@ -135,8 +140,7 @@ def run_gbp(spec: Spec, s: LoopSettings, w, v, progress=None) -> Run:
     if s.policy == "full":
         mask = np.ones((R, K + 1), bool)
         g = compile_spec(spec, horizon=K, measurements={"z": np.zeros((R, K + 1, n)), "mask": mask})
-        engine = GBP(g, damping=spec.solver.damping, relin_step=spec.solver.relin_step,
-                     line_search=spec.solver.line_search)
+        engine = GBP(g, s.gbp_settings(spec))
         Y = np.array([[g.id(i, "y", k) for k in range(K + 1)] for i in range(R)])
         U = np.array([[g.id(i, "u", k) for k in range(K)] for i in range(R)])
         X = np.array([[g.id(i, "x", k) for k in range(K + 1)] for i in range(R)])
@@ -169,8 +173,7 @@ def run_gbp(spec: Spec, s: LoopSettings, w, v, progress=None) -> Run:
             mask[:, 0] = True
             g = compile_spec(spec, t0=k * spec.dt, horizon=N, starts=starts, start_cov=covs,
                              measurements={"z": zk, "mask": mask})
-            engine = GBP(g, damping=spec.solver.damping, relin_step=spec.solver.relin_step,
-                         line_search=spec.solver.line_search)
+            engine = GBP(g, s.gbp_settings(spec))
             if prev is not None:
                 engine.warm_start(prev, shift=1)
             iters += _gbp_solve(engine, s)

@@ -188,8 +188,9 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
 
 def _metrics_md(name, cfg, spec, rows, summary, figs) -> str:
     s = cfg["settings"]
-    budget = (f"converged each step (tol {s.tol:g})" if s.iters is None
-              else f"{s.iters} {s.schedule} iterations per half step")
+    gs = s.gbp_settings(spec)
+    budget = (f"converged each step (tol {gs.tol:g})" if s.iters is None
+              else f"{s.iters} {gs.schedule} iterations per half step")
     short = [{"controller": r["controller"], "robot": r["robot"],
               **{k: f"{r[k]:.4g} ± {r[k + '_std']:.2g}" for k in METRICS}} for r in rows]
     md = [f"# {cfg['title']}", "",

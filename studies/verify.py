@@ -24,7 +24,7 @@ from unigbp_bench import factors as fac
 from unigbp_bench import tables
 from unigbp_bench.baselines.kalman import kalman_filter, naive_filterpy_rts, rts_smoother, spec_noise
 from unigbp_bench.baselines.lqr import dlqr_gain, finite_horizon_lqr, spec_lqr
-from unigbp_bench.graph import Graph, compile_spec
+from unigbp_bench.graph import Graph, Layout, compile_spec
 from unigbp_bench.io import atomic_savefig, atomic_write_text
 from unigbp_bench.randspec import random_spec
 from unigbp_bench.solvers.gbp import solve_gbp
@@ -289,8 +289,8 @@ def paper_eq25_graph(spec: Spec) -> Graph:
     w = spec.weights
     g = Graph()
     ks = np.arange(N + 1)
-    g.meta = {"spec": spec, "robots": R, "horizon": N, "mode": "paper-eq25",
-              "steps": {"x": list(ks), "u": list(ks[:-1]), "r": list(ks)}}
+    g.layout = Layout(robots=R, steps={"x": tuple(range(N + 1)), "u": tuple(range(N)), "r": tuple(range(N + 1))},
+                      spec=spec, horizon=N, mode="paper-eq25")
     refs = np.array([rob.reference(spec.dt * ks) for rob in spec.robots])
     for i in range(R):
         for k in ks:

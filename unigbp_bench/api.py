@@ -14,6 +14,7 @@ import numpy as np
 
 from unigbp_bench.graph import Graph, Solution, compile_spec
 from unigbp_bench.io import atomic_savez
+from unigbp_bench.settings import GBPSettings, GTSAMSettings
 from unigbp_bench.spec import Spec, load_spec
 
 SOLVERS = ("gbp", "gtsam")
@@ -30,57 +31,34 @@ def as_graph(problem) -> Graph:
     raise TypeError(f"expected a Graph, a Spec or a spec path, got {type(problem).__name__}")
 
 
-def solve(problem, solver: str = "gbp", *, schedule: str | None = None, max_iters: int | None = None,
-          tol: float | None = None, damping: float | None = None, relinearise_every: int | None = None,
-          relin_step: float | None = None, line_search: bool | None = None, covariances: bool = True,
-          hard_dynamics: bool = False,
-          method: str = "gauss-newton") -> Solution:
+def solve(problem, solver: str = "gbp", *, covariances: bool = True, settings=None, **options) -> Solution:
     """Solve one planning window with GBP or GTSAM.
-
-    Options left at None take the spec's ``[solver]`` section (or its defaults, see the README).
 
     Parameters
     ----------
     problem : Graph, Spec, str or Path
     solver : {"gbp", "gtsam"}
-    schedule : {"sweep", "flood"}, optional
-        GBP only.
-    max_iters, tol : int, float, optional
-        GBP: iterations and the convergence threshold on the change of the means. GTSAM:
-        Gauss-Newton iterations (nonlinear graphs only) and the threshold on the step.
-    damping, relinearise_every, relin_step, line_search : optional
-        GBP only; see :class:`unigbp_bench.solvers.GBP`.
     covariances : bool
         Compute marginal covariances.
-    hard_dynamics : bool
-        GTSAM only: dynamics as exact constraints.
-    method : {"gauss-newton", "lm"}
-        GTSAM only, nonlinear graphs.
+    settings : GBPSettings or GTSAMSettings, optional
+        Start from these instead of the spec's ``[solver]`` table (GBP) or the defaults.
+    **options
+        Fields of :class:`~unigbp_bench.settings.GBPSettings` (``schedule``, ``max_iters``, ``tol``,
+        ``damping``, ``relinearise_every``, ``relin_step``, ``line_search``, ``residual_tol``) or of
+        :class:`~unigbp_bench.settings.GTSAMSettings` (``method``, ``max_iters``, ``tol``,
+        ``hard_dynamics``); None leaves a field as it is. Caller options win over the spec's.
     """
     graph = as_graph(problem)
-    spec = graph.meta.get("spec")
-    s = spec.solver if spec is not None else None
-
-    def pick(value, name, default):
-        if value is not None:
-            return value
-        return getattr(s, name) if s is not None else default
-
     if solver == "gbp":
         from unigbp_bench.solvers.gbp import solve_gbp
 
-        return solve_gbp(graph, schedule=pick(schedule, "schedule", "sweep"),
-                         max_iters=pick(max_iters, "max_iters", 2000), tol=pick(tol, "tol", 1e-9),
-                         damping=pick(damping, "damping", 0.0),
-                         relinearise_every=pick(relinearise_every, "relinearise_every", 1),
-                         relin_step=pick(relin_step, "relin_step", 0.5),
-                         line_search=pick(line_search, "line_search", True), covariances=covariances)
+        spec = graph.spec
+        base = settings or (spec.solver if spec is not None else GBPSettings())
+        return solve_gbp(graph, base.replace(**options), covariances=covariances)
     if solver == "gtsam":
         from unigbp_bench.solvers.gtsam_backend import solve_gtsam
 
-        return solve_gtsam(graph, hard_dynamics=hard_dynamics, method=method,
-                           max_iters=max_iters if max_iters is not None else 200,
-                           tol=tol if tol is not None else 1e-9, covariances=covariances)
+        return solve_gtsam(graph, (settings or GTSAMSettings()).replace(**options), covariances=covariances)
     raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
 
 
@@ -96,14 +74,15 @@ def write_npz(sol: Solution, path) -> Path:
 
 def summary(sol: Solution) -> str:
     """The one-paragraph summary ``unigbp-bench solve`` prints."""
-    spec = sol.graph.meta.get("spec")
+    spec = sol.graph.spec
     name = spec.name if spec is not None else "graph"
     lines = [f"{name}: {sol.solver}, {sol.graph.n_variables} variables, {sol.graph.n_factors} factors",
              f"  iterations      {sol.iterations}",
              f"  converged       {'yes' if sol.converged else 'NO'}",
              f"  final change    {sol.final_change:.3g}",
+             f"  residual        {sol.residual:.3g} (first-order optimality, relative)",
              f"  seconds         {sol.seconds:.3f}"]
-    if sol.graph.meta.get("robots", 1) > 1:
+    if sol.graph.get_layout().robots > 1:
         dmin = sol.min_distance()
         line = f"  min distance    {dmin:.4f} m"
         if spec is not None:

@@ -10,6 +10,7 @@ import argparse
 import sys
 
 from unigbp_bench.io import ensure_writable
+from unigbp_bench.settings import SCHEDULES
 
 EPILOG = """\
 examples:
@@ -69,8 +70,10 @@ def build_parser() -> argparse.ArgumentParser:
                        "minimum inter-robot distance; --out writes x, u, r, cov_x as an .npz file.")
     s.add_argument("spec", metavar="SPEC", help="a spec file, or a shipped spec name (exp1, exp2, exp3)")
     s.add_argument("--solver", choices=("gbp", "gtsam"), default="gbp", help="default: gbp")
-    s.add_argument("--schedule", choices=("sweep", "flood"),
-                   help="GBP message schedule (default: the spec's, else sweep)")
+    s.add_argument("--schedule", choices=SCHEDULES,
+                   help="GBP message schedule: sweep/robots (each robot's chain exactly, then messages between "
+                   "robots), cluster (all robots of a step as one node; small teams), flood (textbook) "
+                   "(default: the spec's, else sweep)")
     s.add_argument("--max-iters", type=_positive_int, metavar="K", help="iteration limit")
     s.add_argument("--tol", type=_positive_float, metavar="T",
                    help="stop when the means change by less than T (default 1e-9)")
@@ -122,8 +125,12 @@ def _cmd_solve(args) -> int:
 
     graph = api.as_graph(args.spec)
     try:
-        sol = api.solve(graph, solver=args.solver, schedule=args.schedule, max_iters=args.max_iters,
-                        tol=args.tol, damping=args.damping, hard_dynamics=args.hard_dynamics)
+        options = {"max_iters": args.max_iters, "tol": args.tol}
+        if args.solver == "gbp":
+            options.update(schedule=args.schedule, damping=args.damping)
+        else:
+            options.update(hard_dynamics=args.hard_dynamics or None)
+        sol = api.solve(graph, solver=args.solver, **options)
     except (GBPDivergence, SolverError) as e:
         print(f"error: {args.spec}: {e}", file=sys.stderr)
         return 1

@@ -53,6 +53,49 @@ class FactorBatch:
         return self.template.name
 
 
+@dataclass(frozen=True)
+class Layout:
+    """What a graph's variables are, for unpacking results (the compiler fills it in).
+
+    Attributes
+    ----------
+    robots : int
+    steps : dict of str -> tuple of int
+        For each kind laid out at regular steps (``"x"``, ``"u"``, ``"r"``), the steps it has.
+    spec : Spec or None
+        The spec the graph was compiled from (None for a hand-built graph).
+    horizon : int
+        N, the window length in steps.
+    t0 : float
+        Window start time (s).
+    mode : str
+        ``"tracking"``, ``"planning"`` or a study's own label.
+    known_inputs : ndarray or None
+        The clamped inputs (robots, N, m) when the graph has no u variables.
+    """
+
+    robots: int
+    steps: dict
+    spec: Spec | None = None
+    horizon: int = 0
+    t0: float = 0.0
+    mode: str = ""
+    known_inputs: np.ndarray | None = None
+
+    @classmethod
+    def of(cls, graph: Graph) -> Layout:
+        """The layout of a hand-built graph: robots and the steps of each kind, read off its variables."""
+        rob, kind, step = np.asarray(graph.robot), np.asarray(graph.kind), np.asarray(graph.step)
+        R = int(rob.max()) + 1 if rob.size else 0
+        steps = {}
+        for k in KINDS:
+            sel = kind == k
+            if sel.any():
+                steps[k] = tuple(int(s) for s in np.unique(step[sel]))
+        horizon = int(step.max()) if step.size else 0
+        return cls(robots=R, steps=steps, horizon=horizon)
+
+
 @dataclass
 class Graph:
     """Variables and factor batches; see the module docstring.
@@ -64,8 +107,8 @@ class Graph:
     batches : list of FactorBatch
     init : ndarray, shape (total_dim,)
         Initial values (the linearisation point of nonlinear factors at iteration 0).
-    meta : dict
-        What the compiler knows (spec, horizon, mode, ...), for unpacking results.
+    layout : Layout or None
+        What the variables are (robots, steps per kind, the spec); read off the variables when None.
     """
 
     robot: list = field(default_factory=list)
@@ -74,8 +117,31 @@ class Graph:
     dim: list = field(default_factory=list)
     batches: list = field(default_factory=list)
     init_parts: list = field(default_factory=list)
-    meta: dict = field(default_factory=dict)
+    layout: Layout | None = None
     _index: dict = field(default_factory=dict)
+    _offsets: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def spec(self) -> Spec | None:
+        """The spec the graph was compiled from, if any."""
+        return self.layout.spec if self.layout is not None else None
+
+    def get_layout(self) -> Layout:
+        """The graph's layout (computed from the variables for a hand-built graph)."""
+        return self.layout if self.layout is not None else Layout.of(self)
+
+    def ids(self, kind: str, steps=None) -> np.ndarray:
+        """Variable ids of one kind as (robots, steps): -1 where a robot has no such variable."""
+        lay = self.get_layout()
+        steps = np.asarray(lay.steps[kind] if steps is None else steps, dtype=np.int64)
+        out = np.full((lay.robots, steps.size), -1, dtype=np.int64)
+        sel = np.flatnonzero(np.asarray(self.kind) == kind)
+        if sel.size and steps.size:
+            st = np.asarray(self.step)[sel]
+            pos = np.clip(np.searchsorted(steps, st), 0, steps.size - 1)
+            hit = steps[pos] == st
+            out[np.asarray(self.robot)[sel][hit], pos[hit]] = sel[hit]
+        return out
 
     # --- building ------------------------------------------------------------------------
     def add_variable(self, robot: int, kind: str, step: int, dim: int, init=None) -> int:
@@ -85,6 +151,7 @@ class Graph:
             raise ValueError(f"variable {key} exists already")
         vid = len(self.dim)
         self._index[key] = vid
+        self._offsets = None
         self.robot.append(robot)
         self.kind.append(kind)
         self.step.append(step)
@@ -121,7 +188,12 @@ class Graph:
 
     @property
     def offsets(self) -> np.ndarray:
-        return np.concatenate([[0], np.cumsum(self.dim)]).astype(np.int64)
+        """(V + 1,) start of each variable in the stacked vector (computed once, read-only)."""
+        if self._offsets is None or len(self._offsets) != len(self.dim) + 1:
+            o = np.concatenate([[0], np.cumsum(self.dim)]).astype(np.int64)
+            o.setflags(write=False)
+            self._offsets = o
+        return self._offsets
 
     @property
     def init(self) -> np.ndarray:
@@ -186,7 +258,7 @@ class Graph:
         *linear* graphs (e.g. the collision hinge frozen at the solution).
         """
         out = Graph(robot=list(self.robot), kind=list(self.kind), step=list(self.step), dim=list(self.dim),
-                    init_parts=[p.copy() for p in self.init_parts], meta=dict(self.meta),
+                    init_parts=[p.copy() for p in self.init_parts], layout=self.layout,
                     _index=dict(self._index))
         for b in self.batches:
             t = b.template
@@ -212,6 +284,45 @@ class Graph:
         return total
 
 
+class Covariances:
+    """Marginal covariances of a graph's variables, stored per variable dimension.
+
+    ``cov[v]`` is variable v's (d, d) covariance; ``cov.take(ids)`` gathers an array of ids of one
+    dimension at once, shape (*ids.shape, d, d); iterating gives them in variable order.
+    """
+
+    def __init__(self, dims, blocks: dict):
+        self.dims = np.asarray(dims, dtype=np.int64)
+        self.blocks = blocks  # d -> (V_d, d, d), in the order of np.flatnonzero(dims == d)
+        self.pos = np.zeros(len(self.dims), dtype=np.int64)
+        for d in blocks:
+            sel = np.flatnonzero(self.dims == d)
+            self.pos[sel] = np.arange(sel.size)
+
+    @classmethod
+    def from_list(cls, covs: list) -> Covariances:
+        dims = [c.shape[0] for c in covs]
+        blocks = {d: np.array([c for c in covs if c.shape[0] == d]) for d in set(dims)}
+        return cls(dims, blocks)
+
+    def __len__(self) -> int:
+        return len(self.dims)
+
+    def __getitem__(self, v) -> np.ndarray:
+        v = int(v)
+        return self.blocks[int(self.dims[v])][self.pos[v]]
+
+    def __iter__(self):
+        return (self[v] for v in range(len(self)))
+
+    def take(self, ids) -> np.ndarray:
+        ids = np.asarray(ids, dtype=np.int64)
+        d = int(self.dims[ids.flat[0]])
+        if np.any(self.dims[ids] != d):
+            raise ValueError("take() needs variables of one dimension")
+        return self.blocks[d][self.pos[ids]]
+
+
 @dataclass
 class Solution:
     """What a solver returns: values on a graph's variables, and how it got them.
@@ -221,8 +332,8 @@ class Solution:
     graph : Graph
     values : ndarray, shape (total_dim,)
         Means (GBP: belief means; GTSAM: the MAP estimate).
-    cov : list of ndarray or None
-        Marginal covariance of each variable (d, d); None when not computed.
+    cov : Covariances or None
+        Marginal covariance of each variable, ``cov[v]`` (d, d); None when not computed.
     iterations : int
     converged : bool
     final_change : float
@@ -232,39 +343,52 @@ class Solution:
     solver : str
     history : list of float
         The change of the means after each iteration.
+    residual : float
+        First-order optimality of the answer: the gradient of the graph's energy relative to the size
+        of its terms (componentwise backward error; NaN where the solver does not report it).
+    phases : dict of str -> float
+        Seconds per phase (``build``, ``iterate``, ``unpack`` for GBP; ``build``, ``optimize``,
+        ``unpack`` for GTSAM).
     """
 
     graph: Graph
     values: np.ndarray
-    cov: list | None
+    cov: Covariances | None
     iterations: int
     converged: bool
     final_change: float
     seconds: float
     solver: str
     history: list = field(default_factory=list)
+    residual: float = float("nan")
+    phases: dict = field(default_factory=dict)
 
     def value(self, robot: int, kind: str, step: int) -> np.ndarray:
         return self.graph.block(self.values, self.graph.id(robot, kind, step))
 
+    def _ids(self, kind: str) -> np.ndarray:
+        ids = self.graph.ids(kind)
+        if np.any(ids < 0):
+            raise ValueError(f"not every robot has a '{kind}' variable at every step")
+        return ids
+
     def stack(self, kind: str) -> np.ndarray:
         """Values of one kind as (robots, steps, dim), for kinds that exist at every step."""
+        ids = self._ids(kind)
         g = self.graph
-        R, steps = g.meta["robots"], g.meta["steps"][kind]
-        return np.array([[self.value(i, kind, k) for k in steps] for i in range(R)])
+        d = g.dim[int(ids.flat[0])] if ids.size else 0
+        return self.values[g.offsets[ids][..., None] + np.arange(d)]
 
     def stack_cov(self, kind: str) -> np.ndarray:
-        g = self.graph
+        """Marginal covariances of one kind as (robots, steps, dim, dim)."""
         if self.cov is None:
             raise ValueError("covariances were not computed")
-        R, steps = g.meta["robots"], g.meta["steps"][kind]
-        return np.array([[self.cov[g.id(i, kind, k)] for k in steps] for i in range(R)])
+        return self.cov.take(self._ids(kind))
 
     def trajectories(self) -> dict:
         """x (R, N+1, n), u (R, N, m), r (R, N+1, n; planning mode), cov_x (R, N+1, n, n)."""
-        out = {"x": self.stack("x"), "u": self.stack("u")}
-        if "r" in self.graph.meta["steps"]:
-            out["r"] = self.stack("r")
+        steps = self.graph.get_layout().steps
+        out = {k: self.stack(k) for k in ("x", "u", "r") if k in steps}
         if self.cov is not None:
             out["cov_x"] = self.stack_cov("x")
         return out
@@ -371,8 +495,8 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
         steps["u"] = list(ks[:-1])
     if planning and objective:
         steps["r"] = list(ks)
-    g.meta = {"spec": spec, "robots": R, "horizon": N, "t0": t0, "mode": spec.mode, "steps": steps,
-              "known_inputs": known_inputs}
+    g.layout = Layout(robots=R, steps={k: tuple(int(s) for s in v) for k, v in steps.items()}, spec=spec,
+                      horizon=N, t0=t0, mode=spec.mode, known_inputs=known_inputs)
 
     refs = []
     for i in range(R):

@@ -20,8 +20,9 @@ from typing import Any
 
 import numpy as np
 
+from unigbp_bench.settings import SCHEDULES, GBPSettings
+
 MODES = ("tracking", "planning")
-SCHEDULES = ("sweep", "flood")
 MODEL_TYPES = ("double_integrator", "linear")
 REFERENCE_TYPES = ("circle", "line", "state")
 MIN_SIGMA = 1e-6  # precision <= 1e12: beyond it float64 message passing loses the weak directions
@@ -45,13 +46,8 @@ DEFAULTS: dict[str, Any] = {
     "noise.measurement_std": 0.01,
     "noise.process_std": 0.0,
     "noise.seed": 0,
-    "solver.schedule": "sweep",
-    "solver.max_iters": 2000,
-    "solver.tol": 1e-9,
-    "solver.damping": 0.0,
-    "solver.relinearise_every": 1,
-    "solver.relin_step": 0.5,
-    "solver.line_search": True,
+    # the [solver] table: GBPSettings is their one home
+    **{f"solver.{f.name}": f.default for f in dataclasses.fields(GBPSettings)},
 }
 
 
@@ -148,17 +144,8 @@ class Noise:
     seed: int
 
 
-@dataclass(frozen=True)
-class SolverSettings:
-    """GBP settings a spec may fix (CLI options override them)."""
-
-    schedule: str = "sweep"
-    max_iters: int = 2000
-    tol: float = 1e-9
-    damping: float = 0.0
-    relinearise_every: int = 1
-    relin_step: float = 0.5
-    line_search: bool = True
+#: The GBP settings a spec's ``[solver]`` table fixes (CLI options and keywords override them).
+SolverSettings = GBPSettings
 
 
 @dataclass(frozen=True)
@@ -402,7 +389,7 @@ _MODEL = {"type", "A", "B"}
 _WEIGHTS = {"Q", "R", "S", "sigma_start", "sigma_dynamics", "sigma_measurement", "sigma_reference",
             "sigma_reference_ends", "sigma_collision", "safety_radius", "robot_radius"}
 _NOISE = {"measurement_std", "process_std", "seed"}
-_SOLVER = {"schedule", "max_iters", "tol", "damping", "relinearise_every", "relin_step", "line_search"}
+_SOLVER = {f.name for f in dataclasses.fields(GBPSettings)}
 _ROBOT = {"start", "reference", "goal"}
 _REF_KEYS = {"circle": {"type", "center", "radius", "omega", "phase"},
              "line": {"type", "from", "to", "duration"},
@@ -489,23 +476,26 @@ def parse_spec(doc: dict, source: str = "<spec>") -> Spec:
     )
 
     sv = c.table(doc, "solver", _SOLVER)
-    damping = c.number(sv, "solver.damping", default=0.0, nonneg=True)
+    damping = c.number(sv, "solver.damping", default=DEFAULTS["solver.damping"], nonneg=True)
     if damping >= 1.0:
         c.fail("solver.damping", f"must be in [0, 1), got {damping:g}")
-    solver = SolverSettings(
-        schedule=c.choice(sv, "solver.schedule", SCHEDULES, default="sweep"),
+    relin_step = c.number(sv, "solver.relin_step", default=DEFAULTS["solver.relin_step"], positive=True)
+    if relin_step > 1.0:
+        c.fail("solver.relin_step", f"must be in (0, 1], got {relin_step:g}")
+    solver = GBPSettings(
+        schedule=c.choice(sv, "solver.schedule", SCHEDULES, default=DEFAULTS["solver.schedule"]),
         max_iters=c.integer(sv, "solver.max_iters", default=DEFAULTS["solver.max_iters"], minimum=1),
         tol=c.number(sv, "solver.tol", default=DEFAULTS["solver.tol"], positive=True),
         damping=damping,
-        relinearise_every=c.integer(sv, "solver.relinearise_every", default=1, minimum=1),
-        relin_step=c.number(sv, "solver.relin_step", default=DEFAULTS["solver.relin_step"], positive=True),
+        relinearise_every=c.integer(sv, "solver.relinearise_every", default=DEFAULTS["solver.relinearise_every"],
+                                    minimum=1),
+        relin_step=relin_step,
+        residual_tol=c.number(sv, "solver.residual_tol", default=DEFAULTS["solver.residual_tol"], positive=True),
     )
     if "line_search" in sv:
         if not isinstance(sv["line_search"], bool):
             c.fail("solver.line_search", f"expected true or false, got {_kind(sv['line_search'])}")
         solver = dataclasses.replace(solver, line_search=sv["line_search"])
-    if solver.relin_step > 1.0:
-        c.fail("solver.relin_step", f"must be in (0, 1], got {solver.relin_step:g}")
 
     if "robots" not in doc:
         c.fail("robots", "missing: give at least one [[robots]] table")

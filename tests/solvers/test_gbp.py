@@ -155,3 +155,154 @@ def test_damping_keeps_the_fixed_point():
     sol = solve_gbp(g, schedule="flood", damping=0.6, tol=1e-12, max_iters=3000)
     assert sol.converged and sol.iterations > 20
     assert max_dev(sol.values, ref.values) < 1e-8
+
+
+# --- the second-generation engine: schedules, stiff numerics, the verdict ---------------------------
+
+
+@pytest.mark.parametrize("name", ["exp2", "exp3"])
+@pytest.mark.parametrize("schedule", ["cluster", "robots"])
+def test_chain_schedules_reach_the_gtsam_solution_on_collision_specs(name, schedule):
+    g = ub.compile_spec(ub.load_spec(name))
+    ref = solve_gtsam(g, covariances=False)
+    sol = solve_gbp(g, schedule=schedule, covariances=False)
+    assert sol.converged and sol.residual < 1e-8
+    assert max_dev(sol.stack("x")[..., :2], ref.stack("x")[..., :2]) < 1e-5
+    assert abs(g.energy(sol.values) - g.energy(ref.values)) < 1e-8 * g.energy(ref.values)
+    if schedule == "cluster":  # Gauss-Newton on an exact inner solve: as many steps as GTSAM's, about
+        assert sol.iterations <= 2 * ref.iterations + 5
+
+
+def test_cluster_covariances_are_exact_on_a_loopy_graph():
+    """Robots of one step as one node: a junction tree, so even the loopy graph's variances are exact
+    (the per-robot schedule, loopy BP, gets exact means but not exact variances on the same graph)."""
+    spec = ub.load_spec("exp3")
+    g0 = ub.compile_spec(spec)
+    g = g0.linearised(solve_gtsam(g0, covariances=False).values)  # the hinge frozen: linear and loopy
+    assert not g.is_tree()
+    ref = solve_gtsam(g)
+    cl = solve_gbp(g, schedule="cluster")
+    assert cl.iterations == 1 and cl.converged
+    assert max_dev(cl.values, ref.values) < 1e-8
+    assert cov_dev(cl, ref) < 1e-8
+    rb = solve_gbp(g, schedule="robots", tol=1e-12, max_iters=5000)
+    X = g.ids("x").ravel()
+    var_rb = np.array([np.trace(rb.cov[v]) for v in X])
+    var_ref = np.array([np.trace(ref.cov[v]) for v in X])
+    assert max_dev(rb.values, ref.values) < 1e-8
+    assert np.max(np.abs(var_rb / var_ref - 1)) > 1e-5
+
+
+def scalar_lqr_graph(sigma_dynamics: float, N: int = 30) -> Graph:
+    """GTSAM's scalar LQR example with soft dynamics: x_{k+1} = x_k + 0.1 u_k, x_0 = 1, Q = R = 1."""
+    g = Graph()
+    X = [g.add_variable(0, "x", k, 1) for k in range(N + 1)]
+    U = [g.add_variable(0, "u", k, 1) for k in range(N)]
+    g.add_batch(fac.start(1), [X[0]], 1e6 * np.eye(1), b=np.array([[1.0]]))
+    g.add_batch(fac.dynamics(np.eye(1), np.array([[0.1]])), np.stack([X[:-1], U, X[1:]], axis=1),
+                sigma_dynamics ** -2 * np.eye(1), b=np.zeros((N, 1)))
+    g.add_batch(fac.effort(1), U, np.eye(1), b=np.zeros((N, 1)))
+    g.add_batch(fac.tracking(1), X, np.eye(1), b=np.zeros((N + 1, 1)))
+    return g
+
+
+def whitened_lstsq(g: Graph) -> np.ndarray:
+    """The exact MAP, well conditioned: least squares (QR/SVD) on the whitened Jacobian, never the
+    normal equations (whose condition number is the square)."""
+    o = g.offsets
+    rows, rhs = [], []
+    for b in g.batches:
+        U = np.swapaxes(np.linalg.cholesky(b.W), 1, 2)
+        Js = b.template.jacobians([np.zeros((len(b), d)) for d in b.template.dims], b.params)
+        for f in range(len(b)):
+            r = np.zeros((b.template.dim, o[-1]))
+            for j, v in enumerate(b.var_ids[f]):
+                r[:, o[v]:o[v + 1]] = U[f] @ Js[j][f]
+            rows.append(r)
+            rhs.append(U[f] @ b.params["b"][f])
+    return np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
+
+
+@pytest.mark.parametrize("sigma_dynamics", [1e-4, 1e-5, 1e-6])
+@pytest.mark.parametrize("schedule", ["sweep", "cluster", "flood"])
+def test_stiff_dynamics_give_the_exact_map(sigma_dynamics, schedule):
+    g = scalar_lqr_graph(sigma_dynamics)
+    exact = whitened_lstsq(g)
+    u = g.ids("u").ravel()
+    sol = solve_gbp(g, schedule=schedule, covariances=False, max_iters=3000)
+    assert sol.converged and sol.residual < 1e-12
+    assert max_dev(sol.values[u], exact[u]) < 1e-8 * np.max(np.abs(exact[u]))
+    gt = solve_gtsam(g, covariances=False)  # QR elimination: GTSAM's Cholesky refuses this graph
+    assert max_dev(gt.values[u], exact[u]) < 1e-8 * np.max(np.abs(exact[u]))
+
+
+def test_stiff_exp1_spec_file_solves_with_both_solvers(tmp_path):
+    from unigbp_bench.studies import shipped_specs
+
+    text = shipped_specs()["exp1"].read_text()
+    assert "sigma_dynamics = 1e-2" in text
+    path = tmp_path / "exp1_stiff.toml"
+    path.write_text(text.replace("sigma_dynamics = 1e-2", "sigma_dynamics = 1e-6"))
+    spec = ub.load_spec(path)
+    assert spec.weights.sigma_dynamics == 1e-6
+    g = ub.compile_spec(spec)
+    gbp, gt = ub.solve(g, solver="gbp", covariances=False), ub.solve(g, solver="gtsam", covariances=False)
+    assert gbp.converged and gt.converged
+    u_gbp, u_gt = gbp.stack("u"), gt.stack("u")
+    assert max_dev(u_gbp, u_gt) < 1e-6 * np.max(np.abs(u_gt))
+    assert max_dev(gbp.stack("x"), gt.stack("x")) < 1e-8
+
+
+class _StaleDynamics(GBP):
+    """A broken engine: flooding never updates the dynamics factors' messages. The means settle
+    (nothing changes any more), at a point that is not the MAP: a wrong fixed point."""
+
+    def _messages(self, eb, sel=slice(None)):
+        if self.graph.batches[eb.index].name != "dynamics":
+            super()._messages(eb, sel)
+
+
+def test_a_wrong_fixed_point_is_reported_unconverged_with_its_residual():
+    g = ub.compile_spec(random_spec(np.random.default_rng(5), robots=1, mode="tracking", horizon=8))
+    ref = solve_gtsam(g, covariances=False)
+    sol = _StaleDynamics(g).solve(schedule="flood", tol=1e-12, max_iters=200, covariances=False)
+    assert sol.final_change < 1e-12, "the means did settle"
+    assert max_dev(sol.values, ref.values) > 1e-3, "... at a wrong point"
+    assert not sol.converged and sol.residual > 1e-4
+    good = solve_gbp(g, schedule="flood", tol=1e-12, max_iters=200, covariances=False)
+    assert good.converged and good.residual < 1e-10
+
+
+def test_the_residual_is_first_order_optimality():
+    """At the exact MAP the residual is rounding-sized; moved off it by eps, it grows like eps."""
+    g = ub.compile_spec(random_spec(np.random.default_rng(2), robots=2, mode="planning", horizon=10))
+    e = GBP(g)
+    e.solve(covariances=False)
+    assert e.residual() < 1e-13
+    e.means[e.active] += 1e-4
+    assert 1e-8 < e.residual() < 1e-2
+
+
+@pytest.mark.parametrize("schedule", ["sweep", "cluster"])
+def test_one_exact_pass_on_trees(schedule):
+    spec = random_spec(np.random.default_rng(9), robots=3, mode="planning", horizon=30)
+    g = ub.compile_spec(spec, collisions=False)
+    ref = solve_gtsam(g)
+    sol = solve_gbp(g, schedule=schedule)
+    assert sol.iterations == 1 and sol.converged
+    assert max_dev(sol.values, ref.values) < 1e-9
+    assert cov_dev(sol, ref) < 1e-9
+
+
+def test_chain_schedules_refuse_a_graph_without_chains():
+    """Two non-leaf variables of one robot at one step: no chain in time; flooding still solves it."""
+    g = Graph()
+    a, b = g.add_variable(0, "x", 0, 1), g.add_variable(0, "r", 0, 1)
+    g.add_batch(fac.LinearTemplate("prior", ("x",), (np.eye(1),)), [a, b], 1.0, b=np.array([[1.0], [3.0]]))
+    diff = fac.LinearTemplate("diff", ("x", "r"), (np.eye(1), -np.eye(1)))
+    g.add_batch(diff, [(a, b), (a, b)], 1.0, b=np.zeros((2, 1)))
+    for schedule in ("sweep", "cluster"):
+        with pytest.raises(ValueError, match="flood"):
+            solve_gbp(g, schedule=schedule)
+    H, rhs = g.linearised_system(np.zeros(2))
+    assert max_dev(solve_gbp(g, schedule="flood", tol=1e-13).values, np.linalg.solve(H, rhs)) < 1e-10

@@ -236,3 +236,16 @@ def upper_inverse(R: np.ndarray) -> np.ndarray:
     ok = diag > RTOL * np.maximum(diag.max(axis=-1, keepdims=True), 1e-300)
     Rs = np.where(ok[..., :, None], R, 0.0) + np.where(ok, 0.0, 1.0)[..., :, None] * np.eye(n)
     return np.linalg.solve(Rs, np.broadcast_to(np.eye(n), R.shape))
+
+
+@njit(cache=True)
+def solve_upper_batch(R, b):
+    """x with R[f] x[f] = b[f] for a batch of upper-triangular R (F, n, n); zero pivots give 0."""
+    F, n = b.shape
+    x = np.zeros((F, n))
+    M = np.zeros((n, n + 1))
+    for f in range(F):
+        M[:, :n] = R[f]
+        M[:, n] = b[f]
+        _solve_upper(M, 0, n, x[f])
+    return x

@@ -59,8 +59,8 @@ import scipy.sparse as sp
 
 from unigbp_bench.graph import Covariances, Graph, Solution
 from unigbp_bench.settings import GBPSettings
-from unigbp_bench.solvers.chain import chain_pass, psd_sqrt_batch, triangularise_batch, upper_inverse
-from unigbp_bench.solvers.linalg import RTOL, eliminate, psd_solve
+from unigbp_bench.solvers.chain import chain_pass, psd_sqrt_batch, solve_upper_batch, triangularise_batch, upper_inverse
+from unigbp_bench.solvers.linalg import RTOL, eliminate, psd_solve, scatter_add
 
 CHAIN_SCHEDULES = ("sweep", "robots")
 
@@ -186,7 +186,9 @@ class GBP:
         self._chains = self._cluster = None
         self.nonlinear = any(not b.template.linear for b in graph.batches)
         for b in graph.batches:
-            stiff = float(np.max(np.linalg.eigvalsh(b.W))) if len(b) else 0.0
+            W = b.W[:1] if b.W.strides[0] == 0 else b.W  # one matrix broadcast to the batch: check it once
+            bound = float(np.max(np.sum(np.abs(W), axis=2))) if len(b) else 0.0  # Gershgorin: >= max eigenvalue
+            stiff = float(np.max(np.linalg.eigvalsh(W))) if bound > MAX_PRECISION else bound
             if stiff > MAX_PRECISION * (1 + 1e-9):
                 raise GBPDivergence(0, f"factor '{b.name}' has precision {stiff:.3g} > {MAX_PRECISION:g}, beyond the "
                                     "range float64 message passing is checked for",
@@ -211,13 +213,12 @@ class GBP:
             if t.arity == 1 and t.linear:
                 A, c = whitened_rows(graph, b, x0)
                 d = t.dims[0]
-                np.add.at(self.unary_lam[:, :d, :d], b.var_ids[:, 0], np.swapaxes(A, 1, 2) @ A)
-                np.add.at(self.unary_eta[:, :d], b.var_ids[:, 0], np.einsum("fdk,fd->fk", A, c))
+                self.unary_lam[:, :d, :d] += scatter_add(V, b.var_ids[:, 0], np.swapaxes(A, 1, 2) @ A)
+                self.unary_eta[:, :d] += scatter_add(V, b.var_ids[:, 0], np.einsum("fdk,fd->fk", A, c))
             else:
                 multi.append(bi)
-        uses = np.zeros(V, dtype=np.int64)
-        for bi in multi:
-            np.add.at(uses, graph.batches[bi].var_ids.ravel(), 1)
+        uses = np.bincount(np.concatenate([graph.batches[bi].var_ids.ravel() for bi in multi] or [[]]).astype(np.int64),
+                           minlength=V)
         self.is_leaf = np.zeros(V, dtype=bool)
         self.absorbed: list[_Absorbed] = []
         self.batches: list[_Batch] = []
@@ -246,18 +247,11 @@ class GBP:
             self.batches.append(eb)
 
         self.n_slots = n_slots
+        self._messages_sent = False
         self.msg_eta = np.zeros((n_slots, Dv))
         self.msg_lam = np.zeros((n_slots, Dv, Dv))
         self._chains = self._find_chains()  # marks the chain batches
         self.cross = [eb for eb in self.batches if not eb.chain]
-        slot_var = np.zeros(n_slots, dtype=np.int64)
-        cross_slot = np.zeros(n_slots, dtype=bool)
-        for eb in self.batches:
-            slot_var[eb.slots.ravel()] = eb.ids.ravel()
-            cross_slot[eb.slots.ravel()] = not eb.chain
-        self.incidence = sp.csr_matrix((np.ones(n_slots), (slot_var, np.arange(n_slots))), shape=(V, n_slots))
-        self.incidence_cross = sp.csr_matrix((cross_slot.astype(float), (slot_var, np.arange(n_slots))),
-                                             shape=(V, n_slots))
         self.active = self.real & ~self.is_leaf[:, None]  # coordinates the messages determine
         self.means = self._init_padded(x0)
         self.lin_point = self.means.copy()  # where the nonlinear factors are linearised
@@ -279,16 +273,23 @@ class GBP:
     def _set_rows(self, eb: _Batch, A: np.ndarray, c: np.ndarray):
         """Store a batch's whitened rows and its joint in canonical form (real coordinates)."""
         eb.A, eb.c = A, c
-        At = np.swapaxes(A, 1, 2)
-        eb.L, eb.e = At @ A, np.einsum("fkd,fd->fk", At, c)
-        eb.Lp = eb.ep = None  # the padded copies are made when flooding needs them
+        eb.L = eb.e = eb.Lp = eb.ep = None  # the canonical and padded forms are made when needed
         if eb.chain:
             for ch in (self._chains, self._cluster):
                 if ch is not None:
                     self._place_rows(ch, eb)
 
+    @staticmethod
+    def _joint(eb: _Batch):
+        """The batch's joint in canonical form, Lambda_f = A^T A and eta_f = A^T c (real coordinates)."""
+        if eb.L is None:
+            At = np.swapaxes(eb.A, 1, 2)
+            eb.L, eb.e = At @ eb.A, np.einsum("fkd,fd->fk", At, eb.c)
+        return eb.L, eb.e
+
     def _padded(self, eb: _Batch):
         if eb.Lp is None:
+            self._joint(eb)
             F, k = eb.ids.shape
             D = k * self.Dv
             Lpad = np.zeros((F, D, D))
@@ -354,19 +355,24 @@ class GBP:
         return ch
 
     def _place_rows(self, ch: _Chains, eb: _Batch):
+        """Copy a chain batch's rows into the chain system (node order: earlier step first)."""
         for pb, c, k, a, first, swap in ch.place:
             if pb is not eb:
                 continue
             nv, n = ch.nv, ch.n
             d = eb.A.shape[1]
-            left = np.where(swap[:, None, None], eb.A[:, :, nv:], eb.A[:, :, :nv])
-            right = np.where(swap[:, None, None], eb.A[:, :, :nv], eb.A[:, :, nv:])
-            r0 = first + a * d  # (F,) first row of each factor
-            rr = r0[:, None] + np.arange(d)  # (F, d)
-            cl = a[:, None] * nv + np.arange(nv)  # (F, nv)
-            ch.rows[c[:, None, None], k[:, None, None], rr[:, :, None], cl[:, None, :]] = left
-            ch.rows[c[:, None, None], k[:, None, None], rr[:, :, None], n + cl[:, None, :]] = right
-            ch.rows[c[:, None], k[:, None], rr, 2 * n] = eb.c
+            A = eb.A
+            if swap.any():
+                A = np.where(swap[:, None, None], np.concatenate([A[:, :, nv:], A[:, :, :nv]], axis=2), A)
+            C, T = ch.rows.shape[:2]
+            flat = ch.rows.reshape(C * T, *ch.rows.shape[2:])  # a view
+            edge = c * T + k
+            for av in np.unique(a):  # the sub-block of a stacked node (one value per robot chain)
+                sel = slice(None) if ch.vids.shape[2] == 1 else a == av
+                r0, c0 = first + av * d, av * nv
+                flat[edge[sel], r0:r0 + d, c0:c0 + nv] = A[sel, :, :nv]
+                flat[edge[sel], r0:r0 + d, n + c0:n + c0 + nv] = A[sel, :, nv:]
+                flat[edge[sel], r0:r0 + d, 2 * n] = eb.c[sel]
 
     def _cluster_chains(self) -> _Chains:
         """One chain whose node k stacks every robot's state of step k (the ``cluster`` schedule)."""
@@ -414,8 +420,9 @@ class GBP:
                 j = ab.keep[0]
                 dk = dims[j]
                 At = np.swapaxes(A, 1, 2)
-                np.add.at(self.prior_lam[:, :dk, :dk], b.var_ids[:, j], At @ A)
-                np.add.at(self.prior_eta[:, :dk], b.var_ids[:, j], np.einsum("fkd,fd->fk", At, c))
+                V = self.graph.n_variables
+                self.prior_lam[:, :dk, :dk] += scatter_add(V, b.var_ids[:, j], At @ A)
+                self.prior_eta[:, :dk] += scatter_add(V, b.var_ids[:, j], np.einsum("fkd,fd->fk", At, c))
             else:
                 self._set_rows(ab.batch, np.ascontiguousarray(A), np.ascontiguousarray(c))
         self._beliefs_from_messages()
@@ -430,9 +437,26 @@ class GBP:
         return padded[self.real]
 
     # --- message passing -----------------------------------------------------------------
-    def _beliefs_from_messages(self, incidence=None):
+    def _incidence(self, cross_only: bool = False):
+        """(V, S) sparse incidence of message slots on variables (all slots, or the cross factors')."""
+        key = "_inc_cross" if cross_only else "_inc_all"
+        if getattr(self, key, None) is None:
+            slot_var = np.zeros(self.n_slots, dtype=np.int64)
+            use = np.zeros(self.n_slots)
+            for eb in self.batches:
+                slot_var[eb.slots.ravel()] = eb.ids.ravel()
+                use[eb.slots.ravel()] = 0.0 if (cross_only and eb.chain) else 1.0
+            S = self.n_slots
+            setattr(self, key, sp.csr_matrix((use, (slot_var, np.arange(S))), shape=(self.graph.n_variables, S)))
+        return getattr(self, key)
+
+    def _beliefs_from_messages(self, cross_only: bool = False):
+        """Beliefs = priors + the incoming messages (of every factor, or of the cross factors only)."""
         S, Dv = self.n_slots, self.Dv
-        inc = self.incidence if incidence is None else incidence
+        if not self._messages_sent:
+            self.bel_lam, self.bel_eta = self.prior_lam.copy(), self.prior_eta.copy()
+            return
+        inc = self._incidence(cross_only)
         self.bel_lam = self.prior_lam + (inc @ self.msg_lam.reshape(S, Dv * Dv)).reshape(-1, Dv, Dv)
         self.bel_eta = self.prior_eta + inc @ self.msg_eta
 
@@ -460,6 +484,7 @@ class GBP:
             new_lam = (1 - beta) * new_lam + beta * old_lam
         self.msg_eta[slots] = new_eta
         self.msg_lam[slots] = new_lam
+        self._messages_sent = True
 
     def iterate_flood(self):
         """One synchronous iteration: every message from the previous beliefs; returns the means."""
@@ -499,7 +524,7 @@ class GBP:
         """Internal step (every robot's chain, exactly) then external step (cross messages)."""
         ch = self._chains
         if self.cross:
-            self._beliefs_from_messages(self.incidence_cross)
+            self._beliefs_from_messages(cross_only=True)
             prior_lam, prior_eta = self.bel_lam, self.bel_eta  # priors + the cross factors' messages
         else:
             prior_lam, prior_eta = self.prior_lam, self.prior_eta
@@ -522,6 +547,7 @@ class GBP:
             ulam[:, :, a * nv:(a + 1) * nv, a * nv:(a + 1) * nv] = self.prior_lam[ids][..., :nv, :nv]
             ueta[:, :, a * nv:(a + 1) * nv] = self.prior_eta[ids][..., :nv]
         for eb, (k, sub) in zip(self.cross, ch.cross_place, strict=True):
+            self._joint(eb)
             for i in range(2):
                 ri = sub[:, i, None] * nv + np.arange(nv)
                 np.add.at(ueta, (0, k[:, None], ri), eb.e[:, i * nv:(i + 1) * nv])
@@ -637,6 +663,7 @@ class GBP:
             dst, src = np.concatenate(dst), np.concatenate(src)
             self.msg_eta[dst] = prev.msg_eta[src]
             self.msg_lam[dst] = prev.msg_lam[src]
+            self._messages_sent = True
         pg, g = prev.graph, self.graph
         kind = np.asarray(g.kind)
         old = np.array([pg._index.get((r, k, s + shift), -1) for r, k, s in
@@ -691,8 +718,8 @@ class GBP:
             sf = np.einsum("fij,fi->fj", np.abs(eb.A), size)
             pos = 0
             for p, d in enumerate(eb.dims):
-                np.add.at(g[:, :d], eb.ids[:, p], gf[:, pos:pos + d])
-                np.add.at(s[:, :d], eb.ids[:, p], sf[:, pos:pos + d])
+                g[:, :d] += scatter_add(len(g), eb.ids[:, p], gf[:, pos:pos + d])
+                s[:, :d] += scatter_add(len(s), eb.ids[:, p], sf[:, pos:pos + d])
                 pos += d
         ratio = np.abs(g)[self.active] / np.maximum(s[self.active], np.finfo(float).tiny)
         return float(ratio.max()) if ratio.size else 0.0
@@ -709,10 +736,11 @@ class GBP:
             keep_ids = b.var_ids[:, ab.keep]
             mu_rest = np.concatenate([self.means[keep_ids[:, p], :dims[j]] for p, j in enumerate(ab.keep)], axis=1)
             Rll, H, d = ab.cond[:, :, :dl], ab.cond[:, :, dl:-1], ab.cond[:, :, -1]
-            Rinv = upper_inverse(Rll)
             leaf = b.var_ids[:, ab.leaf]
-            self.means[leaf, :dl] = np.einsum("fij,fj->fi", Rinv, d - np.einsum("fij,fj->fi", H, mu_rest))
+            self.means[leaf, :dl] = solve_upper_batch(np.ascontiguousarray(Rll),
+                                                      d - np.einsum("fij,fj->fi", H, mu_rest))
             if covariances:
+                Rinv = upper_inverse(Rll)
                 S = self._joint_cov(keep_ids, ab)
                 inner = np.eye(dl) + H @ S @ np.swapaxes(H, 1, 2)
                 cov = Rinv @ inner @ np.swapaxes(Rinv, 1, 2)
@@ -730,7 +758,7 @@ class GBP:
         if sched in CHAIN_SCHEDULES + ("cluster",) and eb.chain:
             ch = self._chains if sched in CHAIN_SCHEDULES else self._cluster
             return self._pair_cov(ch, eb)
-        M = eb.L.copy()
+        M = self._joint(eb)[0].copy()
         pos = 0
         for p, d in enumerate(eb.dims):
             inc = self.bel_lam[eb.ids[:, p], :d, :d] - self.msg_lam[eb.slots[:, p], :d, :d]

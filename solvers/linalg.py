@@ -95,3 +95,17 @@ def psd_solve(M: np.ndarray, h: np.ndarray, rtol: float = RTOL):
     for p in range(D - 1, -1, -1):
         x[:, p] = h[:, p] * dinv[:, p] - np.einsum("fq,fq->f", L[:, p + 1:, p], x[:, p + 1:])
     return x, informed, indefinite
+
+
+def scatter_add(n_rows: int, ids: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Sums of ``values`` (F, ...) grouped by row ``ids`` (F,), as an (n_rows, ...) array.
+
+    The batched form of ``np.add.at(out, ids, values)``: one ``np.bincount`` per matrix entry (the
+    loop is over the tiny trailing dimensions, never over factors).
+    """
+    ids = np.asarray(ids, dtype=np.int64).ravel()
+    flat = np.asarray(values, dtype=np.float64).reshape(ids.size, -1)
+    out = np.empty((n_rows, flat.shape[1]))
+    for j in range(flat.shape[1]):
+        out[:, j] = np.bincount(ids, weights=flat[:, j], minlength=n_rows)
+    return out.reshape(n_rows, *np.shape(values)[1:])

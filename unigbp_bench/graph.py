@@ -120,6 +120,7 @@ class Graph:
     layout: Layout | None = None
     _index: dict = field(default_factory=dict)
     _offsets: np.ndarray | None = field(default=None, repr=False)
+    _init: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def spec(self) -> Spec | None:
@@ -151,7 +152,7 @@ class Graph:
             raise ValueError(f"variable {key} exists already")
         vid = len(self.dim)
         self._index[key] = vid
-        self._offsets = None
+        self._offsets = self._init = None
         self.robot.append(robot)
         self.kind.append(kind)
         self.step.append(step)
@@ -197,7 +198,12 @@ class Graph:
 
     @property
     def init(self) -> np.ndarray:
-        return np.concatenate(self.init_parts) if self.init_parts else np.zeros(0)
+        """(total_dim,) initial values, stacked (computed once, read-only)."""
+        if self._init is None or self._init.size != self.offsets[-1]:
+            v = np.concatenate(self.init_parts) if self.init_parts else np.zeros(0)
+            v.setflags(write=False)
+            self._init = v
+        return self._init
 
     def block(self, values: np.ndarray, vid: int) -> np.ndarray:
         o = self.offsets

@@ -22,7 +22,7 @@ from tqdm import tqdm
 from unigbp_bench import tables
 from unigbp_bench.graph import compile_spec, near_pairs, seed_trajectory
 from unigbp_bench.io import atomic_savefig, atomic_write_text
-from unigbp_bench.solvers.gbp import GBP
+from unigbp_bench.solvers.gbp import GBP, solve_gbp
 from unigbp_bench.solvers.gtsam_backend import solve_gtsam
 from unigbp_bench.spec import load_spec, parse_spec
 
@@ -39,63 +39,94 @@ def _median(fn, repeats: int, warmup: int = 1):
     return float(np.median(times)), out
 
 
-def _gbp(graph, schedule="sweep", tol=1e-8, max_iters=5000):
-    return GBP(graph).solve(schedule=schedule, tol=tol, max_iters=max_iters, covariances=False)
+def _gbp(graph, schedule="sweep", tol=1e-8, max_iters=5000, damping=0.0):
+    return solve_gbp(graph, schedule=schedule, tol=tol, max_iters=max_iters, damping=damping, covariances=False)
 
 
 def _flood_iteration(graph, repeats: int) -> float:
     engine = GBP(graph)
     engine.iterate_flood()
-
-    def one():
-        engine.iterate_flood()
-        engine.belief_means()
-
-    return _median(one, repeats, warmup=1)[0]
+    return _median(engine.iterate_flood, repeats, warmup=1)[0]
 
 
 def _dev(a, b) -> float:
     return float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
 
 
-def _case(cid, graph, gbp_s, gtsam_s, iters, dev, **extra) -> dict:
-    return {"id": cid, "factors": graph.n_factors, "variables": graph.n_variables, "gbp_seconds": gbp_s,
-            "gtsam_seconds": gtsam_s, "ratio": None if gtsam_s is None else gbp_s / gtsam_s,
-            "iterations": iters, "max_abs_deviation": dev, **extra}
+def _compare(graph, schedules: dict, repeats: int, positions_only: bool = False) -> dict:
+    """GBP with each schedule against GTSAM on one graph, in one process.
+
+    ``schedules`` maps a schedule name to its keywords (tol, damping, ...). Every time is build + solve
+    (median). Ratios against GTSAM's build + optimize (``ratio``) and optimize alone
+    (``ratio_optimize``); the best schedule is the fastest that converged to GTSAM's answer (1e-5).
+    """
+    t_gt, ref = _median(lambda: solve_gtsam(graph, covariances=False), repeats)
+    t_opt = float(ref.phases["optimize"])
+    rows = {}
+    for name, kw in schedules.items():
+        kw = dict(kw)
+        again = kw.pop("repeat", True)  # slow schedules are timed once, without a warm-up
+        t, sol = _median(lambda kw=kw: _gbp(graph, **kw), repeats if again else 1, warmup=1 if again else 0)
+        a, b = (sol.stack("x")[..., :2], ref.stack("x")[..., :2]) if positions_only else (sol.values, ref.values)
+        rows[kw.get("schedule", name)] = {
+            "seconds": t, "ratio": t / t_gt, "ratio_optimize": t / t_opt, "iterations": sol.iterations,
+            "converged": sol.converged, "residual": sol.residual, "max_abs_deviation": _dev(a, b),
+            "phases": sol.phases}
+    ok = {k: v for k, v in rows.items() if v["converged"] and v["max_abs_deviation"] < 1e-5}
+    best = min(ok, key=lambda k: ok[k]["seconds"]) if ok else min(rows, key=lambda k: rows[k]["seconds"])
+    b = rows[best]
+    return {"factors": graph.n_factors, "variables": graph.n_variables, "gbp_seconds": b["seconds"],
+            "gtsam_seconds": t_gt, "gtsam_optimize_seconds": t_opt, "ratio": b["ratio"],
+            "ratio_optimize": b["ratio_optimize"], "iterations": b["iterations"],
+            "max_abs_deviation": b["max_abs_deviation"], "best_schedule": best, "schedules": rows,
+            "gtsam_phases": ref.phases}
+
+
+def _schedules(tol: float, flood: bool = True, flood_damping: float = 0.0) -> dict:
+    out = {"sweep": {"schedule": "sweep", "tol": tol}, "cluster": {"schedule": "cluster", "tol": tol}}
+    if flood:
+        out["flood"] = {"schedule": "flood", "tol": tol, "damping": flood_damping, "repeat": False}
+    return out
 
 
 def linear_case(repeats: int) -> dict:
     spec = load_spec("exp1")  # 2 robots, dt = 0.1, N = 200, tracking
     t_ir, g = _median(lambda: compile_spec(spec), repeats)
-    t_gbp, sol = _median(lambda: _gbp(g), repeats)
-    t_gt, ref = _median(lambda: solve_gtsam(g, covariances=False), repeats)
     flood = _flood_iteration(g, 5 * repeats)
-    return _case("linear-200", g, t_gbp, t_gt, sol.iterations, _dev(sol.values, ref.values),
-                 ir_compile_seconds=t_ir, flood_seconds_per_iteration=flood,
-                 flood_us_per_factor_iteration=1e6 * flood / g.n_factors,
-                 targets="ratio <= 1.0; flood <= 1 us per factor-iteration")
+    return {"id": "linear-200", **_compare(g, _schedules(1e-8), repeats), "ir_compile_seconds": t_ir,
+            "flood_seconds_per_iteration": flood, "flood_us_per_factor_iteration": 1e6 * flood / g.n_factors,
+            "targets": "ratio <= 0.25 (best schedule, build + optimize); flood <= 1 us per factor-iteration"}
 
 
 def paper_case(repeats: int) -> dict:
     spec = dataclasses.replace(load_spec("exp1"), dt=0.01, horizon=2000)  # the public code's size
     g = compile_spec(spec)
     flood = _flood_iteration(g, repeats)
-    t_gbp, sol = _median(lambda: _gbp(g, tol=1e-6), max(1, repeats // 2), warmup=0)
-    t_gt, ref = _median(lambda: solve_gtsam(g, covariances=False), repeats)
-    return _case("paper-2000", g, t_gbp, t_gt, sol.iterations, _dev(sol.values, ref.values),
-                 flood_seconds_per_iteration=flood, flood_us_per_factor_iteration=1e6 * flood / g.n_factors,
-                 speedup_vs_public_code_iteration=5.5 / flood,
-                 targets="one flood iteration <= 10 ms (public code: 5.5 s); sweep time to 1e-6 reported")
+    # flooding a 2000-step chain to convergence takes more than 2000 iterations: its time per iteration only
+    return {"id": "paper-2000", **_compare(g, _schedules(1e-6, flood=False), repeats),
+            "flood_seconds_per_iteration": flood, "flood_us_per_factor_iteration": 1e6 * flood / g.n_factors,
+            "speedup_vs_public_code_iteration": 5.5 / flood,
+            "targets": "ratio <= 0.15 (best schedule); one flood iteration <= 10 ms (public code: 5.5 s)"}
 
 
 def collision_case(repeats: int) -> dict:
-    g = compile_spec(load_spec("exp3"))  # crossing lines, collision factors, N = 200
-    t_gbp, sol = _median(lambda: _gbp(g, tol=1e-9), max(1, repeats // 2), warmup=0)
-    t_gt, ref = _median(lambda: solve_gtsam(g, covariances=False), repeats)
-    dev = _dev(sol.stack("x")[..., :2], ref.stack("x")[..., :2])
-    return _case("collision-200", g, t_gbp, t_gt, sol.iterations, dev, gbp_converged=sol.converged,
-                 min_distance_gbp=sol.min_distance(), min_distance_gtsam=ref.min_distance(),
-                 targets="ratio <= 1.0, positions to 1e-5")
+    spec = load_spec("exp3")  # crossing lines, collision factors, N = 200
+    g = compile_spec(spec)
+    case = _compare(g, _schedules(1e-9, flood_damping=0.5), max(1, repeats // 2), positions_only=True)
+    return {"id": "collision-200", **case, "min_distance_gtsam": solve_gtsam(g, covariances=False).min_distance(),
+            "targets": "ratio <= 0.5 (best schedule), positions to 1e-5"}
+
+
+def stiff_case(repeats: int) -> dict:
+    """exp1 with sigma_dynamics = 1e-6 (precision 1e12 next to unit weights)."""
+    spec = load_spec("exp1")
+    spec = dataclasses.replace(spec, weights=dataclasses.replace(spec.weights, sigma_dynamics=1e-6))
+    g = compile_spec(spec)
+    case = _compare(g, _schedules(1e-8, flood=False), repeats)
+    gt = solve_gtsam(g, covariances=False)
+    u_gbp = _gbp(g, schedule=case["best_schedule"]).stack("u")
+    return {"id": "stiff-exp1", **case, "u_max_abs_deviation": _dev(u_gbp, gt.stack("u")),
+            "targets": "both solve it; inputs agree"}
 
 
 def closed_loop_case() -> dict:
@@ -108,6 +139,7 @@ def closed_loop_case() -> dict:
     g = compile_spec(spec, horizon=50)
     return {"id": "closed-loop-exp1", "factors": g.n_factors, "variables": g.n_variables, "gbp_seconds": wall,
             "gtsam_seconds": None, "ratio": None, "iterations": run.gbp_iterations, "max_abs_deviation": None,
+            "best_schedule": spec.solver.schedule,
             "seconds_per_control_step": run.seconds_per_step,
             "targets": "whole 20 s run (200 steps, receding N = 50, converged each step) <= 5 s"}
 
@@ -155,6 +187,7 @@ def scale_case(robot_counts, repeats: int) -> dict:
     last = rows[-1]
     return {"id": "scale", "factors": last["factors"], "variables": None, "gbp_seconds": last["seconds_per_iteration"],
             "gtsam_seconds": None, "ratio": None, "iterations": None, "max_abs_deviation": None,
+            "best_schedule": "flood",
             "loglog_slope": slope, "rows": rows,
             "targets": "slope <= 1.15; 128 robots <= 50 ms per iteration"}
 
@@ -179,7 +212,6 @@ def profile_flood(horizon: int = 2000) -> list[dict]:
     prof.enable()
     for _ in range(5):
         engine.iterate_flood()
-        engine.belief_means()
     prof.disable()
     st = pstats.Stats(prof, stream=io.StringIO())
     total = sum(v[2] for v in st.stats.values())
@@ -207,7 +239,8 @@ def _figure(sweep: list[dict], path: Path):
 def run_bench(out: Path, quick: bool = False) -> int:
     repeats = 2 if quick else 5
     steps = [("linear-200", lambda: linear_case(repeats)), ("paper-2000", lambda: paper_case(repeats)),
-             ("collision-200", lambda: collision_case(repeats)), ("closed-loop-exp1", closed_loop_case),
+             ("collision-200", lambda: collision_case(repeats)), ("stiff-exp1", lambda: stiff_case(repeats)),
+             ("closed-loop-exp1", closed_loop_case),
              ("scale", lambda: scale_case((2, 8, 32) if quick else (2, 8, 32, 128), repeats))]
     if quick:
         steps = [s for s in steps if s[0] in ("linear-200", "scale")]
@@ -220,18 +253,35 @@ def run_bench(out: Path, quick: bool = False) -> int:
     out = Path(out)
     atomic_write_text(out / "bench.json", json.dumps(doc, indent=2))
     _figure(sweep, out / "bench.png")
-    rows = [{"case": c["id"], "factors": c["factors"], "gbp s": c["gbp_seconds"],
-             "gtsam s": "-" if c["gtsam_seconds"] is None else c["gtsam_seconds"],
-             "ratio": "-" if c["ratio"] is None else c["ratio"],
-             "iterations": "-" if c["iterations"] is None else c["iterations"],
-             "max abs dev": "-" if c["max_abs_deviation"] is None else c["max_abs_deviation"]} for c in cases]
+    rows = []
+    for c in cases:
+        for sched, r in (c.get("schedules") or {c["best_schedule"]: None}).items():
+            r = r or {"seconds": c["gbp_seconds"], "ratio": c["ratio"], "iterations": c["iterations"],
+                      "max_abs_deviation": c["max_abs_deviation"], "converged": None}
+            rows.append({"case": c["id"], "schedule": sched + (" (best)" if sched == c["best_schedule"] and
+                                                              c.get("schedules") else ""),
+                         "factors": c["factors"], "gbp s": r["seconds"],
+                         "gtsam s (build + optimize)": "-" if c["gtsam_seconds"] is None else c["gtsam_seconds"],
+                         "ratio": "-" if r["ratio"] is None else r["ratio"],
+                         "gtsam optimize s": c.get("gtsam_optimize_seconds") or "-",
+                         "ratio to optimize": r.get("ratio_optimize") or "-",
+                         "iterations": "-" if r["iterations"] is None else r["iterations"],
+                         "converged": "-" if r["converged"] is None else ("yes" if r["converged"] else "NO"),
+                         "max abs dev": "-" if r["max_abs_deviation"] is None else r["max_abs_deviation"]})
     md = ["# unigbp-bench bench", "", tables.markdown(rows, digits=3), ""]
     for c in cases:
-        extra = {k: v for k, v in c.items() if k not in ("id", "rows") and k not in rows[0]}
+        extra = {k: v for k, v in c.items() if k not in ("id", "rows", "schedules", "phases", "gtsam_phases")
+                 and not isinstance(v, dict) and k not in ("factors", "variables", "gbp_seconds", "gtsam_seconds",
+                                                           "ratio", "iterations", "max_abs_deviation")}
         md.append(f"- `{c['id']}`: " + ", ".join(f"{k} = {v:.3g}" if isinstance(v, float) else f"{k} = {v}"
                                                   for k, v in extra.items() if v is not None))
         if "rows" in c:
             md += ["", tables.markdown(c["rows"], digits=3)]
+    phases = [{"case": c["id"], "schedule": k, **{f"gbp {p} s": v for p, v in r["phases"].items()},
+               **{f"gtsam {p} s": v for p, v in c["gtsam_phases"].items()}}
+              for c in cases if c.get("schedules") for k, r in c["schedules"].items()]
+    md += ["", "Per phase (seconds; GBP build = the engine's set-up from the IR, GTSAM build = its factors):", "",
+           tables.markdown(phases, digits=3)]
     md += ["", "Where a flood iteration spends its time:", "",
            tables.markdown(doc["profile_flood_paper_2000"], digits=2), "", "![time vs graph size](bench.png)"]
     atomic_write_text(out / "bench.md", "\n".join(md) + "\n")

@@ -16,8 +16,18 @@ def test_quick_bench_writes_every_field(tmp_path):
         assert {"id", "factors", "variables", "gbp_seconds", "gtsam_seconds", "ratio", "iterations",
                 "max_abs_deviation"} <= set(c)
     lin = doc["cases"][0]
-    assert lin["max_abs_deviation"] < 1e-8 and lin["ratio"] == lin["gbp_seconds"] / lin["gtsam_seconds"]
-    assert (tmp_path / "bench.png").stat().st_size > 0 and "bench.png" in (tmp_path / "bench.md").read_text()
+    assert set(lin["schedules"]) == {"sweep", "cluster", "flood"}
+    for name, row in lin["schedules"].items():  # every schedule reached GTSAM's answer on the tree
+        assert row["converged"] and row["max_abs_deviation"] < 1e-6, name
+        assert set(row["phases"]) == {"build", "iterate", "unpack"}
+    # one exact pass on a tree, for both chain schedules; flooding needs about the chain's diameter
+    assert lin["schedules"]["sweep"]["iterations"] == lin["schedules"]["cluster"]["iterations"] == 1
+    assert lin["schedules"]["flood"]["iterations"] > 100
+    assert lin["best_schedule"] in lin["schedules"] and lin["max_abs_deviation"] < 1e-8
+    assert set(lin["gtsam_phases"]) == {"build", "optimize", "unpack"}
+    assert 0 < lin["gtsam_optimize_seconds"] < lin["gtsam_seconds"]
+    md = (tmp_path / "bench.md").read_text()
+    assert (tmp_path / "bench.png").stat().st_size > 0 and "bench.png" in md and "ratio to optimize" in md
 
 
 def test_spatial_query_keeps_only_near_pairs():

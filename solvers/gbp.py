@@ -67,6 +67,9 @@ CHAIN_SCHEDULES = ("sweep", "robots")
 #: Line search: at most this many halvings of a step to a new linearisation point.
 HALVINGS = 10
 
+#: Settled iterations with a residual above tolerance after which the driver gives up (unconverged).
+STUCK = 20
+
 #: The stiffest precision the engine accepts (see ``unigbp_bench.spec.MIN_SIGMA``).
 MAX_PRECISION = 1e12
 
@@ -872,7 +875,7 @@ class GBP:
         relin_fraction = 1.0 if s.schedule == "cluster" else s.relin_step
         hint = ("damping 0.5 (--damping 0.5)" if s.damping < 0.5 else "more damping (--damping 0.8)") + \
             (", or the cluster schedule" if s.schedule != "cluster" else "")
-        history, converged, delta, it = [], False, np.inf, 0
+        history, converged, delta, it, stuck = [], False, np.inf, 0, 0
         scale = 1.0 + float(np.max(np.abs(self.means))) if self.means.size else 1.0
         for it in range(1, s.max_iters + 1):
             if self.nonlinear and it > 1 and (it - 1) % s.relinearise_every == 0:
@@ -897,8 +900,17 @@ class GBP:
             # a nonlinear fixed point also needs the linearisation point to have caught up
             lag = float(np.max(np.abs(mu - self.lin_point)[self.active])) if self.nonlinear else 0.0
             if delta < s.tol and lag < s.tol and np.all(informed):
-                converged = True
-                break
+                # settled: the verdict is first-order optimality. A settled answer the residual
+                # contradicts is a slow phase or a wrong fixed point: go on, and stop after STUCK of them.
+                residual = self.residual()
+                if residual <= s.residual_tol:
+                    converged = True
+                    break
+                stuck += 1
+                if stuck >= STUCK:
+                    break
+            else:
+                stuck = 0
             if raise_on_divergence and it >= 10 and delta > 1e6 * scale and delta > 1e4 * min(history):
                 raise GBPDivergence(it, f"the change of the means grew to {delta:.3g}", hint)
         t_iter = time.perf_counter()

@@ -306,3 +306,26 @@ def test_chain_schedules_refuse_a_graph_without_chains():
             solve_gbp(g, schedule=schedule)
     H, rhs = g.linearised_system(np.zeros(2))
     assert max_dev(solve_gbp(g, schedule="flood", tol=1e-13).values, np.linalg.solve(H, rhs)) < 1e-10
+
+
+@pytest.mark.parametrize("schedule", ["robots", "cluster"])
+@pytest.mark.parametrize("relinearise_every", [2, 3])
+def test_full_relinearisation_steps_every_few_iterations_converge(schedule, relinearise_every):
+    """relin_step = 1 with relinearise_every >= 2 used to end unconverged with the robots 0.154 m apart;
+    with backtracking on the energy and the residual verdict it reaches GTSAM's answer."""
+    spec = ub.load_spec("exp3")
+    g = ub.compile_spec(spec)
+    ref = solve_gtsam(g, covariances=False)
+    sol = solve_gbp(g, schedule=schedule, relin_step=1.0, relinearise_every=relinearise_every, covariances=False)
+    assert sol.converged and sol.residual < 1e-8
+    assert max_dev(sol.stack("x")[..., :2], ref.stack("x")[..., :2]) < 1e-5
+    assert sol.min_distance() > 2 * spec.weights.robot_radius
+
+
+def test_without_line_search_a_full_step_cycles_and_is_reported():
+    """The failure the line search prevents: full steps jump between hinge active sets."""
+    g = ub.compile_spec(ub.load_spec("exp3"))
+    sol = solve_gbp(g, schedule="cluster", relin_step=1.0, relinearise_every=2, line_search=False,
+                    max_iters=60, covariances=False)
+    assert not sol.converged
+    assert sol.min_distance() < 1.0  # the cycling state: robots far inside r* = 1.32 m

@@ -60,7 +60,7 @@ import scipy.sparse as sp
 from unigbp_bench.graph import Covariances, Graph, Solution
 from unigbp_bench.settings import GBPSettings
 from unigbp_bench.solvers.chain import chain_pass, psd_sqrt_batch, solve_upper_batch, triangularise_batch, upper_inverse
-from unigbp_bench.solvers.linalg import RTOL, eliminate, psd_solve, scatter_add
+from unigbp_bench.solvers.linalg import RTOL, add_at, eliminate, psd_solve
 
 CHAIN_SCHEDULES = ("sweep", "robots")
 
@@ -216,8 +216,8 @@ class GBP:
             if t.arity == 1 and t.linear:
                 A, c = whitened_rows(graph, b, x0)
                 d = t.dims[0]
-                self.unary_lam[:, :d, :d] += scatter_add(V, b.var_ids[:, 0], np.swapaxes(A, 1, 2) @ A)
-                self.unary_eta[:, :d] += scatter_add(V, b.var_ids[:, 0], np.einsum("fdk,fd->fk", A, c))
+                add_at(self.unary_lam[:, :d, :d], b.var_ids[:, 0], np.swapaxes(A, 1, 2) @ A)
+                add_at(self.unary_eta[:, :d], b.var_ids[:, 0], np.einsum("fdk,fd->fk", A, c))
             else:
                 multi.append(bi)
         uses = np.bincount(np.concatenate([graph.batches[bi].var_ids.ravel() for bi in multi] or [[]]).astype(np.int64),
@@ -423,9 +423,8 @@ class GBP:
                 j = ab.keep[0]
                 dk = dims[j]
                 At = np.swapaxes(A, 1, 2)
-                V = self.graph.n_variables
-                self.prior_lam[:, :dk, :dk] += scatter_add(V, b.var_ids[:, j], At @ A)
-                self.prior_eta[:, :dk] += scatter_add(V, b.var_ids[:, j], np.einsum("fkd,fd->fk", At, c))
+                add_at(self.prior_lam[:, :dk, :dk], b.var_ids[:, j], At @ A)
+                add_at(self.prior_eta[:, :dk], b.var_ids[:, j], np.einsum("fkd,fd->fk", At, c))
             else:
                 self._set_rows(ab.batch, np.ascontiguousarray(A), np.ascontiguousarray(c))
         self._beliefs_from_messages()
@@ -721,8 +720,8 @@ class GBP:
             sf = np.einsum("fij,fi->fj", np.abs(eb.A), size)
             pos = 0
             for p, d in enumerate(eb.dims):
-                g[:, :d] += scatter_add(len(g), eb.ids[:, p], gf[:, pos:pos + d])
-                s[:, :d] += scatter_add(len(s), eb.ids[:, p], sf[:, pos:pos + d])
+                add_at(g[:, :d], eb.ids[:, p], gf[:, pos:pos + d])
+                add_at(s[:, :d], eb.ids[:, p], sf[:, pos:pos + d])
                 pos += d
         ratio = np.abs(g)[self.active] / np.maximum(s[self.active], np.finfo(float).tiny)
         return float(ratio.max()) if ratio.size else 0.0

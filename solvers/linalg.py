@@ -97,15 +97,22 @@ def psd_solve(M: np.ndarray, h: np.ndarray, rtol: float = RTOL):
     return x, informed, indefinite
 
 
-def scatter_add(n_rows: int, ids: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """Sums of ``values`` (F, ...) grouped by row ``ids`` (F,), as an (n_rows, ...) array.
+def add_at(target: np.ndarray, ids: np.ndarray, values: np.ndarray) -> None:
+    """``target[ids] += values`` with repeated ids summed (the batched ``np.add.at``), in place.
 
-    The batched form of ``np.add.at(out, ids, values)``: one ``np.bincount`` per matrix entry (the
-    loop is over the tiny trailing dimensions, never over factors).
+    Ids that are all distinct (one factor per variable in a batch, the usual case) are one fancy
+    assignment; otherwise one ``np.bincount`` per matrix entry (the loop is over the tiny trailing
+    dimensions, never over factors).
     """
     ids = np.asarray(ids, dtype=np.int64).ravel()
+    if ids.size == 0:
+        return
+    counts = np.bincount(ids, minlength=target.shape[0])
+    if counts.max() <= 1:
+        target[ids] += values
+        return
     flat = np.asarray(values, dtype=np.float64).reshape(ids.size, -1)
-    out = np.empty((n_rows, flat.shape[1]))
+    out = np.empty((target.shape[0], flat.shape[1]))
     for j in range(flat.shape[1]):
-        out[:, j] = np.bincount(ids, weights=flat[:, j], minlength=n_rows)
-    return out.reshape(n_rows, *np.shape(values)[1:])
+        out[:, j] = np.bincount(ids, weights=flat[:, j], minlength=target.shape[0])
+    target += out.reshape(target.shape)

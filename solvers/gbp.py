@@ -57,6 +57,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from unigbp_bench import factors as fac
 from unigbp_bench.graph import Covariances, Graph, Solution
 from unigbp_bench.settings import GBPSettings
 from unigbp_bench.solvers.chain import chain_pass, psd_sqrt_batch, solve_upper_batch, triangularise_batch, upper_inverse
@@ -97,6 +98,12 @@ def whitened_rows(graph: Graph, b, flat_values: np.ndarray):
     ``c = U (J v0 - rho(v0))`` (``U b`` for a linear factor).
     """
     t = b.template
+    F = len(b)
+    if t.linear and b.W.strides[0] == 0 and isinstance(t, fac.LinearTemplate):
+        # one precision and constant Jacobians for the whole batch: whiten once, broadcast
+        U = np.linalg.cholesky(b.W[0]).T
+        A = U @ np.concatenate(t.J, axis=1)
+        return np.broadcast_to(A, (F, *A.shape)), np.asarray(b.params["b"], dtype=np.float64) @ U.T
     xs = [graph.gather(flat_values, b.var_ids[:, j]) for j in range(t.arity)]
     J = np.concatenate(t.jacobians(xs, b.params), axis=2)  # (F, d, D)
     U = np.swapaxes(np.linalg.cholesky(b.W), 1, 2)

@@ -1,0 +1,51 @@
+"""The Python API: which options win, and what a solve returns."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import unigbp_bench as ub
+from unigbp_bench.settings import GBPSettings, GTSAMSettings
+from unigbp_bench.spec import DEFAULTS
+
+
+def test_settings_have_one_home():
+    """The spec loader's defaults are GBPSettings' own."""
+    for f in dataclasses.fields(GBPSettings):
+        assert DEFAULTS[f"solver.{f.name}"] == f.default
+
+
+def test_caller_options_win_over_the_spec(tmp_path):
+    spec = ub.load_spec("exp1")
+    spec = dataclasses.replace(spec, solver=spec.solver.replace(schedule="flood", max_iters=3))
+    g = ub.compile_spec(spec)
+    from_spec = ub.solve(g, covariances=False)
+    assert from_spec.solver == "gbp-flood" and from_spec.iterations == 3 and not from_spec.converged
+    caller = ub.solve(g, schedule="sweep", covariances=False)  # max_iters still the spec's 3
+    assert caller.solver == "gbp-sweep" and caller.converged and caller.iterations == 1
+    ref = ub.solve(g, solver="gtsam", covariances=False)
+    assert np.max(np.abs(caller.values - ref.values)) < 1e-9
+
+
+def test_options_are_checked():
+    with pytest.raises(ValueError, match="schedule"):
+        GBPSettings(schedule="fast")
+    with pytest.raises(TypeError, match="unknown"):
+        GBPSettings().replace(hard_dynamics=True)
+    with pytest.raises(ValueError, match="method"):
+        GTSAMSettings(method="newton")
+
+
+def test_solution_unpacks_a_hand_built_graph():
+    """No spec and no layout given: the layout is read off the variables."""
+    from unigbp_bench import factors as fac
+    from unigbp_bench.graph import Graph
+
+    g = Graph()
+    x = [g.add_variable(r, "x", k, 2) for r in range(2) for k in range(4)]
+    g.add_batch(fac.start(2), x, np.eye(2), b=np.arange(16.0).reshape(8, 2))
+    sol = ub.solve(g)
+    assert sol.converged
+    assert np.allclose(sol.stack("x"), np.arange(16.0).reshape(2, 4, 2))
+    assert sol.stack_cov("x").shape == (2, 4, 2, 2) and np.allclose(sol.stack_cov("x"), np.eye(2))

@@ -24,6 +24,8 @@ import numpy as np
 from tqdm import tqdm
 
 from unigbp_bench import tables
+from unigbp_bench.cache import MISSING, cache_key, cached, entry_path, load, write_entry
+from unigbp_bench.executor import run_tasks
 from unigbp_bench.io import atomic_savez, atomic_write_text
 from unigbp_bench.spec import Spec, load_spec
 from unigbp_bench.studies import tuning
@@ -92,39 +94,40 @@ def equivalence_check(spec: Spec, window: int, seed: int = 0) -> dict:
     return out
 
 
-def _cache_key(spec: Spec, s: LoopSettings, what: str) -> str:
-    import hashlib
-
-    from unigbp_bench import __version__
-
-    text = json.dumps({"spec": spec.fingerprint(), "settings": dataclasses.asdict(s), "what": what,
-                       "version": __version__}, sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:20]
-
-
 def cached_run(spec: Spec, controller: str, s: LoopSettings, seed: int, cache: Path, progress=None) -> Run:
     """``run_controller``, or its stored result when the same spec, settings, controller and seed ran
-    before (a content hash names the file): an interrupted study resumes without redoing finished runs."""
-    f = cache / f"{controller}-seed{seed}-{_cache_key(spec, s, f'{controller}/{seed}')}.npz"
-    if f.exists():
-        z = np.load(f)
-        if progress is not None:
-            progress.update(n_steps(spec))
-        return Run(controller, z["x_true"], z["u"], z["x_est"], float(z["seconds_per_step"]),
-                   int(z["gbp_iterations"]))
-    run = run_controller(spec, controller, s, seed, progress)
-    atomic_savez(f, x_true=run.x_true, u=run.u, x_est=run.x_est, seconds_per_step=run.seconds_per_step,
-                 gbp_iterations=run.gbp_iterations)
-    return run
+    before with the same code (:mod:`unigbp_bench.cache`): an interrupted study resumes without redoing
+    finished runs."""
+    inputs = {"spec": spec.fingerprint(), "settings": dataclasses.asdict(s), "controller": controller,
+              "seed": seed}
+    key = cache_key("study-run", inputs)
+    f = entry_path(cache, f"{controller}-seed{seed}", key)
+    z = load(f, key)
+    if z is MISSING:
+        run = run_controller(spec, controller, s, seed, progress)
+        z = {"x_true": run.x_true, "u": run.u, "x_est": run.x_est, "seconds_per_step": run.seconds_per_step,
+             "gbp_iterations": run.gbp_iterations}
+        write_entry(f, key, z, {"what": "study-run", "inputs": inputs})
+    elif progress is not None:
+        progress.update(n_steps(spec))
+    return Run(controller, z["x_true"], z["u"], z["x_est"], z["seconds_per_step"], z["gbp_iterations"])
 
 
-def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, duration: float | None = None) -> dict:
+def _study_inputs(spec: Spec, s: LoopSettings) -> dict:
+    return {"spec": spec.fingerprint(), "settings": dataclasses.asdict(s)}
+
+
+def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, duration: float | None = None,
+              overrides=(), executor: str = "local", jobs: int = 1, scheduler: str | None = None) -> dict:
     """Run one study; returns its summary (also written to ``out/<name>/``).
 
-    ``duration`` (s) shortens the closed-loop run (default: the spec's ``time.duration``).
+    ``duration`` (s) shortens the closed-loop run (default: the spec's ``time.duration``);
+    ``overrides`` are ``--set KEY=VALUE`` texts applied to the spec. The runs (seed x controller) are
+    independent tasks of :func:`unigbp_bench.executor.run_tasks` (``executor``, ``jobs``, ``scheduler``;
+    by default one after the other in this process).
     """
     cfg = STUDIES[name]
-    spec = load_spec(cfg["spec"])
+    spec = load_spec(cfg["spec"], overrides)
     if duration is not None:
         spec = dataclasses.replace(spec, duration=duration)
     s = cfg["settings"]
@@ -135,21 +138,23 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
     controllers = {c: (spec, c) for c in cfg["controllers"]}
     tuned = None
     if cfg.get("tune") and tuning.available():
-        f = cache / f"optuna-{_cache_key(spec, s, 'optuna')}.json"
-        tuned = json.loads(f.read_text()) if f.exists() else tuning.tune_dlqr(spec, s)
-        atomic_write_text(f, json.dumps(tuned))
+        tuned = cached(cache, "optuna", _study_inputs(spec, s), lambda: tuning.tune_dlqr(spec, s))
         controllers["dlqr-optuna"] = (tuning.scaled(spec, tuned["q_scale"], tuned["r_scale"]), "dlqr")
     per = {c: [] for c in controllers}
     first = {}
-    total = seeds * len(controllers) * K
-    with tqdm(total=total, desc=name, unit="step", disable=not progress, mininterval=1.0) as bar:
-        for seed in range(seeds):
-            for label, (cspec, c) in controllers.items():
-                run = cached_run(cspec, c, s, seed, cache, progress=bar)
-                run.controller = label
-                per[label].append(metrics(run, spec, ref))
-                if seed == 0:
-                    first[label] = run
+    cases = [(seed, label) for seed in range(seeds) for label in controllers]
+    tasks = [(*controllers[label], s, seed, cache) for seed, label in cases]
+    with tqdm(total=len(tasks) * K, desc=name, unit="step", disable=not progress, mininterval=1.0) as bar:
+        outcomes = run_tasks(cached_run, tasks, executor=executor, jobs=jobs, scheduler=scheduler, retries=0,
+                             bar=bar, weight=K, inline_progress=True)
+    for (seed, label), o in zip(cases, outcomes, strict=True):
+        if not o.ok:
+            raise RuntimeError(f"{name}: {label}, seed {seed}: {o.error}")
+        run = o.value
+        run.controller = label
+        per[label].append(metrics(run, spec, ref))
+        if seed == 0:
+            first[label] = run
     rows = []
     for c, runs in per.items():
         for i in range(spec.n_robots):
@@ -168,12 +173,8 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
                "optuna": tuned, "optuna_available": tuning.available(),
                "noisy_gap_gbp_vs_lqr": float(np.abs(first["gbp"].u - first["lqr"].u).max())}
     if name == "exp1":
-        f = folder / ".cache" / f"equivalence-{_cache_key(spec, s, 'equivalence')}.json"
-        if f.exists():
-            summary["equivalence_noise_free"] = json.loads(f.read_text())
-        else:
-            summary["equivalence_noise_free"] = equivalence_check(spec, s.window)
-            atomic_write_text(f, json.dumps(summary["equivalence_noise_free"]))
+        summary["equivalence_noise_free"] = cached(cache, "equivalence", _study_inputs(spec, s),
+                                                   lambda: equivalence_check(spec, s.window))
         atomic_write_text(folder / "equivalence.json", json.dumps(summary["equivalence_noise_free"], indent=2))
     gbp_min = min(r["min_distance"] for r in rows if r["controller"] == "gbp")
     summary["gbp_min_distance"] = gbp_min
@@ -226,8 +227,10 @@ def _metrics_md(name, cfg, spec, rows, summary, figs) -> str:
     return "\n".join(md) + "\n"
 
 
-def run_studies(names, out: Path, seeds: int = 1, progress: bool = True, duration: float | None = None) -> int:
-    summaries = [run_study(n, out, seeds, progress, duration) for n in names]
+def run_studies(names, out: Path, seeds: int = 1, progress: bool = True, duration: float | None = None,
+                **options) -> int:
+    """:func:`run_study` for each name; ``options`` (overrides, executor, jobs, scheduler) go to each."""
+    summaries = [run_study(n, out, seeds, progress, duration, **options) for n in names]
     for sm in summaries:
         print(f"{sm['study']}: wrote {Path(out) / sm['study']}/metrics.md")
     return 0

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from unigbp_bench import api, tables
+from unigbp_bench.cache import MISSING, cache_key, entry_path, load, write_entry
 from unigbp_bench.io import atomic_savefig, atomic_write_text
 from unigbp_bench.spec import load_spec
 from unigbp_bench.studies import shipped_specs
@@ -73,19 +73,17 @@ def run_report(out: Path, seeds: int = 2) -> int:
     studies = [run_study(name, out, seeds=1) for name in STUDIES]
     rows, figs = [], []
     specs = shipped_specs()
-    from unigbp_bench import __version__
-
     for name, path in tqdm(specs.items(), desc="report", unit="spec"):
         spec = load_spec(path)
         fig = out / f"{name}_trajectories.png"
-        cached = out / ".cache" / f"compare-{name}-{spec.fingerprint()[:16]}-{__version__}.json"
-        if cached.exists() and fig.exists():  # the same spec solved before: resume, do not redo
-            rows.append(json.loads(cached.read_text()))
-        else:
+        key = cache_key("report-compare", {"spec": spec.fingerprint()})
+        entry = entry_path(out / ".cache", f"compare-{name}", key)
+        row = load(entry, key) if fig.exists() else MISSING  # the same spec solved before: resume
+        if row is MISSING:
             row, gbp, ref = compare(spec)
             trajectory_figure(spec, gbp, ref, fig)
-            atomic_write_text(cached, json.dumps(row))
-            rows.append(row)
+            write_entry(entry, key, row, {"what": "report-compare", "spec": name})
+        rows.append(row)
         figs.append((name, fig))
     atomic_write_text(out / "solve.csv", tables.csv_text(rows))
     atomic_write_text(out / "solve.tex", tables.latex(rows))

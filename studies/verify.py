@@ -18,12 +18,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from unigbp_bench import factors as fac
 from unigbp_bench import tables
 from unigbp_bench.baselines.kalman import kalman_filter, naive_filterpy_rts, rts_smoother, spec_noise
 from unigbp_bench.baselines.lqr import dlqr_gain, finite_horizon_lqr, spec_lqr
+from unigbp_bench.cache import cached
+from unigbp_bench.executor import run_tasks
 from unigbp_bench.graph import Graph, compile_spec
 from unigbp_bench.io import atomic_savefig, atomic_write_text
 from unigbp_bench.randspec import random_spec
@@ -385,11 +386,23 @@ STAGES = (("T0 backend agreement", t0_claims), ("T1 estimation = RTS", t1_claims
           ("T4 joint gap", t4_claims))
 
 
-def run_claims(seeds: int = 2, progress: bool = True) -> list[Claim]:
+def _stage_claims(index: int, cases: Cases) -> list[Claim]:
+    """The claims of ``STAGES[index]`` (one task of the executor)."""
+    return STAGES[index][1](cases)
+
+
+def run_claims(seeds: int = 2, progress: bool = True, executor: str = "local", jobs: int = 1,
+               scheduler: str | None = None) -> list[Claim]:
+    """Every stage's claims; the stages are independent tasks of :func:`unigbp_bench.executor.run_tasks`
+    (by default one after the other in this process)."""
     cases = Cases(seeds)
+    outcomes = run_tasks(_stage_claims, [(i, cases) for i in range(len(STAGES))], executor=executor, jobs=jobs,
+                         scheduler=scheduler, retries=0, desc="verify", progress=progress)
     claims = []
-    for _label, stage in tqdm(STAGES, desc="verify", unit="stage", disable=not progress):
-        claims += stage(cases)
+    for (label, _stage), o in zip(STAGES, outcomes, strict=True):
+        if not o.ok:
+            raise RuntimeError(f"verify: {label}: {o.error}")
+        claims += o.value
     return claims
 
 
@@ -508,26 +521,20 @@ def write_outputs(claims: list[Claim], out: Path) -> None:
     atomic_write_text(out / "verify.md", "\n".join(md) + "\n")
 
 
-def cached_claims(out: Path, seeds: int = 2, progress: bool = True) -> list[Claim]:
-    """:func:`run_claims`, or the stored claims of an earlier run with the same specs, seeds and version."""
-    import hashlib
-
-    from unigbp_bench import __version__
-
-    fps = [load_spec(n).fingerprint() for n in ("exp1", "exp2", "exp3")]
-    key = hashlib.sha256(json.dumps([fps, seeds, __version__]).encode()).hexdigest()[:20]
-    f = Path(out) / ".cache" / f"verify-{key}.json"
-    if f.exists():
-        raw = json.loads(f.read_text())
-        return [Claim(**{k: v for k, v in c.items() if k != "ok"}) for c in raw]
-    claims = run_claims(seeds, progress)
-    atomic_write_text(f, json.dumps([_jsonable(dataclasses.asdict(c)) for c in claims]))
-    return claims
+def cached_claims(out: Path, seeds: int = 2, progress: bool = True, **executor_options) -> list[Claim]:
+    """:func:`run_claims`, or the stored claims of an earlier run with the same specs, seeds and code
+    (:mod:`unigbp_bench.cache`: the key hashes the package source; numbers and keys keep their types)."""
+    inputs = {"specs": [load_spec(n).fingerprint() for n in ("exp1", "exp2", "exp3")], "seeds": seeds}
+    raw = cached(Path(out) / ".cache", "verify", inputs,
+                 lambda: [dataclasses.asdict(c) for c in run_claims(seeds, progress, **executor_options)])
+    return [Claim(**{k: v for k, v in c.items() if k != "ok"}) for c in raw]
 
 
-def run_verify(out: Path, seeds: int = 2, progress: bool = True) -> int:
-    """Run every claim, print the table, write the outputs; 0 when every claim is ok."""
-    claims = cached_claims(out, seeds, progress)
+def run_verify(out: Path, seeds: int = 2, progress: bool = True, **executor_options) -> int:
+    """Run every claim, print the table, write the outputs; 0 when every claim is ok.
+
+    ``executor_options``: ``executor``, ``jobs``, ``scheduler`` of :func:`run_claims`."""
+    claims = cached_claims(out, seeds, progress, **executor_options)
     write_outputs(claims, out)
     print(tables.markdown(claim_rows(claims), digits=3))
     failed = [c.id for c in claims if not c.ok]

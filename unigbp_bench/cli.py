@@ -19,6 +19,7 @@ examples:
   unigbp-bench verify --out results                   Theorem 1, claim by claim (T0-T4)
   unigbp-bench study exp1 --seeds 3 --out results     the paper's experiment 1 in closed loop
   unigbp-bench report --out results                   the main job: solve, verify and every study
+  unigbp-bench sweep exp1 --grid weights.sigma_dynamics=1e-3,1e-2 --seeds 3 --out sw   a parameter sweep
 
 A spec is a TOML file (see the README for every key) or the name of a shipped one.
 """
@@ -78,6 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--hard-dynamics", action="store_true",
                    help="GTSAM: dynamics as exact constraints (noiseModel.Constrained)")
     s.add_argument("--out", metavar="FILE.npz", help="write the solution here")
+    _add_set(s)
 
     sub.add_parser("specs", help="list the shipped specs")
 
@@ -89,6 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--out", metavar="DIR", default="results", help="output folder (default: results)")
     v.add_argument("--seeds", type=_positive_int, default=2, metavar="K",
                    help="random specs per mode (default: 2)")
+    _add_executor(v, jobs_default="1: in this process")
 
     st = sub.add_parser("study", help="the paper's experiments in closed loop (exp1, exp2, exp3, all)",
                         description="Run the GBP controller and the classical KF -> LQR stacks in closed loop "
@@ -100,6 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--duration", type=_positive_float, metavar="S",
                     help="closed-loop length in seconds (default: the spec's time.duration)")
     st.add_argument("--out", metavar="DIR", default="results", help="output folder (default: results)")
+    _add_set(st)
+    _add_executor(st, jobs_default="1: in this process")
 
     b = sub.add_parser("bench", help="GBP vs GTSAM timings, as ratios in one run",
                        description="Time GBP and GTSAM side by side on the same graphs (median of several runs "
@@ -112,15 +117,59 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Solve every shipped spec with GBP and with GTSAM, run the theorem study "
                        "(as `verify`), and write DIR/REPORT.md linking every table and figure.")
     r.add_argument("--out", metavar="DIR", default="results", help="output folder (default: results)")
+
+    sw = sub.add_parser("sweep", help="a spec over a grid of --set values x seeds, on a process pool or Dask",
+                        description="Run SPEC for every point of the Cartesian grid of the --grid values and every "
+                        "seed, as independent tasks (content-hashed: a rerun runs only the missing ones; a task "
+                        "that raises is retried, then reported). Writes DIR/sweep.csv, sweep.md, sweep.tex (mean "
+                        "± std over seeds per grid point) and a figure per swept key.")
+    sw.add_argument("spec", metavar="SPEC", help="a spec file, or a shipped spec name (exp1, exp2, exp3)")
+    sw.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,...", required=True,
+                    help="a swept spec key and its values, as TOML (repeatable: the grid is their product)")
+    sw.add_argument("--seeds", type=_positive_int, default=1, metavar="K", help="seeds per grid point (default: 1)")
+    sw.add_argument("--what", choices=("solve", "study"), default="solve",
+                    help="solve: one window by GTSAM and GBP (default); study: the closed loop per controller")
+    sw.add_argument("--retries", type=_nonneg_int, default=1, metavar="R",
+                    help="extra attempts of a task that raised (default: 1)")
+    sw.add_argument("--out", metavar="DIR", required=True, help="output folder (tasks/ keeps finished tasks)")
+    _add_set(sw)
+    _add_executor(sw, jobs_default="every core")
     return p
+
+
+def _nonneg_int(text: str) -> int:
+    return _number(text, int, lambda v: v >= 0, "must be >= 0")
+
+
+def _add_set(parser) -> None:
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                        help="override a spec key, value as TOML (repeatable), e.g. --set weights.sigma_dynamics=1e-4 "
+                        "--set time.horizon=100 --set 'robots[0].start=[0,0,0,0]'")
+
+
+def _add_executor(parser, jobs_default: str) -> None:
+    parser.add_argument("--jobs", type=_positive_int, metavar="N", help=f"worker processes (default: {jobs_default})")
+    parser.add_argument("--executor", choices=("local", "dask"), default="local",
+                        help="local process pool (default) or dask.distributed (extra [cluster])")
+    parser.add_argument("--scheduler", metavar="ADDR",
+                        help="with --executor dask: an existing scheduler, e.g. tcp://host:8786 (default: a "
+                        "LocalCluster on this machine)")
+
+
+def _executor_options(args, default_jobs: int | None) -> dict:
+    if args.scheduler and args.executor != "dask":
+        raise UsageError("error: --scheduler needs --executor dask")
+    return {"executor": args.executor, "jobs": args.jobs if args.jobs is not None else default_jobs,
+            "scheduler": args.scheduler}
 
 
 def _cmd_solve(args) -> int:
     from unigbp_bench import api
     from unigbp_bench.solvers.gbp import GBPDivergence
     from unigbp_bench.solvers.gtsam_backend import SolverError
+    from unigbp_bench.spec import load_spec
 
-    graph = api.as_graph(args.spec)
+    graph = api.as_graph(load_spec(args.spec, args.overrides))
     try:
         sol = api.solve(graph, solver=args.solver, schedule=args.schedule, max_iters=args.max_iters,
                         tol=args.tol, damping=args.damping, hard_dynamics=args.hard_dynamics)
@@ -152,14 +201,27 @@ def _cmd_specs(args) -> int:
 def _cmd_verify(args) -> int:
     from unigbp_bench.studies.verify import run_verify
 
-    return run_verify(ensure_writable(args.out), seeds=args.seeds)
+    return run_verify(ensure_writable(args.out), seeds=args.seeds, **_executor_options(args, 1))
 
 
 def _cmd_study(args) -> int:
+    from unigbp_bench.spec import load_spec
     from unigbp_bench.studies.experiments import STUDIES, run_studies
 
     names = list(STUDIES) if args.name == "all" else [args.name]
-    return run_studies(names, ensure_writable(args.out), seeds=args.seeds, duration=args.duration)
+    options = _executor_options(args, 1)
+    for n in names:  # every --set checked on every spec before anything runs
+        load_spec(STUDIES[n]["spec"], args.overrides)
+    return run_studies(names, ensure_writable(args.out), seeds=args.seeds, duration=args.duration,
+                       overrides=args.overrides, **options)
+
+
+def _cmd_sweep(args) -> int:
+    from unigbp_bench.studies.sweep import run_sweep
+
+    options = _executor_options(args, None)
+    return run_sweep(args.spec, args.grid, ensure_writable(args.out), seeds=args.seeds, what=args.what,
+                     sets=args.overrides, retries=args.retries, **options)
 
 
 def _cmd_bench(args) -> int:
@@ -175,6 +237,7 @@ def _cmd_report(args) -> int:
 
 
 def main(argv=None) -> int:
+    from unigbp_bench.executor import ExecutorError
     from unigbp_bench.io import OutputError
     from unigbp_bench.spec import SpecError
 
@@ -185,12 +248,15 @@ def main(argv=None) -> int:
             parser.print_help()
             return 2
         handler = {"solve": _cmd_solve, "specs": _cmd_specs, "verify": _cmd_verify, "study": _cmd_study,
-                   "bench": _cmd_bench, "report": _cmd_report}[args.command]
+                   "bench": _cmd_bench, "report": _cmd_report, "sweep": _cmd_sweep}[args.command]
         return handler(args)
     except (SpecError, UsageError) as e:
         print(str(e), file=sys.stderr)
         return 2
     except OutputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except ExecutorError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -1,0 +1,200 @@
+"""Independent tasks on one machine or many: in this process, a local process pool, or Dask.
+
+``run_tasks(fn, tasks, ...)`` calls ``fn(*args)`` for every ``args`` of ``tasks`` and returns one
+:class:`Outcome` per task, in the order given. A task that raises is retried ``retries`` times, then
+reported as failed (its error as text), never dropped. A tqdm progress bar counts finished tasks.
+
+Executors:
+
+* ``"local"`` with ``jobs=1``: in this process, one task after the other (no pickling);
+* ``"local"`` with ``jobs > 1``: a pool of ``jobs`` worker processes (``spawn``: no state leaks
+  from the parent, the same on Linux and macOS);
+* ``"dask"``: a ``dask.distributed`` ``LocalCluster`` of ``jobs`` single-threaded worker processes,
+  or, with ``scheduler="tcp://host:8786"``, an existing cluster (dask-jobqueue on SLURM/PBS, or
+  ``dask scheduler`` / ``dask worker`` started by hand). Needs the optional extra ``[cluster]``.
+
+Tasks must be importable functions with picklable arguments and results; results are usually also
+written by the task itself (see :mod:`unigbp_bench.studies.sweep`), so a killed run loses nothing
+that finished.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from tqdm import tqdm
+
+EXECUTORS = ("local", "dask")
+
+
+class ExecutorError(RuntimeError):
+    """An executor cannot be used (missing extra, unreachable scheduler): one line for the user."""
+
+
+@dataclass
+class Outcome:
+    """The result of one task: ``value`` when it succeeded, else ``error`` (type and message)."""
+
+    index: int
+    value: Any = None
+    error: str | None = None
+    attempts: int = 1
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None
+
+
+def default_jobs() -> int:
+    """The cores this process may use."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS, Windows
+        return os.cpu_count() or 1
+
+
+def _describe(e: BaseException) -> str:
+    text = f"{type(e).__name__}: {e}"
+    return text.replace("\r", "\\r").replace("\n", " ")
+
+
+def run_tasks(fn: Callable, tasks: Sequence[tuple], *, executor: str = "local", jobs: int | None = None,
+              scheduler: str | None = None, retries: int = 1, desc: str = "tasks", progress: bool = True,
+              bar: tqdm | None = None, weight: int = 1, inline_progress: bool = False) -> list[Outcome]:
+    """Run ``fn(*args)`` for each ``args`` in ``tasks``; see the module docstring.
+
+    Parameters
+    ----------
+    fn : callable
+        A module-level function (it is pickled by reference for worker processes).
+    tasks : sequence of tuple
+        The positional arguments of each call.
+    executor : {"local", "dask"}
+    jobs : int, optional
+        Worker processes (default: every core); for ``"local"``, 1 runs the tasks in this process.
+    scheduler : str, optional
+        ``"dask"`` only: the address of an existing scheduler.
+    retries : int
+        Extra attempts of a task that raised.
+    desc, progress : str, bool
+        The progress bar's label; False hides it.
+    bar : tqdm, optional
+        Count progress on this bar instead of a new one, ``weight`` units per finished task.
+    inline_progress : bool
+        In-process only: call ``fn(*args, progress=bar)`` so ``fn`` advances ``bar`` itself (finer
+        than one step per task).
+
+    Returns
+    -------
+    list of Outcome
+        One per task, in the order of ``tasks``.
+    """
+    if executor not in EXECUTORS:
+        raise ExecutorError(f"executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    jobs = default_jobs() if jobs is None else jobs
+    own = bar is None
+    if own:
+        bar = tqdm(total=len(tasks) * weight, desc=desc, unit="task" if weight == 1 else "step",
+                   disable=not progress, mininterval=0.5)
+    try:
+        if executor == "dask":
+            return _run_dask(fn, tasks, jobs, scheduler, retries, bar, weight)
+        if jobs <= 1 or len(tasks) <= 1:
+            return _run_inline(fn, tasks, retries, bar, weight, inline_progress)
+        return _run_pool(fn, tasks, jobs, retries, bar, weight)
+    finally:
+        if own:
+            bar.close()
+
+
+def _run_inline(fn, tasks, retries, bar, weight, inline_progress) -> list[Outcome]:
+    out = []
+    for i, args in enumerate(tasks):
+        for attempt in range(1, retries + 2):
+            try:
+                value = fn(*args, progress=bar) if inline_progress else fn(*args)
+                out.append(Outcome(i, value=value, attempts=attempt))
+                break
+            except Exception as e:  # a task's failure is a result, reported in the table
+                if attempt == retries + 1:
+                    out.append(Outcome(i, error=_describe(e), attempts=attempt))
+        if not (inline_progress and out[-1].ok):
+            bar.update(weight)
+    return out
+
+
+def _run_pool(fn, tasks, jobs, retries, bar, weight) -> list[Outcome]:
+    import multiprocessing
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    results: dict[int, Outcome] = {}
+    attempts = dict.fromkeys(range(len(tasks)), 0)
+    with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)),
+                             mp_context=multiprocessing.get_context("spawn")) as pool:
+        def submit(i):
+            attempts[i] += 1
+            return pool.submit(fn, *tasks[i])
+
+        pending = {submit(i): i for i in range(len(tasks))}
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                i = pending.pop(fut)
+                e = fut.exception()
+                if e is None:
+                    results[i] = Outcome(i, value=fut.result(), attempts=attempts[i])
+                elif attempts[i] <= retries and not _pool_broken(e):
+                    pending[submit(i)] = i
+                    continue
+                else:
+                    results[i] = Outcome(i, error=_describe(e), attempts=attempts[i])
+                bar.update(weight)
+    return [results[i] for i in range(len(tasks))]
+
+
+def _pool_broken(e: BaseException) -> bool:
+    from concurrent.futures.process import BrokenProcessPool
+
+    return isinstance(e, BrokenProcessPool)
+
+
+def _run_dask(fn, tasks, jobs, scheduler, retries, bar, weight) -> list[Outcome]:
+    try:
+        from dask.distributed import Client, LocalCluster, as_completed
+    except ImportError:
+        raise ExecutorError('--executor dask needs the optional extra: pip install "unigbp_bench[cluster]"') from None
+    import logging
+    import uuid
+
+    cluster = None
+    try:
+        if scheduler:
+            client = Client(scheduler, timeout="20s")
+        else:
+            cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None,
+                                   silence_logs=logging.ERROR)
+            client = Client(cluster)
+    except (OSError, TimeoutError, ValueError) as e:
+        where = f"scheduler {scheduler}" if scheduler else "a local Dask cluster"
+        raise ExecutorError(f"cannot connect to {where}: {_describe(e)}") from None
+    try:
+        run = uuid.uuid4().hex[:8]
+        futures = [client.submit(fn, *args, key=f"{getattr(fn, '__name__', 'task')}-{run}-{i}", retries=retries,
+                                 pure=False) for i, args in enumerate(tasks)]
+        index = {f.key: i for i, f in enumerate(futures)}
+        results: dict[int, Outcome] = {}
+        for fut in as_completed(futures):
+            i = index[fut.key]
+            if fut.status == "error":
+                results[i] = Outcome(i, error=_describe(fut.exception()), attempts=retries + 1)
+            else:
+                results[i] = Outcome(i, value=fut.result())
+            bar.update(weight)
+        return [results[i] for i in range(len(tasks))]
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()

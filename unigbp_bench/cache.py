@@ -70,18 +70,24 @@ def source_files() -> list[Path]:
     return sorted(files)
 
 
-@functools.cache
-def source_hash() -> str:
-    """sha256 (hex) of the package's own source: every file's path relative to its package and bytes.
-
-    Computed once per process; an edit of any ``.py`` file of the package changes it.
-    """
+def hash_files(files) -> str:
+    """sha256 (hex) of the files' names (with their folder's name) and bytes, in the order given."""
     h = hashlib.sha256()
-    for path in source_files():
+    for path in files:
+        path = Path(path)
         h.update(f"{path.parent.name}/{path.name}\0".encode())
         h.update(path.read_bytes())
         h.update(b"\0")
     return h.hexdigest()
+
+
+@functools.cache
+def source_hash() -> str:
+    """:func:`hash_files` of :func:`source_files`: the package's own source.
+
+    Computed once per process; an edit of any ``.py`` file of the package changes it.
+    """
+    return hash_files(source_files())
 
 
 @functools.cache

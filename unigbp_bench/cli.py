@@ -157,8 +157,11 @@ def _add_executor(parser, jobs_default: str) -> None:
 
 
 def _executor_options(args, default_jobs: int | None) -> dict:
+    from unigbp_bench.executor import check
+
     if args.scheduler and args.executor != "dask":
         raise UsageError("error: --scheduler needs --executor dask")
+    check(args.executor)  # before any work
     return {"executor": args.executor, "jobs": args.jobs if args.jobs is not None else default_jobs,
             "scheduler": args.scheduler}
 

@@ -61,6 +61,24 @@ def _describe(e: BaseException) -> str:
     return text.replace("\r", "\\r").replace("\n", " ")
 
 
+def check(executor: str) -> None:
+    """Refuse an unknown executor, or Dask when the extra is not installed, before any work.
+
+    Raises
+    ------
+    ExecutorError
+        One line naming the extra to install.
+    """
+    if executor not in EXECUTORS:
+        raise ExecutorError(f"executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if executor == "dask":
+        try:
+            import dask.distributed  # noqa: F401
+        except ImportError:
+            raise ExecutorError('--executor dask needs the optional extra: pip install "unigbp_bench[cluster]"') \
+                from None
+
+
 def run_tasks(fn: Callable, tasks: Sequence[tuple], *, executor: str = "local", jobs: int | None = None,
               scheduler: str | None = None, retries: int = 1, desc: str = "tasks", progress: bool = True,
               bar: tqdm | None = None, weight: int = 1, inline_progress: bool = False) -> list[Outcome]:
@@ -92,8 +110,7 @@ def run_tasks(fn: Callable, tasks: Sequence[tuple], *, executor: str = "local", 
     list of Outcome
         One per task, in the order of ``tasks``.
     """
-    if executor not in EXECUTORS:
-        raise ExecutorError(f"executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    check(executor)
     jobs = default_jobs() if jobs is None else jobs
     own = bar is None
     if own:
@@ -162,11 +179,9 @@ def _pool_broken(e: BaseException) -> bool:
 
 
 def _run_dask(fn, tasks, jobs, scheduler, retries, bar, weight) -> list[Outcome]:
-    try:
-        from dask.distributed import Client, LocalCluster, as_completed
-    except ImportError:
-        raise ExecutorError('--executor dask needs the optional extra: pip install "unigbp_bench[cluster]"') from None
     import logging
+
+    from dask.distributed import Client, LocalCluster, as_completed
     import uuid
 
     cluster = None
@@ -174,7 +189,7 @@ def _run_dask(fn, tasks, jobs, scheduler, retries, bar, weight) -> list[Outcome]
         if scheduler:
             client = Client(scheduler, timeout="20s")
         else:
-            cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None,
+            cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=":0",
                                    silence_logs=logging.ERROR)
             client = Client(cluster)
     except (OSError, TimeoutError, ValueError) as e:

@@ -180,9 +180,9 @@ def _pool_broken(e: BaseException) -> bool:
 
 def _run_dask(fn, tasks, jobs, scheduler, retries, bar, weight) -> list[Outcome]:
     import logging
+    import uuid
 
     from dask.distributed import Client, LocalCluster, as_completed
-    import uuid
 
     cluster = None
     try:

@@ -164,15 +164,25 @@ def study_metrics(spec: Spec, seed: int, settings) -> dict:
     return out
 
 
+def _producer(spec_arg, overrides, seed, what) -> dict:
+    return {"what": f"sweep-{what}", "spec": str(spec_arg), "overrides": list(overrides), "seed": seed}
+
+
 def run_task(spec_arg: str, overrides: tuple[str, ...], seed: int, what: str, entry: str, key: str) -> dict:
-    """Compute one task's metrics and write them to ``entry`` (atomically) before returning them."""
+    """Compute one task's metrics and write them to ``entry`` (atomically) before returning them.
+
+    A worker that cannot write there (a cluster node without the client's file system) only returns
+    them: the client writes every result as it arrives.
+    """
     spec = load_spec(spec_arg, overrides)
     if what == "solve":
         values = solve_metrics(spec, seed)
     else:
         values = study_metrics(spec, seed, _settings(spec_arg))
-    write_entry(entry, key, values, {"what": f"sweep-{what}", "spec": str(spec_arg), "overrides": list(overrides),
-                                     "seed": seed})
+    try:
+        write_entry(entry, key, values, _producer(spec_arg, overrides, seed, what))
+    except OSError:
+        pass
     return values
 
 
@@ -210,6 +220,9 @@ def run_sweep(spec_arg: str, grid_texts, out: Path, seeds: int = 1, what: str = 
         for i, o in zip(todo, outcomes, strict=True):
             if o.ok:
                 results[i] = o.value
+                if not tasks[i].entry.exists():  # written by a worker on another file system
+                    write_entry(tasks[i].entry, tasks[i].key, o.value,
+                                _producer(spec_arg, tasks[i].overrides, tasks[i].seed, what))
             else:
                 errors[i] = f"{o.error} (after {o.attempts} attempts)"
     rows = aggregate(tasks, results, errors)

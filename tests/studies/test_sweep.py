@@ -27,8 +27,7 @@ def task(i, log):
 
 
 def _rows(out):
-    with open(out / "sweep.csv") as f:
-        return list(csv.DictReader(f))
+    return _rows_of(out / "sweep.csv")
 
 
 def _no_timing(rows):
@@ -71,7 +70,8 @@ def test_sweep_table_is_the_direct_solve(tmp_path):
         assert r["seeds"] == "2" and r["failed"] == "0"
         for k in ("gbp_iterations", "max_dev_x", "max_dev_u", "min_distance_gbp", "factors"):
             assert float(r[k]) == pytest.approx(float(ref[k]), rel=1e-9, abs=1e-15), k
-            assert float(r[f"{k}_std"]) == 0.0, "the solve is deterministic: the seeds agree"
+            # the solve is deterministic: the seeds agree (up to the rounding of their mean)
+            assert float(r[f"{k}_std"]) <= 4 * np.finfo(float).eps * abs(float(r[k])), k
     md = (out / "sweep.md").read_text()
     assert " ± " in md and "(sweep_weights.sigma_dynamics.png)" in md
     tex = (out / "sweep.tex").read_text()
@@ -201,3 +201,19 @@ def test_study_sweep_columns_per_controller(tmp_path):
     want = np.mean([r["rmse"] for r in metrics(run, spec, ref)])
     assert float(row["lqr_rmse"]) == pytest.approx(want, rel=1e-12)
     assert {"gbp_rmse", "dlqr_rmse", "gbp_min_distance"} <= set(row)
+
+
+@pytest.mark.slow
+def test_study_seeds_on_the_pool_give_the_same_outputs(tmp_path):
+    base = ["study", "exp2", "--duration", "0.2", "--seeds", "2"]
+    assert cli.main([*base, "--out", str(tmp_path / "inline")]) == 0
+    assert cli.main([*base, "--jobs", "2", "--out", str(tmp_path / "pool")]) == 0
+    a, b = (_rows_of(tmp_path / d / "exp2" / "metrics.csv") for d in ("inline", "pool"))
+    assert len(a) == 6 and _no_timing(a) == _no_timing(b)
+    za, zb = (np.load(tmp_path / d / "exp2" / "trajectories.npz") for d in ("inline", "pool"))
+    assert za.files == zb.files and all(np.array_equal(za[k], zb[k]) for k in za.files)
+
+
+def _rows_of(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))

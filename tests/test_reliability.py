@@ -2,6 +2,7 @@
 
 import csv
 import dataclasses
+import json
 import os
 import signal
 import subprocess
@@ -13,6 +14,7 @@ import numpy as np
 import pytest
 
 import unigbp_bench as ub
+from unigbp_bench import cache as ub_cache
 from unigbp_bench import cli
 from unigbp_bench.solvers import GBPDivergence, solve_gbp, solve_gtsam
 from unigbp_bench.solvers.gtsam_backend import SolverError
@@ -117,15 +119,15 @@ def test_killed_study_resumes_to_the_same_tables(tmp_path):
                             start_new_session=True)
     cache = resumed / "exp1" / ".cache"
     deadline = time.time() + 300
-    while time.time() < deadline and len(list(cache.glob("*.npz"))) < 2:
+    while time.time() < deadline and len(list(cache.glob("*-seed*.json"))) < 2:
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
-    done_before = {p.name for p in cache.glob("*.npz")}
+    done_before = {p.name for p in cache.glob("*-seed*.json")}
     assert 2 <= len(done_before) < 9, "killed mid-run"
     assert not list(cache.glob(".*.tmp")) or True  # a temporary file may remain; never a half-written .npz
-    for f in cache.glob("*.npz"):
-        np.load(f)["u"]  # every finished file is complete
+    for f in cache.glob("*-seed*.json"):  # every finished entry is complete: its checksum holds
+        assert ub_cache.read_entry(f, json.loads(f.read_text())["key"])["u"].ndim == 3
     assert subprocess.run(_study_cmd(resumed), capture_output=True, timeout=600).returncode == 0
     assert _rows(resumed / "exp1" / "metrics.csv") == _rows(clean / "exp1" / "metrics.csv")
     # the finished runs were reused, not redone

@@ -40,13 +40,19 @@ STUDY_CONTROLLERS = ("gbp", "lqr", "dlqr")
 
 @dataclass(frozen=True)
 class Task:
-    """One (grid point, seed): ``point`` is ((key, value text), ...), ``entry`` the result file."""
+    """One (grid point, seed): ``point`` is ((key, value text), ...), ``spec`` the validated spec with
+    its overrides (sent to the worker as it is: no worker reads a file), ``entry`` the result file."""
 
     point: tuple[tuple[str, str], ...]
     seed: int
     overrides: tuple[str, ...]
+    spec: Spec
     key: str
     entry: Path
+
+    def producer(self, what: str, spec_arg) -> dict:
+        """What an entry says produced it."""
+        return {"what": f"sweep-{what}", "spec": str(spec_arg), "overrides": list(self.overrides), "seed": self.seed}
 
 
 def split_values(text: str) -> list[str]:
@@ -130,7 +136,7 @@ def plan(spec_arg: str, grid, seeds: int, what: str, sets=(), out: Path = Path("
         spec = load_spec(spec_arg, overrides)
         for seed in range(seeds):
             key = cache_key(f"sweep-{what}", {"spec": spec.fingerprint(), "seed": seed, "settings": settings})
-            tasks.append(Task(tuple(zip(keys, values, strict=True)), seed, overrides, key,
+            tasks.append(Task(tuple(zip(keys, values, strict=True)), seed, overrides, spec, key,
                               Path(out) / "tasks" / f"{key}.json"))
     return tasks
 
@@ -164,23 +170,19 @@ def study_metrics(spec: Spec, seed: int, settings) -> dict:
     return out
 
 
-def _producer(spec_arg, overrides, seed, what) -> dict:
-    return {"what": f"sweep-{what}", "spec": str(spec_arg), "overrides": list(overrides), "seed": seed}
-
-
-def run_task(spec_arg: str, overrides: tuple[str, ...], seed: int, what: str, entry: str, key: str) -> dict:
+def run_task(spec: Spec, seed: int, what: str, settings, entry: str, key: str, producer: dict) -> dict:
     """Compute one task's metrics and write them to ``entry`` (atomically) before returning them.
 
-    A worker that cannot write there (a cluster node without the client's file system) only returns
-    them: the client writes every result as it arrives.
+    ``settings``: the closed-loop :class:`LoopSettings` of ``what == "study"``. A worker that cannot
+    write ``entry`` (a cluster node without the client's file system) only returns them: the client
+    writes every result as it arrives.
     """
-    spec = load_spec(spec_arg, overrides)
     if what == "solve":
         values = solve_metrics(spec, seed)
     else:
-        values = study_metrics(spec, seed, _settings(spec_arg))
+        values = study_metrics(spec, seed, settings)
     try:
-        write_entry(entry, key, values, _producer(spec_arg, overrides, seed, what))
+        write_entry(entry, key, values, producer)
     except OSError:
         pass
     return values
@@ -213,16 +215,16 @@ def run_sweep(spec_arg: str, grid_texts, out: Path, seeds: int = 1, what: str = 
           f"{len(results)} finished before, running {len(todo)} ({executor})")
     errors: dict[int, str] = {}
     if todo:
-        outcomes = run_tasks(run_task, [(str(spec_arg), tasks[i].overrides, tasks[i].seed, what, str(tasks[i].entry),
-                                         tasks[i].key) for i in todo],
+        settings = _settings(spec_arg)
+        outcomes = run_tasks(run_task, [(tasks[i].spec, tasks[i].seed, what, settings, str(tasks[i].entry),
+                                         tasks[i].key, tasks[i].producer(what, spec_arg)) for i in todo],
                              executor=executor, jobs=jobs, scheduler=scheduler, retries=retries, desc="sweep",
                              progress=progress)
         for i, o in zip(todo, outcomes, strict=True):
             if o.ok:
                 results[i] = o.value
                 if not tasks[i].entry.exists():  # written by a worker on another file system
-                    write_entry(tasks[i].entry, tasks[i].key, o.value,
-                                _producer(spec_arg, tasks[i].overrides, tasks[i].seed, what))
+                    write_entry(tasks[i].entry, tasks[i].key, o.value, tasks[i].producer(what, spec_arg))
             else:
                 errors[i] = f"{o.error} (after {o.attempts} attempts)"
     rows = aggregate(tasks, results, errors)

@@ -156,19 +156,23 @@ def _run_pool(fn, tasks, jobs, retries, bar, weight) -> list[Outcome]:
             return pool.submit(fn, *tasks[i])
 
         pending = {submit(i): i for i in range(len(tasks))}
-        while pending:
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in done:
-                i = pending.pop(fut)
-                e = fut.exception()
-                if e is None:
-                    results[i] = Outcome(i, value=fut.result(), attempts=attempts[i])
-                elif attempts[i] <= retries and not _pool_broken(e):
-                    pending[submit(i)] = i
-                    continue
-                else:
-                    results[i] = Outcome(i, error=_describe(e), attempts=attempts[i])
-                bar.update(weight)
+        try:
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    i = pending.pop(fut)
+                    e = fut.exception()
+                    if e is None:
+                        results[i] = Outcome(i, value=fut.result(), attempts=attempts[i])
+                    elif attempts[i] <= retries and not _pool_broken(e):
+                        pending[submit(i)] = i
+                        continue
+                    else:
+                        results[i] = Outcome(i, error=_describe(e), attempts=attempts[i])
+                    bar.update(weight)
+        except BaseException:  # Ctrl-C: do not wait for the queue (finished tasks wrote their results)
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
     return [results[i] for i in range(len(tasks))]
 
 

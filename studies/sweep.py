@@ -266,7 +266,7 @@ def _display(rows: list[dict]) -> list[dict]:
     for r in rows:
         d = {}
         for k, v in r.items():
-            if k.endswith("_std"):
+            if k.endswith("_std") and k.removesuffix("_std") in r:  # shown beside its mean
                 continue
             std = r.get(f"{k}_std")
             d[k] = v if std is None else f"{v:.4g} ± {std:.2g}"

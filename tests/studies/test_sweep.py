@@ -195,6 +195,8 @@ def test_study_sweep_columns_per_controller(tmp_path):
     assert cli.main(["sweep", "exp1", "--what", "study", "--grid", "noise.measurement_std=0.01,0.1", *sets,
                      "--jobs", "1", "--out", str(out)]) == 0
     row = _rows(out)[1]
+    assert row["noise.measurement_std"] == "0.1"
+    assert "| noise.measurement_std | seeds |" in (out / "sweep.md").read_text(), "a key ending in _std is shown"
     spec = load_spec("exp1", ["time.duration=0.3", "time.horizon=10", "noise.measurement_std=0.1"])
     ref = references(spec, n_steps(spec))
     run = run_controller(spec, "lqr", STUDIES["exp1"]["settings"], 0)

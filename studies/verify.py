@@ -23,8 +23,6 @@ from unigbp_bench import factors as fac
 from unigbp_bench import tables
 from unigbp_bench.baselines.kalman import kalman_filter, naive_filterpy_rts, rts_smoother, spec_noise
 from unigbp_bench.baselines.lqr import dlqr_gain, finite_horizon_lqr, spec_lqr
-from unigbp_bench.cache import cached
-from unigbp_bench.executor import run_tasks
 from unigbp_bench.graph import Graph, compile_spec
 from unigbp_bench.io import atomic_savefig, atomic_write_text
 from unigbp_bench.randspec import random_spec
@@ -395,6 +393,8 @@ def run_claims(seeds: int = 2, progress: bool = True, executor: str = "local", j
                scheduler: str | None = None) -> list[Claim]:
     """Every stage's claims; the stages are independent tasks of :func:`unigbp_bench.executor.run_tasks`
     (by default one after the other in this process)."""
+    from unigbp_bench.executor import run_tasks
+
     cases = Cases(seeds)
     outcomes = run_tasks(_stage_claims, [(i, cases) for i in range(len(STAGES))], executor=executor, jobs=jobs,
                          scheduler=scheduler, retries=0, desc="verify", progress=progress)
@@ -524,6 +524,8 @@ def write_outputs(claims: list[Claim], out: Path) -> None:
 def cached_claims(out: Path, seeds: int = 2, progress: bool = True, **executor_options) -> list[Claim]:
     """:func:`run_claims`, or the stored claims of an earlier run with the same specs, seeds and code
     (:mod:`unigbp_bench.cache`: the key hashes the package source; numbers and keys keep their types)."""
+    from unigbp_bench.cache import cached
+
     inputs = {"specs": [load_spec(n).fingerprint() for n in ("exp1", "exp2", "exp3")], "seeds": seeds}
     raw = cached(Path(out) / ".cache", "verify", inputs,
                  lambda: [dataclasses.asdict(c) for c in run_claims(seeds, progress, **executor_options)])

@@ -36,10 +36,10 @@ STUDIES = {
              "settings": LoopSettings(policy="receding", window=50, iters=None, schedule="sweep"),
              "title": "Experiment 1: circles, tracking"},
     "exp2": {"spec": "exp2", "controllers": ("gbp", "lqr", "dlqr"),
-             "settings": LoopSettings(policy="receding", window=50, iters=2, schedule="sweep"),
+             "settings": LoopSettings(policy="receding", window=50, iters=None, schedule="cluster"),
              "title": "Experiment 2: circles, planning with collision factors"},
     "exp3": {"spec": "exp3", "controllers": ("gbp", "lqr", "dlqr"),
-             "settings": LoopSettings(policy="receding", window=50, iters=2, schedule="sweep"),
+             "settings": LoopSettings(policy="receding", window=50, iters=None, schedule="cluster"),
              "title": "Experiment 3: crossing lines, planning with collision factors"},
 }
 

@@ -1,0 +1,222 @@
+"""The documentation explains the project by itself: its links resolve, nothing points outside the
+repository, the model reference's spec table matches the loader, and the tutorial runs.
+
+``python tests/test_docs.py FOLDER`` runs the tutorial and writes its figures into FOLDER (how the
+images in ``docs/tutorial/`` were made).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+TUTORIAL = ROOT / "docs" / "tutorial.md"
+
+_FENCE = re.compile(r"^```(\w*)\n(.*?)^```", re.S | re.M)
+
+
+def code_blocks(path: Path, language: str = "python") -> list[str]:
+    """The fenced code blocks of one language in a markdown file, in order."""
+    return [body for lang, body in _FENCE.findall(path.read_text(encoding="utf-8")) if lang == language]
+
+
+def run_tutorial(figures: Path) -> dict:
+    """Execute the tutorial's python blocks in order in one namespace, figures into ``figures``."""
+    os.environ["TUTORIAL_FIGURES"] = str(figures)
+    namespace: dict = {"__name__": "tutorial"}
+    for i, block in enumerate(code_blocks(TUTORIAL)):
+        exec(compile(block, f"{TUTORIAL.name}, python block {i + 1}", "exec"), namespace)  # noqa: S102
+    return namespace
+
+
+# --------------------------------------------------------------------------------------------
+# links
+# --------------------------------------------------------------------------------------------
+
+_LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)\)")
+
+
+def github_slug(heading: str) -> str:
+    """The anchor GitHub gives a heading: lower case, punctuation dropped, each space a hyphen."""
+    text = re.sub(r"[^\w\- ]", "", heading.strip().lower())
+    return text.replace(" ", "-")
+
+
+def anchors(path: Path) -> set[str]:
+    """Every anchor of a markdown file: its headings' slugs (duplicates numbered) and explicit ids."""
+    text = _FENCE.sub("", path.read_text(encoding="utf-8"))
+    seen: dict[str, int] = {}
+    out = set(re.findall(r"""<a\s+(?:id|name)=["']([^"']+)["']""", text))
+    for heading in re.findall(r"^#{1,6}\s+(.*?)\s*#*\s*$", text, re.M):
+        slug = github_slug(heading)
+        n = seen.get(slug, 0)
+        seen[slug] = n + 1
+        out.add(slug if n == 0 else f"{slug}-{n}")
+    return out
+
+
+def relative_links(path: Path) -> list[str]:
+    """Link and image targets of a markdown file outside code, except web and mail addresses."""
+    text = _FENCE.sub("", path.read_text(encoding="utf-8"))
+    text = re.sub(r"`[^`\n]*`", "", text)
+    return [t for t in _LINK.findall(text) if not re.match(r"[a-z][a-z0-9+.-]*:", t)]
+
+
+def broken_links(path: Path) -> list[str]:
+    bad = []
+    for target in relative_links(path):
+        file_part, _, anchor = target.partition("#")
+        dest = (path.parent / file_part).resolve() if file_part else path
+        if ROOT not in dest.parents and dest != ROOT:
+            bad.append(f"{target} (outside the repository)")
+        elif not dest.exists():
+            bad.append(f"{target} (no such file)")
+        elif anchor and (dest.suffix != ".md" or anchor not in anchors(dest)):
+            bad.append(f"{target} (no heading with anchor #{anchor} in {dest.name})")
+    return bad
+
+
+@pytest.mark.parametrize("doc", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_relative_link_resolves(doc):
+    assert relative_links(doc) or doc.name not in ("README.md", "tutorial.md"), "expected links to check"
+    assert broken_links(doc) == []
+
+
+def test_the_link_checker_sees_a_broken_anchor_and_a_missing_file(tmp_path, monkeypatch):
+    monkeypatch.setattr(sys.modules[__name__], "ROOT", tmp_path)
+    (tmp_path / "b.md").write_text("# Title\n\n## 3. Factors, and more\n")
+    a = tmp_path / "a.md"
+    a.write_text("[ok](b.md#3-factors-and-more) [bad](b.md#3-factors) [gone](c.md) `[code](x.md)` "
+                 "[web](https://example.org/x.md) [self](#top)\n<a id=\"top\"></a>\n")
+    assert broken_links(a) == ["b.md#3-factors (no heading with anchor #3-factors in b.md)",
+                               "c.md (no such file)"]
+
+
+def tracked_files() -> list[Path]:
+    try:
+        out = subprocess.run(["git", "-C", str(ROOT), "ls-files", "-z"], capture_output=True, check=True)
+    except (OSError, subprocess.CalledProcessError):
+        pytest.skip("not a git checkout")
+    return [ROOT / p for p in out.stdout.decode().split("\0") if p]
+
+
+def test_no_tracked_file_points_outside_the_repository():
+    outside = "/".join(("..", "shared"))  # spelled so that this file does not match itself
+    hits = []
+    for f in tracked_files():
+        if f.is_file() and f.suffix in (".py", ".md", ".toml", ".txt", ".cfg", ""):
+            if outside in f.read_text(encoding="utf-8", errors="replace"):
+                hits.append(str(f.relative_to(ROOT)))
+    assert hits == []
+
+
+# --------------------------------------------------------------------------------------------
+# the spec table of docs/model.md against the loader
+# --------------------------------------------------------------------------------------------
+
+
+def spec_table() -> dict[str, tuple[str, str]]:
+    """key -> (required, default) from the table of docs/model.md section 8."""
+    text = (ROOT / "docs" / "model.md").read_text(encoding="utf-8")
+    section = text.split("## 8. The spec file", 1)[1].split("\n## ", 1)[0]
+    rows = {}
+    for line in section.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if line.startswith("| `") and len(cells) == 4:
+            rows[cells[0].strip("`")] = (cells[1], cells[2].replace("`", ""))
+    return rows
+
+
+def minimal_doc() -> dict:
+    return {"mode": "tracking", "time": {"dt": 0.1, "horizon": 5},
+            "weights": {"Q": [1.0, 1.0, 1.0, 1.0], "R": [1.0, 1.0]},
+            "robots": [{"start": [0.0, 0.0, 0.0, 0.0], "reference": {"type": "state", "value": [0.0] * 4}}]}
+
+
+def _table_for(doc: dict, key: str) -> tuple[dict, str]:
+    """The TOML table holding a dotted key of the table (``robots[i].x`` -> the first robot), and its name."""
+    parts = key.replace("robots[i]", "robots").split(".")
+    table = doc
+    for p in parts[:-1]:
+        table = table["robots"][0] if p == "robots" else table.setdefault(p, {})
+    return table, parts[-1]
+
+
+def test_the_spec_table_lists_every_default_with_its_value():
+    from unigbp_bench.spec import DEFAULTS, parse_spec
+
+    rows = spec_table()
+    assert len(rows) > 30
+    spec = parse_spec(minimal_doc(), "minimal.toml")
+    for key, value in DEFAULTS.items():
+        assert key in rows, f"docs/model.md section 8: add the key {key} (default {value!r})"
+        required, cell = rows[key]
+        assert required == "no", key
+        if isinstance(value, bool):
+            assert cell == str(value).lower(), key
+        elif isinstance(value, str):
+            assert value in cell.strip('"'), f"{key}: the table says {cell!r}, the loader {value!r}"
+        else:
+            assert float(cell) == value, f"{key}: the table says {cell}, the loader {value!r}"
+        section, _, name = key.partition(".")
+        holder = {"weights": spec.weights, "noise": spec.noise, "solver": spec.solver}.get(section)
+        if holder is not None and not isinstance(value, str):  # what a spec without the key gets
+            loaded = getattr(holder, name)
+            assert (loaded == value).all() if hasattr(loaded, "shape") else loaded == value, key
+
+
+def test_every_key_of_the_table_is_a_key_the_loader_knows():
+    from unigbp_bench.spec import SpecError, parse_spec
+
+    for key in spec_table():
+        doc = minimal_doc()
+        table, name = _table_for(doc, key)
+        table[name] = "probe"
+        try:
+            parse_spec(doc, "probe.toml")
+        except SpecError as e:
+            assert "unknown key" not in e.message, f"docs/model.md lists {key}, the loader refuses it: {e}"
+
+
+def test_the_required_keys_are_required():
+    from unigbp_bench.spec import SpecError, parse_spec
+
+    required = [k for k, (req, _) in spec_table().items() if req == "yes"]
+    assert set(required) == {"mode", "time.dt", "time.horizon", "weights.Q", "weights.R", "robots[i].start"}
+    for key in required:
+        doc = minimal_doc()
+        table, name = _table_for(doc, key)
+        del table[name]
+        with pytest.raises(SpecError) as err:
+            parse_spec(doc, "probe.toml")
+        assert err.value.key == key.replace("[i]", "[0]") and "missing" in err.value.message
+
+
+# --------------------------------------------------------------------------------------------
+# the tutorial
+# --------------------------------------------------------------------------------------------
+
+
+def test_the_tutorial_runs_and_draws_every_figure_it_shows(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)  # matplotlib's (missing glyphs, bad layouts)
+        ns = run_tutorial(tmp_path / "figures")
+    shown = re.findall(r"!\[[^\]]*\]\(tutorial/([^)]+)\)", TUTORIAL.read_text(encoding="utf-8"))
+    assert len(shown) == 6
+    assert sorted(p.name for p in (tmp_path / "figures").iterdir()) == sorted(shown)
+    # the numbers the prose quotes
+    assert abs(ns["mean_gbp"][2] - 3.409091) < 1e-6 and abs(ns["var_gbp"][2] - 0.409091) < 1e-6
+    assert ns["to_variable"][(1, 1)] == pytest.approx((1.6, 0.8))
+
+
+if __name__ == "__main__":
+    run_tutorial(Path(sys.argv[1] if len(sys.argv) > 1 else "tutorial-figures"))

@@ -95,3 +95,86 @@ def study_figures(spec, arrays: dict, folder: Path, controllers) -> list[Path]:
         out.append(atomic_savefig(fig, folder / "closest_approach.png", dpi=110, bbox_inches="tight"))
         plt.close(fig)
     return out
+
+
+def closest_approach(x: np.ndarray) -> tuple[int, float]:
+    """The step at which two robots come closest, and that distance (m).
+
+    Parameters
+    ----------
+    x : ndarray, shape (robots, steps, n)
+        States; the first two components are the position.
+
+    Returns
+    -------
+    k : int
+        The step of the smallest distance between any two robots (0 for one robot).
+    d : float
+        That distance (inf for one robot).
+    """
+    from unigbp_bench.factors import min_pair_distance
+
+    dmin, per_step = min_pair_distance(x[:, :, :2])
+    return (int(np.argmin(per_step)), dmin) if x.shape[0] > 1 else (0, dmin)
+
+
+def draw_solution(sol, ax=None):
+    """Draw one solved window: each robot's planned path, its reference, start and, for two or more
+    robots, the robots' discs (robot radius; dashed: r*/2) at their closest approach.
+
+    Parameters
+    ----------
+    sol : unigbp_bench.Solution
+        A solution of a graph compiled from a spec (``sol.graph.meta["spec"]``).
+    ax : matplotlib Axes, optional
+        Where to draw (default: a new figure).
+
+    Returns
+    -------
+    matplotlib Axes
+    """
+    from unigbp_bench.graph import seed_trajectory
+
+    plt = _plt()
+    g = sol.graph
+    spec = g.meta.get("spec")
+    if spec is None:
+        raise ValueError("draw_solution needs a graph compiled from a spec (compile_spec)")
+    if ax is None:
+        _, ax = plt.subplots(figsize=(6, 5.5))
+    x = sol.stack("x")
+    R, N, t0 = x.shape[0], g.meta["horizon"], g.meta.get("t0", 0.0)
+    planning = spec.mode == "planning"
+    for i in range(R):
+        color = f"C{i}"
+        ref = seed_trajectory(spec, i, t0, x[i, 0], N) if planning else \
+            spec.robots[i].reference(t0 + spec.dt * np.arange(N + 1))
+        ax.plot(ref[:, 0], ref[:, 1], color="0.6", lw=3, alpha=0.5,
+                label=("seed (reference or line to the goal)" if planning else "reference") if i == 0 else None)
+        if planning and "r" in g.meta["steps"]:
+            r = sol.stack("r")[i]
+            ax.plot(r[:, 0], r[:, 1], ":", color=color, lw=1, label="plan r" if i == 0 else None)
+        ax.plot(x[i, :, 0], x[i, :, 1], "-", color=color, label=f"robot {i + 1}")
+        ax.plot(*x[i, 0, :2], "o", color=color, ms=5)
+    title = f"{spec.name}: {sol.solver}, N = {N}"
+    if R > 1:
+        k, d = closest_approach(x)
+        for i in range(R):
+            ax.add_patch(plt.Circle(x[i, k, :2], spec.weights.robot_radius, color=f"C{i}", alpha=0.35))
+            ax.add_patch(plt.Circle(x[i, k, :2], spec.weights.safety_radius / 2, color=f"C{i}", fill=False,
+                                    ls="--"))
+        title += f"\nclosest approach {d:.3f} m at t = {t0 + k * spec.dt:.1f} s (discs: robot radius; dashed: r*/2)"
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    ax.set(xlabel="x (m)", ylabel="y (m)", title=title)
+    ax.legend(fontsize=7)
+    return ax
+
+
+def solution_figure(sol, path) -> Path:
+    """:func:`draw_solution` saved to ``path`` (format from the suffix), atomically; returns the path."""
+    plt = _plt()
+    ax = draw_solution(sol)
+    out = atomic_savefig(ax.figure, path, dpi=110, bbox_inches="tight")
+    plt.close(ax.figure)
+    return out

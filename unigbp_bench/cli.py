@@ -10,17 +10,20 @@ import argparse
 import sys
 
 from unigbp_bench.io import ensure_writable
+from unigbp_bench.spec import DEFAULTS
 
 EPILOG = """\
 examples:
   unigbp-bench specs                                  list the shipped specs
+  unigbp-bench init my.toml                           write a commented starter spec
+  unigbp-bench solve my.toml --plot my.png            solve it and draw the solution
   unigbp-bench solve exp1 --solver gbp --out exp1.npz solve a shipped spec with GBP
   unigbp-bench solve my.toml --solver gtsam           the same graph, solved by GTSAM
   unigbp-bench verify --out results                   Theorem 1, claim by claim (T0-T4)
   unigbp-bench study exp1 --seeds 3 --out results     the paper's experiment 1 in closed loop
   unigbp-bench report --out results                   the main job: solve, verify and every study
 
-A spec is a TOML file (see the README for every key) or the name of a shipped one.
+A spec is a TOML file (docs/model.md, section 8 lists every key) or the name of a shipped one.
 """
 
 
@@ -68,16 +71,35 @@ def build_parser() -> argparse.ArgumentParser:
                        "Prints iterations, convergence, the final change of the means, seconds and the "
                        "minimum inter-robot distance; --out writes x, u, r, cov_x as an .npz file.")
     s.add_argument("spec", metavar="SPEC", help="a spec file, or a shipped spec name (exp1, exp2, exp3)")
-    s.add_argument("--solver", choices=("gbp", "gtsam"), default="gbp", help="default: gbp")
+    s.add_argument("--solver", choices=("gbp", "gtsam"), default="gbp", help="backend (default: %(default)s)")
     s.add_argument("--schedule", choices=("sweep", "flood"),
-                   help="GBP message schedule (default: the spec's, else sweep)")
-    s.add_argument("--max-iters", type=_positive_int, metavar="K", help="iteration limit")
+                   help=f"GBP only: message schedule (default: the spec's solver.schedule, else "
+                   f"{DEFAULTS['solver.schedule']})")
+    s.add_argument("--max-iters", type=_positive_int, metavar="K",
+                   help=f"iteration limit (default: GBP the spec's solver.max_iters, else "
+                   f"{DEFAULTS['solver.max_iters']}; GTSAM 200 Gauss-Newton steps)")
     s.add_argument("--tol", type=_positive_float, metavar="T",
-                   help="stop when the means change by less than T (default 1e-9)")
-    s.add_argument("--damping", type=_fraction, metavar="B", help="GBP message damping in [0, 1)")
+                   help=f"stop when the means change by less than T (default: GBP the spec's solver.tol, else "
+                   f"{DEFAULTS['solver.tol']:g}; GTSAM 1e-9)")
+    s.add_argument("--damping", type=_fraction, metavar="B",
+                   help=f"GBP only: message damping in [0, 1) (default: the spec's solver.damping, else "
+                   f"{DEFAULTS['solver.damping']:g})")
     s.add_argument("--hard-dynamics", action="store_true",
-                   help="GTSAM: dynamics as exact constraints (noiseModel.Constrained)")
-    s.add_argument("--out", metavar="FILE.npz", help="write the solution here")
+                   help="GTSAM only: dynamics as exact constraints, noiseModel.Constrained (default: off, "
+                   "soft dynamics with weights.sigma_dynamics)")
+    s.add_argument("--out", metavar="FILE.npz", help="write the solution here (default: not written)")
+    s.add_argument("--plot", metavar="FILE.png", help="draw the solution here: paths, references, the robots' "
+                   "discs at the closest approach; .png, .pdf or .svg (default: not drawn)")
+
+    i = sub.add_parser("init", help="write a commented starter spec",
+                       description="Write a commented starter spec to FILE: every key with its meaning, the "
+                       "optional ones commented out at their defaults. Solve it with `unigbp-bench solve FILE "
+                       "--plot FILE.png`.")
+    i.add_argument("file", metavar="FILE", help="where to write the spec (.toml)")
+    i.add_argument("--mode", choices=("tracking", "planning"), default="tracking",
+                   help="tracking: two robots following a circle and a line; planning: two robots swapping "
+                   "sides around each other, with collision factors (default: %(default)s)")
+    i.add_argument("--force", action="store_true", help="overwrite FILE if it exists (default: refuse)")
 
     sub.add_parser("specs", help="list the shipped specs")
 
@@ -86,9 +108,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "K random specs per mode, with GBP and GTSAM against the LQR and Kalman/RTS baselines. "
                        "Prints a table; writes DIR/verify.json and DIR/verify.md (a walkthrough with figures). "
                        "Exit code 0 when every claim is ok, 1 otherwise.")
-    v.add_argument("--out", metavar="DIR", default="results", help="output folder (default: results)")
+    v.add_argument("--out", metavar="DIR", default="results", help="output folder (default: %(default)s)")
     v.add_argument("--seeds", type=_positive_int, default=2, metavar="K",
-                   help="random specs per mode (default: 2)")
+                   help="random specs per mode (default: %(default)s)")
 
     st = sub.add_parser("study", help="the paper's experiments in closed loop (exp1, exp2, exp3, all)",
                         description="Run the GBP controller and the classical KF -> LQR stacks in closed loop "
@@ -96,22 +118,23 @@ def build_parser() -> argparse.ArgumentParser:
                         "metrics.md (with the paper's Table I beside ours), trajectories.npz and figures.")
     st.add_argument("name", choices=("exp1", "exp2", "exp3", "all"), metavar="STUDY",
                     help="exp1 (circles, tracking), exp2 (circles, planning), exp3 (crossing lines), or all")
-    st.add_argument("--seeds", type=_positive_int, default=1, metavar="K", help="noise seeds (default: 1)")
+    st.add_argument("--seeds", type=_positive_int, default=1, metavar="K", help="noise seeds (default: %(default)s)")
     st.add_argument("--duration", type=_positive_float, metavar="S",
                     help="closed-loop length in seconds (default: the spec's time.duration)")
-    st.add_argument("--out", metavar="DIR", default="results", help="output folder (default: results)")
+    st.add_argument("--out", metavar="DIR", default="results", help="output folder (default: %(default)s)")
 
     b = sub.add_parser("bench", help="GBP vs GTSAM timings, as ratios in one run",
                        description="Time GBP and GTSAM side by side on the same graphs (median of several runs "
                        "after a warm-up): linear-200, paper-2000, collision-200, closed-loop-exp1 and scale "
                        "(2..128 robots). Writes DIR/bench.json, bench.md and bench.png (time vs graph size).")
-    b.add_argument("--out", metavar="DIR", default="results", help="output folder (default: results)")
-    b.add_argument("--quick", action="store_true", help="fewer repeats and cases (about 20 s)")
+    b.add_argument("--out", metavar="DIR", default="results", help="output folder (default: %(default)s)")
+    b.add_argument("--quick", action="store_true",
+                   help="two cases, fewer repeats: 4-10 s on 2 cores (default: off, every case, a few minutes)")
 
     r = sub.add_parser("report", help="the main job: every shipped spec with GBP and GTSAM, and verify",
                        description="Solve every shipped spec with GBP and with GTSAM, run the theorem study "
                        "(as `verify`), and write DIR/REPORT.md linking every table and figure.")
-    r.add_argument("--out", metavar="DIR", default="results", help="output folder (default: results)")
+    r.add_argument("--out", metavar="DIR", default="results", help="output folder (default: %(default)s)")
     return p
 
 
@@ -120,6 +143,9 @@ def _cmd_solve(args) -> int:
     from unigbp_bench.solvers.gbp import GBPDivergence
     from unigbp_bench.solvers.gtsam_backend import SolverError
 
+    _refuse_incompatible(args)
+    if args.plot:
+        _check_plot_path(args.plot)
     graph = api.as_graph(args.spec)
     try:
         sol = api.solve(graph, solver=args.solver, schedule=args.schedule, max_iters=args.max_iters,
@@ -131,10 +157,53 @@ def _cmd_solve(args) -> int:
     if args.out:
         path = api.write_npz(sol, args.out)
         print(f"  wrote           {path}" + ("" if sol.converged else "  (converged = False)"))
+    if args.plot:
+        from unigbp_bench.studies.figures import solution_figure
+
+        print(f"  plotted         {solution_figure(sol, args.plot)}")
     if not sol.converged:
         print(f"warning: {args.spec}: not converged after {sol.iterations} iterations (final change "
               f"{sol.final_change:.3g}); try --max-iters, --damping 0.5 or --schedule sweep", file=sys.stderr)
         return 1
+    return 0
+
+
+#: solve options that only one backend has: option -> (its attribute, the solver it needs)
+_SOLVER_ONLY = {"--hard-dynamics": ("hard_dynamics", "gtsam"), "--schedule": ("schedule", "gbp"),
+                "--damping": ("damping", "gbp")}
+
+
+def _refuse_incompatible(args) -> None:
+    """Refuse, in one line, an option the chosen backend would silently ignore."""
+    for flag, (attr, needs) in _SOLVER_ONLY.items():
+        if getattr(args, attr) not in (None, False) and args.solver != needs:
+            raise UsageError(f"error: {flag} is for --solver {needs} only, not --solver {args.solver} "
+                             "(see `unigbp-bench solve --help`)")
+
+
+def _check_plot_path(path: str) -> None:
+    from pathlib import Path
+
+    if Path(path).suffix.lower() not in (".png", ".pdf", ".svg"):
+        raise UsageError(f"error: --plot {path}: expected a .png, .pdf or .svg file name "
+                         "(see `unigbp-bench solve --help`)")
+    ensure_writable(Path(path).parent)
+
+
+def _cmd_init(args) -> int:
+    from pathlib import Path
+
+    from unigbp_bench.io import atomic_write_text
+    from unigbp_bench.starter import starter_spec
+
+    path = Path(args.file)
+    if path.exists() and not args.force:
+        raise UsageError(f"error: {path} exists already; choose another FILE or add --force to overwrite it")
+    if path.is_dir():
+        raise UsageError(f"error: {path} is a folder; give a file name such as {path / 'my.toml'}")
+    atomic_write_text(path, starter_spec(args.mode, name=path.stem or None, file=path.name))
+    print(f"wrote {path} ({args.mode} mode, commented); next: unigbp-bench solve {path} --plot "
+          f"{path.with_suffix('.png')}")
     return 0
 
 
@@ -185,7 +254,7 @@ def main(argv=None) -> int:
             parser.print_help()
             return 2
         handler = {"solve": _cmd_solve, "specs": _cmd_specs, "verify": _cmd_verify, "study": _cmd_study,
-                   "bench": _cmd_bench, "report": _cmd_report}[args.command]
+                   "bench": _cmd_bench, "report": _cmd_report, "init": _cmd_init}[args.command]
         return handler(args)
     except (SpecError, UsageError) as e:
         print(str(e), file=sys.stderr)

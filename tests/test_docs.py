@@ -201,6 +201,30 @@ def test_the_required_keys_are_required():
 
 
 # --------------------------------------------------------------------------------------------
+# the public API's docstrings
+# --------------------------------------------------------------------------------------------
+
+
+def test_the_public_api_is_documented_and_its_examples_run():
+    import doctest
+
+    import unigbp_bench as ub
+    from unigbp_bench import api
+
+    for obj in (ub.load_spec, ub.compile_spec, api.solve, ub.Solution):
+        doc = obj.__doc__ or ""
+        assert "Parameters" in doc or "Attributes" in doc, obj.__name__
+    assert ub.solve.__doc__ == api.solve.__doc__, "help(ub.solve) shows the full docstring"
+    finder, runner = doctest.DocTestFinder(recurse=False), doctest.DocTestRunner(optionflags=doctest.ELLIPSIS)
+    examples = 0
+    for obj in (ub.load_spec, ub.compile_spec, api.solve):
+        for test in finder.find(obj, obj.__name__, globs={}):
+            examples += len(test.examples)
+            runner.run(test)
+    assert examples >= 6 and runner.failures == 0
+
+
+# --------------------------------------------------------------------------------------------
 # the tutorial
 # --------------------------------------------------------------------------------------------
 

@@ -20,7 +20,17 @@ __all__ = ["FactorBatch", "Graph", "Solution", "Spec", "SpecError", "compile_spe
 
 
 def solve(problem, solver: str = "gbp", **options) -> Solution:
-    """Solve a spec or a graph; see :func:`unigbp_bench.api.solve`."""
+    """Solve a spec or a graph with GBP or GTSAM (the options of :func:`unigbp_bench.api.solve`)."""
     from unigbp_bench.api import solve as _solve
 
     return _solve(problem, solver=solver, **options)
+
+
+def _same_doc_as_api_solve() -> None:
+    """``help(ub.solve)`` shows the full docstring of :func:`unigbp_bench.api.solve` (one source)."""
+    from unigbp_bench import api
+
+    solve.__doc__ = api.solve.__doc__
+
+
+_same_doc_as_api_solve()

@@ -35,27 +35,63 @@ def solve(problem, solver: str = "gbp", *, schedule: str | None = None, max_iter
           relin_step: float | None = None, line_search: bool | None = None, covariances: bool = True,
           hard_dynamics: bool = False,
           method: str = "gauss-newton") -> Solution:
-    """Solve one planning window with GBP or GTSAM.
+    """Solve one planning window with GBP or GTSAM: the MAP of the graph's energy.
 
-    Options left at None take the spec's ``[solver]`` section (or its defaults, see the README).
+    The graph's variables, factors and energy are defined in docs/model.md, sections 2-3. GBP
+    passes messages until the belief means stop changing; GTSAM solves the linear system once
+    (linear graphs) or by Gauss-Newton (with collision factors). Both must reach the same MAP.
+
+    Options left at None take the spec's ``[solver]`` section, or, for a graph built by hand, the
+    defaults of ``unigbp_bench.spec.DEFAULTS`` (docs/model.md, section 8).
 
     Parameters
     ----------
     problem : Graph, Spec, str or Path
+        A graph (``compile_spec`` or built by hand), a validated spec, or a spec file path / the name
+        of a shipped spec (``"exp1"``).
     solver : {"gbp", "gtsam"}
+        The backend.
     schedule : {"sweep", "flood"}, optional
-        GBP only.
+        GBP only: forward-then-backward in time (exact on trees in one pass) or synchronous.
     max_iters, tol : int, float, optional
-        GBP: iterations and the convergence threshold on the change of the means. GTSAM:
-        Gauss-Newton iterations (nonlinear graphs only) and the threshold on the step.
+        GBP: the iteration limit and the convergence threshold on the change of the belief means
+        (in the variables' units). GTSAM: Gauss-Newton iterations (nonlinear graphs only, default 200)
+        and the threshold on the step (default 1e-9).
     damping, relinearise_every, relin_step, line_search : optional
-        GBP only; see :class:`unigbp_bench.solvers.GBP`.
+        GBP only: message damping in [0, 1), how often (iterations) and how far (fraction in (0, 1])
+        the collision hinge is re-linearised, and whether a new linearisation point must not raise
+        the energy; see :class:`unigbp_bench.solvers.GBP`.
     covariances : bool
-        Compute marginal covariances.
+        Compute the marginal covariance of every variable (``Solution.cov``).
     hard_dynamics : bool
-        GTSAM only: dynamics as exact constraints.
+        GTSAM only: dynamics as exact constraints (``noiseModel.Constrained``).
     method : {"gauss-newton", "lm"}
-        GTSAM only, nonlinear graphs.
+        GTSAM only, nonlinear graphs: Gauss-Newton with backtracking or Levenberg-Marquardt.
+
+    Returns
+    -------
+    Solution
+        ``values`` (total_dim,), ``cov`` (a (d, d) array per variable, or None), ``iterations``,
+        ``converged``, ``final_change``, ``seconds`` (wall time, s), ``solver``.
+
+    Raises
+    ------
+    SpecError
+        When ``problem`` names a spec file that is missing or malformed.
+    unigbp_bench.solvers.GBPDivergence
+        When GBP produces non-finite numbers, an indefinite belief or a growing change.
+    ValueError
+        For an unknown ``solver``.
+
+    Examples
+    --------
+    >>> import unigbp_bench as ub
+    >>> gbp = ub.solve("exp1", solver="gbp")
+    >>> ref = ub.solve("exp1", solver="gtsam")
+    >>> bool(abs(gbp.values - ref.values).max() < 1e-8)
+    True
+    >>> gbp.value(0, "u", 0).shape                    # robot 0's first input [ax, ay] (m/s²)
+    (2,)
     """
     graph = as_graph(problem)
     spec = graph.meta.get("spec")

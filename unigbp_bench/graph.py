@@ -216,6 +216,10 @@ class Graph:
 class Solution:
     """What a solver returns: values on a graph's variables, and how it got them.
 
+    Read one variable with ``value(robot, kind, step)``, every step of one kind with
+    ``stack(kind)`` (robots, steps, dim), the arrays ``unigbp-bench solve --out`` writes with
+    ``trajectories()``. Units are the variables' own (docs/model.md, section 1: m, m/s, m/s²).
+
     Attributes
     ----------
     graph : Graph
@@ -245,6 +249,7 @@ class Solution:
     history: list = field(default_factory=list)
 
     def value(self, robot: int, kind: str, step: int) -> np.ndarray:
+        """The mean of variable (robot, kind, step), shape (dim,); ``kind`` is "x", "u", "r" or "y"."""
         return self.graph.block(self.values, self.graph.id(robot, kind, step))
 
     def stack(self, kind: str) -> np.ndarray:
@@ -254,6 +259,7 @@ class Solution:
         return np.array([[self.value(i, kind, k) for k in steps] for i in range(R)])
 
     def stack_cov(self, kind: str) -> np.ndarray:
+        """Marginal covariances of one kind as (robots, steps, dim, dim); needs ``covariances=True``."""
         g = self.graph
         if self.cov is None:
             raise ValueError("covariances were not computed")
@@ -356,6 +362,16 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
     Returns
     -------
     Graph
+        Variables x (n,) at k = 0..N, u (m,) at k = 0..N-1 (unless ``known_inputs``), r (n,) at
+        k = 0..N (planning mode), y (n,) where measured, for every robot; factor batches as listed in
+        docs/model.md, section 3. ``graph.meta`` keeps the spec, N, t0 and the steps of each kind.
+
+    Examples
+    --------
+    >>> import unigbp_bench as ub
+    >>> graph = ub.compile_spec(ub.load_spec("exp1"), horizon=10)
+    >>> graph.n_variables, [b.name for b in graph.batches]
+    (42, ['start', 'dynamics', 'effort', 'tracking'])
     """
     N = spec.horizon if horizon is None else int(horizon)
     n, m, R = spec.n, spec.m, spec.n_robots

@@ -572,10 +572,33 @@ def _reference(c: _Checker, ref, key: str, n: int) -> Reference:
 def load_spec(path: str | Path) -> Spec:
     """Read and validate a spec file; a bare name (``exp1``) finds a shipped spec.
 
+    The keys, their defaults and their meaning are listed in docs/model.md, section 8;
+    ``unigbp-bench init FILE`` writes a commented starter.
+
+    Parameters
+    ----------
+    path : str or Path
+        A TOML file, or the name of a shipped spec (``"exp1"``, ``"exp2"``, ``"exp3"``; see
+        ``unigbp-bench specs``).
+
+    Returns
+    -------
+    Spec
+        Validated and immutable: weights as (n, n) / (m, m) precision matrices, sigmas as standard
+        deviations, continuous-time ``A`` (n, n) and ``B`` (n, m), ``dt`` (s), ``horizon`` N (steps).
+
     Raises
     ------
     SpecError
-        When the file is missing, is not TOML, or breaks a rule (one-line message).
+        When the file is missing, is not TOML, or breaks a rule (one-line message naming the file
+        and the key, e.g. ``error: exp1.toml: weights.Q: expected 4 values, got 3``).
+
+    Examples
+    --------
+    >>> import unigbp_bench as ub
+    >>> spec = ub.load_spec("exp1")
+    >>> spec.mode, spec.n_robots, spec.horizon, spec.dt
+    ('tracking', 2, 200, 0.1)
     """
     from unigbp_bench.studies import find_spec
 

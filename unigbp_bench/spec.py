@@ -28,7 +28,7 @@ MIN_SIGMA = 1e-6  # precision <= 1e12: beyond it float64 message passing loses t
 MAX_PRECISION = MIN_SIGMA ** -2
 MAX_HORIZON = 1_000_000  # steps in one window: beyond this a graph does not fit in memory anyway
 
-#: Defaults of the optional keys (the README's table is generated from the same values).
+#: Defaults of the optional keys (tests/test_docs.py checks the table of docs/model.md, section 8 against them).
 DEFAULTS: dict[str, Any] = {
     "collisions": "planning mode with 2+ robots",
     "time.duration": "horizon * dt",

@@ -118,6 +118,28 @@ def test_no_tracked_file_points_outside_the_repository():
     assert hits == []
 
 
+def test_every_pointer_into_the_model_reference_resolves():
+    """Code and outputs cite ``docs/model.md#<anchor>`` or ``docs/model.md section <N>``: each must exist."""
+    model = ROOT / "docs" / "model.md"
+    known = anchors(model)
+    sections = set(re.findall(r"^## (\d+)\. ", model.read_text(encoding="utf-8"), re.M))
+    bad, seen = [], 0
+    for f in tracked_files():
+        if not f.is_file() or f.suffix not in (".py", ".md", ".toml"):
+            continue
+        text = f.read_text(encoding="utf-8", errors="replace")
+        for anchor in re.findall(r"docs/model\.md#([\w-]+)", text):
+            seen += 1
+            if anchor not in known:
+                bad.append(f"{f.relative_to(ROOT)}: docs/model.md#{anchor}")
+        for first, last in re.findall(r"docs/model\.md,? sections? (\d+)(?:-(\d+))?", text):
+            seen += 1
+            for n in range(int(first), int(last or first) + 1):
+                if str(n) not in sections:
+                    bad.append(f"{f.relative_to(ROOT)}: docs/model.md section {n}")
+    assert seen > 10 and bad == []
+
+
 # --------------------------------------------------------------------------------------------
 # the spec table of docs/model.md against the loader
 # --------------------------------------------------------------------------------------------

@@ -1,6 +1,6 @@
 """Kalman filter (filterpy) and an RTS smoother that keeps the input term B u.
 
-Model (MODEL.md T1), k = 0..N, every state measured:
+Model (docs/model.md#t1), k = 0..N, every state measured:
 
     x_{k+1} = A x_k + B u_k + w_k,   w_k ~ N(0, Q_proc),   Q_proc = sigma_dynamics^2 I
     z_k     = x_k + v_k,             v_k ~ N(0, R_meas),   R_meas = diag(measurement_std^2)
@@ -88,7 +88,7 @@ def naive_filterpy_rts(run: KalmanRun):
 
 def spec_noise(spec):
     """(Q_proc, R_meas, P_0) of a spec: sigma_dynamics^2 I, diag(measurement_std^2) + sigma_measurement^2 I,
-    sigma_start^2 I (MODEL.md T1)."""
+    sigma_start^2 I (docs/model.md#t1)."""
     n, w = spec.n, spec.weights
     Q_proc = w.sigma_dynamics ** 2 * np.eye(n)
     R_meas = np.diag(spec.noise.measurement_std ** 2) + w.sigma_measurement ** 2 * np.eye(n)

@@ -1,6 +1,6 @@
 """LQR baselines: python-control's stationary ``dlqr`` and a finite-horizon tracking LQR.
 
-Cost (MODEL.md T2), for x_{k+1} = A x_k + B u_k, k = 0..N-1:
+Cost (docs/model.md#t2), for x_{k+1} = A x_k + B u_k, k = 0..N-1:
 
     J = sum_{k<N} (x_k - r_k)^T Q_k (x_k - r_k) + u_k^T R u_k  +  (x_N - r_N)^T S (x_N - r_N)
 
@@ -159,7 +159,7 @@ def spec_lqr(spec, robot: int, *, t0: float = 0.0, horizon: int | None = None, s
              Q=None, S=None) -> TrackingLQR:
     """The finite-horizon tracking LQR of one robot of a tracking-mode spec (same model and weights).
 
-    ``soft`` adds the dynamics residual input with weight sigma_dynamics^-2 I (MODEL.md T2); ``Q``
+    ``soft`` adds the dynamics residual input with weight sigma_dynamics^-2 I (docs/model.md#t2); ``Q``
     and ``S`` override the spec's weights (the theorem study uses Q/2 for the paper's eq. 25 graph).
     """
     N = spec.horizon if horizon is None else horizon

@@ -1,4 +1,4 @@
-"""The online loop (MODEL.md section 6): a simulated plant, noisy sensors, and two controllers.
+"""The online loop (docs/model.md#6-the-closed-loop): a simulated plant, noisy sensors, and two controllers.
 
 * The **true plant** evolves only by x <- A_d x + B_d u (+ process noise N(0, process_std^2) when the
   spec asks); a controller sees it only through z = x + N(0, measurement_std^2).

@@ -4,13 +4,13 @@ exp1: circles, tracking (GBP vs LQR); exp2: circles, planning with collision fac
 lines, planning. Each runs the GBP controller and the classical KF -> LQR stacks on the same noise
 draws for K seeds, and writes to ``DIR/<study>/``:
 
-* ``metrics.csv``, ``metrics.md``: MODEL.md section 7 per robot and controller, mean and standard
+* ``metrics.csv``, ``metrics.md``: docs/model.md#7-metrics per robot and controller, mean and standard
   deviation over seeds; for exp1 the paper's Table I row beside ours, labelled as the paper's;
 * ``trajectories.npz``: ``t`` (K+1,), ``ref`` (R, K+1, n) and per controller C: ``C_x_true``
   (R, K+1, n), ``C_u`` (R, K, m), ``C_x_est`` (R, K+1, n) (seed 0), to recompute every metric;
 * figures: trajectories vs reference, inputs, tracking error, inter-robot distance, closest approach.
 
-exp1 also checks MODEL.md T2 in closed loop: with noise-free sensing the GBP inputs equal the
+exp1 also checks docs/model.md#t2 in closed loop: with noise-free sensing the GBP inputs equal the
 finite-horizon LQR's, measured per iteration budget and schedule (``equivalence.json``).
 """
 
@@ -52,7 +52,7 @@ METRICS = ("rmse", "max_error", "iae", "total_effort", "avg_effort", "min_distan
 
 
 def metrics(run: Run, spec: Spec, ref: np.ndarray) -> list[dict]:
-    """MODEL.md section 7 for every robot of one run.
+    """docs/model.md#7-metrics for every robot of one run.
 
     e_k = |p_true,k - p_ref,k| over k = 0..K: RMSE = sqrt(mean e^2), max error, IAE = sum e dt;
     total effort = sum_k |u_k| dt, average effort = mean_k |u_k|; the robot's smallest distance to
@@ -201,7 +201,7 @@ def _metrics_md(name, cfg, spec, rows, summary, figs) -> str:
     if name == "exp1":
         paper = [{"controller": f"{c} (paper's Table I)", **v} for c, v in PAPER_TABLE_I.items()]
         md += ["The paper's Table I, as printed (its metrics are not defined and its public code computes none "
-               "of them; ours are MODEL.md section 7, per robot):", "", tables.markdown(paper), ""]
+               "of them; ours are docs/model.md#7-metrics, per robot):", "", tables.markdown(paper), ""]
         eq = summary["equivalence_noise_free"]
         md += ["**T2 in closed loop.** Noise-free sensing: max |u_GBP - u_LQR| over the whole run, per "
                "GBP iteration budget (per half step) and schedule:", "",

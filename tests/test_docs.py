@@ -109,12 +109,14 @@ def tracked_files() -> list[Path]:
 
 
 def test_no_tracked_file_points_outside_the_repository():
-    outside = "/".join(("..", "shared"))  # spelled so that this file does not match itself
+    # spelled so that this file does not match itself: the shared folder, and the contract the
+    # project's own docs/model.md replaces
+    outside = ["/".join(("..", "shared")), ".".join(("MODEL", "md"))]
     hits = []
     for f in tracked_files():
         if f.is_file() and f.suffix in (".py", ".md", ".toml", ".txt", ".cfg", ""):
-            if outside in f.read_text(encoding="utf-8", errors="replace"):
-                hits.append(str(f.relative_to(ROOT)))
+            text = f.read_text(encoding="utf-8", errors="replace")
+            hits += [f"{f.relative_to(ROOT)}: {word}" for word in outside if word in text]
     assert hits == []
 
 

@@ -27,7 +27,7 @@ def test_shipped_specs_load_and_match_the_paper_geometry():
     np.testing.assert_array_equal(s1.weights.Q, np.diag([10.0, 10, 1, 1]))
     np.testing.assert_array_equal(s1.weights.S, s1.weights.Q)
     assert s1.weights.safety_radius == 1.32
-    # MODEL.md section 4: the circles are not concentric
+    # docs/model.md#4-reference-trajectories: the circles are not concentric
     np.testing.assert_array_equal(s1.robots[1].reference.center, [-2.0, 2.0])
     s3 = load_spec("exp3")
     assert s3.mode == "planning" and s3.collisions

@@ -104,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("specs", help="list the shipped specs")
 
     v = sub.add_parser("verify", help="check Theorem 1 claim by claim (T0-T4)",
-                       description="Check each claim of MODEL.md section 5 (T0-T4) on the shipped specs and on "
+                       description="Check each claim of docs/model.md section 5 (T0-T4) on the shipped specs and on "
                        "K random specs per mode, with GBP and GTSAM against the LQR and Kalman/RTS baselines. "
                        "Prints a table; writes DIR/verify.json and DIR/verify.md (a walkthrough with figures). "
                        "Exit code 0 when every claim is ok, 1 otherwise.")

@@ -1,4 +1,4 @@
-"""Factor templates: the maths of every factor, in one place (MODEL.md section 3).
+"""Factor templates: the maths of every factor, in one place (docs/model.md#3-factors).
 
 A factor on variables (v_1, ..., v_k) has a residual rho(v) in R^d and a precision W (d, d); its
 energy is 0.5 * rho^T W rho. A *template* gives the residual and its Jacobians for a whole batch

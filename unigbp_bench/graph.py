@@ -310,7 +310,7 @@ def near_pairs(positions: np.ndarray, radius: float) -> np.ndarray:
 
 
 def seed_trajectory(spec: Spec, robot: int, t0: float = 0.0, start=None, horizon=None) -> np.ndarray:
-    """Planning-mode seed (MODEL.md section 3), shape (N+1, n).
+    """Planning-mode seed (docs/model.md#3-factors), shape (N+1, n).
 
     The robot's reference when it has one; otherwise the straight line from the start position
     to the goal over the window, at the constant velocity this implies, with zero velocity at N.
@@ -331,7 +331,7 @@ def seed_trajectory(spec: Spec, robot: int, t0: float = 0.0, start=None, horizon
 def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | None = None,
                  measurements=None, known_inputs=None, collisions: bool | None = None,
                  objective: bool = True, start_cov=None, collision_pairs=None) -> Graph:
-    """Compile a spec into the graph IR of one planning window (MODEL.md sections 2-3).
+    """Compile a spec into the graph IR of one planning window (docs/model.md#2-variables-of-one-window and #3-factors).
 
     Parameters
     ----------
@@ -357,7 +357,7 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
         window's belief here.
     objective : bool
         Add the control objective (effort, tracking, reference priors). ``False`` leaves the pure
-        estimation graph: start prior, dynamics and measurements (MODEL.md T1).
+        estimation graph: start prior, dynamics and measurements (docs/model.md#t1).
 
     Returns
     -------

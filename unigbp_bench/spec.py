@@ -1,6 +1,6 @@
 """Problem specs: a TOML file -> a typed, immutable, fully validated :class:`Spec`.
 
-The keys are the user interface described in MODEL.md section 8 and the README. Every key is
+The keys are the user interface described in docs/model.md#8-the-spec-file and the README. Every key is
 checked; an unknown key, a wrong type or shape, a non-finite number, a non-positive step, sigma or
 radius, a weight that is not symmetric positive definite, a horizon below 1, or a robot without
 what its mode needs, is refused with a :class:`SpecError` whose message is one line naming the file
@@ -79,7 +79,7 @@ def _frozen(a: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Reference:
-    """A robot's reference trajectory (MODEL.md section 4).
+    """A robot's reference trajectory (docs/model.md#4-reference-trajectories).
 
     ``type`` is ``"circle"`` (``center``, ``radius``, ``omega``, ``phase``), ``"line"``
     (``start``, ``end``, ``duration``) or ``"state"`` (a constant state ``value``).
@@ -124,7 +124,7 @@ class Robot:
 
 @dataclass(frozen=True)
 class Weights:
-    """Costs (Q, R, S are precisions) and factor standard deviations, MODEL.md section 3."""
+    """Costs (Q, R, S are precisions) and factor standard deviations, docs/model.md#3-factors."""
 
     Q: np.ndarray
     R: np.ndarray
@@ -221,7 +221,7 @@ class Spec:
 
 
 def double_integrator() -> tuple[np.ndarray, np.ndarray]:
-    """The planar double integrator of MODEL.md section 1: x = [px, py, vx, vy], u = [ax, ay]."""
+    """The planar double integrator of docs/model.md section 1: x = [px, py, vx, vy], u = [ax, ay]."""
     A = np.zeros((4, 4))
     A[0, 2] = A[1, 3] = 1.0
     B = np.zeros((4, 2))

@@ -45,7 +45,7 @@ def test_verify_exits_0_and_writes_the_contract(verify_run):
     # every must-hold claim past T0 names both solvers
     for cid in ("T1-rts", "T2-lqr-soft", "T3-corrected"):
         assert {"gbp", "gtsam"} <= set(claims[cid]["detail"])
-    # the paper's literal statement fails by order 0.1-1 on its own geometry (MODEL.md T3)
+    # the paper's literal statement fails by order 0.1-1 on its own geometry (docs/model.md#t3)
     assert claims["T3-paper-literal"]["detail"]["paper_geometry_gap"] > 0.1
     # T4: the gap shrinks as the measurement precision grows
     gaps = claims["T4-joint-gap"]["detail"]["gap_by_measurement_precision"]["gtsam"]

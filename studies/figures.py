@@ -118,6 +118,18 @@ def closest_approach(x: np.ndarray) -> tuple[int, float]:
     return (int(np.argmin(per_step)), dmin) if x.shape[0] > 1 else (0, dmin)
 
 
+def _window(graph) -> tuple:
+    """(spec, horizon N, start time t0 (s), has plan variables r) of a compiled graph.
+
+    Reads the graph's ``get_layout()`` where the IR has one, else its ``meta`` dict.
+    """
+    if hasattr(graph, "get_layout"):
+        lay = graph.get_layout()
+        return lay.spec, lay.horizon, lay.t0, "r" in lay.steps
+    meta = graph.meta
+    return meta.get("spec"), meta["horizon"], meta.get("t0", 0.0), "r" in meta["steps"]
+
+
 def draw_solution(sol, ax=None):
     """Draw one solved window: each robot's planned path, its reference, start and, for two or more
     robots, the robots' discs (robot radius; dashed: r*/2) at their closest approach.
@@ -136,14 +148,13 @@ def draw_solution(sol, ax=None):
     from unigbp_bench.graph import seed_trajectory
 
     plt = _plt()
-    g = sol.graph
-    spec = g.meta.get("spec")
+    spec, N, t0, has_plan = _window(sol.graph)
     if spec is None:
         raise ValueError("draw_solution needs a graph compiled from a spec (compile_spec)")
     if ax is None:
         _, ax = plt.subplots(figsize=(6, 5.5))
     x = sol.stack("x")
-    R, N, t0 = x.shape[0], g.meta["horizon"], g.meta.get("t0", 0.0)
+    R = x.shape[0]
     planning = spec.mode == "planning"
     for i in range(R):
         color = f"C{i}"
@@ -151,7 +162,7 @@ def draw_solution(sol, ax=None):
             spec.robots[i].reference(t0 + spec.dt * np.arange(N + 1))
         ax.plot(ref[:, 0], ref[:, 1], color="0.6", lw=3, alpha=0.5,
                 label=("seed (reference or line to the goal)" if planning else "reference") if i == 0 else None)
-        if planning and "r" in g.meta["steps"]:
+        if planning and has_plan:
             r = sol.stack("r")[i]
             ax.plot(r[:, 0], r[:, 1], ":", color=color, lw=1, label="plan r" if i == 0 else None)
         ax.plot(x[i, :, 0], x[i, :, 1], "-", color=color, label=f"robot {i + 1}")

@@ -27,6 +27,10 @@ def test_init_writes_a_commented_spec_whose_commented_defaults_are_the_loaders(t
     assert text.count("\n#") > 20, "expected a commented starter"
     # uncommenting every commented-out key changes nothing: the comments show the loader's defaults
     uncommented, n = re.subn(r"^# (\w+ = )", r"\1", text, flags=re.M)
+    for key in DEFAULTS:  # every optional key is offered (at its default: the fingerprint below)
+        section, _, name = key.partition(".")
+        if section in ("weights", "noise", "solver"):
+            assert re.search(rf"^# {name} = ", text, re.M), key
     assert n >= len([k for k in DEFAULTS if k.split(".")[0] in ("weights", "noise", "solver")])
     other = tmp_path / "all.toml"
     other.write_text(uncommented)

@@ -110,9 +110,9 @@ def _optional(section: str) -> list[str]:
     lines = []
     for key, value in DEFAULTS.items():
         table, _, name = key.partition(".")
-        if table != section or name not in MEANINGS:
+        if table != section or name == "S":  # S defaults to Q: written out in the header
             continue
-        lines.append(_line(f"# {name} = {_toml(value)}", MEANINGS[name]))
+        lines.append(_line(f"# {name} = {_toml(value)}", MEANINGS.get(name, "see docs/model.md, section 8")))
     return lines
 
 

@@ -32,14 +32,23 @@ def as_graph(problem) -> Graph:
 
 
 def solve(problem, solver: str = "gbp", *, covariances: bool = True, settings=None, **options) -> Solution:
-    """Solve one planning window with GBP or GTSAM.
+    """Solve one planning window with GBP or GTSAM: the MAP of the graph's energy.
+
+    The graph's variables, factors and energy are defined in docs/model.md, sections 2-3. GBP
+    passes messages until its verdict (the means settle and the energy's gradient vanishes); GTSAM
+    solves the linear system once (linear graphs) or by Gauss-Newton (with collision factors). On
+    linear graphs both reach the same MAP; with collision factors, the same local minimum only where
+    both find it (compare their energies).
 
     Parameters
     ----------
     problem : Graph, Spec, str or Path
+        A graph (``compile_spec`` or built by hand), a validated spec, or a spec file path / the name
+        of a shipped spec (``"exp1"``).
     solver : {"gbp", "gtsam"}
+        The backend.
     covariances : bool
-        Compute marginal covariances.
+        Compute the marginal covariance of every variable (``Solution.cov``).
     settings : GBPSettings or GTSAMSettings, optional
         Start from these instead of the spec's ``[solver]`` table (GBP) or the defaults.
     **options
@@ -47,6 +56,31 @@ def solve(problem, solver: str = "gbp", *, covariances: bool = True, settings=No
         ``damping``, ``relinearise_every``, ``relin_step``, ``line_search``, ``residual_tol``) or of
         :class:`~unigbp_bench.settings.GTSAMSettings` (``method``, ``max_iters``, ``tol``,
         ``hard_dynamics``); None leaves a field as it is. Caller options win over the spec's.
+
+    Returns
+    -------
+    Solution
+        ``values`` (total_dim,), ``cov`` (a (d, d) array per variable, or None), ``iterations``,
+        ``converged``, ``final_change``, ``residual``, ``seconds`` (wall time, s), ``phases``, ``solver``.
+
+    Raises
+    ------
+    SpecError
+        When ``problem`` names a spec file that is missing or malformed.
+    unigbp_bench.solvers.GBPDivergence
+        When GBP produces non-finite numbers, an indefinite belief or a growing change.
+    ValueError
+        For an unknown ``solver`` or option value; TypeError for an option the solver does not have.
+
+    Examples
+    --------
+    >>> import unigbp_bench as ub
+    >>> gbp = ub.solve("exp1", solver="gbp")
+    >>> ref = ub.solve("exp1", solver="gtsam")
+    >>> bool(abs(gbp.values - ref.values).max() < 1e-8)
+    True
+    >>> gbp.value(0, "u", 0).shape                    # robot 0's first input [ax, ay] (m/s²)
+    (2,)
     """
     graph = as_graph(problem)
     if solver == "gbp":

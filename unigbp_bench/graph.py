@@ -333,6 +333,10 @@ class Covariances:
 class Solution:
     """What a solver returns: values on a graph's variables, and how it got them.
 
+    Read one variable with ``value(robot, kind, step)``, every step of one kind with
+    ``stack(kind)`` (robots, steps, dim), the arrays ``unigbp-bench solve --out`` writes with
+    ``trajectories()``. Units are the variables' own (docs/model.md, section 1: m, m/s, m/s²).
+
     Attributes
     ----------
     graph : Graph
@@ -370,6 +374,7 @@ class Solution:
     phases: dict = field(default_factory=dict)
 
     def value(self, robot: int, kind: str, step: int) -> np.ndarray:
+        """The mean of variable (robot, kind, step), shape (dim,); ``kind`` is "x", "u", "r" or "y"."""
         return self.graph.block(self.values, self.graph.id(robot, kind, step))
 
     def _ids(self, kind: str) -> np.ndarray:
@@ -386,7 +391,7 @@ class Solution:
         return self.values[g.offsets[ids][..., None] + np.arange(d)]
 
     def stack_cov(self, kind: str) -> np.ndarray:
-        """Marginal covariances of one kind as (robots, steps, dim, dim)."""
+        """Marginal covariances of one kind as (robots, steps, dim, dim); needs ``covariances=True``."""
         if self.cov is None:
             raise ValueError("covariances were not computed")
         return self.cov.take(self._ids(kind))
@@ -434,7 +439,7 @@ def near_pairs(positions: np.ndarray, radius: float) -> np.ndarray:
 
 
 def seed_trajectory(spec: Spec, robot: int, t0: float = 0.0, start=None, horizon=None) -> np.ndarray:
-    """Planning-mode seed (MODEL.md section 3), shape (N+1, n).
+    """Planning-mode seed (docs/model.md#3-factors), shape (N+1, n).
 
     The robot's reference when it has one; otherwise the straight line from the start position
     to the goal over the window, at the constant velocity this implies, with zero velocity at N.
@@ -455,7 +460,7 @@ def seed_trajectory(spec: Spec, robot: int, t0: float = 0.0, start=None, horizon
 def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | None = None,
                  measurements=None, known_inputs=None, collisions: bool | None = None,
                  objective: bool = True, start_cov=None, collision_pairs=None) -> Graph:
-    """Compile a spec into the graph IR of one planning window (MODEL.md sections 2-3).
+    """Compile a spec into the graph IR of one planning window (docs/model.md#2-variables-of-one-window and #3-factors).
 
     Parameters
     ----------
@@ -481,11 +486,21 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
         window's belief here.
     objective : bool
         Add the control objective (effort, tracking, reference priors). ``False`` leaves the pure
-        estimation graph: start prior, dynamics and measurements (MODEL.md T1).
+        estimation graph: start prior, dynamics and measurements (docs/model.md#t1).
 
     Returns
     -------
     Graph
+        Variables x (n,) at k = 0..N, u (m,) at k = 0..N-1 (unless ``known_inputs``), r (n,) at
+        k = 0..N (planning mode), y (n,) where measured, for every robot; factor batches as listed in
+        docs/model.md, section 3. ``graph.layout`` keeps the spec, N, t0 and the steps of each kind.
+
+    Examples
+    --------
+    >>> import unigbp_bench as ub
+    >>> graph = ub.compile_spec(ub.load_spec("exp1"), horizon=10)
+    >>> graph.n_variables, [b.name for b in graph.batches]
+    (42, ['start', 'dynamics', 'effort', 'tracking'])
     """
     N = spec.horizon if horizon is None else int(horizon)
     n, m, R = spec.n, spec.m, spec.n_robots

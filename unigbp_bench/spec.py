@@ -1,6 +1,6 @@
 """Problem specs: a TOML file -> a typed, immutable, fully validated :class:`Spec`.
 
-The keys are the user interface described in MODEL.md section 8 and the README. Every key is
+The keys are the user interface described in docs/model.md#8-the-spec-file and the README. Every key is
 checked; an unknown key, a wrong type or shape, a non-finite number, a non-positive step, sigma or
 radius, a weight that is not symmetric positive definite, a horizon below 1, or a robot without
 what its mode needs, is refused with a :class:`SpecError` whose message is one line naming the file
@@ -29,7 +29,7 @@ MIN_SIGMA = 1e-6  # precision <= 1e12: beyond it float64 message passing loses t
 MAX_PRECISION = MIN_SIGMA ** -2
 MAX_HORIZON = 1_000_000  # steps in one window: beyond this a graph does not fit in memory anyway
 
-#: Defaults of the optional keys (the README's table is generated from the same values).
+#: Defaults of the optional keys (tests/test_docs.py checks the table of docs/model.md, section 8 against them).
 DEFAULTS: dict[str, Any] = {
     "collisions": "planning mode with 2+ robots",
     "time.duration": "horizon * dt",
@@ -75,7 +75,7 @@ def _frozen(a: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Reference:
-    """A robot's reference trajectory (MODEL.md section 4).
+    """A robot's reference trajectory (docs/model.md#4-reference-trajectories).
 
     ``type`` is ``"circle"`` (``center``, ``radius``, ``omega``, ``phase``), ``"line"``
     (``start``, ``end``, ``duration``) or ``"state"`` (a constant state ``value``).
@@ -120,7 +120,7 @@ class Robot:
 
 @dataclass(frozen=True)
 class Weights:
-    """Costs (Q, R, S are precisions) and factor standard deviations, MODEL.md section 3."""
+    """Costs (Q, R, S are precisions) and factor standard deviations, docs/model.md#3-factors."""
 
     Q: np.ndarray
     R: np.ndarray
@@ -208,7 +208,7 @@ class Spec:
 
 
 def double_integrator() -> tuple[np.ndarray, np.ndarray]:
-    """The planar double integrator of MODEL.md section 1: x = [px, py, vx, vy], u = [ax, ay]."""
+    """The planar double integrator of docs/model.md section 1: x = [px, py, vx, vy], u = [ax, ay]."""
     A = np.zeros((4, 4))
     A[0, 2] = A[1, 3] = 1.0
     B = np.zeros((4, 2))
@@ -562,13 +562,36 @@ def _reference(c: _Checker, ref, key: str, n: int) -> Reference:
 def load_spec(path: str | Path, overrides=()) -> Spec:
     """Read and validate a spec file; a bare name (``exp1``) finds a shipped spec.
 
-    ``overrides``: ``KEY=VALUE`` texts applied to the document before validation (see
-    :func:`apply_overrides`), as ``--set`` does.
+    The keys, their defaults and their meaning are listed in docs/model.md, section 8;
+    ``unigbp-bench init FILE`` writes a commented starter.
+
+    Parameters
+    ----------
+    path : str or Path
+        A TOML file, or the name of a shipped spec (``"exp1"``, ``"exp2"``, ``"exp3"``; see
+        ``unigbp-bench specs``).
+    overrides : sequence of str
+        ``KEY=VALUE`` texts applied to the document before validation (see
+        :func:`apply_overrides`), as ``--set`` does.
+
+    Returns
+    -------
+    Spec
+        Validated and immutable: weights as (n, n) / (m, m) precision matrices, sigmas as standard
+        deviations, continuous-time ``A`` (n, n) and ``B`` (n, m), ``dt`` (s), ``horizon`` N (steps).
 
     Raises
     ------
     SpecError
-        When the file is missing, is not TOML, or breaks a rule (one-line message).
+        When the file is missing, is not TOML, or breaks a rule (one-line message naming the file
+        and the key, e.g. ``error: exp1.toml: weights.Q: expected 4 values, got 3``).
+
+    Examples
+    --------
+    >>> import unigbp_bench as ub
+    >>> spec = ub.load_spec("exp1")
+    >>> spec.mode, spec.n_robots, spec.horizon, spec.dt
+    ('tracking', 2, 200, 0.1)
     """
     from unigbp_bench.studies import find_spec
 

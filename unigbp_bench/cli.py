@@ -149,14 +149,17 @@ def build_parser() -> argparse.ArgumentParser:
                         "that raises is retried, then reported). Writes DIR/sweep.csv, sweep.md, sweep.tex (mean "
                         "± std over seeds per grid point) and a figure per swept key.")
     sw.add_argument("spec", metavar="SPEC", help="a spec file, or a shipped spec name (exp1, exp2, exp3)")
-    sw.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,...", required=True,
-                    help="a swept spec key and its values, as TOML (repeatable: the grid is their product)")
+    sw.add_argument("--grid", action="append", metavar="KEY=V1,V2,...", required=True,
+                    help="a swept spec key and its values, as TOML (repeatable: the grid is their product; "
+                    "required, no default)")
     sw.add_argument("--seeds", type=_positive_int, default=1, metavar="K", help="seeds per grid point (default: 1)")
     sw.add_argument("--what", choices=("solve", "study"), default="solve",
-                    help="solve: one window by GTSAM and GBP (default); study: the closed loop per controller")
+                    help="solve: one window by GTSAM and GBP; study: the closed loop per controller "
+                    "(default: %(default)s)")
     sw.add_argument("--retries", type=_nonneg_int, default=1, metavar="R",
                     help="extra attempts of a task that raised (default: 1)")
-    sw.add_argument("--out", metavar="DIR", required=True, help="output folder (tasks/ keeps finished tasks)")
+    sw.add_argument("--out", metavar="DIR", required=True,
+                    help="output folder; tasks/ keeps finished tasks (required, no default)")
     _add_set(sw)
     _add_executor(sw, jobs_default="every core")
     return p
@@ -167,15 +170,15 @@ def _nonneg_int(text: str) -> int:
 
 
 def _add_set(parser) -> None:
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+    parser.add_argument("--set", action="append", default=None, metavar="KEY=VALUE", dest="overrides",
                         help="override a spec key, value as TOML (repeatable), e.g. --set weights.sigma_dynamics=1e-4 "
-                        "--set time.horizon=100 --set 'robots[0].start=[0,0,0,0]'")
+                        "--set time.horizon=100 --set 'robots[0].start=[0,0,0,0]' (default: the spec as written)")
 
 
 def _add_executor(parser, jobs_default: str) -> None:
     parser.add_argument("--jobs", type=_positive_int, metavar="N", help=f"worker processes (default: {jobs_default})")
     parser.add_argument("--executor", choices=("local", "dask"), default="local",
-                        help="local process pool (default) or dask.distributed (extra [cluster])")
+                        help="local process pool or dask.distributed (extra [cluster]) (default: %(default)s)")
     parser.add_argument("--scheduler", metavar="ADDR",
                         help="with --executor dask: an existing scheduler, e.g. tcp://host:8786 (default: a "
                         "LocalCluster on this machine)")
@@ -291,7 +294,7 @@ def _cmd_study(args) -> int:
     for n in names:  # every --set checked on every spec before anything runs
         load_spec(STUDIES[n]["spec"], args.overrides)
     return run_studies(names, ensure_writable(args.out), seeds=args.seeds, duration=args.duration,
-                       overrides=args.overrides, **options)
+                       overrides=args.overrides or (), **options)
 
 
 def _cmd_sweep(args) -> int:
@@ -299,7 +302,7 @@ def _cmd_sweep(args) -> int:
 
     options = _executor_options(args, None)
     return run_sweep(args.spec, args.grid, ensure_writable(args.out), seeds=args.seeds, what=args.what,
-                     sets=args.overrides, retries=args.retries, **options)
+                     sets=args.overrides or [], retries=args.retries, **options)
 
 
 def _cmd_bench(args) -> int:

@@ -675,7 +675,7 @@ def apply_overrides(doc: dict, overrides=()) -> dict:
     import copy
 
     doc = copy.deepcopy(doc)
-    for text in overrides:
+    for text in overrides or ():
         path, value = parse_override(text)
         node = doc
         for i, step in enumerate(path):

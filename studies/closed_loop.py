@@ -30,9 +30,9 @@ import numpy as np
 
 from unigbp_bench.baselines.kalman import make_filter, spec_noise
 from unigbp_bench.baselines.lqr import dlqr_gain, dlqr_tracking_input, finite_horizon_lqr, reference_feedforward
-from unigbp_bench.graph import compile_spec, seed_trajectory
+from unigbp_bench.graph import compile_spec
 from unigbp_bench.solvers.gbp import GBP
-from unigbp_bench.spec import Spec
+from unigbp_bench.spec import Reference, Spec
 
 POLICIES = ("receding", "full")
 CONTROLLERS = ("gbp", "lqr", "dlqr")
@@ -72,6 +72,7 @@ class Run:
     x_est: np.ndarray  # (R, K+1, n)
     seconds_per_step: float
     gbp_iterations: int = 0
+    ref: np.ndarray | None = None  # (R, K+1, n): the reference it followed (None: read from a cache)
 
 
 def n_steps(spec: Spec) -> int:
@@ -79,10 +80,29 @@ def n_steps(spec: Spec) -> int:
     return int(round(spec.duration / spec.dt))
 
 
+def run_references(spec: Spec) -> Spec:
+    """The spec every controller of a closed-loop run follows: a goal-only robot gets the line reference
+    from its start to its goal over the run's duration (held at the goal after it).
+
+    Over steps 0..K this line is the planning seed of a K-step window (MODEL.md section 3, zero velocity
+    at the goal), and every window of every controller evaluates the *same* function of time: the LQR
+    baselines' longer look-ahead no longer stretches the line beyond the run.
+    """
+    if all(r.reference is not None for r in spec.robots):
+        return spec
+    T = n_steps(spec) * spec.dt
+    robots = tuple(r if r.reference is not None else dataclasses.replace(
+        r, reference=Reference(type="line", start=r.start[:2], end=r.goal, duration=T)) for r in spec.robots)
+    return dataclasses.replace(spec, robots=robots)
+
+
 def references(spec: Spec, K: int) -> np.ndarray:
-    """The reference each robot should follow over the run, (R, K+1, n) (the seed for goal-only robots)."""
-    return np.array([seed_trajectory(spec, i, 0.0, horizon=K) if r.reference is None
-                     else r.reference(spec.dt * np.arange(K + 1)) for i, r in enumerate(spec.robots)])
+    """The reference each robot follows over steps 0..K, (R, K+1, n): see :func:`run_references`.
+
+    ``K`` may exceed the run (a look-ahead); the first n_steps(spec) + 1 rows do not depend on it.
+    """
+    spec = run_references(spec)
+    return np.array([r.reference(spec.dt * np.arange(K + 1)) for r in spec.robots])
 
 
 def draw_noise(spec: Spec, K: int, seed: int):
@@ -188,7 +208,7 @@ def run_gbp(spec: Spec, s: LoopSettings, w, v, progress=None) -> Run:
             if progress is not None:
                 progress.update(1)
     secs = (time.perf_counter() - t0) / K
-    return Run("gbp", x_true, u_all, x_est, secs, iters)
+    return Run("gbp", x_true, u_all, x_est, secs, iters, ref=references(spec, K))
 
 
 def run_classical(spec: Spec, law: str, s: LoopSettings, w, v, progress=None) -> Run:
@@ -229,15 +249,18 @@ def run_classical(spec: Spec, law: str, s: LoopSettings, w, v, progress=None) ->
         u_all[:, k], x_true[:, k + 1] = u, plant.x
         if progress is not None:
             progress.update(1)
-    return Run(law, x_true, u_all, x_est, (time.perf_counter() - t0) / K)
+    return Run(law, x_true, u_all, x_est, (time.perf_counter() - t0) / K, ref=long_refs[:, :K + 1])
 
 
 def run_controller(spec: Spec, controller: str, s: LoopSettings, seed: int, progress=None) -> Run:
-    """One controller, one seed."""
+    """One controller, one seed, following :func:`references` (goal-only robots: the run-long line)."""
+    spec = run_references(spec)
     w, v = draw_noise(spec, n_steps(spec), seed)
     if controller == "gbp":
-        return run_gbp(spec, s, w, v, progress)
-    return run_classical(spec, controller, s, w, v, progress)
+        run = run_gbp(spec, s, w, v, progress)
+    else:
+        run = run_classical(spec, controller, s, w, v, progress)
+    return run
 
 
 def noise_free(spec: Spec, std: float = 1e-6) -> Spec:

@@ -27,7 +27,15 @@ from unigbp_bench import tables
 from unigbp_bench.io import atomic_savez, atomic_write_text
 from unigbp_bench.spec import Spec, load_spec
 from unigbp_bench.studies import tuning
-from unigbp_bench.studies.closed_loop import LoopSettings, Run, n_steps, noise_free, references, run_controller
+from unigbp_bench.studies.closed_loop import (
+    CONTROLLERS,
+    LoopSettings,
+    Run,
+    n_steps,
+    noise_free,
+    references,
+    run_controller,
+)
 
 STUDIES = {
     "exp1": {"spec": "exp1", "controllers": ("gbp", "lqr", "dlqr"), "tune": True,
@@ -118,13 +126,38 @@ def cached_run(spec: Spec, controller: str, s: LoopSettings, seed: int, cache: P
     return run
 
 
+def study_config(name_or_path) -> tuple[str, dict, Spec]:
+    """The folder name, settings and spec of a study: a shipped study (``exp1``..``exp3``) or any spec.
+
+    Any other spec path runs every controller: receding window N = min(time.horizon, 50), converged
+    GBP in tracking mode, 2 sweep iterations per half step in planning mode (exp2 / exp3's budget);
+    its folder is the spec file's stem.
+
+    Raises
+    ------
+    SpecError
+        When the spec cannot be read (one line naming the file and key).
+    """
+    if str(name_or_path) in STUDIES:
+        cfg = STUDIES[str(name_or_path)]
+        return str(name_or_path), cfg, load_spec(cfg["spec"])
+    spec = load_spec(name_or_path)
+    planning = spec.mode == "planning"
+    cfg = {"spec": str(name_or_path), "controllers": CONTROLLERS,
+           "settings": LoopSettings(policy="receding", window=min(spec.horizon, 50), iters=2 if planning else None,
+                                    schedule="sweep"),
+           "title": f"{spec.name}: closed loop, {spec.mode} mode"}
+    stem = Path(str(name_or_path)).name
+    return (stem[:-5] if stem.endswith(".toml") else stem), cfg, spec
+
+
 def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, duration: float | None = None) -> dict:
     """Run one study; returns its summary (also written to ``out/<name>/``).
 
-    ``duration`` (s) shortens the closed-loop run (default: the spec's ``time.duration``).
+    ``name`` is a shipped study or a spec path (:func:`study_config`); ``duration`` (s) shortens the
+    closed-loop run (default: the spec's ``time.duration``).
     """
-    cfg = STUDIES[name]
-    spec = load_spec(cfg["spec"])
+    name, cfg, spec = study_config(name)
     if duration is not None:
         spec = dataclasses.replace(spec, duration=duration)
     s = cfg["settings"]
@@ -227,6 +260,11 @@ def _metrics_md(name, cfg, spec, rows, summary, figs) -> str:
 
 
 def run_studies(names, out: Path, seeds: int = 1, progress: bool = True, duration: float | None = None) -> int:
+    """Run several studies (shipped names or spec paths); print where each wrote its tables.
+
+    Every spec is read first, so that a bad one is refused before any study runs."""
+    for n in names:
+        study_config(n)
     summaries = [run_study(n, out, seeds, progress, duration) for n in names]
     for sm in summaries:
         print(f"{sm['study']}: wrote {Path(out) / sm['study']}/metrics.md")

@@ -90,12 +90,15 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--seeds", type=_positive_int, default=2, metavar="K",
                    help="random specs per mode (default: 2)")
 
-    st = sub.add_parser("study", help="the paper's experiments in closed loop (exp1, exp2, exp3, all)",
+    st = sub.add_parser("study", help="closed loop on the paper's experiments or any spec (exp1, exp2, exp3, all, "
+                        "PATH.toml)",
                         description="Run the GBP controller and the classical KF -> LQR stacks in closed loop "
                         "on a simulated plant with noisy sensors, K seeds each, and write DIR/<study>/metrics.csv, "
-                        "metrics.md (with the paper's Table I beside ours), trajectories.npz and figures.")
-    st.add_argument("name", choices=("exp1", "exp2", "exp3", "all"), metavar="STUDY",
-                    help="exp1 (circles, tracking), exp2 (circles, planning), exp3 (crossing lines), or all")
+                        "metrics.md (exp1: with the paper's Table I beside ours), trajectories.npz and figures. "
+                        "A spec path writes DIR/<spec file stem>/.")
+    st.add_argument("name", nargs="+", metavar="STUDY",
+                    help="exp1 (circles, tracking), exp2 (circles, planning), exp3 (crossing lines), all, "
+                    "or a spec file (several allowed)")
     st.add_argument("--seeds", type=_positive_int, default=1, metavar="K", help="noise seeds (default: 1)")
     st.add_argument("--duration", type=_positive_float, metavar="S",
                     help="closed-loop length in seconds (default: the spec's time.duration)")
@@ -158,7 +161,7 @@ def _cmd_verify(args) -> int:
 def _cmd_study(args) -> int:
     from unigbp_bench.studies.experiments import STUDIES, run_studies
 
-    names = list(STUDIES) if args.name == "all" else [args.name]
+    names = [n for name in args.name for n in (list(STUDIES) if name == "all" else [name])]
     return run_studies(names, ensure_writable(args.out), seeds=args.seeds, duration=args.duration)
 
 

@@ -1,7 +1,8 @@
 """The online loop (MODEL.md section 6): a simulated plant, noisy sensors, and two controllers.
 
-* The **true plant** evolves only by x <- A_d x + B_d u (+ process noise N(0, process_std^2) when the
-  spec asks); a controller sees it only through z = x + N(0, measurement_std^2).
+* The **true plant** evolves only by x <- A_d x + B_d u (+ process noise N(0, process covariance) when
+  the spec asks); a controller sees it only through z = C x + N(0, measurement covariance), at the steps
+  k with k % time.measurement_period == 0 (C = the spec's sensor matrix, default I).
 * The **GBP controller** keeps one factor graph. One control step: (1) run ``iters`` GBP iterations
   (or to convergence), read u from the belief mean of the current input; (2) apply it to the plant;
   (3) put the new measurement on the sensor node of the new current step; (4) ``iters`` more
@@ -84,7 +85,7 @@ def run_references(spec: Spec) -> Spec:
     """The spec every controller of a closed-loop run follows: a goal-only robot gets the line reference
     from its start to its goal over the run's duration (held at the goal after it).
 
-    Over steps 0..K this line is the planning seed of a K-step window (MODEL.md section 3, zero velocity
+    Over steps 0..K this line is the planning seed of a K-step window (docs/model.md, zero velocity
     at the goal), and every window of every controller evaluates the *same* function of time: the LQR
     baselines' longer look-ahead no longer stretches the line beyond the run.
     """
@@ -105,25 +106,43 @@ def references(spec: Spec, K: int) -> np.ndarray:
     return np.array([r.reference(spec.dt * np.arange(K + 1)) for r in spec.robots])
 
 
+def _noise_factor(cov: np.ndarray) -> np.ndarray:
+    """L (d, d) with L L^T = cov for a PSD covariance (eigen-decomposition: zero eigenvalues allowed)."""
+    lam, V = np.linalg.eigh(cov)
+    return V * np.sqrt(np.maximum(lam, 0.0))
+
+
 def draw_noise(spec: Spec, K: int, seed: int):
-    """Process noise (R, K, n) and measurement noise (R, K+1, n), the same for every controller."""
+    """Process noise (R, K, n) and measurement noise (R, K+1, m_y), the same for every controller.
+
+    The std form scales unit normals by the standard deviations; a full covariance multiplies them by
+    a square root of it.
+    """
     rng = np.random.default_rng([spec.noise.seed, seed])
-    R, n = spec.n_robots, spec.n
-    w = rng.normal(size=(R, K, n)) * spec.noise.process_std
-    v = rng.normal(size=(R, K + 1, n)) * spec.noise.measurement_std
+    R, n, nz = spec.n_robots, spec.n, spec.noise
+    w = rng.normal(size=(R, K, n))
+    w = w * nz.process_std if nz.process_cov is None else w @ _noise_factor(nz.process_cov).T
+    v = rng.normal(size=(R, K + 1, spec.m_y))
+    v = v * nz.measurement_std if nz.measurement_cov is None else v @ _noise_factor(nz.measurement_cov).T
     return w, v
 
 
+def measured(spec: Spec, k: int) -> bool:
+    """Whether step k has a measurement (every ``time.measurement_period`` steps, from k = 0)."""
+    return k % spec.measurement_period == 0
+
+
 class Plant:
-    """The true robots: x <- A_d x + B_d u + w; measurements z = x + v."""
+    """The true robots: x <- A_d x + B_d u + w; measurements z = C x + v."""
 
     def __init__(self, spec: Spec, w: np.ndarray, v: np.ndarray):
-        self.A, self.B, self.w, self.v = spec.A_d, spec.B_d, w, v
+        self.A, self.B, self.C, self.w, self.v = spec.A_d, spec.B_d, spec.sensor, w, v
         self.x = np.array([r.start for r in spec.robots], dtype=np.float64)
         self.k = 0
 
     def measure(self) -> np.ndarray:
-        return self.x + self.v[:, self.k]
+        """z (R, m_y) at the current step."""
+        return self.x @ self.C.T + self.v[:, self.k]
 
     def step(self, u: np.ndarray) -> None:
         self.x = self.x @ self.A.T + u @ self.B.T + self.w[:, self.k]
@@ -148,20 +167,22 @@ def run_gbp(spec: Spec, s: LoopSettings, w, v, progress=None) -> Run:
     plant = Plant(spec, w, v)
     x_true, u_all, x_est = np.zeros((R, K + 1, n)), np.zeros((R, K, m)), np.zeros((R, K + 1, n))
     x_true[:, 0] = plant.x
-    W_sens = np.diag(spec.noise.measurement_std ** -2.0)
+    m_y = spec.m_y
+    W_sens = np.linalg.solve(spec.noise.measurement_covariance(), np.eye(m_y))
+    W_sens = 0.5 * (W_sens + W_sens.T)
     iters = 0
     t0 = time.perf_counter()
     z = plant.measure()
     if s.policy == "full":
         mask = np.ones((R, K + 1), bool)
-        g = compile_spec(spec, horizon=K, measurements={"z": np.zeros((R, K + 1, n)), "mask": mask})
+        g = compile_spec(spec, horizon=K, measurements={"z": np.zeros((R, K + 1, m_y)), "mask": mask})
         engine = GBP(g, damping=spec.solver.damping, relin_step=spec.solver.relin_step,
                      line_search=spec.solver.line_search)
         Y = np.array([[g.id(i, "y", k) for k in range(K + 1)] for i in range(R)])
         U = np.array([[g.id(i, "u", k) for k in range(K)] for i in range(R)])
         X = np.array([[g.id(i, "x", k) for k in range(K + 1)] for i in range(R)])
-        engine.set_prior(Y[:, 1:].ravel(), np.zeros((R * K, n, n)), np.zeros((R * K, n)))
-        engine.set_prior(Y[:, 0], np.broadcast_to(W_sens, (R, n, n)), z @ W_sens)
+        engine.set_prior(Y[:, 1:].ravel(), np.zeros((R * K, m_y, m_y)), np.zeros((R * K, m_y)))
+        engine.set_prior(Y[:, 0], np.broadcast_to(W_sens, (R, m_y, m_y)), z @ W_sens)
         iters += _gbp_solve(engine, s)
         for k in range(K):
             iters += _gbp_solve(engine, s)
@@ -172,7 +193,8 @@ def run_gbp(spec: Spec, s: LoopSettings, w, v, progress=None) -> Run:
             plant.step(u)
             u_all[:, k], x_true[:, k + 1] = u, plant.x
             z = plant.measure()
-            engine.set_prior(Y[:, k + 1], np.broadcast_to(W_sens, (R, n, n)), z @ W_sens)
+            if measured(spec, k + 1):  # else its sensor node keeps the zero prior: uninformative
+                engine.set_prior(Y[:, k + 1], np.broadcast_to(W_sens, (R, m_y, m_y)), z @ W_sens)
             iters += _gbp_solve(engine, s)
             if progress is not None:
                 progress.update(1)
@@ -183,10 +205,10 @@ def run_gbp(spec: Spec, s: LoopSettings, w, v, progress=None) -> Run:
         covs = np.broadcast_to(spec.weights.sigma_start ** 2 * np.eye(n), (R, n, n))
         prev = None
         for k in range(K + 1):
-            zk = np.zeros((R, N + 1, n))
+            zk = np.zeros((R, N + 1, m_y))
             zk[:, 0] = z
             mask = np.zeros((R, N + 1), bool)
-            mask[:, 0] = True
+            mask[:, 0] = measured(spec, k)
             g = compile_spec(spec, t0=k * spec.dt, horizon=N, starts=starts, start_cov=covs,
                              measurements={"z": zk, "mask": mask})
             engine = GBP(g, damping=spec.solver.damping, relin_step=spec.solver.relin_step,
@@ -221,7 +243,7 @@ def run_classical(spec: Spec, law: str, s: LoopSettings, w, v, progress=None) ->
     x_true[:, 0] = plant.x
     N = s.window if s.policy == "receding" else K
     long_refs = references(spec, K + N + 1)
-    kfs = [make_filter(spec.A_d, spec.B_d, r.start, P0, Q_proc, R_meas) for r in spec.robots]
+    kfs = [make_filter(spec.A_d, spec.B_d, r.start, P0, Q_proc, R_meas, spec.sensor) for r in spec.robots]
     K_inf = dlqr_gain(spec.A_d, spec.B_d, spec.weights.Q, spec.weights.R)
     u_ff = np.array([reference_feedforward(spec.A_d, spec.B_d, long_refs[i]) for i in range(R)])
     W_dyn = spec.weights.sigma_dynamics ** -2 * np.eye(n)
@@ -229,7 +251,7 @@ def run_classical(spec: Spec, law: str, s: LoopSettings, w, v, progress=None) ->
     for k in range(K + 1):
         z = plant.measure()
         for i, kf in enumerate(kfs):
-            kf.update(z[i])
+            kf.update(z[i] if measured(spec, k) else None)  # None: no measurement, keep the prediction
             x_est[i, k] = kf.x
         if k == K:
             break
@@ -265,5 +287,6 @@ def run_controller(spec: Spec, controller: str, s: LoopSettings, seed: int, prog
 
 def noise_free(spec: Spec, std: float = 1e-6) -> Spec:
     """A copy with (almost) perfect sensing and no process noise, for the T2-in-closed-loop check."""
-    noise = dataclasses.replace(spec.noise, measurement_std=np.full(spec.n, std), process_std=np.zeros(spec.n))
+    noise = dataclasses.replace(spec.noise, measurement_std=np.full(spec.m_y, std), process_std=np.zeros(spec.n),
+                                measurement_cov=None, process_cov=None)
     return dataclasses.replace(spec, noise=noise, weights=dataclasses.replace(spec.weights, sigma_measurement=std))

@@ -90,7 +90,7 @@ def _with(spec: Spec, **weights) -> Spec:
     """A copy of a spec with some weights (or ``measurement_std``, ``collisions``) replaced."""
     noise = spec.noise
     if "measurement_std" in weights:
-        ms = np.broadcast_to(np.asarray(weights.pop("measurement_std"), float), (spec.n,)).copy()
+        ms = np.broadcast_to(np.asarray(weights.pop("measurement_std"), float), (spec.m_y,)).copy()
         noise = dataclasses.replace(noise, measurement_std=ms)
     top = {k: weights.pop(k) for k in ("collisions", "horizon") if k in weights}
     return dataclasses.replace(spec, weights=dataclasses.replace(spec.weights, **weights), noise=noise, **top)
@@ -178,16 +178,24 @@ def t0_claims(cases: Cases) -> list[Claim]:
 # --------------------------------------------------------------------------------------------
 
 
+def position_sensor(spec: Spec) -> Spec:
+    """A copy that measures positions only (``model.sensor = "position"``: C = [I_2 0]), keeping the
+    first two measurement standard deviations."""
+    noise = dataclasses.replace(spec.noise, measurement_std=spec.noise.measurement_std[:2].copy(),
+                                measurement_cov=None)
+    return dataclasses.replace(spec, C=np.eye(2, spec.n), noise=noise)
+
+
 def simulate_measurements(spec: Spec, robot: int, u: np.ndarray, rng) -> tuple[np.ndarray, np.ndarray]:
     """True states (N+1, n) from the spec's start under inputs u with process noise sigma_dynamics,
-    and measurements z = x + N(0, R_meas)."""
+    and measurements z = C x + N(0, R_meas), (N+1, m_y)."""
     Q_proc, R_meas, _ = spec_noise(spec)
     N = u.shape[0]
     x = np.zeros((N + 1, spec.n))
     x[0] = spec.robots[robot].start
     for k in range(N):
         x[k + 1] = spec.A_d @ x[k] + spec.B_d @ u[k] + rng.multivariate_normal(np.zeros(spec.n), Q_proc)
-    z = x + rng.multivariate_normal(np.zeros(spec.n), R_meas, size=N + 1)
+    z = x @ spec.sensor.T + rng.multivariate_normal(np.zeros(spec.m_y), R_meas, size=N + 1)
     return x, z
 
 
@@ -195,7 +203,9 @@ def t1_claims(cases: Cases) -> list[Claim]:
     rng = np.random.default_rng(7)
     devs = {"gbp": {}, "gtsam": {}}
     naive_dev = {}
-    for name, spec in cases.tracking().items():
+    specs = dict(cases.tracking())
+    specs.update({f"{name}/position-sensor": position_sensor(spec) for name, spec in cases.tracking().items()})
+    for name, spec in specs.items():
         R = spec.n_robots
         u = solve_gtsam(compile_spec(spec), covariances=False).stack("u")  # plausible inputs
         z = np.array([simulate_measurements(spec, i, u[i], rng)[1] for i in range(R)])
@@ -204,7 +214,8 @@ def t1_claims(cases: Cases) -> list[Claim]:
         Q_proc, R_meas, P0 = spec_noise(spec)
         sols = {"gbp": solve_gbp(g, tol=1e-12), "gtsam": solve_gtsam(g)}
         for i in range(R):
-            run = kalman_filter(spec.A_d, spec.B_d, u[i], z[i], spec.robots[i].start, P0, Q_proc, R_meas)
+            run = kalman_filter(spec.A_d, spec.B_d, u[i], z[i], spec.robots[i].start, P0, Q_proc, R_meas,
+                                H=spec.sensor)
             xs, Ps = rts_smoother(spec.A_d, run)
             for solver, sol in sols.items():
                 x_map, cov_map = sol.stack("x")[i], sol.stack_cov("x")[i]
@@ -213,9 +224,9 @@ def t1_claims(cases: Cases) -> list[Claim]:
             naive_dev[f"{name}/robot{i}"] = _dev(naive_filterpy_rts(run)[0], sols["gtsam"].stack("x")[i])
     worst = max(max(d["means"], d["covariances"]) for per in devs.values() for d in per.values())
     return [
-        Claim("T1-rts", "With inputs known and a measurement at every step, MAP means and marginal "
-              "covariances of x equal Kalman filter + RTS smoother", "must-hold", worst, TOL,
-              len(devs["gbp"]), devs),
+        Claim("T1-rts", "With inputs known and a measurement at every step (full-state and position-only "
+              "sensors), MAP means and marginal covariances of x equal Kalman filter + RTS smoother", "must-hold",
+              worst, TOL, len(devs["gbp"]), devs),
         Claim("T1-filterpy-naive", "filterpy's rts_smoother equals the MAP (it ignores B u: filterpy issue "
               "#164)", "must-fail", max(naive_dev.values()), TOL, len(naive_dev),
               {"max_abs_deviation_per_case": naive_dev}),
@@ -467,7 +478,8 @@ WALKTHROUGH = {
           "factors) it is exact, covariances included. On loopy graphs only the means are guaranteed.",
     "T1": "**T1, estimation.** Clamp the inputs, drop the control costs, put a measurement on every step: "
           "the graph is a linear-Gaussian state-space model and its MAP is the Kalman filter followed by "
-          "the RTS smoother. filterpy's own smoother drops B u and is wrong here.",
+          "the RTS smoother, with the full state measured and with positions only (C = [I_2 0]). filterpy's own "
+          "smoother drops B u and is wrong here.",
     "T2": "**T2, control.** Without measurements the tracking graph's MAP inputs are the finite-horizon LQR's. "
           "Soft dynamics are a second input with weight sigma_dynamics^-2; hard dynamics the plain LQR.",
     "T3": "**T3, the paper's own graph.** Eq. (25) ties r_k to x_k by Q and to the reference by Q: "

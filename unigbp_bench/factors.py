@@ -19,8 +19,8 @@ Batch conventions: ``xs[j]`` is (F, d_j), the values of slot j for the F factors
 | tracking            | x_k                | x_k - ref_k                    | Q (k < N), S (k = N)   |
 | reference_prior     | r_k                | r_k - seed_k                   | sigma_reference^-2 I   |
 | plan_tracking       | x_k, r_k           | x_k - r_k                      | Q (k < N), S (k = N)   |
-| sensor_prior        | y_k                | y_k - z_k                      | diag(measurement_std)^-2 |
-| measurement         | y_k, x_k           | y_k - x_k                      | sigma_measurement^-2 I |
+| sensor_prior        | y_k                | y_k - z_k                      | measurement_cov^-1     |
+| measurement         | y_k, x_k           | y_k - C x_k                    | sigma_measurement^-2 I |
 | collision           | x_i,k, x_j,k       | max(0, 1 - |p_i - p_j| / r*)   | sigma_collision^-2     |
 """
 
@@ -163,14 +163,24 @@ def plan_tracking(n: int) -> LinearTemplate:
     return LinearTemplate("plan_tracking", ("x", "r"), (np.eye(n), -np.eye(n)))
 
 
-def sensor_prior(n: int) -> LinearTemplate:
-    """Sensor node prior y_k - z_k, b = z_k, precision diag(measurement_std)^-2."""
-    return _unary("sensor_prior", "y", n)
+def sensor_prior(m_y: int) -> LinearTemplate:
+    """Sensor node prior y_k - z_k on y_k (m_y,), b = z_k, precision measurement_cov^-1
+    (diag(measurement_std)^-2 in the std form)."""
+    return _unary("sensor_prior", "y", m_y)
 
 
-def measurement(n: int) -> LinearTemplate:
-    """Measurement y_k - x_k on (y_k, x_k), b = 0, precision sigma_measurement^-2 I."""
-    return LinearTemplate("measurement", ("y", "x"), (np.eye(n), -np.eye(n)))
+def measurement(n: int, C: np.ndarray | None = None) -> LinearTemplate:
+    """Measurement y_k - C x_k on (y_k, x_k), b = 0, precision sigma_measurement^-2 I (m_y, m_y).
+
+    Parameters
+    ----------
+    n : int
+        State dimension.
+    C : ndarray (m_y, n), optional
+        The measurement matrix; default the identity (y_k measures the whole state).
+    """
+    C = np.eye(n) if C is None else np.asarray(C, dtype=np.float64)
+    return LinearTemplate("measurement", ("y", "x"), (np.eye(C.shape[0]), -C))
 
 
 @dataclass(frozen=True, eq=False)

@@ -337,8 +337,8 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
     horizon : int, optional
         N (default: the spec's ``time.horizon``).
     measurements : dict, optional
-        ``{"z": (robots, N+1, n), "mask": (robots, N+1) bool}``: a sensor node y_k with its prior
-        and measurement factor for every step where the mask is set.
+        ``{"z": (robots, N+1, m_y), "mask": (robots, N+1) bool}``: a sensor node y_k (m_y,) with its
+        prior and measurement factor y_k - C x_k (C = ``spec.sensor``) for every step where the mask is set.
     known_inputs : array (robots, N, m), optional
         Clamp the inputs: no u variables; dynamics use ``dynamics_known_input`` with b = B_d u_k.
     collisions : bool, optional
@@ -424,19 +424,21 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
         g.add_batch(fac.tracking(n), X.reshape(-1), W_track.reshape(-1, n, n), b=refs.reshape(-1, n))
 
     if measurements is not None:
+        # y_k = C x_k + v_k (docs/model.md): sensor nodes of dimension m_y, precision measurement_cov^-1
+        C, m_y = spec.sensor, spec.m_y
         z = np.asarray(measurements["z"], dtype=np.float64)
         mask = np.asarray(measurements["mask"], dtype=bool)
         Y, Xm, Z = [], [], []
         for i in range(R):
             for k in np.flatnonzero(mask[i]):
-                Y.append(g.add_variable(i, "y", int(k), n, init=z[i, k]))
+                Y.append(g.add_variable(i, "y", int(k), m_y, init=z[i, k]))
                 Xm.append(X[i, k])
                 Z.append(z[i, k])
         if Y:
-            W_sens = np.diag(spec.noise.measurement_std ** -2.0)
-            g.add_batch(fac.sensor_prior(n), Y, W_sens, b=np.array(Z))
-            g.add_batch(fac.measurement(n), np.stack([Y, Xm], axis=-1), w.sigma_measurement ** -2 * eye,
-                        b=np.zeros((len(Y), n)))
+            W_sens = np.linalg.solve(spec.noise.measurement_covariance(), np.eye(m_y))
+            g.add_batch(fac.sensor_prior(m_y), Y, 0.5 * (W_sens + W_sens.T), b=np.array(Z))
+            g.add_batch(fac.measurement(n, C), np.stack([Y, Xm], axis=-1), w.sigma_measurement ** -2 * np.eye(m_y),
+                        b=np.zeros((len(Y), m_y)))
 
     if collide and R > 1:
         if collision_pairs is None:

@@ -141,11 +141,27 @@ class Weights:
 
 @dataclass(frozen=True)
 class Noise:
-    """The simulated plant and sensors: standard deviations (n,), and the random seed."""
+    """The simulated plant and sensors, and the random seed.
+
+    ``measurement_std`` (m_y,) and ``process_std`` (n,) are standard deviations; ``measurement_cov``
+    (m_y, m_y, SPD) and ``process_cov`` (n, n, PSD) are full covariances, given instead of the std
+    keys (None when the spec gives the std form; ``measurement_std`` is then sqrt(diag(cov))).
+    Read the covariances through :meth:`measurement_covariance` / :meth:`process_covariance`.
+    """
 
     measurement_std: np.ndarray
     process_std: np.ndarray
     seed: int
+    measurement_cov: np.ndarray | None = None
+    process_cov: np.ndarray | None = None
+
+    def measurement_covariance(self) -> np.ndarray:
+        """Sensor noise covariance (m_y, m_y): ``measurement_cov``, else diag(measurement_std^2)."""
+        return self.measurement_cov if self.measurement_cov is not None else np.diag(self.measurement_std ** 2)
+
+    def process_covariance(self) -> np.ndarray:
+        """Plant process noise covariance (n, n): ``process_cov``, else diag(process_std^2)."""
+        return self.process_cov if self.process_cov is not None else np.diag(self.process_std ** 2)
 
 
 @dataclass(frozen=True)
@@ -178,6 +194,18 @@ class Spec:
     collisions: bool
     solver: SolverSettings = field(default_factory=SolverSettings)
     source: str = "<spec>"
+    C: np.ndarray | None = None  # (m_y, n) measurement matrix; None: the identity (every state measured)
+    measurement_period: int = 1  # closed loop and T1: a measurement every k steps, none in between
+
+    @property
+    def sensor(self) -> np.ndarray:
+        """The measurement matrix C (m_y, n) of y_k = C x_k + v_k (the identity when not given)."""
+        return np.eye(self.n) if self.C is None else self.C
+
+    @property
+    def m_y(self) -> int:
+        """Measurement dimension."""
+        return self.sensor.shape[0]
 
     def fingerprint(self) -> str:
         """A content hash of everything that defines the problem (not the file name)."""
@@ -397,11 +425,12 @@ def _closest(word: str, options: set[str]) -> str | None:
 
 
 _TOP = {"name", "mode", "collisions", "time", "model", "weights", "noise", "solver", "robots"}
-_TIME = {"dt", "horizon", "duration"}
-_MODEL = {"type", "A", "B"}
+_TIME = {"dt", "horizon", "duration", "measurement_period"}
+_MODEL = {"type", "A", "B", "C", "sensor"}
+SENSORS = ("position",)
 _WEIGHTS = {"Q", "R", "S", "sigma_start", "sigma_dynamics", "sigma_measurement", "sigma_reference",
             "sigma_reference_ends", "sigma_collision", "safety_radius", "robot_radius"}
-_NOISE = {"measurement_std", "process_std", "seed"}
+_NOISE = {"measurement_std", "process_std", "seed", "measurement_cov", "process_cov"}
 _SOLVER = {"schedule", "max_iters", "tol", "damping", "relinearise_every", "relin_step", "line_search"}
 _ROBOT = {"start", "reference", "goal"}
 _REF_KEYS = {"circle": {"type", "center", "radius", "omega", "phase"},
@@ -452,10 +481,11 @@ def parse_spec(doc: dict, source: str = "<spec>") -> Spec:
         A = c.matrix(model, "model.A", None, None)
         if A.shape[0] != A.shape[1]:
             c.fail("model.A", f"expected a square matrix, got {A.shape[0]} x {A.shape[1]}")
-        if A.shape[0] < 2:
-            c.fail("model.A", "the state needs at least 2 components (px, py come first)")
         B = c.matrix(model, "model.B", A.shape[0], None)
     n, m = B.shape
+    C = _sensor_matrix(c, model, n)
+    m_y = n if C is None else C.shape[0]
+    period = c.integer(time, "time.measurement_period", default=1, minimum=1)
 
     w = c.table(doc, "weights", _WEIGHTS, required=True)
     Q = c.weight(w, "weights.Q", n)
@@ -479,14 +509,7 @@ def parse_spec(doc: dict, source: str = "<spec>") -> Spec:
     weights = Weights(Q=_frozen(Q), R=_frozen(R), S=_frozen(S), **sig)
 
     nz = c.table(doc, "noise", _NOISE)
-    noise = Noise(
-        measurement_std=_frozen(_at_least(c, c.vector(nz, "noise.measurement_std", n,
-                                                       DEFAULTS["noise.measurement_std"], positive=True,
-                                                       scalar_ok=True), "noise.measurement_std")),
-        process_std=_frozen(c.vector(nz, "noise.process_std", n, DEFAULTS["noise.process_std"],
-                                     nonneg=True, scalar_ok=True)),
-        seed=c.integer(nz, "noise.seed", default=0, minimum=0),
-    )
+    noise = _noise(c, nz, n, m_y)
 
     sv = c.table(doc, "solver", _SOLVER)
     damping = c.number(sv, "solver.damping", default=0.0, nonneg=True)
@@ -520,10 +543,69 @@ def parse_spec(doc: dict, source: str = "<spec>") -> Spec:
             c.fail("collisions", f"expected true or false, got {_kind(collisions)}")
     else:
         collisions = mode == "planning" and len(robots) > 1
+    if collisions and len(robots) > 1 and n < 2:
+        c.fail("collisions", f"collision factors need a position (px, py) in the state; the model has n = {n}")
 
     return Spec(name=name, mode=mode, dt=dt, horizon=horizon, duration=duration, A=_frozen(A),
                 B=_frozen(B), weights=weights, noise=noise, robots=robots, collisions=collisions,
-                solver=solver, source=source)
+                solver=solver, source=source, C=None if C is None else _frozen(C), measurement_period=period)
+
+
+def _sensor_matrix(c: _Checker, model: dict, n: int) -> np.ndarray | None:
+    """``model.C`` (m_y, n), or the ``model.sensor`` preset; None when neither is given (C = I)."""
+    if "C" in model and "sensor" in model:
+        c.fail("model.sensor", "give model.C or model.sensor, not both")
+    if "sensor" in model:
+        c.choice(model, "model.sensor", SENSORS)
+        if n < 2:
+            c.fail("model.sensor", f"\"position\" measures (px, py) and needs n >= 2 states, the model has {n}")
+        return np.eye(2, n)
+    if "C" in model:
+        return c.matrix(model, "model.C", None, n)
+    return None
+
+
+def _covariance(c: _Checker, doc: dict, key: str, size: int, definite: bool) -> np.ndarray:
+    """A covariance: a nested list (size x size), symmetric, SPD (``definite``) or PSD."""
+    name = key.rsplit(".", 1)[-1]
+    v = doc.get(name)
+    if not (isinstance(v, list) and v and all(isinstance(r, list) for r in v)):
+        c.fail(key, f"expected a nested list ({size} x {size} matrix), got {_kind(v)}")
+    M = c.matrix(doc, key, size, size)
+    if not np.allclose(M, M.T, rtol=1e-12, atol=0.0):
+        c.fail(key, "matrix is not symmetric")
+    M = 0.5 * (M + M.T)
+    eig = np.linalg.eigvalsh(M)
+    scale = max(abs(eig[-1]), 1e-300)
+    if definite and eig[0] < MIN_SIGMA ** 2:
+        c.fail(key, f"must be positive definite with eigenvalues >= {MIN_SIGMA ** 2:g} (precision <= "
+               f"{MAX_PRECISION:g}), smallest eigenvalue {eig[0]:.3g}")
+    if not definite and eig[0] < -1e-12 * scale:
+        c.fail(key, f"must be positive semidefinite, smallest eigenvalue {eig[0]:.3g}")
+    return M
+
+
+def _noise(c: _Checker, nz: dict, n: int, m_y: int) -> Noise:
+    """The [noise] table: std keys (scalar or vector) or full covariances, one or the other."""
+    for std, cov in (("measurement_std", "measurement_cov"), ("process_std", "process_cov")):
+        if std in nz and cov in nz:
+            c.fail(f"noise.{cov}", f"give noise.{std} or noise.{cov}, not both")
+    meas_cov = proc_cov = None
+    if "measurement_cov" in nz:
+        meas_cov = _covariance(c, nz, "noise.measurement_cov", m_y, definite=True)
+        meas_std = np.sqrt(np.diag(meas_cov))
+    else:
+        meas_std = _at_least(c, c.vector(nz, "noise.measurement_std", m_y, DEFAULTS["noise.measurement_std"],
+                                         positive=True, scalar_ok=True), "noise.measurement_std")
+    if "process_cov" in nz:
+        proc_cov = _covariance(c, nz, "noise.process_cov", n, definite=False)
+        proc_std = np.sqrt(np.maximum(np.diag(proc_cov), 0.0))
+    else:
+        proc_std = c.vector(nz, "noise.process_std", n, DEFAULTS["noise.process_std"], nonneg=True, scalar_ok=True)
+    return Noise(measurement_std=_frozen(meas_std), process_std=_frozen(proc_std),
+                 seed=c.integer(nz, "noise.seed", default=0, minimum=0),
+                 measurement_cov=None if meas_cov is None else _frozen(meas_cov),
+                 process_cov=None if proc_cov is None else _frozen(proc_cov))
 
 
 def _at_least(c: _Checker, v: np.ndarray, key: str) -> np.ndarray:

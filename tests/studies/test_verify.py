@@ -45,6 +45,10 @@ def test_verify_exits_0_and_writes_the_contract(verify_run):
     # every must-hold claim past T0 names both solvers
     for cid in ("T1-rts", "T2-lqr-soft", "T3-corrected"):
         assert {"gbp", "gtsam"} <= set(claims[cid]["detail"])
+    # T1 also holds with a position-only sensor (C = [I_2 0]) on every tracking case
+    t1 = claims["T1-rts"]["detail"]["gbp"]
+    assert {k.replace("/position-sensor", "") for k in t1 if "/position-sensor/" in k} == \
+        {k for k in t1 if "/position-sensor/" not in k}
     # the paper's literal statement fails by order 0.1-1 on its own geometry (MODEL.md T3)
     assert claims["T3-paper-literal"]["detail"]["paper_geometry_gap"] > 0.1
     # T4: the gap shrinks as the measurement precision grows

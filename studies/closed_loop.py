@@ -17,6 +17,13 @@
 * The **classical stack**: a filterpy Kalman filter for the state, then an LQR for the input: the
   stationary ``dlqr`` gain with reference feed-forward, or the finite-horizon tracking LQR of T2
   (soft dynamics) over the same window as the GBP controller.
+* The **modular stack** (``modular``, planning specs): the stack the unified graph replaces. A planner
+  solves the planning part of the same spec (reference priors, goals, collision factors; no sensing)
+  with GTSAM over the same receding window, from the Kalman filter's estimate; then the finite-horizon
+  tracking LQR (soft dynamics) follows the planned states from that estimate.
+
+Every run records ``plan`` (R, K+1, n): the state the controller meant to reach at step k, planned one
+step earlier (its window's x_1; the reference for ``lqr`` / ``dlqr``, which plan nothing).
 
 Both controllers get the same noise draws (pre-drawn from the seed).
 """
@@ -37,6 +44,7 @@ from unigbp_bench.spec import Reference, Spec
 
 POLICIES = ("receding", "full")
 CONTROLLERS = ("gbp", "lqr", "dlqr")
+MODULAR = "modular"  # the planner -> KF -> LQR stack, planning specs only
 CLAMP = 1e12  # precision that clamps an applied input in the full-horizon graph
 
 
@@ -74,6 +82,7 @@ class Run:
     seconds_per_step: float
     gbp_iterations: int = 0
     ref: np.ndarray | None = None  # (R, K+1, n): the reference it followed (None: read from a cache)
+    plan: np.ndarray | None = None  # (R, K+1, n): the state planned one step earlier (None: from a cache)
 
 
 def n_steps(spec: Spec) -> int:
@@ -167,6 +176,7 @@ def run_gbp(spec: Spec, s: LoopSettings, w, v, progress=None) -> Run:
     plant = Plant(spec, w, v)
     x_true, u_all, x_est = np.zeros((R, K + 1, n)), np.zeros((R, K, m)), np.zeros((R, K + 1, n))
     x_true[:, 0] = plant.x
+    plan = x_true.copy()
     m_y = spec.m_y
     W_sens = np.linalg.solve(spec.noise.measurement_covariance(), np.eye(m_y))
     W_sens = 0.5 * (W_sens + W_sens.T)
@@ -188,6 +198,7 @@ def run_gbp(spec: Spec, s: LoopSettings, w, v, progress=None) -> Run:
             iters += _gbp_solve(engine, s)
             u = _means(engine, U[:, k])
             x_est[:, k] = _means(engine, X[:, k])
+            plan[:, k + 1] = _means(engine, X[:, k + 1])
             engine.set_prior(U[:, k], np.broadcast_to(spec.weights.R + CLAMP * np.eye(m), (R, m, m)),
                              u @ (CLAMP * np.eye(m)))
             plant.step(u)
@@ -223,6 +234,7 @@ def run_gbp(spec: Spec, s: LoopSettings, w, v, progress=None) -> Run:
             u = _means(engine, [g.id(i, "u", 0) for i in range(R)])
             X1 = [g.id(i, "x", 1) for i in range(R)]
             starts, covs = _means(engine, X1).copy(), engine.covariance(X1)
+            plan[:, k + 1] = starts
             plant.step(u)
             u_all[:, k], x_true[:, k + 1] = u, plant.x
             z = plant.measure()
@@ -230,7 +242,7 @@ def run_gbp(spec: Spec, s: LoopSettings, w, v, progress=None) -> Run:
             if progress is not None:
                 progress.update(1)
     secs = (time.perf_counter() - t0) / K
-    return Run("gbp", x_true, u_all, x_est, secs, iters, ref=references(spec, K))
+    return Run("gbp", x_true, u_all, x_est, secs, iters, ref=references(spec, K), plan=plan)
 
 
 def run_classical(spec: Spec, law: str, s: LoopSettings, w, v, progress=None) -> Run:
@@ -271,7 +283,61 @@ def run_classical(spec: Spec, law: str, s: LoopSettings, w, v, progress=None) ->
         u_all[:, k], x_true[:, k + 1] = u, plant.x
         if progress is not None:
             progress.update(1)
-    return Run(law, x_true, u_all, x_est, (time.perf_counter() - t0) / K, ref=long_refs[:, :K + 1])
+    return Run(law, x_true, u_all, x_est, (time.perf_counter() - t0) / K, ref=long_refs[:, :K + 1],
+               plan=long_refs[:, :K + 1])
+
+
+def run_modular(spec: Spec, s: LoopSettings, w, v, progress=None) -> Run:
+    """The modular stack: planner (GTSAM, receding) -> Kalman filter (filterpy) -> tracking LQR on the plan.
+
+    Each step k: the filter absorbs z_k (when step k has a measurement); the planner solves the
+    planning window of the spec from t_k = k dt, its start prior at the filter's estimate (sigma_start),
+    with the spec's reference priors, goals and collision factors and no sensor nodes; the
+    finite-horizon tracking LQR (soft dynamics, weights Q, R, S) over the planned states gives u_k from
+    the estimate. ``gbp_iterations`` counts the planner's Gauss-Newton iterations.
+
+    Raises
+    ------
+    ValueError
+        For a tracking-mode spec (no planning part to plan with).
+    """
+    from unigbp_bench import api
+
+    if spec.mode != "planning":
+        raise ValueError(f"{spec.name}: the modular baseline needs a planning-mode spec, got {spec.mode!r}")
+    K, R, n, m = n_steps(spec), spec.n_robots, spec.n, spec.m
+    Q_proc, R_meas, P0 = spec_noise(spec)
+    plant = Plant(spec, w, v)
+    x_true, u_all, x_est = np.zeros((R, K + 1, n)), np.zeros((R, K, m)), np.zeros((R, K + 1, n))
+    x_true[:, 0] = plant.x
+    plan = x_true.copy()
+    kfs = [make_filter(spec.A_d, spec.B_d, r.start, P0, Q_proc, R_meas, spec.sensor) for r in spec.robots]
+    W_dyn = spec.weights.sigma_dynamics ** -2 * np.eye(n)
+    iters = 0
+    t0 = time.perf_counter()
+    for k in range(K + 1):
+        z = plant.measure()
+        for i, kf in enumerate(kfs):
+            kf.update(z[i] if measured(spec, k) else None)
+            x_est[i, k] = kf.x
+        if k == K:
+            break
+        N = s.window if s.policy == "receding" else K - k
+        planned = api.solve(compile_spec(spec, t0=k * spec.dt, horizon=N, starts=x_est[:, k]), solver="gtsam",
+                            covariances=False)
+        iters += planned.iterations
+        xp = planned.stack("x")  # (R, N+1, n)
+        u = np.array([finite_horizon_lqr(spec.A_d, spec.B_d, spec.weights.Q, spec.weights.R, spec.weights.S,
+                                         xp[i], W_dyn=W_dyn).policy(0, x_est[i, k])[:m] for i in range(R)])
+        for i, kf in enumerate(kfs):
+            kf.predict(u=u[i])
+        plan[:, k + 1] = xp[:, 1]
+        plant.step(u)
+        u_all[:, k], x_true[:, k + 1] = u, plant.x
+        if progress is not None:
+            progress.update(1)
+    return Run(MODULAR, x_true, u_all, x_est, (time.perf_counter() - t0) / K, iters, ref=references(spec, K),
+               plan=plan)
 
 
 def run_controller(spec: Spec, controller: str, s: LoopSettings, seed: int, progress=None) -> Run:
@@ -280,6 +346,8 @@ def run_controller(spec: Spec, controller: str, s: LoopSettings, seed: int, prog
     w, v = draw_noise(spec, n_steps(spec), seed)
     if controller == "gbp":
         run = run_gbp(spec, s, w, v, progress)
+    elif controller == MODULAR:
+        run = run_modular(spec, s, w, v, progress)
     else:
         run = run_classical(spec, controller, s, w, v, progress)
     return run

@@ -1,13 +1,15 @@
 """The paper's three experiments in closed loop: ``unigbp-bench study {exp1,exp2,exp3,all}``.
 
 exp1: circles, tracking (GBP vs LQR); exp2: circles, planning with collision factors; exp3: crossing
-lines, planning. Each runs the GBP controller and the classical KF -> LQR stacks on the same noise
-draws for K seeds, and writes to ``DIR/<study>/``:
+lines, planning; or any spec file (``study PATH.toml``, written to ``DIR/<file stem>/``). Each runs the
+GBP controller and the classical KF -> LQR stacks (and, in planning mode, the modular planner -> KF ->
+LQR stack) on the same noise draws for K seeds, and writes to ``DIR/<study>/``:
 
 * ``metrics.csv``, ``metrics.md``: MODEL.md section 7 per robot and controller, mean and standard
   deviation over seeds; for exp1 the paper's Table I row beside ours, labelled as the paper's;
 * ``trajectories.npz``: ``t`` (K+1,), ``ref`` (R, K+1, n) and per controller C: ``C_x_true``
-  (R, K+1, n), ``C_u`` (R, K, m), ``C_x_est`` (R, K+1, n) (seed 0), to recompute every metric;
+  (R, K+1, n), ``C_u`` (R, K, m), ``C_x_est`` (R, K+1, n), ``C_plan`` (R, K+1, n) (seed 0), to
+  recompute every metric (C in gbp, lqr, dlqr, modular, dlqr-optuna);
 * figures: trajectories vs reference, inputs, tracking error, inter-robot distance, closest approach.
 
 exp1 also checks MODEL.md T2 in closed loop: with noise-free sensing the GBP inputs equal the
@@ -29,6 +31,7 @@ from unigbp_bench.spec import Spec, load_spec
 from unigbp_bench.studies import tuning
 from unigbp_bench.studies.closed_loop import (
     CONTROLLERS,
+    MODULAR,
     LoopSettings,
     Run,
     n_steps,
@@ -41,10 +44,10 @@ STUDIES = {
     "exp1": {"spec": "exp1", "controllers": ("gbp", "lqr", "dlqr"), "tune": True,
              "settings": LoopSettings(policy="receding", window=50, iters=None, schedule="sweep"),
              "title": "Experiment 1: circles, tracking"},
-    "exp2": {"spec": "exp2", "controllers": ("gbp", "lqr", "dlqr"),
+    "exp2": {"spec": "exp2", "controllers": ("gbp", "lqr", "dlqr", MODULAR),
              "settings": LoopSettings(policy="receding", window=50, iters=2, schedule="sweep"),
              "title": "Experiment 2: circles, planning with collision factors"},
-    "exp3": {"spec": "exp3", "controllers": ("gbp", "lqr", "dlqr"),
+    "exp3": {"spec": "exp3", "controllers": ("gbp", "lqr", "dlqr", MODULAR),
              "settings": LoopSettings(policy="receding", window=50, iters=2, schedule="sweep"),
              "title": "Experiment 3: crossing lines, planning with collision factors"},
 }
@@ -56,7 +59,52 @@ PAPER_TABLE_I = {
 }
 
 METRICS = ("rmse", "max_error", "iae", "total_effort", "avg_effort", "min_distance", "time_below_r_star",
-           "estimate_rmse", "seconds_per_step")
+           "estimate_rmse", "seconds_per_step", "plan_rmse", "path_length", "ldlj", "arrival_time", "collisions")
+ARRIVAL_TOL = 0.1  # m: a robot has arrived when it stays this close to its reference's resting end point
+
+
+def planning_metrics(x: np.ndarray, plan: np.ndarray, ref: np.ndarray, dt: float) -> dict:
+    """Planning metrics of one robot's executed path.
+
+    Parameters
+    ----------
+    x, plan, ref : ndarray (K+1, n)
+        True states, the states planned one step earlier (``Run.plan``) and the reference.
+    dt : float
+        Step (s).
+
+    Returns
+    -------
+    dict
+        ``plan_rmse`` (m): RMS of |p_k - plan_k| over k = 1..K (how well it executes its own plan);
+        ``path_length`` (m): sum_k |p_k+1 - p_k|; ``ldlj``: the log dimensionless jerk
+        -ln((T^3 / v_peak^2) sum_k |d^2 v / dt^2|^2 dt) of the speed profile from finite differences
+        (Hogan & Sternad 2009; closer to 0 is smoother; NaN when it never moves); ``arrival_time`` (s):
+        the first time after which the robot stays within ``ARRIVAL_TOL`` of its reference's end point,
+        for a reference that ends at rest (goals, lines), NaN otherwise or when it never arrives.
+    """
+    pos = slice(0, min(2, x.shape[1]))
+    p = x[:, pos]
+    ep = np.linalg.norm(p[1:] - plan[1:, pos], axis=1)
+    steps = np.diff(p, axis=0)
+    v = steps / dt
+    jerk = np.diff(v, 2, axis=0) / dt ** 2
+    T = dt * (len(x) - 1)
+    v_peak = np.linalg.norm(v, axis=1).max()
+    with np.errstate(divide="ignore"):
+        ldlj = float(-np.log(T ** 3 / v_peak ** 2 * np.sum(jerk ** 2) * dt)) if v_peak > 0 and len(jerk) else np.nan
+    arrival = np.nan
+    end = ref[-1, pos]
+    # at rest at the end: zero reference velocity (n = 4 references), or a constant reference
+    at_rest = np.allclose(ref[-1, 2:4], 0.0) if ref.shape[1] >= 4 else np.allclose(ref[-1], ref[-2])
+    if at_rest:
+        away = np.flatnonzero(np.linalg.norm(p - end, axis=1) >= ARRIVAL_TOL)
+        if len(away) == 0:
+            arrival = 0.0
+        elif away[-1] < len(p) - 1:
+            arrival = float((away[-1] + 1) * dt)
+    return {"plan_rmse": float(np.sqrt(np.mean(ep ** 2))), "path_length": float(np.linalg.norm(steps, axis=1).sum()),
+            "ldlj": ldlj, "arrival_time": arrival}
 
 
 def metrics(run: Run, spec: Spec, ref: np.ndarray) -> list[dict]:
@@ -65,25 +113,32 @@ def metrics(run: Run, spec: Spec, ref: np.ndarray) -> list[dict]:
     e_k = |p_true,k - p_ref,k| over k = 0..K: RMSE = sqrt(mean e^2), max error, IAE = sum e dt;
     total effort = sum_k |u_k| dt, average effort = mean_k |u_k|; the robot's smallest distance to
     any other robot, the time (s) any other robot is closer than r*, the RMSE of the position
-    estimate against the truth, and the controller's wall seconds per control step.
+    estimate against the truth, and the controller's wall seconds per control step; the planning metrics
+    of :func:`planning_metrics` (``run.plan`` needed); ``collisions``: how many times the robot comes
+    closer than 2 x robot radius to another (contact events, not steps).
+    The position is the first min(2, n) state components.
     """
     dt, R = spec.dt, spec.n_robots
-    e = np.linalg.norm(run.x_true[:, :, :2] - ref[:, :, :2], axis=-1)
+    pos = slice(0, min(2, spec.n))
+    e = np.linalg.norm(run.x_true[:, :, pos] - ref[:, :, pos], axis=-1)
     un = np.linalg.norm(run.u, axis=-1)
-    est = np.linalg.norm(run.x_est[:, :, :2] - run.x_true[:, :, :2], axis=-1)
+    est = np.linalg.norm(run.x_est[:, :, pos] - run.x_true[:, :, pos], axis=-1)
     rows = []
     for i in range(R):
         if R > 1:
             others = [j for j in range(R) if j != i]
-            d = np.linalg.norm(run.x_true[others, :, :2] - run.x_true[i, None, :, :2], axis=-1).min(axis=0)
+            d = np.linalg.norm(run.x_true[others, :, pos] - run.x_true[i, None, :, pos], axis=-1).min(axis=0)
             dmin, below = float(d.min()), float(np.sum(d < spec.weights.safety_radius) * dt)
+            contact = d < 2 * spec.weights.robot_radius
+            events = int(contact[0]) + int(np.sum(contact[1:] & ~contact[:-1]))
         else:
-            dmin, below = float("inf"), 0.0
+            dmin, below, events = float("inf"), 0.0, 0
         rows.append({"rmse": float(np.sqrt(np.mean(e[i] ** 2))), "max_error": float(e[i].max()),
                      "iae": float(e[i].sum() * dt), "total_effort": float(un[i].sum() * dt),
                      "avg_effort": float(un[i].mean()), "min_distance": dmin, "time_below_r_star": below,
                      "estimate_rmse": float(np.sqrt(np.mean(est[i] ** 2))),
-                     "seconds_per_step": run.seconds_per_step})
+                     "seconds_per_step": run.seconds_per_step,
+                     **planning_metrics(run.x_true[i], run.plan[i], ref[i], dt), "collisions": events})
     return rows
 
 
@@ -126,12 +181,28 @@ def cached_run(spec: Spec, controller: str, s: LoopSettings, seed: int, cache: P
     return run
 
 
+def _with_plan(run: Run, spec: Spec, controller: str, s: LoopSettings, seed: int, cache: Path) -> Run:
+    """``run`` with its ``plan``: a fresh run has one (stored beside the cached run); a cached run gets it
+    back from that file, or from its reference (``lqr`` / ``dlqr`` plan nothing), or by running again."""
+    f = cache / f"{controller}-seed{seed}-plan-{_cache_key(spec, s, f'{controller}/{seed}/plan')}.npz"
+    if run.plan is not None:
+        atomic_savez(f, plan=run.plan)
+    elif controller in ("lqr", "dlqr"):
+        run.plan = references(spec, n_steps(spec))
+    elif f.exists():
+        run.plan = np.load(f)["plan"]
+    else:
+        run.plan = run_controller(spec, controller, s, seed).plan
+        atomic_savez(f, plan=run.plan)
+    return run
+
+
 def study_config(name_or_path) -> tuple[str, dict, Spec]:
     """The folder name, settings and spec of a study: a shipped study (``exp1``..``exp3``) or any spec.
 
-    Any other spec path runs every controller: receding window N = min(time.horizon, 50), converged
-    GBP in tracking mode, 2 sweep iterations per half step in planning mode (exp2 / exp3's budget);
-    its folder is the spec file's stem.
+    Any other spec path runs every controller (``modular`` too in planning mode): receding window
+    N = min(time.horizon, 50), converged GBP in tracking mode, 2 sweep iterations per half step in
+    planning mode (exp2 / exp3's budget); its folder is the spec file's stem.
 
     Raises
     ------
@@ -143,7 +214,7 @@ def study_config(name_or_path) -> tuple[str, dict, Spec]:
         return str(name_or_path), cfg, load_spec(cfg["spec"])
     spec = load_spec(name_or_path)
     planning = spec.mode == "planning"
-    cfg = {"spec": str(name_or_path), "controllers": CONTROLLERS,
+    cfg = {"spec": str(name_or_path), "controllers": CONTROLLERS + ((MODULAR,) if planning else ()),
            "settings": LoopSettings(policy="receding", window=min(spec.horizon, 50), iters=2 if planning else None,
                                     schedule="sweep"),
            "title": f"{spec.name}: closed loop, {spec.mode} mode"}
@@ -178,7 +249,7 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
     with tqdm(total=total, desc=name, unit="step", disable=not progress, mininterval=1.0) as bar:
         for seed in range(seeds):
             for label, (cspec, c) in controllers.items():
-                run = cached_run(cspec, c, s, seed, cache, progress=bar)
+                run = _with_plan(cached_run(cspec, c, s, seed, cache, progress=bar), cspec, c, s, seed, cache)
                 run.controller = label
                 per[label].append(metrics(run, spec, ref))
                 if seed == 0:
@@ -194,7 +265,7 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
             rows.append(row)
     arrays = {"t": spec.dt * np.arange(K + 1), "ref": ref}
     for c, run in first.items():
-        arrays.update({f"{c}_x_true": run.x_true, f"{c}_u": run.u, f"{c}_x_est": run.x_est})
+        arrays.update({f"{c}_x_true": run.x_true, f"{c}_u": run.u, f"{c}_x_est": run.x_est, f"{c}_plan": run.plan})
     atomic_savez(folder / "trajectories.npz", **arrays)
     atomic_write_text(folder / "metrics.csv", tables.csv_text(rows))
     summary = {"study": name, "spec": spec.name, "seeds": seeds, "steps": K, "settings": s.__dict__,
@@ -229,7 +300,11 @@ def _metrics_md(name, cfg, spec, rows, summary, figs) -> str:
           f"Spec `{spec.name}`, {summary['steps']} control steps of {spec.dt:g} s, {summary['seeds']} seed(s) "
           f"(mean ± std). GBP: {s.policy} window N = {s.window}, {budget}. Classical: filterpy KF, then "
           "`lqr` (finite-horizon tracking LQR over the same window) or `dlqr` (python-control gain with "
-          "reference feed-forward). Same noise draws for every controller.", "",
+          "reference feed-forward)." + (" Modular: a GTSAM planner on the planning part of the same spec "
+                                        "(reference priors, goals, collision factors, no sensing; same receding "
+                                        "window, from the KF estimate), then the finite-horizon tracking LQR on "
+                                        "the plan." if MODULAR in cfg["controllers"] else "")
+          + " Same noise draws for every controller.", "",
           tables.markdown(short), ""]
     if name == "exp1":
         paper = [{"controller": f"{c} (paper's Table I)", **v} for c, v in PAPER_TABLE_I.items()]

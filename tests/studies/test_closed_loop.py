@@ -58,7 +58,7 @@ def test_plant_equation_holds_on_the_true_states(exp3_study):
     spec = load_spec("exp3")
     z = np.load(exp3_study / "trajectories.npz")
     assert spec.noise.process_std.max() == 0.0
-    for c in ("gbp", "lqr", "dlqr"):
+    for c in ("gbp", "lqr", "dlqr", "modular"):
         x, u = z[f"{c}_x_true"], z[f"{c}_u"]
         assert x.shape == (2, n_steps(spec) + 1, 4) and u.shape == (2, n_steps(spec), 2)
         np.testing.assert_allclose(x[:, 1:], x[:, :-1] @ spec.A_d.T + u @ spec.B_d.T, atol=1e-9, rtol=0)
@@ -79,13 +79,24 @@ def test_metrics_recomputed_from_trajectories(exp3_study):
         expect = {"rmse": np.sqrt(np.mean(e ** 2)), "max_error": e.max(), "iae": e.sum() * dt,
                   "total_effort": np.hypot(*u[i].T).sum() * dt, "avg_effort": np.hypot(*u[i].T).mean(),
                   "min_distance": d.min(), "time_below_r_star": np.sum(d < 1.32) * dt,
-                  "estimate_rmse": np.sqrt(np.mean(np.sum((xe[i, :, :2] - x[i, :, :2]) ** 2, axis=1)))}
+                  "estimate_rmse": np.sqrt(np.mean(np.sum((xe[i, :, :2] - x[i, :, :2]) ** 2, axis=1))),
+                  "plan_rmse": np.sqrt(np.mean(np.sum((z[f"{c}_plan"][i, 1:, :2] - x[i, 1:, :2]) ** 2, axis=1))),
+                  "path_length": np.hypot(*np.diff(x[i, :, :2], axis=0).T).sum(),
+                  "collisions": np.sum(np.diff(np.r_[0, (d < 1.2).astype(int)]) == 1)}
+        v = np.diff(x[i, :, :2], axis=0) / dt  # log dimensionless jerk, written out longhand
+        jerk = (v[2:] - 2 * v[1:-1] + v[:-2]) / dt ** 2
+        T = dt * (len(x[i]) - 1)
+        expect["ldlj"] = -np.log(T ** 3 / np.max(np.hypot(*v.T)) ** 2 * np.sum(jerk ** 2) * dt)
         for key, value in expect.items():
             assert float(row[key]) == pytest.approx(value, rel=1e-12, abs=1e-12), (c, key)
         assert set(METRICS) <= set(row)
     gbp_min = min(float(r["min_distance"]) for r in rows if r["controller"] == "gbp")
     lqr_min = min(float(r["min_distance"]) for r in rows if r["controller"] == "lqr")
+    modular_min = min(float(r["min_distance"]) for r in rows if r["controller"] == "modular")
     assert gbp_min > 2 * spec.weights.robot_radius, "GBP planning keeps the robots apart"
+    assert modular_min > 2 * spec.weights.robot_radius, "so does the modular planner -> KF -> LQR stack"
+    assert all(float(r["collisions"]) == 0 for r in rows if r["controller"] in ("gbp", "modular"))
+    assert all(float(r["collisions"]) >= 1 for r in rows if r["controller"] == "lqr")
     assert lqr_min < 2 * spec.weights.robot_radius, "the LQR tracks the crossing lines into each other"
     md = (exp3_study / "metrics.md").read_text()
     for fig in ("trajectories", "inputs", "error", "distance", "closest_approach"):

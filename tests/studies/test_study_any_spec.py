@@ -76,3 +76,24 @@ def test_study_refuses_a_bad_spec_before_running_any(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "bad.toml" in err and "time.dt" in err
     assert not (tmp_path / "o" / "exp3").exists()
+
+
+def test_arrival_time_and_path_length_by_hand():
+    from unigbp_bench.studies.experiments import ARRIVAL_TOL, planning_metrics
+
+    dt, K = 0.5, 10
+    goal = np.array([3.0, 4.0])
+    frac = np.minimum(np.arange(K + 1) / 6, 1.0)[:, None]  # straight to the goal in 6 steps, then still
+    x = np.hstack([goal * frac, np.zeros((K + 1, 2))])
+    ref = np.hstack([np.tile(goal, (K + 1, 1)), np.zeros((K + 1, 2))])
+    m = planning_metrics(x, x, ref, dt)
+    assert m["path_length"] == pytest.approx(5.0, rel=1e-12)
+    assert m["plan_rmse"] == 0.0
+    # the last step farther than ARRIVAL_TOL is step 5 (1/6 of 5 m away), so it arrives at step 6
+    assert 5.0 / 6 > ARRIVAL_TOL and m["arrival_time"] == pytest.approx(6 * dt)
+    x_late = x.copy()
+    x_late[-1, 0] += 2 * ARRIVAL_TOL  # leaves again at the very end: has not arrived
+    assert np.isnan(planning_metrics(x_late, x, ref, dt)["arrival_time"])
+    moving = ref.copy()
+    moving[:, 2] = 1.0  # a reference still moving at the end (a circle): no arrival defined
+    assert np.isnan(planning_metrics(x, x, moving, dt)["arrival_time"])

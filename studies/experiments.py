@@ -60,6 +60,7 @@ PAPER_TABLE_I = {
 
 METRICS = ("rmse", "max_error", "iae", "total_effort", "avg_effort", "min_distance", "time_below_r_star",
            "estimate_rmse", "seconds_per_step", "plan_rmse", "path_length", "ldlj", "arrival_time", "collisions")
+TRACKING_METRICS = ("rmse", "max_error", "iae", "total_effort", "avg_effort", "estimate_rmse", "seconds_per_step")
 ARRIVAL_TOL = 0.1  # m: a robot has arrived when it stays this close to its reference's resting end point
 
 
@@ -268,6 +269,9 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
         arrays.update({f"{c}_x_true": run.x_true, f"{c}_u": run.u, f"{c}_x_est": run.x_est, f"{c}_plan": run.plan})
     atomic_savez(folder / "trajectories.npz", **arrays)
     atomic_write_text(folder / "metrics.csv", tables.csv_text(rows))
+    atomic_write_text(folder / "metrics.tex", tables.latex(
+        mean_std_rows(rows, METRICS, spec),
+        provenance={"study": f"{name} ({spec.name}), mean ± std over {seeds} seed(s)", **tables.provenance()}))
     summary = {"study": name, "spec": spec.name, "seeds": seeds, "steps": K, "settings": s.__dict__,
                "optuna": tuned, "optuna_available": tuning.available(),
                "noisy_gap_gbp_vs_lqr": float(np.abs(first["gbp"].u - first["lqr"].u).max())}
@@ -290,12 +294,22 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
     return summary
 
 
+def mean_std_rows(rows: list[dict], keys, spec: Spec) -> list[dict]:
+    """Rows of "mean ± std" cells for ``keys``; a minimum distance keeps the digits that tell it from
+    r* and from 2 x robot radius (:func:`unigbp_bench.tables.fmt`)."""
+    near = {"min_distance": (spec.weights.safety_radius, 2 * spec.weights.robot_radius)}
+    return [{"controller": r["controller"], "robot": r["robot"],
+             **{k: f"{tables.fmt(r[k], 4, near.get(k, ()))} ± {tables.fmt(r[k + '_std'], 2)}" for k in keys}}
+            for r in rows]
+
+
 def _metrics_md(name, cfg, spec, rows, summary, figs) -> str:
     s = cfg["settings"]
     budget = (f"converged each step (tol {s.tol:g})" if s.iters is None
               else f"{s.iters} {s.schedule} iterations per half step")
-    short = [{"controller": r["controller"], "robot": r["robot"],
-              **{k: f"{r[k]:.4g} ± {r[k + '_std']:.2g}" for k in METRICS}} for r in rows]
+
+    def table(keys):
+        return tables.markdown(mean_std_rows(rows, keys, spec))
     md = [f"# {cfg['title']}", "",
           f"Spec `{spec.name}`, {summary['steps']} control steps of {spec.dt:g} s, {summary['seeds']} seed(s) "
           f"(mean ± std). GBP: {s.policy} window N = {s.window}, {budget}. Classical: filterpy KF, then "
@@ -305,7 +319,13 @@ def _metrics_md(name, cfg, spec, rows, summary, figs) -> str:
                                         "window, from the KF estimate), then the finite-horizon tracking LQR on "
                                         "the plan." if MODULAR in cfg["controllers"] else "")
           + " Same noise draws for every controller.", "",
-          tables.markdown(short), ""]
+          "Tracking, effort, estimation and wall time:", "", table(TRACKING_METRICS), "",
+          "Planning and safety (error to own plan: to the state it planned one step earlier; contact events: "
+          "times it came closer than 2 x robot radius to another robot; arrival: staying within "
+          f"{ARRIVAL_TOL:g} m of the reference's resting end point, n/a when it has none or never arrives):", "",
+          table([k for k in METRICS if k not in TRACKING_METRICS]), "",
+          "Tables: [metrics.csv](metrics.csv) (every digit, the keys as written here in snake_case), "
+          "[metrics.tex](metrics.tex) (booktabs).", ""]
     if name == "exp1":
         paper = [{"controller": f"{c} (paper's Table I)", **v} for c, v in PAPER_TABLE_I.items()]
         md += ["The paper's Table I, as printed (its metrics are not defined and its public code computes none "
@@ -324,13 +344,16 @@ def _metrics_md(name, cfg, spec, rows, summary, figs) -> str:
         elif not summary["optuna_available"]:
             md += ["(The Optuna-tuned LQR row needs the optional extra: `pip install \".[tune]\"`.)", ""]
     if spec.n_robots > 1:
-        md += [f"GBP minimum inter-robot distance: {summary['gbp_min_distance']:.4f} m (2 x robot radius = "
+        near = (spec.weights.safety_radius, summary["two_radii"])
+        md += [f"GBP minimum inter-robot distance: {tables.fmt(summary['gbp_min_distance'], 4, near)} m "
+               f"(2 x robot radius = "
                f"{summary['two_radii']:g} m, r* = {spec.weights.safety_radius:g} m); longest time inside r*: "
                f"{summary['gbp_time_below_r_star']:.2f} s.", ""]
         if summary["gbp_min_distance"] < summary["two_radii"]:
             why = "" if spec.collisions else " (this spec has no collision factors: nothing tells them apart)"
             md += [f"**The GBP robots collide in this run{why}.**", ""]
     md += [f"![{f.stem}]({f.name})" for f in figs]
+    md += ["", tables.provenance_markdown()]
     return "\n".join(md) + "\n"
 
 

@@ -62,6 +62,11 @@ def trajectory_figure(spec, gbp, ref, path: Path) -> Path:
     return out
 
 
+def _radii(spec) -> tuple[float, float]:
+    """The distances a minimum distance is compared with: r* and 2 x robot radius (m)."""
+    return spec.weights.safety_radius, 2 * spec.weights.robot_radius
+
+
 def run_report(out: Path, seeds: int = 2) -> int:
     """Write ``out/REPORT.md``: every shipped spec solved by both backends (``solve.csv``, one figure
     per spec) and the theorem study (``verify.md``, ``verify.json``). 0 when everything is ok."""
@@ -71,12 +76,13 @@ def run_report(out: Path, seeds: int = 2) -> int:
     claims = cached_claims(out, seeds)
     write_outputs(claims, out)
     studies = [run_study(name, out, seeds=1) for name in STUDIES]
-    rows, figs = [], []
+    rows, figs, radii = [], [], set()
     specs = shipped_specs()
     from unigbp_bench import __version__
 
     for name, path in tqdm(specs.items(), desc="report", unit="spec"):
         spec = load_spec(path)
+        radii.update(_radii(spec))
         fig = out / f"{name}_trajectories.png"
         cached = out / ".cache" / f"compare-{name}-{spec.fingerprint()[:16]}-{__version__}.json"
         if cached.exists() and fig.exists():  # the same spec solved before: resume, do not redo
@@ -88,13 +94,16 @@ def run_report(out: Path, seeds: int = 2) -> int:
             rows.append(row)
         figs.append((name, fig))
     atomic_write_text(out / "solve.csv", tables.csv_text(rows))
-    atomic_write_text(out / "solve.tex", tables.latex(rows))
+    radii = sorted(radii)
+    near = {"min_distance_gbp": radii, "min_distance_gtsam": radii}
+    prov = tables.provenance()
+    atomic_write_text(out / "solve.tex", tables.latex(rows, thresholds=near, provenance=prov))
     md = ["# unigbp_bench report", "",
           "Every shipped spec compiled once into the graph IR and solved by the in-house GBP engine and "
           "by GTSAM (exact sparse solve; Gauss-Newton with line search when there are collision factors).",
           "Deviations are max absolute differences over all robots and steps; covariances are compared "
           "where the graph is a tree (GBP is only exact in the means on loopy graphs).", "",
-          tables.markdown(rows), "Tables: [solve.csv](solve.csv), [solve.tex](solve.tex)", ""]
+          tables.markdown(rows, thresholds=near), "Tables: [solve.csv](solve.csv), [solve.tex](solve.tex)", ""]
     for name, fig in figs:
         md += [f"## {name}", "", f"![{name}]({fig.name})", ""]
     md += ["## Theorem 1, claim by claim", "", tables.markdown(claim_rows(claims), digits=3),
@@ -103,15 +112,15 @@ def run_report(out: Path, seeds: int = 2) -> int:
     for sm in studies:
         title = STUDIES[sm["study"]]["title"]
         md.append(f"- [{title}]({sm['study']}/metrics.md): GBP minimum inter-robot distance "
-                  f"{sm['gbp_min_distance']:.3f} m (2 x robot radius {sm['two_radii']:g} m), longest time inside "
-                  f"r* {sm['gbp_time_below_r_star']:.1f} s.")
+                  f"{tables.fmt(sm['gbp_min_distance'], 4, radii)} m (2 x robot radius {sm['two_radii']:g} m), "
+                  f"longest time inside r* {sm['gbp_time_below_r_star']:.1f} s.")
     if "equivalence_noise_free" in studies[0]:
         eq = studies[0]["equivalence_noise_free"]
         md.append(f"- T2 in closed loop (exp1, noise-free): max abs du GBP vs LQR = {eq['sweep/converged']:.2g} "
                   f"converged, {eq['flood/2']:.3g} with 2 flood iterations per half step (the paper's budget).")
-    md.append("")
+    md += ["", tables.provenance_markdown(prov)]
     atomic_write_text(out / "REPORT.md", "\n".join(md))
-    print(tables.markdown(rows))
+    print(tables.markdown(rows, thresholds=near))
     print(tables.markdown(claim_rows(claims), digits=3))
     print(f"wrote {out / 'REPORT.md'}")
     ok = all(r["gbp_converged"] for r in rows) and all(c.ok for c in claims)

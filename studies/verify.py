@@ -46,6 +46,8 @@ class Claim:
     cases: int
     detail: dict = field(default_factory=dict)
     ok: bool = False
+    value: float | None = None  # a report row's headline figure (``unit`` says what it is)
+    unit: str = ""
 
     def __post_init__(self):
         if self.kind == "must-hold":
@@ -53,11 +55,12 @@ class Claim:
         elif self.kind == "must-fail":
             self.ok = bool(self.max_abs_deviation > self.tolerance)
         else:
-            self.ok = bool(np.isfinite(self.max_abs_deviation))
+            self.ok = bool(np.isfinite(self.max_abs_deviation if self.value is None else self.value))
 
     def as_dict(self) -> dict:
         return {"id": self.id, "statement": self.statement, "kind": self.kind, "ok": self.ok,
                 "max_abs_deviation": _num(self.max_abs_deviation), "tolerance": self.tolerance,
+                "value": None if self.value is None else _num(self.value), "unit": self.unit,
                 "cases": self.cases, "detail": _jsonable(self.detail)}
 
 
@@ -138,7 +141,7 @@ def t0_claims(cases: Cases) -> list[Claim]:
             cov_dev[key] = max(_dev(a, b) for a, b in zip(sol.cov, ref.cov, strict=True))
             detail[key] = {"iterations": sol.iterations, "converged": sol.converged}
     # loopy linear graphs: the collision hinge frozen at the GTSAM solution
-    loopy, loopy_dev = {}, {}
+    loopy, loopy_dev, loopy_cov_dev = {}, {}, {}
     for name in ("exp2", "exp3"):
         g_nl = compile_spec(cases.shipped[name])
         sol_nl = solve_gtsam(g_nl, covariances=False)
@@ -147,11 +150,9 @@ def t0_claims(cases: Cases) -> list[Claim]:
         sol = solve_gbp(g, schedule="sweep", tol=1e-11, max_iters=5000)
         loopy_dev[name] = _dev(sol.values, ref.values)
         mean_dev[f"{name}-frozen-hinge/sweep"] = loopy_dev[name]
-        ratios = []
-        for v in range(g.n_variables):
-            if g.kind[v] == "x":
-                ratios.append(np.diag(sol.cov[v])[:2] / np.diag(ref.cov[v])[:2])
-        ratios = np.array(ratios)
+        xs = [v for v in range(g.n_variables) if g.kind[v] == "x"]
+        ratios = np.array([np.diag(sol.cov[v])[:2] / np.diag(ref.cov[v])[:2] for v in xs])
+        loopy_cov_dev[name] = max(_dev(sol.cov[v], ref.cov[v]) for v in xs)
         col = next(b for b in g_nl.batches if b.name == "collision")
         h = col.template.residual([g_nl.gather(sol_nl.values, col.var_ids[:, j]) for j in range(2)], {})
         active = int(np.sum(h > 0))
@@ -168,8 +169,10 @@ def t0_claims(cases: Cases) -> list[Claim]:
               "must-hold", max(cov_dev.values()), TOL, len(cov_dev), {"max_abs_deviation_per_case": cov_dev}),
         Claim("T0-covariances-loopy", "On loopy graphs (two robots, active collision hinges linearised at "
               "the solution) GBP position variances are overconfident: report GBP / true",
-              "report", 1.0 - worst_ratio, None, len(loopy),
-              {"per_spec": loopy, "note": "max_abs_deviation = 1 - min(var_gbp / var_true)"}),
+              "report", max(loopy_cov_dev.values()), None, len(loopy),
+              {"per_spec": loopy, "max_abs_deviation_per_spec": loopy_cov_dev,
+               "note": "max_abs_deviation = max |cov_gbp - cov_true| over the states; value = min(var_gbp / var_true)"},
+              value=worst_ratio, unit="min position variance ratio GBP / exact"),
     ]
 
 
@@ -281,8 +284,10 @@ def t2_claims(cases: Cases) -> list[Claim]:
               {**hard, "note": "GBP has no hard constraints; its row is sigma_dynamics = 1e-5 "
                "(soft), shown for scale, not part of ok"}),
         Claim("T2-dlqr-limit", "As N grows the first finite-horizon gain tends to python-control's dlqr "
-              "gain (exp1 weights)", "report", series[max(series)], None, len(series),
-              {"max_abs_gain_difference_by_N": series}),
+              "gain (exp1 weights)", "report", max(series.values()), None, len(series),
+              {"max_abs_gain_difference_by_N": series,
+               "note": "max_abs_deviation = the largest gap (the shortest N); value = the gap at the longest N"},
+              value=series[max(series)], unit=f"max |K_0(N) - K_dlqr| at N = {max(series)}"),
     ]
 
 
@@ -382,9 +387,11 @@ def t4_claims(cases: Cases) -> list[Claim]:
     precisions = sorted(series, key=float)
     return [Claim("T4-joint-gap", "Joint estimation + control MAP: |u_0(joint) - u_0(KF estimate, then LQR)| "
                   "as the measurement precision grows (exp1 robot 1, N = 50, a 5 cm prior error)", "report",
-                  series[precisions[0]], None, len(series),
+                  max(v for per in by_solver.values() for v in per.values()), None, len(series),
                   {"gap_by_measurement_precision": by_solver,
-                   "note": "max_abs_deviation = the gap at the lowest precision; it shrinks as precision grows"})]
+                   "note": "max_abs_deviation = the largest gap over precisions and solvers; value = the GTSAM "
+                   "gap at the lowest precision; it shrinks as precision grows"},
+                  value=series[precisions[0]], unit=f"m/s^2, |du_0| at precision {precisions[0]} (1/m^2)")]
 
 
 # --------------------------------------------------------------------------------------------
@@ -412,7 +419,8 @@ def claim_rows(claims: list[Claim]) -> list[dict]:
         if c.id.startswith("T0") and c.kind == "must-hold":
             per = "gbp vs gtsam"
         rows.append({"id": c.id, "kind": c.kind, "ok": c.ok, "max abs deviation": c.max_abs_deviation,
-                     "tolerance": "-" if c.tolerance is None else c.tolerance, "cases": c.cases,
+                     "tolerance": "-" if c.tolerance is None else c.tolerance,
+                     "value": "-" if c.value is None else c.value, "unit": c.unit or "-", "cases": c.cases,
                      "by solver": per or "-"})
     return rows
 

@@ -84,10 +84,19 @@ def solve(problem, solver: str = "gbp", *, schedule: str | None = None, max_iter
     raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
 
 
+def covariances_exact(sol: Solution) -> bool:
+    """Whether ``sol.cov`` are the exact marginals of its (linearised) graph: GTSAM's always are; GBP's
+    only on a tree. On a loopy graph GBP's variances are approximate, typically overconfident."""
+    return not sol.solver.startswith("gbp") or sol.graph.is_tree()
+
+
 def write_npz(sol: Solution, path) -> Path:
-    """Write ``x``, ``u``, ``r`` (planning mode), ``cov_x``, ``iterations``, ``converged`` and the
-    solver's name, seconds and final change, atomically."""
+    """Write ``x``, ``u``, ``r`` (planning mode), ``cov_x``, ``cov_exact`` (False: GBP on a loopy graph,
+    approximate covariances), ``iterations``, ``converged`` and the solver's name, seconds and final
+    change, atomically."""
     arrays = dict(sol.trajectories())
+    if sol.cov is not None:
+        arrays["cov_exact"] = np.bool_(covariances_exact(sol))
     arrays.update(iterations=np.int64(sol.iterations), converged=np.bool_(sol.converged),
                   final_change=np.float64(sol.final_change), seconds=np.float64(sol.seconds),
                   solver=np.str_(sol.solver), min_distance=np.float64(sol.min_distance()))
@@ -103,6 +112,9 @@ def summary(sol: Solution) -> str:
              f"  converged       {'yes' if sol.converged else 'NO'}",
              f"  final change    {sol.final_change:.3g}",
              f"  seconds         {sol.seconds:.3f}"]
+    if sol.cov is not None:
+        lines.append("  covariances     " + ("exact" if covariances_exact(sol) else
+                                          "approximate (GBP on a loopy graph: variances typically overconfident)"))
     if sol.graph.meta.get("robots", 1) > 1:
         dmin = sol.min_distance()
         line = f"  min distance    {dmin:.4f} m"

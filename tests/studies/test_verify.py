@@ -38,7 +38,10 @@ def test_verify_exits_0_and_writes_the_contract(verify_run):
     assert set(REQUIRED) <= set(claims)
     for cid, kind in REQUIRED.items():
         c = claims[cid]
-        assert set(c) == {"id", "statement", "kind", "ok", "max_abs_deviation", "tolerance", "cases", "detail"}
+        assert set(c) == {"id", "statement", "kind", "ok", "max_abs_deviation", "tolerance", "value", "unit", "cases",
+                          "detail"}
+        # a report row's headline figure has its own column; max_abs_deviation is one everywhere
+        assert (c["value"] is not None and bool(c["unit"])) == (kind == "report")
         assert c["kind"] == kind and c["ok"] is True and c["cases"] >= 1
         if kind != "report":
             assert c["tolerance"] == 1e-8
@@ -51,6 +54,11 @@ def test_verify_exits_0_and_writes_the_contract(verify_run):
         {k for k in t1 if "/position-sensor/" not in k}
     # the paper's literal statement fails by order 0.1-1 on its own geometry (MODEL.md T3)
     assert claims["T3-paper-literal"]["detail"]["paper_geometry_gap"] > 0.1
+    series = claims["T2-dlqr-limit"]["detail"]["max_abs_gain_difference_by_N"]
+    assert claims["T2-dlqr-limit"]["max_abs_deviation"] == max(series.values()) > 1.0  # N = 5
+    assert claims["T2-dlqr-limit"]["value"] == series[max(series, key=int)] < 1e-8
+    loopy = claims["T0-covariances-loopy"]
+    assert loopy["value"] == min(v["min_variance_ratio_gbp_over_true"] for v in loopy["detail"]["per_spec"].values())
     # T4: the gap shrinks as the measurement precision grows
     gaps = claims["T4-joint-gap"]["detail"]["gap_by_measurement_precision"]["gtsam"]
     ordered = [gaps[k] for k in sorted(gaps, key=float)]

@@ -466,15 +466,18 @@ def _series_figure(claims: list[Claim], path: Path):
     c4 = next(c for c in claims if c.id == "T4-joint-gap")
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.5))
     s2 = c2.detail["max_abs_gain_difference_by_N"]
-    a.loglog(list(s2), list(s2.values()), "o-")
+    a.loglog([int(k) for k in s2], list(s2.values()), "o-", label="exp1 weights")
+    a.margins(0.08)  # keep the end points (N = 5 included) inside the axes
     a.set_xlabel("horizon N")
     a.set_ylabel("max |K_0(N) - K_dlqr|")
     a.set_title("T2: the first gain tends to dlqr")
+    a.legend()
     for solver, s4 in c4.detail["gap_by_measurement_precision"].items():
         b.loglog([float(k) for k in s4], list(s4.values()), "o-" if solver == "gtsam" else "x--", label=solver)
     b.set_xlabel("measurement precision (1 / std^2)")
     b.set_ylabel("|u_0 joint - u_0 KF+LQR|")
     b.set_title("T4: joint MAP vs certainty equivalence")
+    b.margins(0.08)
     b.legend()
     atomic_savefig(fig, path, dpi=110, bbox_inches="tight")
     plt.close(fig)

@@ -61,6 +61,7 @@ PAPER_TABLE_I = {
 METRICS = ("rmse", "max_error", "iae", "total_effort", "avg_effort", "min_distance", "time_below_r_star",
            "estimate_rmse", "seconds_per_step", "plan_rmse", "path_length", "ldlj", "arrival_time", "collisions")
 TRACKING_METRICS = ("rmse", "max_error", "iae", "total_effort", "avg_effort", "estimate_rmse", "seconds_per_step")
+STUDY_SEEDS = 5  # default noise seeds of a study (`study --seeds`, the report's studies)
 ARRIVAL_TOL = 0.1  # m: a robot has arrived when it stays this close to its reference's resting end point
 
 

@@ -70,12 +70,12 @@ def _radii(spec) -> tuple[float, float]:
 def run_report(out: Path, seeds: int = 2) -> int:
     """Write ``out/REPORT.md``: every shipped spec solved by both backends (``solve.csv``, one figure
     per spec) and the theorem study (``verify.md``, ``verify.json``). 0 when everything is ok."""
-    from unigbp_bench.studies.experiments import STUDIES, run_study
+    from unigbp_bench.studies.experiments import STUDIES, STUDY_SEEDS, run_study
     from unigbp_bench.studies.verify import cached_claims, claim_rows, write_outputs
 
     claims = cached_claims(out, seeds)
     write_outputs(claims, out)
-    studies = [run_study(name, out, seeds=1) for name in STUDIES]
+    studies = [run_study(name, out, seeds=STUDY_SEEDS) for name in STUDIES]
     rows, figs, radii = [], [], set()
     specs = shipped_specs()
     from unigbp_bench import __version__

@@ -50,7 +50,7 @@ def test_same_seed_same_noise_for_every_controller():
 @pytest.fixture(scope="module")
 def exp3_study(tmp_path_factory):
     out = tmp_path_factory.mktemp("study")
-    assert cli.main(["study", "exp3", "--out", str(out)]) == 0
+    assert cli.main(["study", "exp3", "--seeds", "1", "--out", str(out)]) == 0
     return out / "exp3"
 
 

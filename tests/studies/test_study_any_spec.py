@@ -97,3 +97,23 @@ def test_arrival_time_and_path_length_by_hand():
     moving = ref.copy()
     moving[:, 2] = 1.0  # a reference still moving at the end (a circle): no arrival defined
     assert np.isnan(planning_metrics(x, x, moving, dt)["arrival_time"])
+
+
+def test_study_on_a_scalar_system_with_sparse_measurements(tmp_path):
+    doc = {"name": "scalar", "mode": "tracking", "time": {"dt": 0.1, "horizon": 10, "duration": 1.0,
+                                                          "measurement_period": 2},
+           "model": {"type": "linear", "A": [[-0.2]], "B": [[1.0]]},
+           "weights": {"Q": [5.0], "R": [1.0]}, "noise": {"measurement_cov": [[1e-3]]},
+           "robots": [{"start": [0.0], "reference": {"type": "state", "value": [1.0]}},
+                      {"start": [2.0], "reference": {"type": "state", "value": [-1.0]}}]}
+    path = tmp_path / "scalar.toml"
+    path.write_text(tomli_w.dumps(doc))
+    out = tmp_path / "out"
+    assert cli.main(["study", str(path), "--seeds", "1", "--out", str(out)]) == 0
+    z = np.load(out / "scalar" / "trajectories.npz")
+    spec = load_spec(path)
+    for c in CONTROLLERS:
+        x, u = z[f"{c}_x_true"], z[f"{c}_u"]
+        assert x.shape == (2, 11, 1)
+        np.testing.assert_allclose(x[:, 1:], x[:, :-1] @ spec.A_d.T + u @ spec.B_d.T, atol=1e-12)
+    assert (out / "scalar" / "trajectories.png").stat().st_size > 0

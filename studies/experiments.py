@@ -59,7 +59,7 @@ PAPER_TABLE_I = {
 }
 
 METRICS = ("rmse", "max_error", "iae", "total_effort", "avg_effort", "min_distance", "time_below_r_star",
-           "estimate_rmse", "seconds_per_step", "plan_rmse", "path_length", "ldlj", "arrival_time", "collisions")
+           "estimate_rmse", "seconds_per_step", "plan_rmse", "path_length", "ldlj", "arrival_time", "collision_events")
 TRACKING_METRICS = ("rmse", "max_error", "iae", "total_effort", "avg_effort", "estimate_rmse", "seconds_per_step")
 STUDY_SEEDS = 5  # default noise seeds of a study (`study --seeds`, the report's studies)
 ARRIVAL_TOL = 0.1  # m: a robot has arrived when it stays this close to its reference's resting end point
@@ -116,7 +116,7 @@ def metrics(run: Run, spec: Spec, ref: np.ndarray) -> list[dict]:
     total effort = sum_k |u_k| dt, average effort = mean_k |u_k|; the robot's smallest distance to
     any other robot, the time (s) any other robot is closer than r*, the RMSE of the position
     estimate against the truth, and the controller's wall seconds per control step; the planning metrics
-    of :func:`planning_metrics` (``run.plan`` needed); ``collisions``: how many times the robot comes
+    of :func:`planning_metrics` (``run.plan`` needed); ``collision_events``: how many times the robot comes
     closer than 2 x robot radius to another (contact events, not steps).
     The position is the first min(2, n) state components.
     """
@@ -140,7 +140,7 @@ def metrics(run: Run, spec: Spec, ref: np.ndarray) -> list[dict]:
                      "avg_effort": float(un[i].mean()), "min_distance": dmin, "time_below_r_star": below,
                      "estimate_rmse": float(np.sqrt(np.mean(est[i] ** 2))),
                      "seconds_per_step": run.seconds_per_step,
-                     **planning_metrics(run.x_true[i], run.plan[i], ref[i], dt), "collisions": events})
+                     **planning_metrics(run.x_true[i], run.plan[i], ref[i], dt), "collision_events": events})
     return rows
 
 
@@ -321,7 +321,7 @@ def _metrics_md(name, cfg, spec, rows, summary, figs) -> str:
                                         "the plan." if MODULAR in cfg["controllers"] else "")
           + " Same noise draws for every controller.", "",
           "Tracking, effort, estimation and wall time:", "", table(TRACKING_METRICS), "",
-          "Planning and safety (error to own plan: to the state it planned one step earlier; contact events: "
+          "Planning and safety (error to own plan: to the state it planned one step earlier; collisions: "
           "times it came closer than 2 x robot radius to another robot; arrival: staying within "
           f"{ARRIVAL_TOL:g} m of the reference's resting end point, n/a when it has none or never arrives):", "",
           table([k for k in METRICS if k not in TRACKING_METRICS]), "",

@@ -113,7 +113,7 @@ def run_report(out: Path, seeds: int = 2) -> int:
         title = STUDIES[sm["study"]]["title"]
         md.append(f"- [{title}]({sm['study']}/metrics.md): GBP minimum inter-robot distance "
                   f"{tables.fmt(sm['gbp_min_distance'], 4, radii)} m (2 x robot radius {sm['two_radii']:g} m), "
-                  f"longest time inside r* {sm['gbp_time_below_r_star']:.1f} s.")
+                  f"longest time inside r* {tables.fmt(sm['gbp_time_below_r_star'], 2, [0.0])} s.")
     if "equivalence_noise_free" in studies[0]:
         eq = studies[0]["equivalence_noise_free"]
         md.append(f"- T2 in closed loop (exp1, noise-free): max abs du GBP vs LQR = {eq['sweep/converged']:.2g} "

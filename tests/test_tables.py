@@ -30,6 +30,8 @@ def test_headers_have_readable_names_and_units():
     head, _, row = md.splitlines()
     assert head == "| Controller | Min. distance (m) | Time inside r* (s) | other |"
     assert "1.3198" in row
+    # a "|" inside a cell is escaped, so that the row keeps its columns
+    assert tables.markdown([{"unit": "max |K|"}]).splitlines()[2] == r"| max \|K\| |"
     # CSV keeps the machine-readable keys and every digit
     assert tables.csv_text([{"min_distance": 1.3198123456789}]).splitlines() == ["min_distance", "1.3198123456789"]
 

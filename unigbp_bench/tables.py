@@ -30,7 +30,8 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "path_length": ("Path length", "m"),
     "ldlj": ("Log dimensionless jerk", ""),
     "arrival_time": ("Arrival time", "s"),
-    "collisions": ("Contact events", ""),
+    "collision_events": ("Collisions (contact events)", ""),
+    "collisions": ("Collision factors", ""),
     "spec": ("Spec", ""),
     "mode": ("Mode", ""),
     "robots": ("Robots", ""),
@@ -93,8 +94,12 @@ def markdown(rows: list[dict], digits: int = 4, thresholds: dict | None = None) 
     if not rows:
         return "(no rows)\n"
     keys = list(rows[0])
-    out = ["| " + " | ".join(header(k) for k in keys) + " |", "|" + "|".join("---" for _ in keys) + "|"]
-    out += ["| " + " | ".join(cells) + " |" for cells in _cells(rows, digits, thresholds)]
+
+    def esc(text: str) -> str:  # a "|" inside a cell would end it
+        return text.replace("|", "\\|")
+
+    out = ["| " + " | ".join(esc(header(k)) for k in keys) + " |", "|" + "|".join("---" for _ in keys) + "|"]
+    out += ["| " + " | ".join(esc(c) for c in cells) + " |" for cells in _cells(rows, digits, thresholds)]
     return "\n".join(out) + "\n"
 
 

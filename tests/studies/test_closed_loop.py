@@ -82,7 +82,7 @@ def test_metrics_recomputed_from_trajectories(exp3_study):
                   "estimate_rmse": np.sqrt(np.mean(np.sum((xe[i, :, :2] - x[i, :, :2]) ** 2, axis=1))),
                   "plan_rmse": np.sqrt(np.mean(np.sum((z[f"{c}_plan"][i, 1:, :2] - x[i, 1:, :2]) ** 2, axis=1))),
                   "path_length": np.hypot(*np.diff(x[i, :, :2], axis=0).T).sum(),
-                  "collisions": np.sum(np.diff(np.r_[0, (d < 1.2).astype(int)]) == 1)}
+                  "collision_events": np.sum(np.diff(np.r_[0, (d < 1.2).astype(int)]) == 1)}
         v = np.diff(x[i, :, :2], axis=0) / dt  # log dimensionless jerk, written out longhand
         jerk = (v[2:] - 2 * v[1:-1] + v[:-2]) / dt ** 2
         T = dt * (len(x[i]) - 1)
@@ -95,8 +95,8 @@ def test_metrics_recomputed_from_trajectories(exp3_study):
     modular_min = min(float(r["min_distance"]) for r in rows if r["controller"] == "modular")
     assert gbp_min > 2 * spec.weights.robot_radius, "GBP planning keeps the robots apart"
     assert modular_min > 2 * spec.weights.robot_radius, "so does the modular planner -> KF -> LQR stack"
-    assert all(float(r["collisions"]) == 0 for r in rows if r["controller"] in ("gbp", "modular"))
-    assert all(float(r["collisions"]) >= 1 for r in rows if r["controller"] == "lqr")
+    assert all(float(r["collision_events"]) == 0 for r in rows if r["controller"] in ("gbp", "modular"))
+    assert all(float(r["collision_events"]) >= 1 for r in rows if r["controller"] == "lqr")
     assert lqr_min < 2 * spec.weights.robot_radius, "the LQR tracks the crossing lines into each other"
     md = (exp3_study / "metrics.md").read_text()
     for fig in ("trajectories", "inputs", "error", "distance", "closest_approach"):

@@ -184,9 +184,9 @@ def cached_run(spec: Spec, controller: str, s: LoopSettings, seed: int, cache: P
 
 
 def _with_plan(run: Run, spec: Spec, controller: str, s: LoopSettings, seed: int, cache: Path) -> Run:
-    """``run`` with its ``plan``: a fresh run has one (stored beside the cached run); a cached run gets it
+    """``run`` with its ``plan``: a fresh run has one (stored in ``cache/plans/``); a cached run gets it
     back from that file, or from its reference (``lqr`` / ``dlqr`` plan nothing), or by running again."""
-    f = cache / f"{controller}-seed{seed}-plan-{_cache_key(spec, s, f'{controller}/{seed}/plan')}.npz"
+    f = cache / "plans" / f"{controller}-seed{seed}-{_cache_key(spec, s, f'{controller}/{seed}/plan')}.npz"
     if run.plan is not None:
         atomic_savez(f, plan=run.plan)
     elif controller in ("lqr", "dlqr"):

@@ -1,6 +1,6 @@
 """Kalman filter (filterpy) and an RTS smoother that keeps the input term B u.
 
-Model (MODEL.md T1), k = 0..N:
+Model (docs/model.md, T1), k = 0..N:
 
     x_{k+1} = A x_k + B u_k + w_k,   w_k ~ N(0, Q_proc),   Q_proc = sigma_dynamics^2 I
     z_k     = H x_k + v_k,           v_k ~ N(0, R_meas),   R_meas = measurement covariance
@@ -98,7 +98,7 @@ def naive_filterpy_rts(run: KalmanRun):
 
 def spec_noise(spec):
     """(Q_proc, R_meas, P_0) of a spec: sigma_dynamics^2 I (n, n), the measurement covariance +
-    sigma_measurement^2 I (m_y, m_y), sigma_start^2 I (n, n) (MODEL.md T1). The sensor matrix is
+    sigma_measurement^2 I (m_y, m_y), sigma_start^2 I (n, n) (docs/model.md, T1). The sensor matrix is
     ``spec.sensor``."""
     n, w = spec.n, spec.weights
     Q_proc = w.sigma_dynamics ** 2 * np.eye(n)

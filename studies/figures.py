@@ -44,9 +44,9 @@ def robot_style(i: int) -> str:
     return ROBOT_STYLES[i % len(ROBOT_STYLES)]
 
 
-def _path(ax, p, color, ls, label, tick_every):
+def _path(ax, p, color, ls, label, tick_every, lw=1.4):
     """A path with its end marker and time ticks (the start is drawn once per robot)."""
-    ax.plot(p[:, 0], p[:, 1], ls=ls, color=color, lw=1.4, label=label)
+    ax.plot(p[:, 0], p[:, 1], ls=ls, color=color, lw=lw, label=label)
     ax.plot(p[::tick_every, 0], p[::tick_every, 1], ".", color=color, ms=4)
     ax.plot(*p[-1], "s", color=color, ms=5, mfc="none")
 
@@ -67,7 +67,8 @@ def build_figures(spec, arrays: dict, controllers) -> dict:
         for i in range(R):
             ax.plot(ref[i, :, 0], ref[i, :, 1], ls=robot_style(i), label=f"reference, robot {i + 1}", **REFERENCE)
             for c in controllers:
-                _path(ax, arrays[f"{c}_x_true"][i, :, :2], col[c], robot_style(i), f"{c}, robot {i + 1}", tick)
+                _path(ax, arrays[f"{c}_x_true"][i, :, :2], col[c], robot_style(i), f"{c}, robot {i + 1}", tick,
+                      lw=2.6 if c == "gbp" else 1.4)  # wider: GBP stays visible under the stacks it is compared with
             ax.plot(*arrays[f"{controllers[0]}_x_true"][i, 0, :2], "o", color="k", mfc="none", ms=7)
         ax.set_aspect("equal", adjustable="datalim")
         ax.set(xlabel="x (m)", ylabel="y (m)", title=f"{spec.name}: true trajectories")

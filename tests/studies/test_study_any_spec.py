@@ -59,10 +59,10 @@ def test_study_on_a_spec_path_writes_the_stem_folder(tmp_path):
     spec = dataclasses.replace(load_spec(path), duration=0.5)
     z = np.load(folder / "trajectories.npz")
     rows = list(csv.DictReader((folder / "metrics.csv").open()))
-    assert {r["controller"] for r in rows} >= set(CONTROLLERS) and len(rows) % 3 == 0
+    assert {r["controller"] for r in rows} == {*CONTROLLERS, "modular"} and len(rows) == 4 * 3
     np.testing.assert_allclose(z["ref"], references(spec, n_steps(spec)))
-    for c in CONTROLLERS:
-        assert z[f"{c}_x_true"].shape == (3, n_steps(spec) + 1, 4)
+    for c in (*CONTROLLERS, "modular"):  # a planning spec also runs the modular planner -> KF -> LQR stack
+        assert z[f"{c}_x_true"].shape == z[f"{c}_plan"].shape == (3, n_steps(spec) + 1, 4)
         assert np.isfinite([float(r["rmse"]) for r in rows if r["controller"] == c]).all()
     for f in ("metrics.md", "trajectories.png", "distance.png"):
         assert (folder / f).stat().st_size > 0

@@ -1,7 +1,8 @@
 """The online loop (docs/model.md#6-the-closed-loop): a simulated plant, noisy sensors, and two controllers.
 
-* The **true plant** evolves only by x <- A_d x + B_d u (+ process noise N(0, process_std^2) when the
-  spec asks); a controller sees it only through z = x + N(0, measurement_std^2).
+* The **true plant** evolves only by x <- A_d x + B_d u (+ process noise N(0, process covariance) when
+  the spec asks); a controller sees it only through z = C x + N(0, measurement covariance), at the steps
+  k with k % time.measurement_period == 0 (C = the spec's sensor matrix, default I).
 * The **GBP controller** keeps one factor graph. One control step: (1) run ``iters`` GBP iterations
   (or to convergence), read u from the belief mean of the current input; (2) apply it to the plant;
   (3) put the new measurement on the sensor node of the new current step; (4) ``iters`` more
@@ -16,6 +17,13 @@
 * The **classical stack**: a filterpy Kalman filter for the state, then an LQR for the input: the
   stationary ``dlqr`` gain with reference feed-forward, or the finite-horizon tracking LQR of T2
   (soft dynamics) over the same window as the GBP controller.
+* The **modular stack** (``modular``, planning specs): the stack the unified graph replaces. A planner
+  solves the planning part of the same spec (reference priors, goals, collision factors; no sensing)
+  with GTSAM over the same receding window, from the Kalman filter's estimate; then the finite-horizon
+  tracking LQR (soft dynamics) follows the planned states from that estimate.
+
+Every run records ``plan`` (R, K+1, n): the state the controller meant to reach at step k, planned one
+step earlier (its window's x_1; the reference for ``lqr`` / ``dlqr``, which plan nothing).
 
 Both controllers get the same noise draws (pre-drawn from the seed).
 """
@@ -30,13 +38,14 @@ import numpy as np
 
 from unigbp_bench.baselines.kalman import make_filter, spec_noise
 from unigbp_bench.baselines.lqr import dlqr_gain, dlqr_tracking_input, finite_horizon_lqr, reference_feedforward
-from unigbp_bench.graph import compile_spec, seed_trajectory
+from unigbp_bench.graph import compile_spec
 from unigbp_bench.settings import GBPSettings
 from unigbp_bench.solvers.gbp import GBP
-from unigbp_bench.spec import Spec
+from unigbp_bench.spec import Reference, Spec
 
 POLICIES = ("receding", "full")
 CONTROLLERS = ("gbp", "lqr", "dlqr")
+MODULAR = "modular"  # the planner -> KF -> LQR stack, planning specs only
 CLAMP = 1e12  # precision that clamps an applied input in the full-horizon graph
 
 
@@ -77,6 +86,8 @@ class Run:
     x_est: np.ndarray  # (R, K+1, n)
     seconds_per_step: float
     gbp_iterations: int = 0
+    ref: np.ndarray | None = None  # (R, K+1, n): the reference it followed (None: read from a cache)
+    plan: np.ndarray | None = None  # (R, K+1, n): the state planned one step earlier (None: from a cache)
 
 
 def n_steps(spec: Spec) -> int:
@@ -84,31 +95,68 @@ def n_steps(spec: Spec) -> int:
     return int(round(spec.duration / spec.dt))
 
 
+def run_references(spec: Spec) -> Spec:
+    """The spec every controller of a closed-loop run follows: a goal-only robot gets the line reference
+    from its start to its goal over the run's duration (held at the goal after it).
+
+    Over steps 0..K this line is the planning seed of a K-step window (docs/model.md, zero velocity
+    at the goal), and every window of every controller evaluates the *same* function of time: the LQR
+    baselines' longer look-ahead no longer stretches the line beyond the run.
+    """
+    if all(r.reference is not None for r in spec.robots):
+        return spec
+    T = n_steps(spec) * spec.dt
+    robots = tuple(r if r.reference is not None else dataclasses.replace(
+        r, reference=Reference(type="line", start=r.start[:2], end=r.goal, duration=T)) for r in spec.robots)
+    return dataclasses.replace(spec, robots=robots)
+
+
 def references(spec: Spec, K: int) -> np.ndarray:
-    """The reference each robot should follow over the run, (R, K+1, n) (the seed for goal-only robots)."""
-    return np.array([seed_trajectory(spec, i, 0.0, horizon=K) if r.reference is None
-                     else r.reference(spec.dt * np.arange(K + 1)) for i, r in enumerate(spec.robots)])
+    """The reference each robot follows over steps 0..K, (R, K+1, n): see :func:`run_references`.
+
+    ``K`` may exceed the run (a look-ahead); the first n_steps(spec) + 1 rows do not depend on it.
+    """
+    spec = run_references(spec)
+    return np.array([r.reference(spec.dt * np.arange(K + 1)) for r in spec.robots])
+
+
+def _noise_factor(cov: np.ndarray) -> np.ndarray:
+    """L (d, d) with L L^T = cov for a PSD covariance (eigen-decomposition: zero eigenvalues allowed)."""
+    lam, V = np.linalg.eigh(cov)
+    return V * np.sqrt(np.maximum(lam, 0.0))
 
 
 def draw_noise(spec: Spec, K: int, seed: int):
-    """Process noise (R, K, n) and measurement noise (R, K+1, n), the same for every controller."""
+    """Process noise (R, K, n) and measurement noise (R, K+1, m_y), the same for every controller.
+
+    The std form scales unit normals by the standard deviations; a full covariance multiplies them by
+    a square root of it.
+    """
     rng = np.random.default_rng([spec.noise.seed, seed])
-    R, n = spec.n_robots, spec.n
-    w = rng.normal(size=(R, K, n)) * spec.noise.process_std
-    v = rng.normal(size=(R, K + 1, n)) * spec.noise.measurement_std
+    R, n, nz = spec.n_robots, spec.n, spec.noise
+    w = rng.normal(size=(R, K, n))
+    w = w * nz.process_std if nz.process_cov is None else w @ _noise_factor(nz.process_cov).T
+    v = rng.normal(size=(R, K + 1, spec.m_y))
+    v = v * nz.measurement_std if nz.measurement_cov is None else v @ _noise_factor(nz.measurement_cov).T
     return w, v
 
 
+def measured(spec: Spec, k: int) -> bool:
+    """Whether step k has a measurement (every ``time.measurement_period`` steps, from k = 0)."""
+    return k % spec.measurement_period == 0
+
+
 class Plant:
-    """The true robots: x <- A_d x + B_d u + w; measurements z = x + v."""
+    """The true robots: x <- A_d x + B_d u + w; measurements z = C x + v."""
 
     def __init__(self, spec: Spec, w: np.ndarray, v: np.ndarray):
-        self.A, self.B, self.w, self.v = spec.A_d, spec.B_d, w, v
+        self.A, self.B, self.C, self.w, self.v = spec.A_d, spec.B_d, spec.sensor, w, v
         self.x = np.array([r.start for r in spec.robots], dtype=np.float64)
         self.k = 0
 
     def measure(self) -> np.ndarray:
-        return self.x + self.v[:, self.k]
+        """z (R, m_y) at the current step."""
+        return self.x @ self.C.T + self.v[:, self.k]
 
     def step(self, u: np.ndarray) -> None:
         self.x = self.x @ self.A.T + u @ self.B.T + self.w[:, self.k]
@@ -133,30 +181,35 @@ def run_gbp(spec: Spec, s: LoopSettings, w, v, progress=None) -> Run:
     plant = Plant(spec, w, v)
     x_true, u_all, x_est = np.zeros((R, K + 1, n)), np.zeros((R, K, m)), np.zeros((R, K + 1, n))
     x_true[:, 0] = plant.x
-    W_sens = np.diag(spec.noise.measurement_std ** -2.0)
+    plan = x_true.copy()
+    m_y = spec.m_y
+    W_sens = np.linalg.solve(spec.noise.measurement_covariance(), np.eye(m_y))
+    W_sens = 0.5 * (W_sens + W_sens.T)
     iters = 0
     t0 = time.perf_counter()
     z = plant.measure()
     if s.policy == "full":
         mask = np.ones((R, K + 1), bool)
-        g = compile_spec(spec, horizon=K, measurements={"z": np.zeros((R, K + 1, n)), "mask": mask})
+        g = compile_spec(spec, horizon=K, measurements={"z": np.zeros((R, K + 1, m_y)), "mask": mask})
         engine = GBP(g, s.gbp_settings(spec))
         Y = np.array([[g.id(i, "y", k) for k in range(K + 1)] for i in range(R)])
         U = np.array([[g.id(i, "u", k) for k in range(K)] for i in range(R)])
         X = np.array([[g.id(i, "x", k) for k in range(K + 1)] for i in range(R)])
-        engine.set_prior(Y[:, 1:].ravel(), np.zeros((R * K, n, n)), np.zeros((R * K, n)))
-        engine.set_prior(Y[:, 0], np.broadcast_to(W_sens, (R, n, n)), z @ W_sens)
+        engine.set_prior(Y[:, 1:].ravel(), np.zeros((R * K, m_y, m_y)), np.zeros((R * K, m_y)))
+        engine.set_prior(Y[:, 0], np.broadcast_to(W_sens, (R, m_y, m_y)), z @ W_sens)
         iters += _gbp_solve(engine, s)
         for k in range(K):
             iters += _gbp_solve(engine, s)
             u = _means(engine, U[:, k])
             x_est[:, k] = _means(engine, X[:, k])
+            plan[:, k + 1] = _means(engine, X[:, k + 1])
             engine.set_prior(U[:, k], np.broadcast_to(spec.weights.R + CLAMP * np.eye(m), (R, m, m)),
                              u @ (CLAMP * np.eye(m)))
             plant.step(u)
             u_all[:, k], x_true[:, k + 1] = u, plant.x
             z = plant.measure()
-            engine.set_prior(Y[:, k + 1], np.broadcast_to(W_sens, (R, n, n)), z @ W_sens)
+            if measured(spec, k + 1):  # else its sensor node keeps the zero prior: uninformative
+                engine.set_prior(Y[:, k + 1], np.broadcast_to(W_sens, (R, m_y, m_y)), z @ W_sens)
             iters += _gbp_solve(engine, s)
             if progress is not None:
                 progress.update(1)
@@ -167,10 +220,10 @@ def run_gbp(spec: Spec, s: LoopSettings, w, v, progress=None) -> Run:
         covs = np.broadcast_to(spec.weights.sigma_start ** 2 * np.eye(n), (R, n, n))
         prev = None
         for k in range(K + 1):
-            zk = np.zeros((R, N + 1, n))
+            zk = np.zeros((R, N + 1, m_y))
             zk[:, 0] = z
             mask = np.zeros((R, N + 1), bool)
-            mask[:, 0] = True
+            mask[:, 0] = measured(spec, k)
             g = compile_spec(spec, t0=k * spec.dt, horizon=N, starts=starts, start_cov=covs,
                              measurements={"z": zk, "mask": mask})
             engine = GBP(g, s.gbp_settings(spec))
@@ -184,6 +237,7 @@ def run_gbp(spec: Spec, s: LoopSettings, w, v, progress=None) -> Run:
             u = _means(engine, [g.id(i, "u", 0) for i in range(R)])
             X1 = [g.id(i, "x", 1) for i in range(R)]
             starts, covs = _means(engine, X1).copy(), engine.covariance(X1)
+            plan[:, k + 1] = starts
             plant.step(u)
             u_all[:, k], x_true[:, k + 1] = u, plant.x
             z = plant.measure()
@@ -191,7 +245,7 @@ def run_gbp(spec: Spec, s: LoopSettings, w, v, progress=None) -> Run:
             if progress is not None:
                 progress.update(1)
     secs = (time.perf_counter() - t0) / K
-    return Run("gbp", x_true, u_all, x_est, secs, iters)
+    return Run("gbp", x_true, u_all, x_est, secs, iters, ref=references(spec, K), plan=plan)
 
 
 def run_classical(spec: Spec, law: str, s: LoopSettings, w, v, progress=None) -> Run:
@@ -204,7 +258,7 @@ def run_classical(spec: Spec, law: str, s: LoopSettings, w, v, progress=None) ->
     x_true[:, 0] = plant.x
     N = s.window if s.policy == "receding" else K
     long_refs = references(spec, K + N + 1)
-    kfs = [make_filter(spec.A_d, spec.B_d, r.start, P0, Q_proc, R_meas) for r in spec.robots]
+    kfs = [make_filter(spec.A_d, spec.B_d, r.start, P0, Q_proc, R_meas, spec.sensor) for r in spec.robots]
     K_inf = dlqr_gain(spec.A_d, spec.B_d, spec.weights.Q, spec.weights.R)
     u_ff = np.array([reference_feedforward(spec.A_d, spec.B_d, long_refs[i]) for i in range(R)])
     W_dyn = spec.weights.sigma_dynamics ** -2 * np.eye(n)
@@ -212,7 +266,7 @@ def run_classical(spec: Spec, law: str, s: LoopSettings, w, v, progress=None) ->
     for k in range(K + 1):
         z = plant.measure()
         for i, kf in enumerate(kfs):
-            kf.update(z[i])
+            kf.update(z[i] if measured(spec, k) else None)  # None: no measurement, keep the prediction
             x_est[i, k] = kf.x
         if k == K:
             break
@@ -232,18 +286,78 @@ def run_classical(spec: Spec, law: str, s: LoopSettings, w, v, progress=None) ->
         u_all[:, k], x_true[:, k + 1] = u, plant.x
         if progress is not None:
             progress.update(1)
-    return Run(law, x_true, u_all, x_est, (time.perf_counter() - t0) / K)
+    return Run(law, x_true, u_all, x_est, (time.perf_counter() - t0) / K, ref=long_refs[:, :K + 1],
+               plan=long_refs[:, :K + 1])
+
+
+def run_modular(spec: Spec, s: LoopSettings, w, v, progress=None) -> Run:
+    """The modular stack: planner (GTSAM, receding) -> Kalman filter (filterpy) -> tracking LQR on the plan.
+
+    Each step k: the filter absorbs z_k (when step k has a measurement); the planner solves the
+    planning window of the spec from t_k = k dt, its start prior at the filter's estimate (sigma_start),
+    with the spec's reference priors, goals and collision factors and no sensor nodes; the
+    finite-horizon tracking LQR (soft dynamics, weights Q, R, S) over the planned states gives u_k from
+    the estimate. ``gbp_iterations`` counts the planner's Gauss-Newton iterations.
+
+    Raises
+    ------
+    ValueError
+        For a tracking-mode spec (no planning part to plan with).
+    """
+    from unigbp_bench import api
+
+    if spec.mode != "planning":
+        raise ValueError(f"{spec.name}: the modular baseline needs a planning-mode spec, got {spec.mode!r}")
+    K, R, n, m = n_steps(spec), spec.n_robots, spec.n, spec.m
+    Q_proc, R_meas, P0 = spec_noise(spec)
+    plant = Plant(spec, w, v)
+    x_true, u_all, x_est = np.zeros((R, K + 1, n)), np.zeros((R, K, m)), np.zeros((R, K + 1, n))
+    x_true[:, 0] = plant.x
+    plan = x_true.copy()
+    kfs = [make_filter(spec.A_d, spec.B_d, r.start, P0, Q_proc, R_meas, spec.sensor) for r in spec.robots]
+    W_dyn = spec.weights.sigma_dynamics ** -2 * np.eye(n)
+    iters = 0
+    t0 = time.perf_counter()
+    for k in range(K + 1):
+        z = plant.measure()
+        for i, kf in enumerate(kfs):
+            kf.update(z[i] if measured(spec, k) else None)
+            x_est[i, k] = kf.x
+        if k == K:
+            break
+        N = s.window if s.policy == "receding" else K - k
+        planned = api.solve(compile_spec(spec, t0=k * spec.dt, horizon=N, starts=x_est[:, k]), solver="gtsam",
+                            covariances=False)
+        iters += planned.iterations
+        xp = planned.stack("x")  # (R, N+1, n)
+        u = np.array([finite_horizon_lqr(spec.A_d, spec.B_d, spec.weights.Q, spec.weights.R, spec.weights.S,
+                                         xp[i], W_dyn=W_dyn).policy(0, x_est[i, k])[:m] for i in range(R)])
+        for i, kf in enumerate(kfs):
+            kf.predict(u=u[i])
+        plan[:, k + 1] = xp[:, 1]
+        plant.step(u)
+        u_all[:, k], x_true[:, k + 1] = u, plant.x
+        if progress is not None:
+            progress.update(1)
+    return Run(MODULAR, x_true, u_all, x_est, (time.perf_counter() - t0) / K, iters, ref=references(spec, K),
+               plan=plan)
 
 
 def run_controller(spec: Spec, controller: str, s: LoopSettings, seed: int, progress=None) -> Run:
-    """One controller, one seed."""
+    """One controller, one seed, following :func:`references` (goal-only robots: the run-long line)."""
+    spec = run_references(spec)
     w, v = draw_noise(spec, n_steps(spec), seed)
     if controller == "gbp":
-        return run_gbp(spec, s, w, v, progress)
-    return run_classical(spec, controller, s, w, v, progress)
+        run = run_gbp(spec, s, w, v, progress)
+    elif controller == MODULAR:
+        run = run_modular(spec, s, w, v, progress)
+    else:
+        run = run_classical(spec, controller, s, w, v, progress)
+    return run
 
 
 def noise_free(spec: Spec, std: float = 1e-6) -> Spec:
     """A copy with (almost) perfect sensing and no process noise, for the T2-in-closed-loop check."""
-    noise = dataclasses.replace(spec.noise, measurement_std=np.full(spec.n, std), process_std=np.zeros(spec.n))
+    noise = dataclasses.replace(spec.noise, measurement_std=np.full(spec.m_y, std), process_std=np.zeros(spec.n),
+                                measurement_cov=None, process_cov=None)
     return dataclasses.replace(spec, noise=noise, weights=dataclasses.replace(spec.weights, sigma_measurement=std))

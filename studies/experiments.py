@@ -1,13 +1,15 @@
 """The paper's three experiments in closed loop: ``unigbp-bench study {exp1,exp2,exp3,all}``.
 
 exp1: circles, tracking (GBP vs LQR); exp2: circles, planning with collision factors; exp3: crossing
-lines, planning. Each runs the GBP controller and the classical KF -> LQR stacks on the same noise
-draws for K seeds, and writes to ``DIR/<study>/``:
+lines, planning; or any spec file (``study PATH.toml``, written to ``DIR/<file stem>/``). Each runs the
+GBP controller and the classical KF -> LQR stacks (and, in planning mode, the modular planner -> KF ->
+LQR stack) on the same noise draws for K seeds, and writes to ``DIR/<study>/``:
 
 * ``metrics.csv``, ``metrics.md``: docs/model.md#7-metrics per robot and controller, mean and standard
   deviation over seeds; for exp1 the paper's Table I row beside ours, labelled as the paper's;
 * ``trajectories.npz``: ``t`` (K+1,), ``ref`` (R, K+1, n) and per controller C: ``C_x_true``
-  (R, K+1, n), ``C_u`` (R, K, m), ``C_x_est`` (R, K+1, n) (seed 0), to recompute every metric;
+  (R, K+1, n), ``C_u`` (R, K, m), ``C_x_est`` (R, K+1, n), ``C_plan`` (R, K+1, n) (seed 0), to
+  recompute every metric (C in gbp, lqr, dlqr, modular, dlqr-optuna);
 * figures: trajectories vs reference, inputs, tracking error, inter-robot distance, closest approach.
 
 exp1 also checks docs/model.md#t2 in closed loop: with noise-free sensing the GBP inputs equal the
@@ -29,16 +31,25 @@ from unigbp_bench.executor import run_tasks
 from unigbp_bench.io import atomic_savez, atomic_write_text
 from unigbp_bench.spec import Spec, load_spec
 from unigbp_bench.studies import tuning
-from unigbp_bench.studies.closed_loop import LoopSettings, Run, n_steps, noise_free, references, run_controller
+from unigbp_bench.studies.closed_loop import (
+    CONTROLLERS,
+    MODULAR,
+    LoopSettings,
+    Run,
+    n_steps,
+    noise_free,
+    references,
+    run_controller,
+)
 
 STUDIES = {
     "exp1": {"spec": "exp1", "controllers": ("gbp", "lqr", "dlqr"), "tune": True,
              "settings": LoopSettings(policy="receding", window=50, iters=None, schedule="sweep"),
              "title": "Experiment 1: circles, tracking"},
-    "exp2": {"spec": "exp2", "controllers": ("gbp", "lqr", "dlqr"),
+    "exp2": {"spec": "exp2", "controllers": ("gbp", "lqr", "dlqr", MODULAR),
              "settings": LoopSettings(policy="receding", window=50, iters=None, schedule="cluster"),
              "title": "Experiment 2: circles, planning with collision factors"},
-    "exp3": {"spec": "exp3", "controllers": ("gbp", "lqr", "dlqr"),
+    "exp3": {"spec": "exp3", "controllers": ("gbp", "lqr", "dlqr", MODULAR),
              "settings": LoopSettings(policy="receding", window=50, iters=None, schedule="cluster"),
              "title": "Experiment 3: crossing lines, planning with collision factors"},
 }
@@ -50,7 +61,54 @@ PAPER_TABLE_I = {
 }
 
 METRICS = ("rmse", "max_error", "iae", "total_effort", "avg_effort", "min_distance", "time_below_r_star",
-           "estimate_rmse", "seconds_per_step")
+           "estimate_rmse", "seconds_per_step", "plan_rmse", "path_length", "ldlj", "arrival_time", "collision_events")
+TRACKING_METRICS = ("rmse", "max_error", "iae", "total_effort", "avg_effort", "estimate_rmse", "seconds_per_step")
+STUDY_SEEDS = 5  # default noise seeds of a study (`study --seeds`, the report's studies)
+ARRIVAL_TOL = 0.1  # m: a robot has arrived when it stays this close to its reference's resting end point
+
+
+def planning_metrics(x: np.ndarray, plan: np.ndarray, ref: np.ndarray, dt: float) -> dict:
+    """Planning metrics of one robot's executed path.
+
+    Parameters
+    ----------
+    x, plan, ref : ndarray (K+1, n)
+        True states, the states planned one step earlier (``Run.plan``) and the reference.
+    dt : float
+        Step (s).
+
+    Returns
+    -------
+    dict
+        ``plan_rmse`` (m): RMS of |p_k - plan_k| over k = 1..K (how well it executes its own plan);
+        ``path_length`` (m): sum_k |p_k+1 - p_k|; ``ldlj``: the log dimensionless jerk
+        -ln((T^3 / v_peak^2) sum_k |d^2 v / dt^2|^2 dt) of the speed profile from finite differences
+        (Hogan & Sternad 2009; closer to 0 is smoother; NaN when it never moves); ``arrival_time`` (s):
+        the first time after which the robot stays within ``ARRIVAL_TOL`` of its reference's end point,
+        for a reference that ends at rest (goals, lines), NaN otherwise or when it never arrives.
+    """
+    pos = slice(0, min(2, x.shape[1]))
+    p = x[:, pos]
+    ep = np.linalg.norm(p[1:] - plan[1:, pos], axis=1)
+    steps = np.diff(p, axis=0)
+    v = steps / dt
+    jerk = np.diff(v, 2, axis=0) / dt ** 2
+    T = dt * (len(x) - 1)
+    v_peak = np.linalg.norm(v, axis=1).max()
+    with np.errstate(divide="ignore"):
+        ldlj = float(-np.log(T ** 3 / v_peak ** 2 * np.sum(jerk ** 2) * dt)) if v_peak > 0 and len(jerk) else np.nan
+    arrival = np.nan
+    end = ref[-1, pos]
+    # at rest at the end: zero reference velocity (n = 4 references), or a constant reference
+    at_rest = np.allclose(ref[-1, 2:4], 0.0) if ref.shape[1] >= 4 else np.allclose(ref[-1], ref[-2])
+    if at_rest:
+        away = np.flatnonzero(np.linalg.norm(p - end, axis=1) >= ARRIVAL_TOL)
+        if len(away) == 0:
+            arrival = 0.0
+        elif away[-1] < len(p) - 1:
+            arrival = float((away[-1] + 1) * dt)
+    return {"plan_rmse": float(np.sqrt(np.mean(ep ** 2))), "path_length": float(np.linalg.norm(steps, axis=1).sum()),
+            "ldlj": ldlj, "arrival_time": arrival}
 
 
 def metrics(run: Run, spec: Spec, ref: np.ndarray) -> list[dict]:
@@ -59,25 +117,32 @@ def metrics(run: Run, spec: Spec, ref: np.ndarray) -> list[dict]:
     e_k = |p_true,k - p_ref,k| over k = 0..K: RMSE = sqrt(mean e^2), max error, IAE = sum e dt;
     total effort = sum_k |u_k| dt, average effort = mean_k |u_k|; the robot's smallest distance to
     any other robot, the time (s) any other robot is closer than r*, the RMSE of the position
-    estimate against the truth, and the controller's wall seconds per control step.
+    estimate against the truth, and the controller's wall seconds per control step; the planning metrics
+    of :func:`planning_metrics` (``run.plan`` needed); ``collision_events``: how many times the robot comes
+    closer than 2 x robot radius to another (contact events, not steps).
+    The position is the first min(2, n) state components.
     """
     dt, R = spec.dt, spec.n_robots
-    e = np.linalg.norm(run.x_true[:, :, :2] - ref[:, :, :2], axis=-1)
+    pos = slice(0, min(2, spec.n))
+    e = np.linalg.norm(run.x_true[:, :, pos] - ref[:, :, pos], axis=-1)
     un = np.linalg.norm(run.u, axis=-1)
-    est = np.linalg.norm(run.x_est[:, :, :2] - run.x_true[:, :, :2], axis=-1)
+    est = np.linalg.norm(run.x_est[:, :, pos] - run.x_true[:, :, pos], axis=-1)
     rows = []
     for i in range(R):
         if R > 1:
             others = [j for j in range(R) if j != i]
-            d = np.linalg.norm(run.x_true[others, :, :2] - run.x_true[i, None, :, :2], axis=-1).min(axis=0)
+            d = np.linalg.norm(run.x_true[others, :, pos] - run.x_true[i, None, :, pos], axis=-1).min(axis=0)
             dmin, below = float(d.min()), float(np.sum(d < spec.weights.safety_radius) * dt)
+            contact = d < 2 * spec.weights.robot_radius
+            events = int(contact[0]) + int(np.sum(contact[1:] & ~contact[:-1]))
         else:
-            dmin, below = float("inf"), 0.0
+            dmin, below, events = float("inf"), 0.0, 0
         rows.append({"rmse": float(np.sqrt(np.mean(e[i] ** 2))), "max_error": float(e[i].max()),
                      "iae": float(e[i].sum() * dt), "total_effort": float(un[i].sum() * dt),
                      "avg_effort": float(un[i].mean()), "min_distance": dmin, "time_below_r_star": below,
                      "estimate_rmse": float(np.sqrt(np.mean(est[i] ** 2))),
-                     "seconds_per_step": run.seconds_per_step})
+                     "seconds_per_step": run.seconds_per_step,
+                     **planning_metrics(run.x_true[i], run.plan[i], ref[i], dt), "collision_events": events})
     return rows
 
 
@@ -106,28 +171,62 @@ def cached_run(spec: Spec, controller: str, s: LoopSettings, seed: int, cache: P
     if z is MISSING:
         run = run_controller(spec, controller, s, seed, progress)
         z = {"x_true": run.x_true, "u": run.u, "x_est": run.x_est, "seconds_per_step": run.seconds_per_step,
-             "gbp_iterations": run.gbp_iterations}
+             "gbp_iterations": run.gbp_iterations, "ref": run.ref, "plan": run.plan}
         write_entry(f, key, z, {"what": "study-run", "inputs": inputs})
     elif progress is not None:
         progress.update(n_steps(spec))
-    return Run(controller, z["x_true"], z["u"], z["x_est"], z["seconds_per_step"], z["gbp_iterations"])
+    return Run(controller, z["x_true"], z["u"], z["x_est"], z["seconds_per_step"], z["gbp_iterations"],
+               ref=z["ref"], plan=z["plan"])
 
 
 def _study_inputs(spec: Spec, s: LoopSettings) -> dict:
     return {"spec": spec.fingerprint(), "settings": dataclasses.asdict(s)}
 
 
+#: Planning specs with at most this many robots run GBP with the ``cluster`` schedule (exact on the
+#: time chain, (R n)^3 per step); larger teams with ``sweep``, 2 iterations per half step.
+CLUSTER_ROBOTS = 8
+
+
+def study_config(name_or_path, overrides=()) -> tuple[str, dict, Spec]:
+    """The folder name, settings and spec of a study: a shipped study (``exp1``..``exp3``) or any spec.
+
+    Any other spec path runs every controller (``modular`` too in planning mode): receding window
+    N = min(time.horizon, 50), GBP converged each step (planning mode: the ``cluster`` schedule, as
+    exp2 / exp3, for teams of up to ``CLUSTER_ROBOTS``; larger teams 2 sweep iterations per half
+    step); its folder is the spec file's stem. ``overrides`` are ``--set KEY=VALUE`` texts.
+
+    Raises
+    ------
+    SpecError
+        When the spec cannot be read (one line naming the file and key).
+    """
+    if str(name_or_path) in STUDIES:
+        cfg = STUDIES[str(name_or_path)]
+        return str(name_or_path), cfg, load_spec(cfg["spec"], overrides)
+    spec = load_spec(name_or_path, overrides)
+    planning = spec.mode == "planning"
+    small = spec.n_robots <= CLUSTER_ROBOTS
+    settings = LoopSettings(policy="receding", window=min(spec.horizon, 50),
+                            iters=None if (small or not planning) else 2,
+                            schedule="cluster" if (planning and small) else "sweep")
+    cfg = {"spec": str(name_or_path), "controllers": CONTROLLERS + ((MODULAR,) if planning else ()),
+           "settings": settings, "title": f"{spec.name}: closed loop, {spec.mode} mode"}
+    stem = Path(str(name_or_path)).name
+    return (stem[:-5] if stem.endswith(".toml") else stem), cfg, spec
+
+
 def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, duration: float | None = None,
               overrides=(), executor: str = "local", jobs: int = 1, scheduler: str | None = None) -> dict:
     """Run one study; returns its summary (also written to ``out/<name>/``).
 
-    ``duration`` (s) shortens the closed-loop run (default: the spec's ``time.duration``);
-    ``overrides`` are ``--set KEY=VALUE`` texts applied to the spec. The runs (seed x controller) are
-    independent tasks of :func:`unigbp_bench.executor.run_tasks` (``executor``, ``jobs``, ``scheduler``;
-    by default one after the other in this process).
+    ``name`` is a shipped study or a spec path (:func:`study_config`); ``duration`` (s) shortens the
+    closed-loop run (default: the spec's ``time.duration``); ``overrides`` are ``--set KEY=VALUE``
+    texts applied to the spec. The runs (seed x controller) are independent tasks of
+    :func:`unigbp_bench.executor.run_tasks` (``executor``, ``jobs``, ``scheduler``; by default one after
+    the other in this process).
     """
-    cfg = STUDIES[name]
-    spec = load_spec(cfg["spec"], overrides)
+    name, cfg, spec = study_config(name, overrides)
     if duration is not None:
         spec = dataclasses.replace(spec, duration=duration)
     s = cfg["settings"]
@@ -166,9 +265,12 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
             rows.append(row)
     arrays = {"t": spec.dt * np.arange(K + 1), "ref": ref}
     for c, run in first.items():
-        arrays.update({f"{c}_x_true": run.x_true, f"{c}_u": run.u, f"{c}_x_est": run.x_est})
+        arrays.update({f"{c}_x_true": run.x_true, f"{c}_u": run.u, f"{c}_x_est": run.x_est, f"{c}_plan": run.plan})
     atomic_savez(folder / "trajectories.npz", **arrays)
     atomic_write_text(folder / "metrics.csv", tables.csv_text(rows))
+    atomic_write_text(folder / "metrics.tex", tables.latex(
+        mean_std_rows(rows, METRICS, spec),
+        provenance={"study": f"{name} ({spec.name}), mean ± std over {seeds} seed(s)", **tables.provenance()}))
     summary = {"study": name, "spec": spec.name, "seeds": seeds, "steps": K, "settings": s.__dict__,
                "optuna": tuned, "optuna_available": tuning.available(),
                "noisy_gap_gbp_vs_lqr": float(np.abs(first["gbp"].u - first["lqr"].u).max())}
@@ -187,19 +289,39 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
     return summary
 
 
+def mean_std_rows(rows: list[dict], keys, spec: Spec) -> list[dict]:
+    """Rows of "mean ± std" cells for ``keys``; a minimum distance keeps the digits that tell it from
+    r* and from 2 x robot radius (:func:`unigbp_bench.tables.fmt`)."""
+    near = {"min_distance": (spec.weights.safety_radius, 2 * spec.weights.robot_radius)}
+    return [{"controller": r["controller"], "robot": r["robot"],
+             **{k: f"{tables.fmt(r[k], 4, near.get(k, ()))} ± {tables.fmt(r[k + '_std'], 2)}" for k in keys}}
+            for r in rows]
+
+
 def _metrics_md(name, cfg, spec, rows, summary, figs) -> str:
     s = cfg["settings"]
     gs = s.gbp_settings(spec)
-    budget = (f"converged each step (tol {gs.tol:g})" if s.iters is None
+    budget = (f"converged each step (tol {gs.tol:g}, {gs.schedule} schedule)" if s.iters is None
               else f"{s.iters} {gs.schedule} iterations per half step")
-    short = [{"controller": r["controller"], "robot": r["robot"],
-              **{k: f"{r[k]:.4g} ± {r[k + '_std']:.2g}" for k in METRICS}} for r in rows]
+
+    def table(keys):
+        return tables.markdown(mean_std_rows(rows, keys, spec))
     md = [f"# {cfg['title']}", "",
           f"Spec `{spec.name}`, {summary['steps']} control steps of {spec.dt:g} s, {summary['seeds']} seed(s) "
           f"(mean ± std). GBP: {s.policy} window N = {s.window}, {budget}. Classical: filterpy KF, then "
           "`lqr` (finite-horizon tracking LQR over the same window) or `dlqr` (python-control gain with "
-          "reference feed-forward). Same noise draws for every controller.", "",
-          tables.markdown(short), ""]
+          "reference feed-forward)." + (" Modular: a GTSAM planner on the planning part of the same spec "
+                                        "(reference priors, goals, collision factors, no sensing; same receding "
+                                        "window, from the KF estimate), then the finite-horizon tracking LQR on "
+                                        "the plan." if MODULAR in cfg["controllers"] else "")
+          + " Same noise draws for every controller.", "",
+          "Tracking, effort, estimation and wall time:", "", table(TRACKING_METRICS), "",
+          "Planning and safety (error to own plan: to the state it planned one step earlier; collisions: "
+          "times it came closer than 2 x robot radius to another robot; arrival: staying within "
+          f"{ARRIVAL_TOL:g} m of the reference's resting end point, n/a when it has none or never arrives):", "",
+          table([k for k in METRICS if k not in TRACKING_METRICS]), "",
+          "Tables: [metrics.csv](metrics.csv) (every digit, the keys as written here in snake_case), "
+          "[metrics.tex](metrics.tex) (booktabs).", ""]
     if name == "exp1":
         paper = [{"controller": f"{c} (paper's Table I)", **v} for c, v in PAPER_TABLE_I.items()]
         md += ["The paper's Table I, as printed (its metrics are not defined and its public code computes none "
@@ -218,19 +340,27 @@ def _metrics_md(name, cfg, spec, rows, summary, figs) -> str:
         elif not summary["optuna_available"]:
             md += ["(The Optuna-tuned LQR row needs the optional extra: `pip install \".[tune]\"`.)", ""]
     if spec.n_robots > 1:
-        md += [f"GBP minimum inter-robot distance: {summary['gbp_min_distance']:.4f} m (2 x robot radius = "
+        near = (spec.weights.safety_radius, summary["two_radii"])
+        md += [f"GBP minimum inter-robot distance: {tables.fmt(summary['gbp_min_distance'], 4, near)} m "
+               f"(2 x robot radius = "
                f"{summary['two_radii']:g} m, r* = {spec.weights.safety_radius:g} m); longest time inside r*: "
                f"{summary['gbp_time_below_r_star']:.2f} s.", ""]
         if summary["gbp_min_distance"] < summary["two_radii"]:
             why = "" if spec.collisions else " (this spec has no collision factors: nothing tells them apart)"
             md += [f"**The GBP robots collide in this run{why}.**", ""]
     md += [f"![{f.stem}]({f.name})" for f in figs]
+    md += ["", tables.provenance_markdown()]
     return "\n".join(md) + "\n"
 
 
 def run_studies(names, out: Path, seeds: int = 1, progress: bool = True, duration: float | None = None,
                 **options) -> int:
-    """:func:`run_study` for each name; ``options`` (overrides, executor, jobs, scheduler) go to each."""
+    """Run several studies (shipped names or spec paths); print where each wrote its tables.
+
+    Every spec is read first, so that a bad one is refused before any study runs; ``options``
+    (overrides, executor, jobs, scheduler) go to each."""
+    for n in names:
+        study_config(n, options.get("overrides", ()))
     summaries = [run_study(n, out, seeds, progress, duration, **options) for n in names]
     for sm in summaries:
         print(f"{sm['study']}: wrote {Path(out) / sm['study']}/metrics.md")

@@ -45,6 +45,8 @@ class Claim:
     cases: int
     detail: dict = field(default_factory=dict)
     ok: bool = False
+    value: float | None = None  # a report row's headline figure (``unit`` says what it is)
+    unit: str = ""
 
     def __post_init__(self):
         if self.kind == "must-hold":
@@ -52,11 +54,12 @@ class Claim:
         elif self.kind == "must-fail":
             self.ok = bool(self.max_abs_deviation > self.tolerance)
         else:
-            self.ok = bool(np.isfinite(self.max_abs_deviation))
+            self.ok = bool(np.isfinite(self.max_abs_deviation if self.value is None else self.value))
 
     def as_dict(self) -> dict:
         return {"id": self.id, "statement": self.statement, "kind": self.kind, "ok": self.ok,
                 "max_abs_deviation": _num(self.max_abs_deviation), "tolerance": self.tolerance,
+                "value": None if self.value is None else _num(self.value), "unit": self.unit,
                 "cases": self.cases, "detail": _jsonable(self.detail)}
 
 
@@ -89,7 +92,7 @@ def _with(spec: Spec, **weights) -> Spec:
     """A copy of a spec with some weights (or ``measurement_std``, ``collisions``) replaced."""
     noise = spec.noise
     if "measurement_std" in weights:
-        ms = np.broadcast_to(np.asarray(weights.pop("measurement_std"), float), (spec.n,)).copy()
+        ms = np.broadcast_to(np.asarray(weights.pop("measurement_std"), float), (spec.m_y,)).copy()
         noise = dataclasses.replace(noise, measurement_std=ms)
     top = {k: weights.pop(k) for k in ("collisions", "horizon") if k in weights}
     return dataclasses.replace(spec, weights=dataclasses.replace(spec.weights, **weights), noise=noise, **top)
@@ -137,7 +140,7 @@ def t0_claims(cases: Cases) -> list[Claim]:
             cov_dev[key] = max(_dev(a, b) for a, b in zip(sol.cov, ref.cov, strict=True))
             detail[key] = {"iterations": sol.iterations, "converged": sol.converged}
     # loopy linear graphs: the collision hinge frozen at the GTSAM solution
-    loopy, loopy_dev = {}, {}
+    loopy, loopy_dev, loopy_cov_dev = {}, {}, {}
     for name in ("exp2", "exp3"):
         g_nl = compile_spec(cases.shipped[name])
         sol_nl = solve_gtsam(g_nl, covariances=False)
@@ -146,11 +149,9 @@ def t0_claims(cases: Cases) -> list[Claim]:
         sol = solve_gbp(g, schedule="sweep", tol=1e-11, max_iters=5000)
         loopy_dev[name] = _dev(sol.values, ref.values)
         mean_dev[f"{name}-frozen-hinge/sweep"] = loopy_dev[name]
-        ratios = []
-        for v in range(g.n_variables):
-            if g.kind[v] == "x":
-                ratios.append(np.diag(sol.cov[v])[:2] / np.diag(ref.cov[v])[:2])
-        ratios = np.array(ratios)
+        xs = [v for v in range(g.n_variables) if g.kind[v] == "x"]
+        ratios = np.array([np.diag(sol.cov[v])[:2] / np.diag(ref.cov[v])[:2] for v in xs])
+        loopy_cov_dev[name] = max(_dev(sol.cov[v], ref.cov[v]) for v in xs)
         col = next(b for b in g_nl.batches if b.name == "collision")
         h = col.template.residual([g_nl.gather(sol_nl.values, col.var_ids[:, j]) for j in range(2)], {})
         active = int(np.sum(h > 0))
@@ -167,8 +168,10 @@ def t0_claims(cases: Cases) -> list[Claim]:
               "must-hold", max(cov_dev.values()), TOL, len(cov_dev), {"max_abs_deviation_per_case": cov_dev}),
         Claim("T0-covariances-loopy", "On loopy graphs (two robots, active collision hinges linearised at "
               "the solution) GBP position variances are overconfident: report GBP / true",
-              "report", 1.0 - worst_ratio, None, len(loopy),
-              {"per_spec": loopy, "note": "max_abs_deviation = 1 - min(var_gbp / var_true)"}),
+              "report", max(loopy_cov_dev.values()), None, len(loopy),
+              {"per_spec": loopy, "max_abs_deviation_per_spec": loopy_cov_dev,
+               "note": "max_abs_deviation = max |cov_gbp - cov_true| over the states; value = min(var_gbp / var_true)"},
+              value=worst_ratio, unit="min position variance ratio GBP / exact"),
     ]
 
 
@@ -177,16 +180,24 @@ def t0_claims(cases: Cases) -> list[Claim]:
 # --------------------------------------------------------------------------------------------
 
 
+def position_sensor(spec: Spec) -> Spec:
+    """A copy that measures positions only (``model.sensor = "position"``: C = [I_2 0]), keeping the
+    first two measurement standard deviations."""
+    noise = dataclasses.replace(spec.noise, measurement_std=spec.noise.measurement_std[:2].copy(),
+                                measurement_cov=None)
+    return dataclasses.replace(spec, C=np.eye(2, spec.n), noise=noise)
+
+
 def simulate_measurements(spec: Spec, robot: int, u: np.ndarray, rng) -> tuple[np.ndarray, np.ndarray]:
     """True states (N+1, n) from the spec's start under inputs u with process noise sigma_dynamics,
-    and measurements z = x + N(0, R_meas)."""
+    and measurements z = C x + N(0, R_meas), (N+1, m_y)."""
     Q_proc, R_meas, _ = spec_noise(spec)
     N = u.shape[0]
     x = np.zeros((N + 1, spec.n))
     x[0] = spec.robots[robot].start
     for k in range(N):
         x[k + 1] = spec.A_d @ x[k] + spec.B_d @ u[k] + rng.multivariate_normal(np.zeros(spec.n), Q_proc)
-    z = x + rng.multivariate_normal(np.zeros(spec.n), R_meas, size=N + 1)
+    z = x @ spec.sensor.T + rng.multivariate_normal(np.zeros(spec.m_y), R_meas, size=N + 1)
     return x, z
 
 
@@ -194,7 +205,9 @@ def t1_claims(cases: Cases) -> list[Claim]:
     rng = np.random.default_rng(7)
     devs = {"gbp": {}, "gtsam": {}}
     naive_dev = {}
-    for name, spec in cases.tracking().items():
+    specs = dict(cases.tracking())
+    specs.update({f"{name}/position-sensor": position_sensor(spec) for name, spec in cases.tracking().items()})
+    for name, spec in specs.items():
         R = spec.n_robots
         u = solve_gtsam(compile_spec(spec), covariances=False).stack("u")  # plausible inputs
         z = np.array([simulate_measurements(spec, i, u[i], rng)[1] for i in range(R)])
@@ -203,7 +216,8 @@ def t1_claims(cases: Cases) -> list[Claim]:
         Q_proc, R_meas, P0 = spec_noise(spec)
         sols = {"gbp": solve_gbp(g, tol=1e-12), "gtsam": solve_gtsam(g)}
         for i in range(R):
-            run = kalman_filter(spec.A_d, spec.B_d, u[i], z[i], spec.robots[i].start, P0, Q_proc, R_meas)
+            run = kalman_filter(spec.A_d, spec.B_d, u[i], z[i], spec.robots[i].start, P0, Q_proc, R_meas,
+                                H=spec.sensor)
             xs, Ps = rts_smoother(spec.A_d, run)
             for solver, sol in sols.items():
                 x_map, cov_map = sol.stack("x")[i], sol.stack_cov("x")[i]
@@ -212,9 +226,9 @@ def t1_claims(cases: Cases) -> list[Claim]:
             naive_dev[f"{name}/robot{i}"] = _dev(naive_filterpy_rts(run)[0], sols["gtsam"].stack("x")[i])
     worst = max(max(d["means"], d["covariances"]) for per in devs.values() for d in per.values())
     return [
-        Claim("T1-rts", "With inputs known and a measurement at every step, MAP means and marginal "
-              "covariances of x equal Kalman filter + RTS smoother", "must-hold", worst, TOL,
-              len(devs["gbp"]), devs),
+        Claim("T1-rts", "With inputs known and a measurement at every step (full-state and position-only "
+              "sensors), MAP means and marginal covariances of x equal Kalman filter + RTS smoother", "must-hold",
+              worst, TOL, len(devs["gbp"]), devs),
         Claim("T1-filterpy-naive", "filterpy's rts_smoother equals the MAP (it ignores B u: filterpy issue "
               "#164)", "must-fail", max(naive_dev.values()), TOL, len(naive_dev),
               {"max_abs_deviation_per_case": naive_dev}),
@@ -269,8 +283,10 @@ def t2_claims(cases: Cases) -> list[Claim]:
               {**hard, "note": "GBP has no hard constraints; its row is sigma_dynamics = 1e-5 "
                "(soft), shown for scale, not part of ok"}),
         Claim("T2-dlqr-limit", "As N grows the first finite-horizon gain tends to python-control's dlqr "
-              "gain (exp1 weights)", "report", series[max(series)], None, len(series),
-              {"max_abs_gain_difference_by_N": series}),
+              "gain (exp1 weights)", "report", max(series.values()), None, len(series),
+              {"max_abs_gain_difference_by_N": series,
+               "note": "max_abs_deviation = the largest gap (the shortest N); value = the gap at the longest N"},
+              value=series[max(series)], unit=f"max |K_0(N) - K_dlqr| at N = {max(series)}"),
     ]
 
 
@@ -370,9 +386,11 @@ def t4_claims(cases: Cases) -> list[Claim]:
     precisions = sorted(series, key=float)
     return [Claim("T4-joint-gap", "Joint estimation + control MAP: |u_0(joint) - u_0(KF estimate, then LQR)| "
                   "as the measurement precision grows (exp1 robot 1, N = 50, a 5 cm prior error)", "report",
-                  series[precisions[0]], None, len(series),
+                  max(v for per in by_solver.values() for v in per.values()), None, len(series),
                   {"gap_by_measurement_precision": by_solver,
-                   "note": "max_abs_deviation = the gap at the lowest precision; it shrinks as precision grows"})]
+                   "note": "max_abs_deviation = the largest gap over precisions and solvers; value = the GTSAM "
+                   "gap at the lowest precision; it shrinks as precision grows"},
+                  value=series[precisions[0]], unit=f"m/s^2, |du_0| at precision {precisions[0]} (1/m^2)")]
 
 
 # --------------------------------------------------------------------------------------------
@@ -414,7 +432,8 @@ def claim_rows(claims: list[Claim]) -> list[dict]:
         if c.id.startswith("T0") and c.kind == "must-hold":
             per = "gbp vs gtsam"
         rows.append({"id": c.id, "kind": c.kind, "ok": c.ok, "max abs deviation": c.max_abs_deviation,
-                     "tolerance": "-" if c.tolerance is None else c.tolerance, "cases": c.cases,
+                     "tolerance": "-" if c.tolerance is None else c.tolerance,
+                     "value": "-" if c.value is None else c.value, "unit": c.unit or "-", "cases": c.cases,
                      "by solver": per or "-"})
     return rows
 
@@ -460,15 +479,18 @@ def _series_figure(claims: list[Claim], path: Path):
     c4 = next(c for c in claims if c.id == "T4-joint-gap")
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.5))
     s2 = c2.detail["max_abs_gain_difference_by_N"]
-    a.loglog(list(s2), list(s2.values()), "o-")
+    a.loglog([int(k) for k in s2], list(s2.values()), "o-", label="exp1 weights")
+    a.margins(0.08)  # keep the end points (N = 5 included) inside the axes
     a.set_xlabel("horizon N")
     a.set_ylabel("max |K_0(N) - K_dlqr|")
     a.set_title("T2: the first gain tends to dlqr")
+    a.legend()
     for solver, s4 in c4.detail["gap_by_measurement_precision"].items():
         b.loglog([float(k) for k in s4], list(s4.values()), "o-" if solver == "gtsam" else "x--", label=solver)
     b.set_xlabel("measurement precision (1 / std^2)")
     b.set_ylabel("|u_0 joint - u_0 KF+LQR|")
     b.set_title("T4: joint MAP vs certainty equivalence")
+    b.margins(0.08)
     b.legend()
     atomic_savefig(fig, path, dpi=110, bbox_inches="tight")
     plt.close(fig)
@@ -480,7 +502,8 @@ WALKTHROUGH = {
           "factors) it is exact, covariances included. On loopy graphs only the means are guaranteed.",
     "T1": "**T1, estimation.** Clamp the inputs, drop the control costs, put a measurement on every step: "
           "the graph is a linear-Gaussian state-space model and its MAP is the Kalman filter followed by "
-          "the RTS smoother. filterpy's own smoother drops B u and is wrong here.",
+          "the RTS smoother, with the full state measured and with positions only (C = [I_2 0]). filterpy's own "
+          "smoother drops B u and is wrong here.",
     "T2": "**T2, control.** Without measurements the tracking graph's MAP inputs are the finite-horizon LQR's. "
           "Soft dynamics are a second input with weight sigma_dynamics^-2; hard dynamics the plain LQR.",
     "T3": "**T3, the paper's own graph.** Eq. (25) ties r_k to x_k by Q and to the reference by Q: "

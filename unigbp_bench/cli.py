@@ -117,13 +117,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="random specs per mode (default: %(default)s)")
     _add_executor(v, jobs_default="1: in this process")
 
-    st = sub.add_parser("study", help="the paper's experiments in closed loop (exp1, exp2, exp3, all)",
+    st = sub.add_parser("study", help="closed loop on the paper's experiments or any spec (exp1, exp2, exp3, all, "
+                        "PATH.toml)",
                         description="Run the GBP controller and the classical KF -> LQR stacks in closed loop "
                         "on a simulated plant with noisy sensors, K seeds each, and write DIR/<study>/metrics.csv, "
-                        "metrics.md (with the paper's Table I beside ours), trajectories.npz and figures.")
-    st.add_argument("name", choices=("exp1", "exp2", "exp3", "all"), metavar="STUDY",
-                    help="exp1 (circles, tracking), exp2 (circles, planning), exp3 (crossing lines), or all")
-    st.add_argument("--seeds", type=_positive_int, default=1, metavar="K", help="noise seeds (default: %(default)s)")
+                        "metrics.md (exp1: with the paper's Table I beside ours), trajectories.npz and figures. "
+                        "A spec path writes DIR/<spec file stem>/.")
+    st.add_argument("name", nargs="+", metavar="STUDY",
+                    help="exp1 (circles, tracking), exp2 (circles, planning), exp3 (crossing lines), all, "
+                    "or a spec file (several allowed)")
+    st.add_argument("--seeds", type=_positive_int, default=5, metavar="K",
+                    help="noise seeds (default: 5, so that mean ± std means something)")
     st.add_argument("--duration", type=_positive_float, metavar="S",
                     help="closed-loop length in seconds (default: the spec's time.duration)")
     st.add_argument("--out", metavar="DIR", default="results", help="output folder (default: %(default)s)")
@@ -289,10 +293,8 @@ def _cmd_study(args) -> int:
     from unigbp_bench.spec import load_spec
     from unigbp_bench.studies.experiments import STUDIES, run_studies
 
-    names = list(STUDIES) if args.name == "all" else [args.name]
+    names = [n for name in args.name for n in (list(STUDIES) if name == "all" else [name])]
     options = _executor_options(args, 1)
-    for n in names:  # every --set checked on every spec before anything runs
-        load_spec(STUDIES[n]["spec"], args.overrides)
     return run_studies(names, ensure_writable(args.out), seeds=args.seeds, duration=args.duration,
                        overrides=args.overrides or (), **options)
 

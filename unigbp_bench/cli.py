@@ -290,7 +290,6 @@ def _cmd_verify(args) -> int:
 
 
 def _cmd_study(args) -> int:
-    from unigbp_bench.spec import load_spec
     from unigbp_bench.studies.experiments import STUDIES, run_studies
 
     names = [n for name in args.name for n in (list(STUDIES) if name == "all" else [name])]

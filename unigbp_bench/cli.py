@@ -127,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="exp1 (circles, tracking), exp2 (circles, planning), exp3 (crossing lines), all, "
                     "or a spec file (several allowed)")
     st.add_argument("--seeds", type=_positive_int, default=5, metavar="K",
-                    help="noise seeds (default: 5, so that mean ± std means something)")
+                    help="noise seeds, so that mean ± std means something (default: %(default)s)")
     st.add_argument("--duration", type=_positive_float, metavar="S",
                     help="closed-loop length in seconds (default: the spec's time.duration)")
     st.add_argument("--out", metavar="DIR", default="results", help="output folder (default: %(default)s)")

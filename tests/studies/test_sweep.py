@@ -211,7 +211,7 @@ def test_study_seeds_on_the_pool_give_the_same_outputs(tmp_path):
     assert cli.main([*base, "--out", str(tmp_path / "inline")]) == 0
     assert cli.main([*base, "--jobs", "2", "--out", str(tmp_path / "pool")]) == 0
     a, b = (_rows_of(tmp_path / d / "exp2" / "metrics.csv") for d in ("inline", "pool"))
-    assert len(a) == 6 and _no_timing(a) == _no_timing(b)
+    assert len(a) == 8 and _no_timing(a) == _no_timing(b)  # 4 controllers (modular too) x 2 robots
     za, zb = (np.load(tmp_path / d / "exp2" / "trajectories.npz") for d in ("inline", "pool"))
     assert za.files == zb.files and all(np.array_equal(za[k], zb[k]) for k in za.files)
 

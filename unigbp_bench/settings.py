@@ -106,3 +106,65 @@ class GTSAMSettings(_Replace):
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+
+
+#: What a robot uses for an external message that did not arrive (see :class:`CommsSettings`).
+STALE_POLICIES = ("reuse", "zero")
+
+
+@dataclass(frozen=True)
+class CommsSettings(_Replace):
+    """The communication model of distributed GBP (:mod:`unigbp_bench.solvers.distributed`).
+
+    Attributes
+    ----------
+    radius : float
+        Communication radius (m), ``inf`` for unlimited. Two robots are neighbours when their current
+        positions are at most ``radius`` apart (k-d tree, recomputed each control step); a factor
+        between robots that are not neighbours does not exist in that step.
+    failure_rate : float
+        gamma in [0, 1]: each control step round(gamma * robots) robots, drawn at random, have every
+        external link off (gbpplanner's failure model); nothing is sent or received on them.
+    drop_probability : float
+        In [0, 1): each external message is lost independently with this probability.
+    delay : int
+        Exchanges (outer steps) an external message takes to arrive, >= 0 (0: the same exchange).
+    stale_policy : {"reuse", "zero"}
+        What a robot uses when a message does not arrive: the last one received, or none (zero
+        information) for that exchange.
+    seed : int
+        Seeds the blackouts and drops (the same seed gives the same messages).
+    internal_iters : int
+        Chain passes per outer step (each exact; more than one repeats the same answer).
+    external_iters : int
+        Exchanges of the inter-robot messages per outer step.
+    """
+
+    radius: float = float("inf")
+    failure_rate: float = 0.0
+    drop_probability: float = 0.0
+    delay: int = 0
+    stale_policy: str = "reuse"
+    seed: int = 0
+    internal_iters: int = 1
+    external_iters: int = 1
+
+    def __post_init__(self):
+        if not (self.radius >= 0.0):
+            raise ValueError(f"radius must be >= 0 (inf: unlimited), got {self.radius}")
+        if not 0.0 <= self.failure_rate <= 1.0:
+            raise ValueError(f"failure_rate must be in [0, 1], got {self.failure_rate}")
+        if not 0.0 <= self.drop_probability < 1.0:
+            raise ValueError(f"drop_probability must be in [0, 1), got {self.drop_probability}")
+        for name in ("delay", "seed", "internal_iters", "external_iters"):
+            v, low = getattr(self, name), 0 if name in ("delay", "seed") else 1
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
+        if self.stale_policy not in STALE_POLICIES:
+            raise ValueError(f"stale_policy must be one of {STALE_POLICIES}, got {self.stale_policy!r}")
+
+    @property
+    def ideal(self) -> bool:
+        """No fault: every robot talks to every other at once (the distributed run equals the central one)."""
+        return (self.radius == float("inf") and self.failure_rate == 0.0 and self.drop_probability == 0.0
+                and self.delay == 0)

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from unigbp_bench.settings import SCHEDULES, GBPSettings
+from unigbp_bench.settings import SCHEDULES, STALE_POLICIES, CommsSettings, GBPSettings
 
 MODES = ("tracking", "planning")
 MODEL_TYPES = ("double_integrator", "linear")
@@ -48,6 +48,8 @@ DEFAULTS: dict[str, Any] = {
     "noise.seed": 0,
     # the [solver] table: GBPSettings is their one home
     **{f"solver.{f.name}": f.default for f in dataclasses.fields(GBPSettings)},
+    # the [comms] table (distributed GBP): CommsSettings is their one home
+    **{f"comms.{f.name}": f.default for f in dataclasses.fields(CommsSettings)},
 }
 
 
@@ -147,6 +149,9 @@ class Noise:
 #: The GBP settings a spec's ``[solver]`` table fixes (CLI options and keywords override them).
 SolverSettings = GBPSettings
 
+#: The communication model a spec's ``[comms]`` table fixes (distributed GBP; defaults: no faults).
+Comms = CommsSettings
+
 
 @dataclass(frozen=True)
 class Spec:
@@ -165,6 +170,7 @@ class Spec:
     collisions: bool
     solver: SolverSettings = field(default_factory=SolverSettings)
     source: str = "<spec>"
+    comms: Comms = field(default_factory=Comms)
 
     def fingerprint(self) -> str:
         """A content hash of everything that defines the problem (not the file name)."""
@@ -383,13 +389,14 @@ def _closest(word: str, options: set[str]) -> str | None:
     return hits[0] if hits else None
 
 
-_TOP = {"name", "mode", "collisions", "time", "model", "weights", "noise", "solver", "robots"}
+_TOP = {"name", "mode", "collisions", "time", "model", "weights", "noise", "solver", "robots", "comms"}
 _TIME = {"dt", "horizon", "duration"}
 _MODEL = {"type", "A", "B"}
 _WEIGHTS = {"Q", "R", "S", "sigma_start", "sigma_dynamics", "sigma_measurement", "sigma_reference",
             "sigma_reference_ends", "sigma_collision", "safety_radius", "robot_radius"}
 _NOISE = {"measurement_std", "process_std", "seed"}
 _SOLVER = {f.name for f in dataclasses.fields(GBPSettings)}
+_COMMS = {f.name for f in dataclasses.fields(CommsSettings)}
 _ROBOT = {"start", "reference", "goal"}
 _REF_KEYS = {"circle": {"type", "center", "radius", "omega", "phase"},
              "line": {"type", "from", "to", "duration"},
@@ -513,7 +520,33 @@ def parse_spec(doc: dict, source: str = "<spec>") -> Spec:
 
     return Spec(name=name, mode=mode, dt=dt, horizon=horizon, duration=duration, A=_frozen(A),
                 B=_frozen(B), weights=weights, noise=noise, robots=robots, collisions=collisions,
-                solver=solver, source=source)
+                solver=solver, source=source, comms=_comms(c, doc))
+
+
+def _comms(c: _Checker, doc: dict) -> Comms:
+    """The ``[comms]`` table (distributed GBP's communication model, :class:`CommsSettings`)."""
+    cm = c.table(doc, "comms", _COMMS)
+    if "radius" in cm:  # a number >= 0, or inf (TOML's `inf`): unlimited
+        r = cm["radius"]
+        if isinstance(r, bool) or not isinstance(r, int | float) or math.isnan(r):
+            c.fail("comms.radius", f"expected a number (m) or inf, got {_kind(r)}")
+        if r < 0:
+            c.fail("comms.radius", f"must be >= 0 (inf: unlimited), got {r:g}")
+    gamma = c.number(cm, "comms.failure_rate", default=DEFAULTS["comms.failure_rate"], nonneg=True)
+    if gamma > 1.0:
+        c.fail("comms.failure_rate", f"must be in [0, 1], got {gamma:g}")
+    drop = c.number(cm, "comms.drop_probability", default=DEFAULTS["comms.drop_probability"], nonneg=True)
+    if drop >= 1.0:
+        c.fail("comms.drop_probability", f"must be in [0, 1), got {drop:g}")
+    return Comms(radius=float(cm.get("radius", DEFAULTS["comms.radius"])), failure_rate=gamma, drop_probability=drop,
+                 delay=c.integer(cm, "comms.delay", default=DEFAULTS["comms.delay"], minimum=0),
+                 stale_policy=c.choice(cm, "comms.stale_policy", STALE_POLICIES,
+                                       default=DEFAULTS["comms.stale_policy"]),
+                 seed=c.integer(cm, "comms.seed", default=DEFAULTS["comms.seed"], minimum=0),
+                 internal_iters=c.integer(cm, "comms.internal_iters", default=DEFAULTS["comms.internal_iters"],
+                                          minimum=1),
+                 external_iters=c.integer(cm, "comms.external_iters", default=DEFAULTS["comms.external_iters"],
+                                          minimum=1))
 
 
 def _at_least(c: _Checker, v: np.ndarray, key: str) -> np.ndarray:

@@ -226,8 +226,9 @@ class DistributedGBP(GBP):
         cur_lam = self.bel_lam[eb.ids] - self.msg_lam[eb.slots]
         ln.held_eta[~ext], ln.held_lam[~ext] = cur_eta[~ext], cur_lam[~ext]
         up = ext & ~self.blackout[ln.robot] & ~self.blackout[ln.owner][:, None]
-        self._send(ln, "v2f", up, cur_eta, cur_lam, sender=ln.robot, receiver=np.broadcast_to(ln.owner[:, None], ext.shape))
-        got = self._deliver(ln, "v2f", np.broadcast_to(ln.owner[:, None], ext.shape))
+        owner = np.broadcast_to(ln.owner[:, None], ext.shape)
+        self._send(ln, "v2f", up, cur_eta, cur_lam, sender=ln.robot, receiver=owner)
+        got = self._deliver(ln, "v2f", owner)
         if pol == "zero":
             ln.held_eta[ext & ~got], ln.held_lam[ext & ~got] = 0.0, 0.0
         # the owner's update of every slot, from what it holds
@@ -235,8 +236,7 @@ class DistributedGBP(GBP):
         ln.sent_eta, ln.sent_lam = new_eta, new_lam
         own = eb.slots[~ext]
         self.msg_eta[own], self.msg_lam[own] = new_eta[~ext], new_lam[~ext]
-        self._send(ln, "f2v", up, new_eta, new_lam, sender=np.broadcast_to(ln.owner[:, None], ext.shape),
-                   receiver=ln.robot)
+        self._send(ln, "f2v", up, new_eta, new_lam, sender=owner, receiver=ln.robot)
         got = self._deliver(ln, "f2v", ln.robot, slots=eb.slots)
         if pol == "zero":
             stale = eb.slots[ext & ~got]

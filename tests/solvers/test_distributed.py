@@ -179,5 +179,5 @@ def test_delay_reaches_the_same_fixed_point_later():
     late, rep = solve_distributed(g, covariances=False, tol=1e-12, max_iters=5000, comms=CommsSettings(delay=2))
     assert late.converged and late.iterations > ref.iterations
     assert max_dev(late.values, ref.values) < 1e-9
-    # messages sent in the last two exchanges are still in flight
-    assert rep["total_messages_external"] - rep["total_messages_external_received"] == 2 * 2 * 20  # 2 exchanges x 20 hinges x 2 messages
+    # messages sent in the last two exchanges are still in flight: 2 exchanges x 20 hinges x 2 messages
+    assert rep["total_messages_external"] - rep["total_messages_external_received"] == 2 * 2 * 20

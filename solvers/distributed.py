@@ -336,3 +336,29 @@ def solve_distributed(graph: Graph, settings: GBPSettings | None = None, comms: 
     sol = engine.solve(covariances=covariances, callback=callback)
     sol.solver = "gbp-distributed"
     return sol, engine.report()
+
+
+def npz_arrays(report: dict) -> dict:
+    """The arrays ``unigbp-bench solve --distributed --out`` adds to the solution's: per robot
+    ``messages_internal``, ``messages_external`` (sent), ``messages_external_received``, ``bytes_internal``,
+    ``bytes_external`` (sent), ``bytes_external_received``, ``neighbours``, ``blackout``; ``pair_messages``
+    (R, R); ``total_*`` and ``max_*`` of each counter; ``outer_steps`` and ``exchanges``."""
+    out = {k: np.asarray(v) for k, v in report.items() if not k.startswith("per_step_") and k not in ("steps",)}
+    out["outer_steps"] = np.int64(report["steps"])
+    out["per_step_bytes_external"] = np.asarray(report["per_step_bytes_external"])
+    return out
+
+
+def summary_lines(report: dict) -> str:
+    """The lines ``unigbp-bench solve --distributed`` prints after the solution's summary."""
+    R = len(report["neighbours"])
+    steps = max(report["steps"], 1)
+    per = report["total_bytes_external"] / (R * steps)
+    return "\n".join([
+        f"  distributed     {R} robots, {report['steps']} outer steps, {report['exchanges']} exchanges, "
+        f"{int(report['blackout'].sum())} blacked out",
+        f"  messages        internal {report['total_messages_internal']}, external {report['total_messages_external']} "
+        f"sent / {report['total_messages_external_received']} received",
+        f"  bytes external  {report['total_bytes_external']} sent (max per robot {report['max_bytes_external']}); "
+        f"{per:.1f} per robot per outer step",
+        f"  neighbours      {' '.join(str(int(n)) for n in report['neighbours'])}"])

@@ -62,13 +62,14 @@ def solve(problem, solver: str = "gbp", *, covariances: bool = True, settings=No
     raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
 
 
-def write_npz(sol: Solution, path) -> Path:
+def write_npz(sol: Solution, path, **extra) -> Path:
     """Write ``x``, ``u``, ``r`` (planning mode), ``cov_x``, ``iterations``, ``converged`` and the
-    solver's name, seconds and final change, atomically."""
+    solver's name, seconds and final change, atomically; ``extra`` arrays beside them."""
     arrays = dict(sol.trajectories())
     arrays.update(iterations=np.int64(sol.iterations), converged=np.bool_(sol.converged),
                   final_change=np.float64(sol.final_change), seconds=np.float64(sol.seconds),
                   solver=np.str_(sol.solver), min_distance=np.float64(sol.min_distance()))
+    arrays.update(extra)
     return atomic_savez(path, **arrays)
 
 

@@ -81,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--hard-dynamics", action="store_true",
                    help="GTSAM: dynamics as exact constraints (noiseModel.Constrained)")
     s.add_argument("--out", metavar="FILE.npz", help="write the solution here")
+    s.add_argument("--distributed", action="store_true",
+                   help="GBP run by the robots over the spec's [comms] network (radius, failures, drops, delay); "
+                   "prints and writes message and byte counts per robot")
 
     sub.add_parser("specs", help="list the shipped specs")
 
@@ -124,6 +127,8 @@ def _cmd_solve(args) -> int:
     from unigbp_bench.solvers.gtsam_backend import SolverError
 
     graph = api.as_graph(args.spec)
+    if args.distributed:
+        return _solve_distributed(args, graph)
     try:
         options = {"max_iters": args.max_iters, "tol": args.tol}
         if args.solver == "gbp":
@@ -141,6 +146,38 @@ def _cmd_solve(args) -> int:
     if not sol.converged:
         print(f"warning: {args.spec}: not converged after {sol.iterations} iterations (final change "
               f"{sol.final_change:.3g}); try --max-iters, --damping 0.5 or --schedule sweep", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _solve_distributed(args, graph) -> int:
+    """``solve --distributed``: :class:`~unigbp_bench.solvers.distributed.DistributedGBP` with the spec's
+    ``[comms]`` table; the counters are printed and written beside the solution."""
+    from unigbp_bench import api
+    from unigbp_bench.settings import CommsSettings, GBPSettings
+    from unigbp_bench.solvers.distributed import npz_arrays, solve_distributed, summary_lines
+    from unigbp_bench.solvers.gbp import GBPDivergence
+
+    if args.solver != "gbp" or args.hard_dynamics or args.schedule not in (None, "robots", "sweep"):
+        raise UsageError("error: --distributed runs GBP's robots schedule (no --solver gtsam, --hard-dynamics "
+                         "or another --schedule) (see `unigbp-bench solve --help`)")
+    spec = graph.spec
+    base = spec.solver if spec is not None else GBPSettings()
+    comms = spec.comms if spec is not None else CommsSettings()
+    try:
+        sol, report = solve_distributed(graph, base.replace(max_iters=args.max_iters, tol=args.tol,
+                                                            damping=args.damping), comms)
+    except GBPDivergence as e:
+        print(f"error: {args.spec}: {e}", file=sys.stderr)
+        return 1
+    print(api.summary(sol))
+    print(summary_lines(report))
+    if args.out:
+        path = api.write_npz(sol, args.out, **npz_arrays(report))
+        print(f"  wrote           {path}" + ("" if sol.converged else "  (converged = False)"))
+    if not sol.converged:
+        print(f"warning: {args.spec}: not converged after {sol.iterations} outer steps (final change "
+              f"{sol.final_change:.3g})", file=sys.stderr)
         return 1
     return 0
 

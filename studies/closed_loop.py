@@ -31,7 +31,7 @@ import numpy as np
 from unigbp_bench.baselines.kalman import make_filter, spec_noise
 from unigbp_bench.baselines.lqr import dlqr_gain, dlqr_tracking_input, finite_horizon_lqr, reference_feedforward
 from unigbp_bench.graph import compile_spec, seed_trajectory
-from unigbp_bench.settings import GBPSettings
+from unigbp_bench.settings import CommsSettings, GBPSettings
 from unigbp_bench.solvers.gbp import GBP
 from unigbp_bench.spec import Spec
 
@@ -53,6 +53,11 @@ class LoopSettings:
         GBP iterations per half step; None: iterate to ``tol`` (at most ``max_iters``).
     schedule, tol, max_iters : optional
         Override the spec's ``[solver]`` settings (None: the spec's; see :meth:`gbp_settings`).
+    comms : CommsSettings or None
+        Run the GBP controller distributed (:class:`~unigbp_bench.solvers.distributed.DistributedGBP`)
+        over this network; receding policy only. Each control step the neighbours are found from the
+        robots' true positions (k-d tree, ``comms.radius``) and the window has collision factors between
+        neighbours only: they appear and disappear as robots come in and out of range. None: centralised.
     """
 
     policy: str = "receding"
@@ -61,6 +66,7 @@ class LoopSettings:
     schedule: str | None = None
     tol: float | None = None
     max_iters: int | None = None
+    comms: CommsSettings | None = None
 
     def gbp_settings(self, spec: Spec) -> GBPSettings:
         """The GBP controller's settings: the spec's ``[solver]`` table with this loop's overrides."""
@@ -77,6 +83,7 @@ class Run:
     x_est: np.ndarray  # (R, K+1, n)
     seconds_per_step: float
     gbp_iterations: int = 0
+    comms: dict | None = None  # distributed GBP: per control step and robot, see :func:`run_gbp`
 
 
 def n_steps(spec: Spec) -> int:
@@ -127,8 +134,26 @@ def _means(engine: GBP, ids) -> np.ndarray:
     return engine.means[ids, :d]
 
 
+def _distributed_window(spec: Spec, s: LoopSettings, positions: np.ndarray, k: int, N: int, **compile_args):
+    """A receding window for the distributed controller: collision factors between robots within
+    ``comms.radius`` of each other now (every step of the window), and its engine."""
+    from unigbp_bench.solvers.distributed import DistributedGBP, neighbour_matrix
+
+    pairs = None
+    if spec.collisions and spec.n_robots > 1:
+        i, j = np.nonzero(np.triu(neighbour_matrix(positions, s.comms.radius)))
+        steps = np.arange(1, N + 1)
+        pairs = np.column_stack([np.repeat(i, N), np.repeat(j, N), np.tile(steps, i.size)]).reshape(-1, 3)
+    g = compile_spec(spec, horizon=N, collision_pairs=pairs, **compile_args)
+    return g, DistributedGBP(g, s.gbp_settings(spec), comms=s.comms, positions=positions, step=k)
+
+
 def run_gbp(spec: Spec, s: LoopSettings, w, v, progress=None) -> Run:
-    """The GBP controller in closed loop (see the module docstring)."""
+    """The GBP controller in closed loop (see the module docstring).
+
+    With ``s.comms`` the controller is distributed and the run's ``comms`` holds, per control step k
+    and robot (arrays (K + 1, R)): ``messages_external``, ``bytes_external`` (sent),
+    ``messages_external_received``, ``messages_internal``, ``neighbours``, ``blackout``."""
     K, R, n, m = n_steps(spec), spec.n_robots, spec.n, spec.m
     plant = Plant(spec, w, v)
     x_true, u_all, x_est = np.zeros((R, K + 1, n)), np.zeros((R, K, m)), np.zeros((R, K + 1, n))
@@ -137,6 +162,9 @@ def run_gbp(spec: Spec, s: LoopSettings, w, v, progress=None) -> Run:
     iters = 0
     t0 = time.perf_counter()
     z = plant.measure()
+    counts = {} if s.comms is not None else None
+    if s.comms is not None and s.policy != "receding":
+        raise ValueError("the distributed GBP controller runs the receding policy")
     if s.policy == "full":
         mask = np.ones((R, K + 1), bool)
         g = compile_spec(spec, horizon=K, measurements={"z": np.zeros((R, K + 1, n)), "mask": mask})
@@ -171,12 +199,20 @@ def run_gbp(spec: Spec, s: LoopSettings, w, v, progress=None) -> Run:
             zk[:, 0] = z
             mask = np.zeros((R, N + 1), bool)
             mask[:, 0] = True
-            g = compile_spec(spec, t0=k * spec.dt, horizon=N, starts=starts, start_cov=covs,
-                             measurements={"z": zk, "mask": mask})
-            engine = GBP(g, s.gbp_settings(spec))
+            window = dict(t0=k * spec.dt, starts=starts, start_cov=covs, measurements={"z": zk, "mask": mask})
+            if counts is None:
+                g = compile_spec(spec, horizon=N, **window)
+                engine = GBP(g, s.gbp_settings(spec))
+            else:
+                g, engine = _distributed_window(spec, s, plant.x[:, :2], k, N, **window)
             if prev is not None:
                 engine.warm_start(prev, shift=1)
             iters += _gbp_solve(engine, s)
+            if counts is not None:
+                rep = engine.report()
+                for key in ("messages_external", "bytes_external", "messages_external_received",
+                            "messages_internal", "neighbours", "blackout"):
+                    counts.setdefault(key, []).append(rep[key])
             X0 = [g.id(i, "x", 0) for i in range(R)]
             x_est[:, k] = _means(engine, X0)
             if k == K:
@@ -191,7 +227,9 @@ def run_gbp(spec: Spec, s: LoopSettings, w, v, progress=None) -> Run:
             if progress is not None:
                 progress.update(1)
     secs = (time.perf_counter() - t0) / K
-    return Run("gbp", x_true, u_all, x_est, secs, iters)
+    if counts is not None:
+        counts = {key: np.array(v) for key, v in counts.items()}
+    return Run("gbp", x_true, u_all, x_est, secs, iters, comms=counts)
 
 
 def run_classical(spec: Spec, law: str, s: LoopSettings, w, v, progress=None) -> Run:

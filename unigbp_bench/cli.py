@@ -100,12 +100,17 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Run the GBP controller and the classical KF -> LQR stacks in closed loop "
                         "on a simulated plant with noisy sensors, K seeds each, and write DIR/<study>/metrics.csv, "
                         "metrics.md (with the paper's Table I beside ours), trajectories.npz and figures.")
-    st.add_argument("name", choices=("exp1", "exp2", "exp3", "all"), metavar="STUDY",
-                    help="exp1 (circles, tracking), exp2 (circles, planning), exp3 (crossing lines), or all")
+    st.add_argument("name", choices=("exp1", "exp2", "exp3", "all", "comms"), metavar="STUDY",
+                    help="exp1 (circles, tracking), exp2 (circles, planning), exp3 (crossing lines), or all; "
+                    "comms: distributed GBP on a circle swap as the network degrades (gamma, radius, team size)")
     st.add_argument("--seeds", type=_positive_int, default=1, metavar="K", help="noise seeds (default: 1)")
     st.add_argument("--duration", type=_positive_float, metavar="S",
                     help="closed-loop length in seconds (default: the spec's time.duration)")
     st.add_argument("--out", metavar="DIR", default="results", help="output folder (default: results)")
+    st.add_argument("--spec", metavar="SPEC",
+                    help="comms: sweep gamma and radius on this spec instead of the circle swap")
+    st.add_argument("--max-robots", type=_positive_int, default=32, metavar="R",
+                    help="comms: the largest team of the team-size sweep (4, 8, ... doubling up to R; default 32)")
 
     b = sub.add_parser("bench", help="GBP vs GTSAM timings, as ratios in one run",
                        description="Time GBP and GTSAM side by side on the same graphs (median of several runs "
@@ -201,6 +206,11 @@ def _cmd_verify(args) -> int:
 
 def _cmd_study(args) -> int:
     from unigbp_bench.studies.experiments import STUDIES, run_studies
+
+    if args.name == "comms":
+        from unigbp_bench.studies.comms import run_comms
+
+        return run_comms(ensure_writable(args.out), seeds=args.seeds, spec=args.spec, max_robots=args.max_robots)
 
     names = list(STUDIES) if args.name == "all" else [args.name]
     return run_studies(names, ensure_writable(args.out), seeds=args.seeds, duration=args.duration)

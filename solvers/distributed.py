@@ -86,6 +86,13 @@ def neighbour_matrix(positions: np.ndarray, radius: float) -> np.ndarray:
     return out
 
 
+def neighbour_pairs(positions: np.ndarray, radius: float, horizon: int) -> np.ndarray:
+    """Collision-factor rows (i, j, k), i < j, k = 1..horizon, for every pair of neighbours (the
+    ``collision_pairs`` of :func:`unigbp_bench.graph.compile_spec`): the window's inter-robot factors."""
+    i, j = np.nonzero(np.triu(neighbour_matrix(positions, radius)))
+    return np.column_stack([np.repeat(i, horizon), np.repeat(j, horizon), np.tile(np.arange(1, horizon + 1), i.size)])
+
+
 def within_range(graph: Graph, neighbours: np.ndarray) -> Graph:
     """The graph without the factors whose robots are not all neighbours of each other."""
     rob = np.asarray(graph.robot, dtype=np.int64)

@@ -137,13 +137,9 @@ def _means(engine: GBP, ids) -> np.ndarray:
 def _distributed_window(spec: Spec, s: LoopSettings, positions: np.ndarray, k: int, N: int, **compile_args):
     """A receding window for the distributed controller: collision factors between robots within
     ``comms.radius`` of each other now (every step of the window), and its engine."""
-    from unigbp_bench.solvers.distributed import DistributedGBP, neighbour_matrix
+    from unigbp_bench.solvers.distributed import DistributedGBP, neighbour_pairs
 
-    pairs = None
-    if spec.collisions and spec.n_robots > 1:
-        i, j = np.nonzero(np.triu(neighbour_matrix(positions, s.comms.radius)))
-        steps = np.arange(1, N + 1)
-        pairs = np.column_stack([np.repeat(i, N), np.repeat(j, N), np.tile(steps, i.size)]).reshape(-1, 3)
+    pairs = neighbour_pairs(positions, s.comms.radius, N) if spec.collisions and spec.n_robots > 1 else None
     g = compile_spec(spec, horizon=N, collision_pairs=pairs, **compile_args)
     return g, DistributedGBP(g, s.gbp_settings(spec), comms=s.comms, positions=positions, step=k)
 

@@ -41,7 +41,7 @@ from unigbp_bench import tables
 from unigbp_bench.graph import compile_spec
 from unigbp_bench.io import atomic_savefig, atomic_write_text
 from unigbp_bench.settings import CommsSettings
-from unigbp_bench.solvers.distributed import DistributedGBP
+from unigbp_bench.solvers.distributed import DistributedGBP, neighbour_pairs
 from unigbp_bench.spec import Spec, load_spec, parse_spec
 from unigbp_bench.studies.closed_loop import LoopSettings, run_controller
 
@@ -124,6 +124,13 @@ def run_metrics(x_true: np.ndarray, spec: Spec) -> dict:
             "path_length": path, "log_dimensionless_jerk": ldj}
 
 
+def first_window(spec: Spec, radius: float):
+    """The spec's first planning window with collision factors between robots in range at the start only."""
+    starts = np.array([r.start[:2] for r in spec.robots])
+    pairs = neighbour_pairs(starts, radius, spec.horizon) if spec.collisions and spec.n_robots > 1 else None
+    return compile_spec(spec, collision_pairs=pairs)
+
+
 def window_error(spec: Spec, comms: CommsSettings, iters: int = ERROR_ITERS) -> dict:
     """The distributed solve of the first window against GTSAM, per outer step: ``error`` (max abs over
     the values), ``messages`` (external messages sent so far, all robots), ``bytes`` (likewise).
@@ -131,11 +138,9 @@ def window_error(spec: Spec, comms: CommsSettings, iters: int = ERROR_ITERS) -> 
     The window is the spec's first, with the factors between robots in range and the hinges linearised
     at GTSAM's solution: a loopy linear graph with one MAP. (On the nonlinear window GBP and GTSAM can
     stop in different local minima, both converged: see :func:`local_minima`.)"""
-    from unigbp_bench.solvers.distributed import neighbour_matrix, robot_positions, within_range
     from unigbp_bench.solvers.gtsam_backend import solve_gtsam
 
-    g = compile_spec(spec)
-    g = within_range(g, neighbour_matrix(robot_positions(g), comms.radius))
+    g = first_window(spec, comms.radius)
     g = g.linearised(solve_gtsam(g, covariances=False).values)
     ref = solve_gtsam(g, covariances=False)
     engine = DistributedGBP(g, spec.solver, comms=comms)
@@ -152,7 +157,7 @@ def local_minima(spec: Spec, comms: CommsSettings) -> dict:
     their energies, iterations and the largest difference of their values."""
     from unigbp_bench.solvers.gtsam_backend import solve_gtsam
 
-    engine = DistributedGBP(compile_spec(spec), spec.solver, comms=comms)
+    engine = DistributedGBP(first_window(spec, comms.radius), spec.solver, comms=comms)
     sol = engine.solve(covariances=False)
     ref = solve_gtsam(engine.graph, covariances=False)
     return {"gbp_energy": engine.graph.energy(sol.values), "gtsam_energy": engine.graph.energy(ref.values),
@@ -183,15 +188,18 @@ def one_run(spec: Spec, gamma: float, radius: float, seed: int) -> dict:
 
 
 def run_comms(out: Path, seeds: int = 2, spec: str | None = None, max_robots: int = 32, progress: bool = True,
-              sizes=None) -> int:
-    """Run the study (see the module docstring); write ``out/comms/``. Returns 0."""
+              sizes=None, gammas=GAMMAS, radii=RADII, base_robots: int = BASE_ROBOTS) -> int:
+    """Run the study (see the module docstring); write ``out/comms/``. Returns 0.
+
+    ``sizes`` (default: 4, 8, ... doubling up to ``max_robots``), ``gammas``, ``radii`` and ``base_robots``
+    (the team of the gamma and radius sweeps) change the sweeps; ``spec`` replaces the circle swap."""
     folder = Path(out) / "comms"
     given = load_spec(spec) if spec is not None else None
     if sizes is None:
         sizes = [n for n in SIZES if n <= max_robots]
         while sizes and sizes[-1] * 2 <= max_robots:
             sizes.append(sizes[-1] * 2)
-    configs = configurations(sizes=sizes, spec=given)
+    configs = configurations(sizes=sizes, gammas=gammas, radii=radii, base=base_robots, spec=given)
     specs = {}
     rows = []
     with tqdm(total=len(configs) * seeds, desc="comms", unit="run", disable=not progress) as bar:
@@ -202,9 +210,9 @@ def run_comms(out: Path, seeds: int = 2, spec: str | None = None, max_robots: in
                        "seed": seed, **one_run(sp, gamma, radius, seed)}
                 rows.append(row)
                 bar.update(1)
-    base = given if given is not None else specs.setdefault(BASE_ROBOTS, circle_swap_spec(BASE_ROBOTS))
+    base = given if given is not None else specs.setdefault(base_robots, circle_swap_spec(base_robots))
     curves = {}
-    for gamma in tqdm(GAMMAS, desc="comms: first-window error", unit="gamma", disable=not progress):
+    for gamma in tqdm(gammas, desc="comms: first-window error", unit="gamma", disable=not progress):
         comms = dataclasses.replace(base.comms, failure_rate=gamma, radius=RADIUS)
         curves[gamma] = window_error(base, comms)
     minima = local_minima(base, dataclasses.replace(base.comms, radius=RADIUS))

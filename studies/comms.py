@@ -294,7 +294,8 @@ def _figures(summary: list[dict], curves: dict, folder: Path) -> list[Path]:
             continue
         x = np.array([r[xkey] for r in sel], dtype=float)
         if sweep == "radius":
-            x = np.where(np.isinf(x), 2 * np.nanmax(np.where(np.isinf(x), np.nan, x)), x)  # "inf" drawn at 2 x max
+            finite = x[np.isfinite(x)]
+            x = np.where(np.isinf(x), 2 * finite.max() if finite.size else 1.0, x)  # "inf" drawn at 2 x max
         fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 3))
         for ax, m in zip(axes, panels, strict=True):
             ax.plot(x, [r[m] for r in sel], "o-")

@@ -200,15 +200,17 @@ def run_comms(out: Path, seeds: int = 2, spec: str | None = None, max_robots: in
         while sizes and sizes[-1] * 2 <= max_robots:
             sizes.append(sizes[-1] * 2)
     configs = configurations(sizes=sizes, gammas=gammas, radii=radii, base=base_robots, spec=given)
-    specs = {}
+    specs, done = {}, {}  # a run shared by two sweeps (the base case) runs once
     rows = []
     with tqdm(total=len(configs) * seeds, desc="comms", unit="run", disable=not progress) as bar:
         for sweep, robots, gamma, radius in configs:
             sp = given if given is not None else specs.setdefault(robots, circle_swap_spec(robots))
             for seed in range(seeds):
-                row = {"sweep": sweep, "spec": sp.name, "robots": robots, "gamma": gamma, "radius": radius,
-                       "seed": seed, **one_run(sp, gamma, radius, seed)}
-                rows.append(row)
+                key = (robots, gamma, radius, seed)
+                if key not in done:
+                    done[key] = one_run(sp, gamma, radius, seed)
+                rows.append({"sweep": sweep, "spec": sp.name, "robots": robots, "gamma": gamma, "radius": radius,
+                             "seed": seed, **done[key]})
                 bar.update(1)
     base = given if given is not None else specs.setdefault(base_robots, circle_swap_spec(base_robots))
     curves = {}

@@ -57,6 +57,27 @@ def test_verify_exits_0_and_writes_the_contract(verify_run):
         assert f"`{cid}`" in text
 
 
+def test_t5_distributed_rows(verify_run):
+    """T5 (distributed GBP): the two must-hold rows at their tolerances, the two reports measured."""
+    _, out = verify_run
+    claims = {c["id"]: c for c in json.loads((out / "verify.json").read_text())["claims"]}
+    eq = claims["T5-distributed-equals-central"]
+    assert eq["ok"] and eq["tolerance"] == 1e-9 and eq["max_abs_deviation"] <= 1e-9
+    assert {"exp2/gtsam", "exp3/gtsam", "exp3/central"} <= set(eq["detail"]["max_abs_deviation_per_case"])
+    local = claims["T5-local-communication"]
+    assert local["ok"] and local["max_abs_deviation"] == 0
+    assert all(c["messages_within_radius"] > 0 for c in local["detail"]["per_case"].values())
+    bounded = claims["T5-bounded-communication"]["detail"]
+    per = bounded["per_team_size"]
+    assert set(per) == {str(r) for r in (2, 4, 8, 16, 32, 64, 128)}
+    assert per["128"]["bytes_per_robot_step"] == per["16"]["bytes_per_robot_step"]  # flat at fixed density
+    drop = claims["T5-dropout"]["detail"]["per_gamma"]
+    assert drop["0"]["window_error_vs_gtsam"] < 1e-6 < drop["0.7"]["window_error_vs_gtsam"]
+    assert drop["0.7"]["min_distance"] < drop["0"]["min_distance"]
+    text = (out / "verify.md").read_text()
+    assert "**T5, distributed GBP.**" in text
+
+
 def test_eq25_graph_halves_the_tracking_weight():
     """By hand: with a single step the eq. 25 graph marginalises to weight Q/2 on x - ref (dense check)."""
     spec = load_spec("exp1")

@@ -200,18 +200,20 @@ class DistributedGBP(GBP):
             super().iterate_chains()
             self._count_chain_pass()
         self._internal_only = False
+        # the cross messages the chain pass's beliefs take in
+        seen = [(self.msg_eta[eb.slots], self.msg_lam[eb.slots]) for eb in self.cross]
         out = super().iterate_chains()  # the last chain pass and the first exchange
         self._count_chain_pass()
         self.exchange += 1
         for _ in range(c.external_iters - 1):
-            before = [(eb, self.msg_eta[eb.slots], self.msg_lam[eb.slots]) for eb in self.cross]
+            for i, eb in enumerate(self.cross):  # the beliefs take the latest cross messages in
+                eta, lam = self.msg_eta[eb.slots], self.msg_lam[eb.slots]
+                np.add.at(self.bel_eta, eb.ids.ravel(), (eta - seen[i][0]).reshape(-1, self.Dv))
+                np.add.at(self.bel_lam, eb.ids.ravel(), (lam - seen[i][1]).reshape(-1, self.Dv, self.Dv))
+                seen[i] = eta, lam
             for eb in self.cross:
                 self._messages(eb)
             self.exchange += 1
-            for eb, old_eta, old_lam in before:  # the beliefs take the new cross messages in
-                np.add.at(self.bel_eta, eb.ids.ravel(), (self.msg_eta[eb.slots] - old_eta).reshape(-1, self.Dv))
-                np.add.at(self.bel_lam, eb.ids.ravel(),
-                          (self.msg_lam[eb.slots] - old_lam).reshape(-1, self.Dv, self.Dv))
         self.per_step.append(self._count)
         self._count = np.zeros_like(self._count)
         return out

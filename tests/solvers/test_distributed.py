@@ -181,3 +181,17 @@ def test_delay_reaches_the_same_fixed_point_later():
     assert max_dev(late.values, ref.values) < 1e-9
     # messages sent in the last two exchanges are still in flight: 2 exchanges x 20 hinges x 2 messages
     assert rep["total_messages_external"] - rep["total_messages_external_received"] == 2 * 2 * 20
+
+
+def test_more_iterations_per_outer_step_count_and_reach_the_same_fixed_point():
+    g = ub.compile_spec(crossing_spec(2))
+    one, rep1 = solve_distributed(g, covariances=False, tol=1e-12, max_iters=5000)
+    many, rep2 = solve_distributed(g, covariances=False, tol=1e-12, max_iters=5000,
+                                   comms=CommsSettings(internal_iters=2, external_iters=3))
+    assert many.converged and max_dev(many.values, one.values) < 1e-9
+    assert rep2["exchanges"] == 3 * rep2["steps"]
+    # per outer step: 3 exchanges of 20 hinges (one message each way), and two chain passes of 20 factors
+    np.testing.assert_array_equal(rep2["per_step_messages_external"], 3 * 20)
+    np.testing.assert_array_equal(rep2["per_step_messages_internal"][:, 1], 2 * 4 * 20)
+    np.testing.assert_array_equal(rep2["per_step_messages_internal"][:, 0], 2 * 4 * 20 + 3 * 2 * 20)
+    assert rep1["per_step_messages_external"][0].tolist() == [20, 20]

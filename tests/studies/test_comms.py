@@ -145,3 +145,17 @@ def test_a_bad_comms_key_is_one_line_exit_2(tmp_path, capsys):
     assert cli.main(["solve", str(spec), "--distributed"]) == 2
     err = capsys.readouterr().err.strip()
     assert err == "error: bad.toml: comms.failure_rate: must be in [0, 1], got 1.5"
+
+
+def test_collision_factors_appear_as_robots_come_in_range():
+    """Four robots 4.2 m from their neighbours at the start, radius 4 m: nobody in range, no message; as
+    they close in on the middle every robot has all three others in range."""
+    spec = dataclasses.replace(study.circle_swap_spec(4), duration=1.6)
+    run = run_controller(spec, "gbp", LoopSettings(window=8, iters=2, comms=CommsSettings(radius=4.0)), seed=0)
+    nb = run.comms["neighbours"]
+    assert nb[0].tolist() == [0, 0, 0, 0] and run.comms["messages_external"][0].sum() == 0
+    assert nb[-1].tolist() == [3, 3, 3, 3] and np.all(run.comms["messages_external"][-1] > 0)
+    p = run.x_true[:, :, :2]
+    gap = np.linalg.norm(p[:, None] - p[None], axis=-1)
+    for k in range(nb.shape[0]):  # the count is the k-d tree's on the true positions of that step
+        assert nb[k].tolist() == [int(np.sum(gap[i, :, k] <= 4.0) - 1) for i in range(4)]

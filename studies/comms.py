@@ -224,7 +224,7 @@ def run_comms(out: Path, seeds: int = 2, spec: str | None = None, max_robots: in
             r["window_error"] = float(curves[r["gamma"]]["error"][-1])
     atomic_write_text(folder / "comms.csv", tables.csv_text(rows))
     figs = _figures(summary, curves, folder)
-    atomic_write_text(folder / "comms.md", _markdown(base, summary, minima, seeds, figs))
+    atomic_write_text(folder / "comms.md", _markdown(base, summary, minima, seeds, figs, given is not None))
     print(f"comms: wrote {folder}/comms.md")
     return 0
 
@@ -252,7 +252,7 @@ def summarise(rows: list[dict]) -> list[dict]:
     return out
 
 
-def _markdown(base: Spec, summary: list[dict], minima: dict, seeds: int, figs: list[Path]) -> str:
+def _markdown(base: Spec, summary: list[dict], minima: dict, seeds: int, figs: list[Path], given: bool) -> str:
     short = {"min_distance": "min dist (m)", "time_inside_r_star": "inside r* (s)", "collisions": "collisions",
              "makespan": "makespan (s)", "path_length": "path (m)", "log_dimensionless_jerk": "LDJ",
              "bytes_external_per_robot_step": "ext. bytes/robot/step", "window_error": "window err vs GTSAM"}
@@ -262,21 +262,28 @@ def _markdown(base: Spec, summary: list[dict], minima: dict, seeds: int, figs: l
         row.update({short[m]: r[m] for m in METRICS})
         row[short["window_error"]] = r.get("window_error", "-")
         rows.append(row)
+    if given:
+        what = (f"Spec `{base.name}` ({base.n_robots} robots, {base.mode} mode, dt = {base.dt:g} s), receding window "
+                f"N = {min(WINDOW, base.horizon)}")
+    else:
+        what = (f"Circle swap (robots on a circle of spacing {SPACING:g} m, at least {MIN_CIRCLE:g} m radius, swapping "
+                f"to the antipodal point at {SPEED:g} m/s), planning mode with collision hinges, dt = {DT:g} s, "
+                f"receding window N = {WINDOW}")
     md = ["# Distributed GBP as the network degrades", "",
-          f"Circle swap (robots on a circle of spacing {SPACING:g} m, at least {MIN_CIRCLE:g} m radius, swapping to "
-          f"the antipodal point at {SPEED:g} m/s), planning mode with collision hinges, dt = {DT:g} s, receding "
-          f"window N = {WINDOW}, {ITERS} distributed GBP outer steps per half control step; r* = "
+          f"{what}, {ITERS} distributed GBP outer steps per half control step; r* = "
           f"{base.weights.safety_radius:g} m, collision = closer than {2 * base.weights.robot_radius:g} m. "
           f"Means over {seeds} seed(s) (noise and network faults); makespan over the runs that reached every goal "
           f"(within {GOAL_TOL:g} m; NaN: none did). Default radius {RADIUS:g} m. Bytes: canonical form, eta and the "
           "upper triangle of Lambda in float64. 'window err': the first window (hinges linearised at GTSAM's "
           f"solution: one MAP) solved by the distributed engine for {ERROR_ITERS} outer steps, max abs against GTSAM "
           "on the same graph.", "",
-          tables.markdown(rows, digits=3), "",
-          f"The nonlinear first window ({base.name}, radius {RADIUS:g} m, no faults) has more than one local minimum: "
-          f"distributed GBP stops at energy {minima['gbp_energy']:.6g} (converged: {minima['gbp_converged']}), GTSAM "
-          f"at {minima['gtsam_energy']:.6g} (converged: {minima['gtsam_converged']}), values up to "
-          f"{minima['max_abs_difference']:.3g} apart; hence the linearised window for the error curves.", ""]
+          tables.markdown(rows, digits=3), ""]
+    same = abs(minima["gbp_energy"] - minima["gtsam_energy"]) <= 1e-9 * max(1.0, abs(minima["gtsam_energy"]))
+    md += [f"The nonlinear first window ({base.name}, radius {RADIUS:g} m, no faults): distributed GBP stops at energy "
+           f"{minima['gbp_energy']:.6g} (converged: {minima['gbp_converged']}), GTSAM at {minima['gtsam_energy']:.6g} "
+           f"(converged: {minima['gtsam_converged']}), values up to {minima['max_abs_difference']:.3g} apart"
+           + ("." if same else ": the window has more than one local minimum, hence the linearised window for the "
+              "error curves."), ""]
     md += [f"![{f.stem}]({f.name})" for f in figs]
     return "\n".join(md) + "\n"
 

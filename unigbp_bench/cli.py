@@ -83,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", metavar="FILE.npz", help="write the solution here")
     s.add_argument("--distributed", action="store_true",
                    help="GBP run by the robots over the spec's [comms] network (radius, failures, drops, delay); "
-                   "prints and writes message and byte counts per robot")
+                   "prints and writes message and byte counts per robot (default: off, centralised)")
 
     sub.add_parser("specs", help="list the shipped specs")
 
@@ -108,9 +108,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="closed-loop length in seconds (default: the spec's time.duration)")
     st.add_argument("--out", metavar="DIR", default="results", help="output folder (default: results)")
     st.add_argument("--spec", metavar="SPEC",
-                    help="comms: sweep gamma and radius on this spec instead of the circle swap")
+                    help="comms: sweep gamma and radius on this spec (default: the circle swap, gamma, radius and "
+                    "team size)")
     st.add_argument("--max-robots", type=_positive_int, default=32, metavar="R",
-                    help="comms: the largest team of the team-size sweep (4, 8, ... doubling up to R; default 32)")
+                    help="comms: the largest team of the team-size sweep, 4, 8, ... doubling up to R "
+                    "(default: %(default)s)")
 
     b = sub.add_parser("bench", help="GBP vs GTSAM timings, as ratios in one run",
                        description="Time GBP and GTSAM side by side on the same graphs (median of several runs "

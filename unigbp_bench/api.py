@@ -103,16 +103,17 @@ def covariances_exact(sol: Solution) -> bool:
     return not sol.solver.startswith("gbp") or sol.solver == "gbp-cluster" or sol.graph.is_tree()
 
 
-def write_npz(sol: Solution, path) -> Path:
+def write_npz(sol: Solution, path, **extra) -> Path:
     """Write ``x``, ``u``, ``r`` (planning mode), ``cov_x``, ``cov_exact`` (False: GBP on a loopy graph,
     approximate covariances), ``iterations``, ``converged`` and the solver's name, seconds and final
-    change, atomically."""
+    change, atomically; ``extra`` arrays beside them."""
     arrays = dict(sol.trajectories())
     if sol.cov is not None:
         arrays["cov_exact"] = np.bool_(covariances_exact(sol))
     arrays.update(iterations=np.int64(sol.iterations), converged=np.bool_(sol.converged),
                   final_change=np.float64(sol.final_change), seconds=np.float64(sol.seconds),
                   solver=np.str_(sol.solver), min_distance=np.float64(sol.min_distance()))
+    arrays.update(extra)
     return atomic_savez(path, **arrays)
 
 

@@ -93,6 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", metavar="FILE.npz", help="write the solution here (default: not written)")
     s.add_argument("--plot", metavar="FILE.png", help="draw the solution here: paths, references, the robots' "
                    "discs at the closest approach; .png, .pdf or .svg (default: not drawn)")
+    s.add_argument("--distributed", action="store_true",
+                   help="GBP run by the robots over the spec's [comms] network (radius, failures, drops, delay); "
+                   "prints and writes message and byte counts per robot (default: off, centralised)")
     _add_set(s)
 
     i = sub.add_parser("init", help="write a commented starter spec",
@@ -125,12 +128,19 @@ def build_parser() -> argparse.ArgumentParser:
                         "A spec path writes DIR/<spec file stem>/.")
     st.add_argument("name", nargs="+", metavar="STUDY",
                     help="exp1 (circles, tracking), exp2 (circles, planning), exp3 (crossing lines), all, "
-                    "or a spec file (several allowed)")
-    st.add_argument("--seeds", type=_positive_int, default=5, metavar="K",
-                    help="noise seeds, so that mean ± std means something (default: %(default)s)")
+                    "or a spec file (several allowed); comms: distributed GBP on a circle swap as the network "
+                    "degrades (gamma, radius, team size)")
+    st.add_argument("--seeds", type=_positive_int, metavar="K",
+                    help="noise seeds, so that mean ± std means something (default: 5; study comms: 2)")
     st.add_argument("--duration", type=_positive_float, metavar="S",
                     help="closed-loop length in seconds (default: the spec's time.duration)")
     st.add_argument("--out", metavar="DIR", default="results", help="output folder (default: %(default)s)")
+    st.add_argument("--spec", metavar="SPEC",
+                    help="comms: sweep gamma and radius on this spec (default: the circle swap, gamma, radius and "
+                    "team size)")
+    st.add_argument("--max-robots", type=_positive_int, default=32, metavar="R",
+                    help="comms: the largest team of the team-size sweep, 4, 8, ... doubling up to R "
+                    "(default: %(default)s)")
     _add_set(st)
     _add_executor(st, jobs_default="1: in this process")
 
@@ -208,6 +218,8 @@ def _cmd_solve(args) -> int:
     if args.plot:
         _check_plot_path(args.plot)
     graph = api.as_graph(load_spec(args.spec, args.overrides))
+    if args.distributed:
+        return _solve_distributed(args, graph)
     try:
         options = {"max_iters": args.max_iters, "tol": args.tol}
         if args.solver == "gbp":
@@ -269,6 +281,37 @@ def _cmd_init(args) -> int:
     atomic_write_text(path, starter_spec(args.mode, name=path.stem or None, file=path.name))
     print(f"wrote {path} ({args.mode} mode, commented); next: unigbp-bench solve {path} --plot "
           f"{path.with_suffix('.png')}")
+
+
+def _solve_distributed(args, graph) -> int:
+    """``solve --distributed``: :class:`~unigbp_bench.solvers.distributed.DistributedGBP` with the spec's
+    ``[comms]`` table; the counters are printed and written beside the solution."""
+    from unigbp_bench import api
+    from unigbp_bench.settings import CommsSettings, GBPSettings
+    from unigbp_bench.solvers.distributed import npz_arrays, solve_distributed, summary_lines
+    from unigbp_bench.solvers.gbp import GBPDivergence
+
+    if args.solver != "gbp" or args.hard_dynamics or args.schedule not in (None, "robots", "sweep"):
+        raise UsageError("error: --distributed runs GBP's robots schedule (no --solver gtsam, --hard-dynamics "
+                         "or another --schedule) (see `unigbp-bench solve --help`)")
+    spec = graph.spec
+    base = spec.solver if spec is not None else GBPSettings()
+    comms = spec.comms if spec is not None else CommsSettings()
+    try:
+        sol, report = solve_distributed(graph, base.replace(max_iters=args.max_iters, tol=args.tol,
+                                                            damping=args.damping), comms)
+    except GBPDivergence as e:
+        print(f"error: {args.spec}: {e}", file=sys.stderr)
+        return 1
+    print(api.summary(sol))
+    print(summary_lines(report))
+    if args.out:
+        path = api.write_npz(sol, args.out, **npz_arrays(report))
+        print(f"  wrote           {path}" + ("" if sol.converged else "  (converged = False)"))
+    if not sol.converged:
+        print(f"warning: {args.spec}: not converged after {sol.iterations} outer steps (final change "
+              f"{sol.final_change:.3g})", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -292,9 +335,16 @@ def _cmd_verify(args) -> int:
 def _cmd_study(args) -> int:
     from unigbp_bench.studies.experiments import STUDIES, run_studies
 
+    if args.name == ["comms"]:
+        from unigbp_bench.studies.comms import run_comms
+
+        return run_comms(ensure_writable(args.out), seeds=args.seeds or 2, spec=args.spec,
+                         max_robots=args.max_robots)
+    if "comms" in args.name:
+        raise UsageError("error: study comms runs on its own (its own sweeps); give it alone")
     names = [n for name in args.name for n in (list(STUDIES) if name == "all" else [name])]
     options = _executor_options(args, 1)
-    return run_studies(names, ensure_writable(args.out), seeds=args.seeds, duration=args.duration,
+    return run_studies(names, ensure_writable(args.out), seeds=args.seeds or 5, duration=args.duration,
                        overrides=args.overrides or (), **options)
 
 
@@ -302,7 +352,7 @@ def _cmd_sweep(args) -> int:
     from unigbp_bench.studies.sweep import run_sweep
 
     options = _executor_options(args, None)
-    return run_sweep(args.spec, args.grid, ensure_writable(args.out), seeds=args.seeds, what=args.what,
+    return run_sweep(args.spec, args.grid, ensure_writable(args.out), seeds=args.seeds or 5, what=args.what,
                      sets=args.overrides or [], retries=args.retries, **options)
 
 

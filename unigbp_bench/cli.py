@@ -281,6 +281,7 @@ def _cmd_init(args) -> int:
     atomic_write_text(path, starter_spec(args.mode, name=path.stem or None, file=path.name))
     print(f"wrote {path} ({args.mode} mode, commented); next: unigbp-bench solve {path} --plot "
           f"{path.with_suffix('.png')}")
+    return 0
 
 
 def _solve_distributed(args, graph) -> int:

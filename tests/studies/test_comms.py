@@ -94,7 +94,7 @@ def test_the_study_writes_its_table_and_figures(tmp_path):
     # two of four robots blacked out each step: their links carry nothing
     assert float(by_gamma[0.5]["bytes_external_per_robot_step"]) < float(by_gamma[0.0]["bytes_external_per_robot_step"])
     md = (folder / "comms.md").read_text()
-    assert "| sweep | robots | gamma |" in md and "The nonlinear first window" in md
+    assert "| sweep | Robots | gamma |" in md and "The nonlinear first window" in md
 
 
 def test_window_error_reaches_gtsam_on_an_ideal_network():

@@ -28,7 +28,7 @@ from tqdm import tqdm
 from unigbp_bench import tables
 from unigbp_bench.cache import MISSING, cache_key, cached, entry_path, load, write_entry
 from unigbp_bench.executor import run_tasks
-from unigbp_bench.io import atomic_savez, atomic_write_text
+from unigbp_bench.io import atomic_savez, atomic_write_text, printable
 from unigbp_bench.spec import Spec, load_spec
 from unigbp_bench.studies import tuning
 from unigbp_bench.studies.closed_loop import (
@@ -363,5 +363,5 @@ def run_studies(names, out: Path, seeds: int = 1, progress: bool = True, duratio
         study_config(n, options.get("overrides", ()))
     summaries = [run_study(n, out, seeds, progress, duration, **options) for n in names]
     for sm in summaries:
-        print(f"{sm['study']}: wrote {Path(out) / sm['study']}/metrics.md")
+        print(printable(f"{sm['study']}: wrote {Path(out) / sm['study']}/metrics.md"))
     return 0

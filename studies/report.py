@@ -9,7 +9,7 @@ from tqdm import tqdm
 
 from unigbp_bench import api, tables
 from unigbp_bench.cache import MISSING, cache_key, entry_path, load, write_entry
-from unigbp_bench.io import atomic_savefig, atomic_write_text
+from unigbp_bench.io import atomic_savefig, atomic_write_text, printable
 from unigbp_bench.spec import load_spec
 from unigbp_bench.studies import shipped_specs
 
@@ -30,6 +30,8 @@ def compare(spec) -> tuple[dict, object, object]:
         "max_dev_cov_x": float(np.max(np.abs(xr["cov_x"] - xg["cov_x"]))) if tree else "n/a (loopy)",
         "min_distance_gbp": gbp.min_distance(), "min_distance_gtsam": ref.min_distance(),
         "gbp_seconds": gbp.seconds, "gtsam_seconds": ref.seconds,
+        "energy_gbp": graph.energy(gbp.values), "energy_gtsam": graph.energy(ref.values),
+        "minimum": api.compare_minima(gbp, ref)[1],
     }
     return row, gbp, ref
 
@@ -100,7 +102,10 @@ def run_report(out: Path, seeds: int = 2) -> int:
           "Every shipped spec compiled once into the graph IR and solved by the in-house GBP engine and "
           "by GTSAM (exact sparse solve; Gauss-Newton with line search when there are collision factors).",
           "Deviations are max absolute differences over all robots and steps; covariances are compared "
-          "where the graph is a tree (GBP is only exact in the means on loopy graphs).", "",
+          "where the graph is a tree (GBP is only exact in the means on loopy graphs).",
+          "With collision factors the energy is not convex: `minimum` says whether GBP and GTSAM reached the "
+          "same local minimum, or gives both energies (the lower is the better solution; neither is proven "
+          "global).", "",
           tables.markdown(rows, thresholds=near), "Tables: [solve.csv](solve.csv), [solve.tex](solve.tex)", ""]
     for name, fig in figs:
         md += [f"## {name}", "", f"![{name}]({fig.name})", ""]
@@ -120,6 +125,6 @@ def run_report(out: Path, seeds: int = 2) -> int:
     atomic_write_text(out / "REPORT.md", "\n".join(md))
     print(tables.markdown(rows, thresholds=near))
     print(tables.markdown(claim_rows(claims), digits=3))
-    print(f"wrote {out / 'REPORT.md'}")
+    print(printable(f"wrote {out / 'REPORT.md'}"))
     ok = all(r["gbp_converged"] for r in rows) and all(c.ok for c in claims)
     return 0 if ok else 1

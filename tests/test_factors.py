@@ -24,17 +24,44 @@ def numeric_jacobians(t, xs, params, eps=1e-6):
 
 A, B = double_integrator()
 A_d, B_d = np.eye(4) + 0.1 * A, 0.1 * B
-LINEAR = [fac.start(4), fac.dynamics(A_d, B_d), fac.dynamics_known_input(A_d), fac.effort(2),
-          fac.tracking(4), fac.reference_prior(4), fac.plan_tracking(4), fac.sensor_prior(4),
-          fac.measurement(4), fac.dynamics(np.eye(3) + 0.2 * np.ones((3, 3)), np.ones((3, 1)))]
+A3, B3 = np.eye(3) + 0.2 * np.ones((3, 3)), np.ones((3, 1))
 
 
-@pytest.mark.parametrize("template", LINEAR, ids=lambda t: f"{t.name}-{t.dims}")
+def _minus_b(xs, b):
+    return xs[0] - b
+
+
+#: Each linear template with its residual written out from the factor table (docs/model.md, factors.py's
+#: docstring), independently of the J blocks the template is built from.
+LINEAR = [
+    (fac.start(4), _minus_b),
+    (fac.dynamics(A_d, B_d), lambda xs, b: xs[2] - xs[0] @ A_d.T - xs[1] @ B_d.T - b),
+    (fac.dynamics_known_input(A_d), lambda xs, b: xs[1] - xs[0] @ A_d.T - b),
+    (fac.effort(2), _minus_b),
+    (fac.tracking(4), _minus_b),
+    (fac.reference_prior(4), _minus_b),
+    (fac.plan_tracking(4), lambda xs, b: xs[0] - xs[1] - b),
+    (fac.sensor_prior(4), _minus_b),
+    (fac.measurement(4), lambda xs, b: xs[0] - xs[1] - b),
+    (fac.dynamics(A3, B3), lambda xs, b: xs[2] - xs[0] @ A3.T - xs[1] @ B3.T - b),
+]
+
+
+@pytest.mark.parametrize("template,by_hand", LINEAR, ids=lambda t: f"{t.name}-{t.dims}" if hasattr(t, "dims") else "")
 @pytest.mark.parametrize("F", [1, 7])
-def test_linear_jacobians_match_finite_differences(template, F, rng):
+def test_linear_jacobians_match_finite_differences(template, by_hand, F, rng):
+    """The template's residual equals the hand-written one, and its Jacobians equal central differences of
+    the hand-written residual (not of the template's own, which is built from the same J)."""
     xs = [rng.normal(size=(F, d)) for d in template.dims]
     params = {"b": rng.normal(size=(F, template.dim))}
-    for Jn, Ja in zip(numeric_jacobians(template, xs, params), template.jacobians(xs, params), strict=True):
+    np.testing.assert_allclose(template.residual(xs, params), by_hand(xs, params["b"]), atol=1e-13)
+
+    class HandWritten:
+        def residual(self, xs, params):
+            return by_hand(xs, params["b"])
+
+    HandWritten.dim = template.dim
+    for Jn, Ja in zip(numeric_jacobians(HandWritten(), xs, params), template.jacobians(xs, params), strict=True):
         np.testing.assert_allclose(Ja, Jn, atol=1e-8)
 
 

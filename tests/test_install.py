@@ -48,7 +48,7 @@ def test_readme_states_the_two_commands_and_ci_runs_the_test_one():
     assert commands == ["pip install . && unigbp-bench report --out results",
                         'pip install ".[test]" && pytest']
     ci = (ROOT / ".ci" / "run").read_text()
-    assert 'pip install --quiet ".[test]"' in ci and "\npytest\n" in ci
+    assert 'pip install --quiet ".[test]"' in ci and '\npytest -m "slow or not slow"\n' in ci
 
 
 @pytest.mark.slow

@@ -112,6 +112,7 @@ def _study_cmd(out):
     return [*base, "study", "exp1", "--seeds", "3", "--duration", "2", "--out", str(out)]
 
 
+@pytest.mark.slow  # ~30 s: three closed-loop studies in subprocesses
 def test_killed_study_resumes_to_the_same_tables(tmp_path):
     clean, resumed = tmp_path / "clean", tmp_path / "resumed"
     assert subprocess.run(_study_cmd(clean), capture_output=True, timeout=600).returncode == 0
@@ -125,7 +126,8 @@ def test_killed_study_resumes_to_the_same_tables(tmp_path):
     proc.wait()
     done_before = {p.name for p in cache.glob("*-seed*.json")}
     assert 2 <= len(done_before) < 9, "killed mid-run"
-    assert not list(cache.glob(".*.tmp")) or True  # a temporary file may remain; never a half-written .npz
+    # at most one write in flight per worker process when the kill came is left as a temporary
+    assert len(list(cache.glob(".*.tmp"))) <= (os.cpu_count() or 1)
     for f in cache.glob("*-seed*.json"):  # every finished entry is complete: its checksum holds
         assert ub_cache.read_entry(f, json.loads(f.read_text())["key"])["u"].ndim == 3
     assert subprocess.run(_study_cmd(resumed), capture_output=True, timeout=600).returncode == 0

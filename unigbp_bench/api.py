@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from unigbp_bench.graph import Graph, Solution, compile_spec
-from unigbp_bench.io import atomic_savez
+from unigbp_bench.io import atomic_savez, printable
 from unigbp_bench.settings import GBPSettings, GTSAMSettings
 from unigbp_bench.spec import Spec, load_spec
 
@@ -119,13 +119,14 @@ def write_npz(sol: Solution, path) -> Path:
 def summary(sol: Solution) -> str:
     """The one-paragraph summary ``unigbp-bench solve`` prints."""
     spec = sol.graph.spec
-    name = spec.name if spec is not None else "graph"
+    name = printable(spec.name) if spec is not None else "graph"
     lines = [f"{name}: {sol.solver}, {sol.graph.n_variables} variables, {sol.graph.n_factors} factors",
              f"  iterations      {sol.iterations}",
              f"  converged       {'yes' if sol.converged else 'NO'}",
              f"  final change    {sol.final_change:.3g}",
              f"  residual        {sol.residual:.3g} (first-order optimality, relative)",
-             f"  seconds         {sol.seconds:.3f}"]
+             f"  seconds         {sol.seconds:.3f}",
+             f"  energy          {sol.graph.energy(sol.values):.10g}"]
     if sol.cov is not None:
         lines.append("  covariances     " + ("exact" if covariances_exact(sol) else
                                           "approximate (GBP on a loopy graph: variances typically overconfident)"))
@@ -140,3 +141,32 @@ def summary(sol: Solution) -> str:
                 line += ": the robots overlap" + ("" if spec.collisions else " (no collision factors)")
         lines.append(line)
     return "\n".join(lines)
+
+
+#: Two solutions of one graph are the same local minimum when their values agree to this, relative to
+#: 1 + max |values| (GBP at tol = 1e-9 and GTSAM agree to ~1e-8 where they find the same one).
+SAME_MINIMUM_RTOL = 1e-6
+
+
+def compare_minima(a: Solution, b: Solution) -> tuple[bool, str]:
+    """Whether two solutions of the same graph sit at the same local minimum of its energy.
+
+    On a graph with collision hinges the energy is not convex: GBP and GTSAM can both converge, each
+    to a stationary point of its own. They are the same minimum when their values agree to
+    :data:`SAME_MINIMUM_RTOL`; otherwise both energies (sum_f 0.5 rho^T W rho, at each solution) are
+    given, the lower being the better of the two (neither is claimed to be the global minimum).
+
+    Returns
+    -------
+    same : bool
+    text : str
+        ``"same local minimum"`` or ``"different local minima (energies Ea vs Eb)"``, Ea of ``a``.
+    """
+    if a.graph.offsets[-1] != b.graph.offsets[-1]:
+        raise ValueError("solutions of different graphs cannot be compared")
+    scale = 1.0 + float(np.max(np.abs(b.values), initial=0.0))
+    same = bool(np.max(np.abs(a.values - b.values), initial=0.0) <= SAME_MINIMUM_RTOL * scale)
+    if same:
+        return True, "same local minimum"
+    ea, eb = a.graph.energy(a.values), b.graph.energy(b.values)
+    return False, f"different local minima (energies {ea:.6g} vs {eb:.6g})"

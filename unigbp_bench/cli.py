@@ -7,9 +7,11 @@ a study claim failed); 2 bad input (spec, option, file), reported on one line wi
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
-from unigbp_bench.io import ensure_writable
+from unigbp_bench.io import ensure_writable, printable
+from unigbp_bench.limits import GIB, MAX_SEEDS, MAX_STUDY_STEPS
 from unigbp_bench.settings import SCHEDULES
 from unigbp_bench.spec import DEFAULTS
 
@@ -27,6 +29,10 @@ examples:
 
 A spec is a TOML file (docs/model.md, section 8 lists every key) or the name of a shipped one.
 """
+
+
+#: The closed-loop studies (``unigbp_bench.studies.experiments.STUDIES``); each runs the shipped spec of its name.
+STUDY_NAMES = ("exp1", "exp2", "exp3")
 
 
 class UsageError(Exception):
@@ -62,6 +68,10 @@ def _fraction(text: str) -> float:
     return _number(text, float, lambda v: 0.0 <= v < 1.0, "must be in [0, 1)")
 
 
+def _seeds(text: str) -> int:
+    return _number(text, int, lambda v: 1 <= v <= MAX_SEEDS, f"must be between 1 and {MAX_SEEDS}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="unigbp-bench", description="Gaussian Belief Propagation for multi-robot "
                 "planning, control and estimation, checked against GTSAM, LQR and Kalman/RTS.",
@@ -90,7 +100,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--hard-dynamics", action="store_true",
                    help="GTSAM only: dynamics as exact constraints, noiseModel.Constrained (default: off, "
                    "soft dynamics with weights.sigma_dynamics)")
-    s.add_argument("--out", metavar="FILE.npz", help="write the solution here (default: not written)")
+    s.add_argument("--out", metavar="FILE.npz", help="write the solution here: a regular file; a symbolic link is "
+                   "written through; a folder, device or FIFO is refused (default: not written)")
+    s.add_argument("--no-covariances", action="store_true",
+                   help="skip the marginal covariances, no cov_x in --out (default: computed)")
+    s.add_argument("--max-memory", type=_positive_float, metavar="GIB",
+                   help="refuse, before any work, a problem estimated to need more memory than this, in GiB "
+                   "(default: the memory available now)")
     s.add_argument("--plot", metavar="FILE.png", help="draw the solution here: paths, references, the robots' "
                    "discs at the closest approach; .png, .pdf or .svg (default: not drawn)")
     _add_set(s)
@@ -113,8 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "Prints a table; writes DIR/verify.json and DIR/verify.md (a walkthrough with figures). "
                        "Exit code 0 when every claim is ok, 1 otherwise.")
     v.add_argument("--out", metavar="DIR", default="results", help="output folder (default: %(default)s)")
-    v.add_argument("--seeds", type=_positive_int, default=2, metavar="K",
-                   help="random specs per mode (default: %(default)s)")
+    v.add_argument("--seeds", type=_seeds, default=2, metavar="K",
+                   help=f"random specs per mode, 1 to {MAX_SEEDS} (default: %(default)s)")
     _add_executor(v, jobs_default="1: in this process")
 
     st = sub.add_parser("study", help="closed loop on the paper's experiments or any spec (exp1, exp2, exp3, all, "
@@ -126,10 +142,11 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("name", nargs="+", metavar="STUDY",
                     help="exp1 (circles, tracking), exp2 (circles, planning), exp3 (crossing lines), all, "
                     "or a spec file (several allowed)")
-    st.add_argument("--seeds", type=_positive_int, default=5, metavar="K",
-                    help="noise seeds (default: 5, so that mean ± std means something)")
+    st.add_argument("--seeds", type=_seeds, default=5, metavar="K",
+                    help=f"noise seeds, 1 to {MAX_SEEDS}; 5 so that mean ± std means something (default: 5)")
     st.add_argument("--duration", type=_positive_float, metavar="S",
-                    help="closed-loop length in seconds (default: the spec's time.duration)")
+                    help=f"closed-loop length in seconds, one control step to {MAX_STUDY_STEPS} steps "
+                    "(default: the spec's time.duration)")
     st.add_argument("--out", metavar="DIR", default="results", help="output folder (default: %(default)s)")
     _add_set(st)
     _add_executor(st, jobs_default="1: in this process")
@@ -156,7 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--grid", action="append", metavar="KEY=V1,V2,...", required=True,
                     help="a swept spec key and its values, as TOML (repeatable: the grid is their product; "
                     "required, no default)")
-    sw.add_argument("--seeds", type=_positive_int, default=1, metavar="K", help="seeds per grid point (default: 1)")
+    sw.add_argument("--seeds", type=_seeds, default=1, metavar="K",
+                    help=f"seeds per grid point, 1 to {MAX_SEEDS} (default: 1)")
     sw.add_argument("--what", choices=("solve", "study"), default="solve",
                     help="solve: one window by GTSAM and GBP; study: the closed loop per controller "
                     "(default: %(default)s)")
@@ -199,36 +217,51 @@ def _executor_options(args, default_jobs: int | None) -> dict:
 
 
 def _cmd_solve(args) -> int:
-    from unigbp_bench import api
-    from unigbp_bench.solvers.gbp import GBPDivergence
-    from unigbp_bench.solvers.gtsam_backend import SolverError
+    from unigbp_bench.io import check_output_file
+    from unigbp_bench.limits import check_solve
     from unigbp_bench.spec import load_spec
+    from unigbp_bench.studies import find_spec
 
+    # everything a user can get wrong is refused here, before the graph is built (and the solvers imported)
     _refuse_incompatible(args)
     if args.plot:
         _check_plot_path(args.plot)
-    graph = api.as_graph(load_spec(args.spec, args.overrides))
+    path = find_spec(args.spec)
+    spec = load_spec(path, args.overrides)
+    if args.out:
+        check_output_file(args.out)
+    covariances = not args.no_covariances
+    budget = None if args.max_memory is None else int(args.max_memory * GIB)
+    check_solve(spec, args.solver, covariances=covariances, budget=budget)
+
+    from unigbp_bench import api
+    from unigbp_bench.solvers.gbp import GBPDivergence
+    from unigbp_bench.solvers.gtsam_backend import SolverError
+
+    graph = api.as_graph(spec)
     try:
-        options = {"max_iters": args.max_iters, "tol": args.tol}
+        options = {"max_iters": args.max_iters, "tol": args.tol, "covariances": covariances}
         if args.solver == "gbp":
             options.update(schedule=args.schedule, damping=args.damping)
         else:
             options.update(hard_dynamics=args.hard_dynamics or None)
         sol = api.solve(graph, solver=args.solver, **options)
     except (GBPDivergence, SolverError) as e:
-        print(f"error: {args.spec}: {e}", file=sys.stderr)
+        print(printable(f"error: {args.spec}: {e}"), file=sys.stderr)
         return 1
     print(api.summary(sol))
+    print(printable(f"  spec file       {path.resolve()}"))
     if args.out:
-        path = api.write_npz(sol, args.out)
-        print(f"  wrote           {path}" + ("" if sol.converged else "  (converged = False)"))
+        written = api.write_npz(sol, args.out)
+        print(printable(f"  wrote           {written}") + ("" if sol.converged else "  (converged = False)"))
     if args.plot:
         from unigbp_bench.studies.figures import solution_figure
 
-        print(f"  plotted         {solution_figure(sol, args.plot)}")
+        print(printable(f"  plotted         {solution_figure(sol, args.plot)}"))
     if not sol.converged:
-        print(f"warning: {args.spec}: not converged after {sol.iterations} iterations (final change "
-              f"{sol.final_change:.3g}); try --max-iters, --damping 0.5 or --schedule sweep", file=sys.stderr)
+        print(printable(f"warning: {args.spec}: not converged after {sol.iterations} iterations (final change "
+                        f"{sol.final_change:.3g}); try --max-iters, --damping 0.5 or --schedule sweep"),
+              file=sys.stderr)
         return 1
     return 0
 
@@ -290,10 +323,22 @@ def _cmd_verify(args) -> int:
 
 
 def _cmd_study(args) -> int:
-    from unigbp_bench.studies.experiments import STUDIES, run_studies
+    from unigbp_bench.limits import check_duration
+    from unigbp_bench.spec import load_spec
+    from unigbp_bench.studies import find_spec
 
-    names = [n for name in args.name for n in (list(STUDIES) if name == "all" else [name])]
+    # a shipped study runs the shipped spec of its own name (studies.experiments.STUDIES, tested), whatever the
+    # working folder holds; every spec, --set and --duration is checked before the closed-loop code is loaded
+    names = [n for name in args.name for n in (list(STUDY_NAMES) if name == "all" else [name])]
     options = _executor_options(args, 1)
+    for n in names:
+        path = find_spec(n)
+        spec = load_spec(path, args.overrides or ())
+        if args.duration is not None:
+            check_duration(spec, args.duration)
+        print(printable(f"{n}: spec file {path}"))
+    from unigbp_bench.studies.experiments import run_studies
+
     return run_studies(names, ensure_writable(args.out), seeds=args.seeds, duration=args.duration,
                        overrides=args.overrides or (), **options)
 
@@ -319,8 +364,14 @@ def _cmd_report(args) -> int:
 
 
 def main(argv=None) -> int:
+    """Run the command line; returns the exit code (0 ok, 1 not converged / could not finish, 2 bad input).
+
+    Every failure a user can cause ends here as one line on stderr, with terminal control characters
+    escaped, and no traceback.
+    """
     from unigbp_bench.executor import ExecutorError
     from unigbp_bench.io import OutputError
+    from unigbp_bench.limits import LimitError
     from unigbp_bench.spec import SpecError
 
     parser = build_parser()
@@ -333,15 +384,24 @@ def main(argv=None) -> int:
                    "bench": _cmd_bench, "report": _cmd_report, "sweep": _cmd_sweep,
                    "init": _cmd_init}[args.command]
         return handler(args)
-    except (SpecError, UsageError) as e:
-        print(str(e), file=sys.stderr)
-        return 2
-    except OutputError as e:
-        print(f"error: {e}", file=sys.stderr)
+    except (SpecError, UsageError, LimitError) as e:
+        print(printable(str(e)), file=sys.stderr)
         return 2
     except ExecutorError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(printable(f"error: {e}"), file=sys.stderr)
         return 2
+    except BrokenPipeError:  # `unigbp-bench solve exp1 | head -1`: the reader left; say nothing more
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
+    except OSError as e:  # OutputError, and any other file the system refused (disk full, permissions)
+        where = "" if e.filename is None else f"{e.filename}: "
+        text = str(e) if isinstance(e, OutputError) else f"{where}{e.strerror or e}"
+        print(printable(f"error: {text}"), file=sys.stderr)
+        return 2
+    except MemoryError:
+        print("error: out of memory (the estimate of `solve --max-memory` was too low for this machine, or another "
+              "process took the memory); nothing half-written was left", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("interrupted: finished outputs are kept, nothing half-written was left", file=sys.stderr)
         return 130

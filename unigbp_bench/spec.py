@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import stat
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from unigbp_bench.io import printable
 from unigbp_bench.settings import SCHEDULES, GBPSettings
 
 MODES = ("tracking", "planning")
@@ -28,6 +31,8 @@ REFERENCE_TYPES = ("circle", "line", "state")
 MIN_SIGMA = 1e-6  # precision <= 1e12: beyond it float64 message passing loses the weak directions
 MAX_PRECISION = MIN_SIGMA ** -2
 MAX_HORIZON = 1_000_000  # steps in one window: beyond this a graph does not fit in memory anyway
+MAX_SPEC_BYTES = 1 << 20  # a spec file is read only up to 1 MiB (the shipped ones are < 2 KiB)
+MAX_NESTING = 10  # tables / arrays inside each other (a spec needs 5: robots[i].reference.center)
 
 #: Defaults of the optional keys (tests/test_docs.py checks the table of docs/model.md, section 8 against them).
 DEFAULTS: dict[str, Any] = {
@@ -42,7 +47,7 @@ DEFAULTS: dict[str, Any] = {
     "weights.sigma_reference_ends": 1e-2,
     "weights.sigma_collision": 1e-2,
     "weights.safety_radius": 1.32,
-    "weights.robot_radius": 0.6,
+    "weights.robot_radius": 0.6,  # with the default r*; in general min(0.6, safety_radius / 2.2)
     "noise.measurement_std": 0.01,
     "noise.process_std": 0.0,
     "noise.seed": 0,
@@ -57,9 +62,8 @@ class SpecError(ValueError):
     def __init__(self, source: str, key: str, message: str):
         self.source, self.key, self.message = source, key, message
         where = f"{source}: {key}: " if key else f"{source}: "
-        # one line, whatever a document's keys or values contain
-        text = f"error: {where}{message}".replace("\r", "\\r").replace("\n", "\\n")
-        super().__init__(text)
+        # one line, whatever a document's keys or values contain, and nothing a terminal acts on
+        super().__init__(printable(f"error: {where}{message}"))
 
 
 # --------------------------------------------------------------------------------------------
@@ -233,6 +237,34 @@ class Spec:
     def B_d(self) -> np.ndarray:
         """Forward-Euler discrete input matrix dt B."""
         return self.dt * self.B
+
+
+def default_robot_radius(safety_radius: float) -> float:
+    """``weights.robot_radius`` when the spec leaves it out: min(0.6, r* / 2.2) (m).
+
+    0.6 m for the default r* = 1.32 m (the paper's robots), and always below ``safety_radius``,
+    so a spec that sets only ``safety_radius`` is never refused for a key it did not write.
+    """
+    return min(DEFAULTS["weights.robot_radius"], safety_radius / 2.2)
+
+
+def nesting_depth(doc) -> int:
+    """How deep tables and arrays sit inside each other in a parsed document (a flat table: 1).
+
+    Iterative, so a hostile document cannot exhaust the stack here.
+    """
+    deepest, todo = 0, [(doc, 1)]
+    while todo:
+        v, depth = todo.pop()
+        if isinstance(v, dict):
+            items = v.values()
+        elif isinstance(v, list):
+            items = v
+        else:
+            continue
+        deepest = max(deepest, depth)
+        todo.extend((x, depth + 1) for x in items if isinstance(x, dict | list))
+    return deepest
 
 
 def double_integrator() -> tuple[np.ndarray, np.ndarray]:
@@ -443,11 +475,16 @@ def parse_spec(doc: dict, source: str = "<spec>") -> Spec:
     c = _Checker(source)
     if not isinstance(doc, dict):
         c.fail("", "expected a TOML document")
+    depth = nesting_depth(doc)
+    if depth > MAX_NESTING:
+        c.fail("", f"tables and arrays nested {depth} deep, at most {MAX_NESTING} allowed")
     c.no_unknown(doc, "", _TOP)
 
-    name = doc.get("name", Path(source).stem)
+    name = doc["name"] if "name" in doc else printable(Path(source).stem)
     if not isinstance(name, str) or not name.strip():
         c.fail("name", f"expected a non-empty string, got {_kind(name)}")
+    if printable(name) != name:
+        c.fail("name", f"control characters (newline, ESC, ...) are not allowed, got {_kind(name)}")
     mode = c.choice(doc, "mode", MODES)
 
     time = c.table(doc, "time", _TIME, required=True)
@@ -480,7 +517,10 @@ def parse_spec(doc: dict, source: str = "<spec>") -> Spec:
     S = c.weight(w, "weights.S", n) if "S" in w else Q.copy()
     sig = {k: c.number(w, f"weights.{k}", default=DEFAULTS[f"weights.{k}"], positive=True)
            for k in ("sigma_start", "sigma_dynamics", "sigma_measurement", "sigma_reference",
-                     "sigma_reference_ends", "sigma_collision", "safety_radius", "robot_radius")}
+                     "sigma_reference_ends", "sigma_collision", "safety_radius")}
+    # the default never conflicts with a valid safety_radius (0.6 for the default r* = 1.32)
+    sig["robot_radius"] = c.number(w, "weights.robot_radius", default=default_robot_radius(sig["safety_radius"]),
+                                   positive=True)
     for k, v in sig.items():
         if k.startswith("sigma") and v < MIN_SIGMA:
             c.fail(f"weights.{k}", f"must be >= {MIN_SIGMA:g} (precision <= {MAX_PRECISION:g}, what float64 "
@@ -489,7 +529,7 @@ def parse_spec(doc: dict, source: str = "<spec>") -> Spec:
         top = np.linalg.eigvalsh(M)[-1]
         if top > MAX_PRECISION:
             c.fail(f"weights.{wname}", f"largest eigenvalue must be <= {MAX_PRECISION:g}, got {top:g}")
-    if sig["robot_radius"] >= sig["safety_radius"]:
+    if "robot_radius" in w and sig["robot_radius"] >= sig["safety_radius"]:
         c.fail("weights.robot_radius",
                f"must be smaller than weights.safety_radius ({sig['safety_radius']:g}), got "
                f"{sig['robot_radius']:g}")
@@ -641,6 +681,59 @@ def _reference(c: _Checker, ref, key: str, n: int) -> Reference:
     return Reference(type="state", value=_frozen(c.vector(ref, f"{key}.value", n)))
 
 
+def read_spec_file(path: Path, shown: str | None = None) -> str:
+    """The text of a spec file, read without blocking and never more than :data:`MAX_SPEC_BYTES`.
+
+    Only a regular file is read: a folder, a device (``/dev/zero``), a FIFO or a socket is refused
+    before it is opened for reading, and the open is non-blocking, so a FIFO that appears in between
+    cannot hang the reader either.
+
+    Parameters
+    ----------
+    path : Path
+        The file.
+    shown : str, optional
+        The name error messages use (default: ``path.name``).
+
+    Raises
+    ------
+    SpecError
+        Missing, not a regular file, larger than the cap, unreadable or not UTF-8 (one line).
+    """
+    shown = path.name if shown is None else shown
+    try:
+        st = os.stat(path)
+        if stat.S_ISDIR(st.st_mode):
+            raise SpecError(shown, "", "is a folder, not a spec file")
+        if not stat.S_ISREG(st.st_mode):
+            raise SpecError(shown, "", "is not a regular file (a device, FIFO or socket); a spec is read "
+                            "only from a regular file")
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOCTTY", 0))
+        try:
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
+                raise SpecError(shown, "", "is not a regular file; a spec is read only from a regular file")
+            chunks, size = [], 0
+            while size <= MAX_SPEC_BYTES:
+                chunk = os.read(fd, MAX_SPEC_BYTES + 1 - size)
+                if not chunk:
+                    break
+                chunks.append(chunk)
+                size += len(chunk)
+        finally:
+            os.close(fd)
+    except FileNotFoundError:
+        raise SpecError(shown, "", "no such file (and no shipped spec of that name; "
+                        "`unigbp-bench specs` lists them)") from None
+    except OSError as e:
+        raise SpecError(shown, "", f"cannot read: {e.strerror}") from None
+    if size > MAX_SPEC_BYTES:
+        raise SpecError(shown, "", f"larger than {MAX_SPEC_BYTES // 1024} KiB, the most a spec file may be")
+    try:
+        return b"".join(chunks).decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise SpecError(shown, "", f"not UTF-8 text (byte {e.start})") from None
+
+
 def load_spec(path: str | Path, overrides=()) -> Spec:
     """Read and validate a spec file; a bare name (``exp1``) finds a shipped spec.
 
@@ -651,7 +744,9 @@ def load_spec(path: str | Path, overrides=()) -> Spec:
     ----------
     path : str or Path
         A TOML file, or the name of a shipped spec (``"exp1"``, ``"exp2"``, ``"exp3"``; see
-        ``unigbp-bench specs``).
+        ``unigbp-bench specs``). A string is a file path when it looks like one (it contains a path
+        separator or ends in ``.toml``), otherwise a shipped spec's name
+        (:func:`unigbp_bench.studies.find_spec`); a :class:`~pathlib.Path` is always a file path.
     overrides : sequence of str
         ``KEY=VALUE`` texts applied to the document before validation (see
         :func:`apply_overrides`), as ``--set`` does.
@@ -665,8 +760,9 @@ def load_spec(path: str | Path, overrides=()) -> Spec:
     Raises
     ------
     SpecError
-        When the file is missing, is not TOML, or breaks a rule (one-line message naming the file
-        and the key, e.g. ``error: exp1.toml: weights.Q: expected 4 values, got 3``).
+        When the file is missing, not a regular file, too large, nested too deep, is not TOML, or
+        breaks a rule (one-line message naming the file and the key, e.g.
+        ``error: exp1.toml: weights.Q: expected 4 values, got 3``).
 
     Examples
     --------
@@ -678,22 +774,15 @@ def load_spec(path: str | Path, overrides=()) -> Spec:
     from unigbp_bench.studies import find_spec
 
     p = find_spec(path)
-    try:
-        text = p.read_bytes().decode("utf-8")
-    except FileNotFoundError:
-        raise SpecError(str(path), "", "no such file (and no shipped spec of that name; "
-                        "`unigbp-bench specs` lists them)") from None
-    except IsADirectoryError:
-        raise SpecError(p.name, "", "is a folder, not a spec file") from None
-    except UnicodeDecodeError as e:
-        raise SpecError(p.name, "", f"not UTF-8 text (byte {e.start})") from None
-    except OSError as e:
-        raise SpecError(p.name, "", f"cannot read: {e.strerror}") from None
+    shown = printable(p.name)
+    text = read_spec_file(p, shown)
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise SpecError(p.name, "", f"not valid TOML: {e}") from None
-    return parse_spec(apply_overrides(doc, overrides), source=p.name)
+        raise SpecError(shown, "", f"not valid TOML: {e}") from None
+    except RecursionError:
+        raise SpecError(shown, "", f"tables and arrays nested too deep (at most {MAX_NESTING})") from None
+    return parse_spec(apply_overrides(doc, overrides), source=shown)
 
 
 # --------------------------------------------------------------------------------------------

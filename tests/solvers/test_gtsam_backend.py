@@ -47,13 +47,11 @@ def test_hard_dynamics_are_satisfied_exactly():
 
 
 def test_collision_graph_matches_dense_gauss_newton_and_lm():
-    spec = random_spec(np.random.default_rng(0), robots=2, mode="planning", horizon=10)
     doc_spec = ub.parse_spec({
         "mode": "planning", "collisions": True, "time": {"dt": 0.1, "horizon": 30},
         "weights": {"Q": [10.0, 10, 1, 1], "R": [1.0, 1]},
         "robots": [{"start": [-2.0, 0.05, 0, 0], "goal": [2.0, 0.05]},
                    {"start": [2.0, -0.05, 0, 0], "goal": [-2.0, -0.05]}]}, "swap.toml")
-    del spec
     g = ub.compile_spec(doc_spec)
     gn = solve_gtsam(g, covariances=False)
     assert gn.converged

@@ -1,0 +1,188 @@
+"""Size limits, checked before any work: a problem that cannot fit is refused in milliseconds.
+
+Everything here reads only the :class:`~unigbp_bench.spec.Spec` (no graph is built), so a horizon of
+1e6 steps or 10000 robots is refused before memory is touched. The limits (the README's "Limits"
+paragraph lists the same values):
+
+* memory: :func:`estimate` of the peak a solve needs, against a budget (``--max-memory`` GiB; by
+  default the memory available when the command starts, :func:`default_budget`);
+* GTSAM marginal covariances: ``gtsam.Marginals`` walks the Bayes tree recursively, one C++ stack
+  frame per variable on a chain, and crashes the process (SIGSEGV) past the stack; such graphs are
+  refused up front (:func:`gtsam_marginal_limit`) with what to do instead;
+* ``--seeds`` at most :data:`MAX_SEEDS`, a closed-loop ``--duration`` of 1 to :data:`MAX_STUDY_STEPS`
+  control steps.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+from dataclasses import dataclass
+
+from unigbp_bench.spec import Spec
+
+GIB = 1024 ** 3
+MAX_SEEDS = 1000  # verify / study: noise seeds or random specs per mode
+MAX_STUDY_STEPS = 36_000  # closed-loop control steps (one hour at dt = 0.1 s)
+
+#: Measured peak memory over 8 * sum_f (D_f^2 + D_f) bytes (D_f: the factor's total variable dimension),
+#: plus a per-variable overhead of the Python graph: solves of 200 to 160000 variables, n = 4 to 100,
+#: 1 to 16 robots, peaks of 30 MB to 0.8 GB (resource.ru_maxrss) gave 7 to 11.5 (GBP) and 2 to 8.7
+#: (GTSAM, with marginals); the constants sit at the top of those ranges.
+BYTES_PER_FLOAT = {"gbp": 8 * 12, "gtsam": 8 * 10}
+BYTES_PER_VARIABLE = 600
+
+#: Variables on one gtsam.Marginals recursion per 8 MiB of stack: measured to crash between 160001
+#: and 200001 variables (a 1-robot chain, 8 MiB stack) and not with a 16 MiB stack; half that is allowed.
+GTSAM_MARGINAL_VARIABLES_PER_8MIB = 80_000
+
+
+class LimitError(ValueError):
+    """A request is larger than a documented limit. ``str(err)`` is the one-line message."""
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """The size of the graph a spec compiles to, and the memory a solve needs.
+
+    Attributes
+    ----------
+    variables : int
+        V, variables (x, u and, in planning mode, r).
+    factors : int
+        F, factors, collision hinges included.
+    floats : int
+        sum_f (D_f^2 + D_f), D_f the sum of the dimensions of factor f's variables: the size of the
+        joint each factor eliminates, which the message arrays scale with.
+    bytes : int
+        Estimated peak memory of the solve (B).
+    """
+
+    variables: int
+    factors: int
+    floats: int
+    bytes: int
+
+    @property
+    def gib(self) -> float:
+        return self.bytes / GIB
+
+
+def estimate(spec: Spec, solver: str = "gbp", horizon: int | None = None) -> Estimate:
+    """Estimate the graph size and the peak memory of solving ``spec`` (one window).
+
+    Parameters
+    ----------
+    spec : Spec
+    solver : {"gbp", "gtsam"}
+    horizon : int, optional
+        N (default: the spec's ``time.horizon``).
+
+    Returns
+    -------
+    Estimate
+        Closed-form counts (the same as :func:`~unigbp_bench.graph.compile_spec` builds) and the
+        calibrated byte estimate (see :data:`BYTES_PER_FLOAT`).
+    """
+    N = spec.horizon if horizon is None else int(horizon)
+    R, n, m = spec.n_robots, spec.n, spec.m
+    planning = spec.mode == "planning"
+    # (count, D): start, dynamics (x_k, u_k, x_k+1), effort, tracking or (reference prior, plan tracking)
+    groups = [(R, n), (R * N, 2 * n + m), (R * N, m)]
+    groups += [(R * (N + 1), n), (R * (N + 1), 2 * n)] if planning else [(R * (N + 1), n)]
+    if spec.collisions and R > 1:
+        groups.append((R * (R - 1) // 2 * N, 2 * n))
+    variables = R * (N + 1) * (2 if planning else 1) + R * N
+    factors = sum(c for c, _ in groups)
+    floats = sum(c * (D * D + D) for c, D in groups)
+    per_float = BYTES_PER_FLOAT.get(solver, max(BYTES_PER_FLOAT.values()))
+    return Estimate(variables, factors, floats, per_float * floats + BYTES_PER_VARIABLE * variables)
+
+
+def default_budget() -> int:
+    """The default memory budget (B): MemAvailable of /proc/meminfo, else half the physical memory."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") // 2
+    except (ValueError, OSError, AttributeError):
+        return 4 * GIB
+
+
+def gtsam_marginal_limit() -> int | None:
+    """The most variables :func:`check_solve` lets ``gtsam.Marginals`` handle (None: no limit).
+
+    Scales with the stack limit of the process (``ulimit -s``); unlimited stack, no limit.
+    """
+    soft, _ = resource.getrlimit(resource.RLIMIT_STACK)
+    if soft == resource.RLIM_INFINITY:
+        return None
+    return int(GTSAM_MARGINAL_VARIABLES_PER_8MIB * soft / (8 * 1024 ** 2))
+
+
+def check_solve(spec: Spec, solver: str = "gbp", covariances: bool = True, budget: int | None = None) -> Estimate:
+    """Refuse a solve that cannot finish, before the graph is built.
+
+    Parameters
+    ----------
+    spec : Spec
+    solver : {"gbp", "gtsam"}
+    covariances : bool
+        Whether marginal covariances will be computed (GTSAM: ``gtsam.Marginals``).
+    budget : int, optional
+        Memory budget (B); default :func:`default_budget`.
+
+    Returns
+    -------
+    Estimate
+
+    Raises
+    ------
+    LimitError
+        "needs about X GiB" over the budget, or a GTSAM marginal computation that would overflow the
+        stack (one line each, saying what to do).
+    """
+    est = estimate(spec, solver)
+    budget = default_budget() if budget is None else int(budget)
+    if est.bytes > budget:
+        raise LimitError(
+            f"error: {spec.source}: needs about {est.gib:.3g} GiB ({est.variables} variables, {est.factors} "
+            f"factors), more than the {budget / GIB:.3g} GiB budget; shorten time.horizon, use fewer robots or "
+            "states, or raise --max-memory")
+    limit = gtsam_marginal_limit()
+    if solver == "gtsam" and covariances and limit is not None and est.variables > limit:
+        raise LimitError(
+            f"error: {spec.source}: {est.variables} variables is more than the {limit} whose covariances "
+            "gtsam.Marginals computes within this process's stack (it recurses once per variable); "
+            "use --no-covariances, --solver gbp, or a larger `ulimit -s`")
+    return est
+
+
+def check_duration(spec: Spec, duration: float) -> int:
+    """The control steps K = round(duration / dt) of a closed-loop run, refused outside 1..MAX_STUDY_STEPS.
+
+    Parameters
+    ----------
+    spec : Spec
+        The study's spec (its ``time.dt``, s).
+    duration : float
+        Closed-loop length (s).
+
+    Returns
+    -------
+    int
+        K.
+    """
+    steps = duration / spec.dt
+    if not steps < MAX_STUDY_STEPS + 0.5:
+        raise LimitError(f"error: --duration: {duration:g} s is {steps:.3g} control steps at dt = {spec.dt:g} s "
+                         f"({spec.name}); at most {MAX_STUDY_STEPS} ({MAX_STUDY_STEPS * spec.dt:g} s)")
+    if round(steps) < 1:
+        raise LimitError(f"error: --duration: {duration:g} s is less than one control step of {spec.dt:g} s "
+                         f"({spec.name}); give at least {spec.dt:g}")
+    return int(round(steps))

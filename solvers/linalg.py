@@ -1,17 +1,18 @@
 """Batched symmetric eliminations for Gaussian messages in canonical form (eta, Lambda).
 
-Everything here is vectorised over a leading batch dimension F and loops only over the (tiny)
-matrix dimension. Pivots are tested *relative to their own diagonal entry* before elimination:
-a pivot below ``rtol`` times it is a direction the batch element knows nothing about (e.g. a
-variable that has received no message yet). Such a pivot is treated as exactly zero, which is the
-limit of a vanishing prior: for a PSD matrix a zero pivot's column is zero too, so the Schur
-complement is the one of the pseudo-inverse and the message carries no information along that
-direction instead of a roundoff-sized garbage one.
+Everything here is batched over a leading dimension F and compiled (numba): the loops over the
+batch and the tiny matrix dimension run in machine code, one implementation per kernel. Pivots are
+tested *relative to their own diagonal entry* before elimination: a pivot below ``rtol`` times it is
+a direction the batch element knows nothing about (e.g. a variable that has received no message
+yet). Such a pivot is treated as exactly zero, which is the limit of a vanishing prior: for a PSD
+matrix a zero pivot's column is zero too, so the Schur complement is the one of the pseudo-inverse
+and the message carries no information along that direction instead of a roundoff-sized garbage one.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 #: Relative pivot tolerance. Precisions from 1e-4 to 1e12 are fine; a pivot 1e-12 of its own
 #: diagonal is indistinguishable from roundoff in float64 anyway.
@@ -37,21 +38,35 @@ def eliminate(M: np.ndarray, h: np.ndarray, n_elim: int, rtol: float = RTOL):
     s : ndarray, shape (F, D - n_elim)
         h_k - M_ke M_ee^+ h_e.
     """
+    return _eliminate(np.ascontiguousarray(M, dtype=np.float64), np.ascontiguousarray(h, dtype=np.float64),
+                      int(n_elim), float(rtol))
+
+
+@njit(cache=True)
+def _eliminate(M, h, n_elim, rtol):
     F, D, _ = M.shape
-    A = np.empty((F, D, D + 1))  # [M | h]: one rank-1 update per pivot updates both
-    A[:, :, :D] = M
-    A[:, :, D] = h
-    thresh = rtol * np.diagonal(M, axis1=1, axis2=2)[:, :n_elim]
-    inv = np.zeros(F)
-    for p in range(n_elim):
-        piv = A[:, p, p]
-        ok = piv > thresh[:, p]
-        inv.fill(0.0)
-        np.divide(1.0, piv, out=inv, where=ok)
-        col = A[:, p + 1:, p] * inv[:, None]
-        A[:, p + 1:, p + 1:] -= col[:, :, None] * A[:, None, p, p + 1:]
-    S = A[:, n_elim:, n_elim:D]
-    return 0.5 * (S + np.swapaxes(S, 1, 2)), A[:, n_elim:, D]
+    K = D - n_elim
+    S = np.empty((F, K, K))
+    s = np.empty((F, K))
+    A = np.empty((D, D + 1))  # [M | h]: one rank-1 update per pivot updates both
+    for f in range(F):
+        A[:, :D] = M[f]
+        A[:, D] = h[f]
+        for p in range(n_elim):
+            piv = A[p, p]
+            if not piv > rtol * M[f, p, p]:
+                continue  # no information along this coordinate: its column is zero too (PSD)
+            inv = 1.0 / piv
+            for i in range(p + 1, D):
+                c = A[i, p] * inv
+                if c != 0.0:
+                    for j in range(p + 1, D + 1):
+                        A[i, j] -= c * A[p, j]
+        for i in range(K):
+            s[f, i] = A[n_elim + i, D]
+            for j in range(K):
+                S[f, i, j] = 0.5 * (A[n_elim + i, n_elim + j] + A[n_elim + j, n_elim + i])
+    return S, s
 
 
 def psd_solve(M: np.ndarray, h: np.ndarray, rtol: float = RTOL):
@@ -71,29 +86,43 @@ def psd_solve(M: np.ndarray, h: np.ndarray, rtol: float = RTOL):
     indefinite : ndarray of bool, shape (F,)
         True where a pivot is negative beyond roundoff (M is not PSD: GBP has gone wrong).
     """
-    M = np.array(M, dtype=np.float64, copy=True)
-    h = np.array(h, dtype=np.float64, copy=True)
+    return _psd_solve(np.ascontiguousarray(M, dtype=np.float64), np.ascontiguousarray(h, dtype=np.float64),
+                      float(rtol))
+
+
+@njit(cache=True)
+def _psd_solve(M, h, rtol):
     F, D = h.shape
-    diag0 = np.diagonal(M, axis1=1, axis2=2).copy()
-    scale = np.abs(diag0)
-    L = np.zeros((F, D, D))
-    dinv = np.zeros((F, D))
-    informed = np.ones(F, dtype=bool)
-    indefinite = np.zeros(F, dtype=bool)
-    for p in range(D):
-        piv = M[:, p, p]
-        ok = piv > rtol * scale[:, p]
-        informed &= ok
-        indefinite |= piv < -rtol * scale[:, p]
-        inv = np.where(ok, 1.0 / np.where(ok, piv, 1.0), 0.0)
-        dinv[:, p] = inv
-        col = M[:, p + 1:, p] * inv[:, None]
-        L[:, p + 1:, p] = col
-        M[:, p + 1:, p + 1:] -= col[:, :, None] * M[:, None, p, p + 1:]
-        h[:, p + 1:] -= col * h[:, p, None]
     x = np.zeros((F, D))
-    for p in range(D - 1, -1, -1):
-        x[:, p] = h[:, p] * dinv[:, p] - np.einsum("fq,fq->f", L[:, p + 1:, p], x[:, p + 1:])
+    informed = np.ones(F, dtype=np.bool_)
+    indefinite = np.zeros(F, dtype=np.bool_)
+    A = np.empty((D, D))
+    b = np.empty(D)
+    dinv = np.empty(D)
+    for f in range(F):
+        A[:] = M[f]
+        b[:] = h[f]
+        for p in range(D):
+            piv = A[p, p]
+            scale = abs(M[f, p, p])
+            ok = piv > rtol * scale
+            if not ok:
+                informed[f] = False
+            if piv < -rtol * scale:
+                indefinite[f] = True
+            dinv[p] = 1.0 / piv if ok else 0.0
+            for i in range(p + 1, D):
+                c = A[i, p] * dinv[p]
+                A[i, p] = c  # L below the diagonal
+                if c != 0.0:
+                    for j in range(p + 1, D):
+                        A[i, j] -= c * A[p, j]
+                    b[i] -= c * b[p]
+        for p in range(D - 1, -1, -1):
+            acc = b[p] * dinv[p]
+            for q in range(p + 1, D):
+                acc -= A[q, p] * x[f, q]
+            x[f, p] = acc
     return x, informed, indefinite
 
 

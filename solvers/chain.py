@@ -27,7 +27,7 @@ per step (measured 5-10x slower at 2 x 2000 steps; see README, "The GBP engine")
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 #: Relative pivot tolerance: a diagonal entry of R below RTOL times its row's scale carries no
 #: information (a direction no factor has reached); its coordinate is left undetermined.
@@ -125,7 +125,7 @@ def _solve_upper(M, r0, n, out):
     return informed
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def chain_pass(ulam, ueta, rows):
     """One exact forward-backward BP pass along every chain.
 
@@ -161,7 +161,7 @@ def chain_pass(ulam, ueta, rows):
     mean = np.zeros((C, T1, n))
     informed = np.ones((C, T1), dtype=np.bool_)
     bmsg = np.zeros((C, T1, p, w))  # backward message rows into each node (none into z_T)
-    for ch in prange(C):  # the chains are independent: one thread each (robots in parallel)
+    for ch in range(C):  # the chains are independent (robots): no thread pool, measured to lose under load
         edge = np.zeros((n + p, 2 * n + 1))
         node = np.zeros((n + p, w))
         tmp = np.zeros(n)

@@ -149,7 +149,8 @@ class _Absorbed:
     index: int  # position in graph.batches
     leaf: int  # the leaf's slot
     keep: list  # the other slots
-    rows: np.ndarray  # (F, d, D_all + 1) whitened rows [A | c] in the batch's slot order
+    A: np.ndarray  # (F, d, D_all) whitened rows in the batch's slot order (a broadcast view when shared)
+    c: np.ndarray  # (F, d) their right-hand side
     batch: _Batch | None = None  # the message-passing batch on the kept slots (None: it became a prior)
     cond: np.ndarray = None  # (F, d_leaf, d_leaf + D_keep + 1): the leaf's conditional [R_ll | H | d]
 
@@ -240,7 +241,7 @@ class GBP:
             if leaf is not None:
                 A, c = whitened_rows(graph, b, x0)
                 keep = [j for j in range(t.arity) if j != leaf]
-                ab = _Absorbed(bi, leaf, keep, np.concatenate([A, c[:, :, None]], axis=2))
+                ab = _Absorbed(bi, leaf, keep, A, c)
                 self.is_leaf[b.var_ids[:, leaf]] = True
                 self.absorbed.append(ab)
                 if len(ab.keep) == 1:
@@ -414,18 +415,33 @@ class GBP:
             b = self.graph.batches[ab.index]
             dims = b.template.dims
             offs = np.concatenate([[0], np.cumsum(dims)])
-            cols = np.concatenate([np.arange(offs[j], offs[j + 1]) for j in [ab.leaf, *ab.keep]] + [[offs[-1]]])
+            cols = np.concatenate([np.arange(offs[j], offs[j + 1]) for j in [ab.leaf, *ab.keep]])
             leaf_ids, dl = b.var_ids[:, ab.leaf], dims[ab.leaf]
-            F, d = ab.rows.shape[:2]
-            M = np.zeros((F, d + dl, cols.size))
-            M[:, :d] = ab.rows[:, :, cols]
-            sq = psd_sqrt_batch(np.ascontiguousarray(self.unary_lam[leaf_ids, :dl, :dl]),
-                                np.ascontiguousarray(self.unary_eta[leaf_ids, :dl]))
-            M[:, d:, :dl] = sq[:, :, :dl]
-            M[:, d:, -1] = sq[:, :, dl]
-            triangularise_batch(M, dl)
-            ab.cond = M[:, :dl].copy()
-            A, c = M[:, dl:, dl:-1], M[:, dl:, -1]
+            F, d = ab.c.shape
+            na = cols.size
+            lam = np.ascontiguousarray(self.unary_lam[leaf_ids, :dl, :dl])
+            sq = psd_sqrt_batch(lam, np.ascontiguousarray(self.unary_eta[leaf_ids, :dl]))
+            rhs = np.concatenate([ab.c, sq[:, :, dl]], axis=1)  # (F, d + dl)
+            if ab.A.strides[0] == 0 and np.all(lam == lam[:1]):
+                # one Jacobian and one leaf precision for the whole batch: triangularise [A | I] once,
+                # its identity block becomes Q^T, and every factor's right-hand side is Q^T r
+                M = np.zeros((1, d + dl, na + d + dl))
+                M[0, :d, :na] = ab.A[0][:, cols]
+                M[0, d:, :dl] = sq[0, :, :dl]
+                M[0, :, na:] = np.eye(d + dl)
+                triangularise_batch(M, dl)
+                t = rhs @ M[0, :, na:].T
+                R_top, R_red = M[0, :dl, :na], M[0, dl:, dl:na]
+                ab.cond = np.concatenate([np.broadcast_to(R_top, (F, *R_top.shape)), t[:, :dl, None]], axis=2)
+                A, c = np.broadcast_to(R_red, (F, *R_red.shape)), t[:, dl:]
+            else:
+                M = np.zeros((F, d + dl, na + 1))
+                M[:, :d, :na] = ab.A[:, :, cols]
+                M[:, d:, :dl] = sq[:, :, :dl]
+                M[:, :, -1] = rhs
+                triangularise_batch(M, dl)
+                ab.cond = M[:, :dl].copy()
+                A, c = np.ascontiguousarray(M[:, dl:, dl:-1]), np.ascontiguousarray(M[:, dl:, -1])
             if ab.batch is None:
                 j = ab.keep[0]
                 dk = dims[j]
@@ -433,7 +449,7 @@ class GBP:
                 add_at(self.prior_lam[:, :dk, :dk], b.var_ids[:, j], At @ A)
                 add_at(self.prior_eta[:, :dk], b.var_ids[:, j], np.einsum("fkd,fd->fk", At, c))
             else:
-                self._set_rows(ab.batch, np.ascontiguousarray(A), np.ascontiguousarray(c))
+                self._set_rows(ab.batch, A, c)
         self._beliefs_from_messages()
 
     def _init_padded(self, flat: np.ndarray) -> np.ndarray:

@@ -38,21 +38,6 @@ def _swap_graph():
     return ub.compile_spec(ub.parse_spec(doc, "swap.toml"))
 
 
-def _dense_gauss_newton(g, x, iters=200, tol=1e-11):
-    """Gauss-Newton on the dense normal equations with backtracking on the graph's energy: a reference
-    minimiser that shares no code with either solver."""
-    for _ in range(iters):
-        H, rhs = g.linearised_system(x)
-        step = np.linalg.solve(H, rhs)
-        e0, a = g.energy(x), 1.0
-        while g.energy(x + a * step) > e0 and a > 1e-3:
-            a /= 2
-        x = x + a * step
-        if np.max(np.abs(a * step)) < tol:
-            return x
-    raise AssertionError("dense Gauss-Newton did not converge")
-
-
 def _crossed_seed(g, amplitude=0.6):
     """The seed with robot 1 moved below robot 2 mid-way (they then pass the other way round)."""
     x0, o = g.init.copy(), g.offsets
@@ -62,7 +47,7 @@ def _crossed_seed(g, amplitude=0.6):
     return x0
 
 
-def test_two_local_minima_of_one_collision_graph_are_told_apart():
+def test_two_local_minima_of_one_collision_graph_are_told_apart(dense_gauss_newton):
     """The swap has (at least) two local minima: passing as the references suggest, and crossed over. A
     dense Gauss-Newton from the two seeds finds both (dense gradient ~ 0, Gauss-Newton Hessian positive
     definite); GBP and GTSAM from the spec's seed reach the first, and the comparison calls that the same
@@ -72,8 +57,8 @@ def test_two_local_minima_of_one_collision_graph_are_told_apart():
     gbp = solve_gbp(g, covariances=False)
     assert ref.converged and gbp.converged
     assert api.compare_minima(gbp, ref) == (True, "same local minimum")
-    x_crossed = _dense_gauss_newton(g, _crossed_seed(g))
-    x_natural = _dense_gauss_newton(g, g.init.copy())
+    x_crossed = dense_gauss_newton(g, _crossed_seed(g))
+    x_natural = dense_gauss_newton(g)
     for x in (x_crossed, x_natural):
         H, grad = g.linearised_system(x)
         assert np.abs(grad).max() < 1e-6 * np.abs(H).max() and np.linalg.eigvalsh(H)[0] > 0

@@ -8,21 +8,6 @@ from unigbp_bench.randspec import random_spec
 from unigbp_bench.solvers import solve_gtsam
 
 
-def dense_gauss_newton(g, iters=200, tol=1e-11):
-    """A dense Gauss-Newton with backtracking on the graph's own energy: an independent reference."""
-    x = g.init.copy()
-    for _ in range(iters):
-        H, rhs = g.linearised_system(x)
-        step = np.linalg.solve(H, rhs)
-        e0, a = g.energy(x), 1.0
-        while g.energy(x + a * step) > e0 and a > 1e-3:
-            a /= 2
-        x = x + a * step
-        if np.max(np.abs(a * step)) < tol:
-            break
-    return x
-
-
 @pytest.mark.parametrize("full", [False, True])
 def test_linear_graph_matches_dense_solve_and_inverse(full):
     spec = random_spec(np.random.default_rng(5), robots=2, mode="planning", horizon=8, full_weights=full)
@@ -46,7 +31,7 @@ def test_hard_dynamics_are_satisfied_exactly():
     assert np.max(np.abs(soft[1:] - soft[:-1] @ spec.A_d.T - sol.stack("u")[0] @ spec.B_d.T)) > 1e-8
 
 
-def test_collision_graph_matches_dense_gauss_newton_and_lm():
+def test_collision_graph_matches_dense_gauss_newton_and_lm(dense_gauss_newton):
     doc_spec = ub.parse_spec({
         "mode": "planning", "collisions": True, "time": {"dt": 0.1, "horizon": 30},
         "weights": {"Q": [10.0, 10, 1, 1], "R": [1.0, 1]},

@@ -194,7 +194,9 @@ def study_config(name_or_path, overrides=()) -> tuple[str, dict, Spec]:
     Any other spec path runs every controller (``modular`` too in planning mode): receding window
     N = min(time.horizon, 50), GBP converged each step (planning mode: the ``cluster`` schedule, as
     exp2 / exp3, for teams of up to ``CLUSTER_ROBOTS``; larger teams 2 sweep iterations per half
-    step); its folder is the spec file's stem. ``overrides`` are ``--set KEY=VALUE`` texts.
+    step); its folder is the spec file's stem (``<stem>-file`` when the stem is a shipped study's
+    name, so that ``study ./exp1.toml`` and ``study exp1`` never share a folder). ``overrides`` are
+    ``--set KEY=VALUE`` texts.
 
     Raises
     ------
@@ -213,7 +215,9 @@ def study_config(name_or_path, overrides=()) -> tuple[str, dict, Spec]:
     cfg = {"spec": str(name_or_path), "controllers": CONTROLLERS + ((MODULAR,) if planning else ()),
            "settings": settings, "title": f"{spec.name}: closed loop, {spec.mode} mode"}
     stem = Path(str(name_or_path)).name
-    return (stem[:-5] if stem.endswith(".toml") else stem), cfg, spec
+    stem = stem[:-5] if stem.endswith(".toml") else stem
+    # a spec file named like a shipped study (./exp1.toml) must not write into that study's folder
+    return (f"{stem}-file" if stem in STUDIES else stem), cfg, spec
 
 
 def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, duration: float | None = None,

@@ -117,3 +117,14 @@ def test_study_on_a_scalar_system_with_sparse_measurements(tmp_path):
         assert x.shape == (2, 11, 1)
         np.testing.assert_allclose(x[:, 1:], x[:, :-1] @ spec.A_d.T + u @ spec.B_d.T, atol=1e-12)
     assert (out / "scalar" / "trajectories.png").stat().st_size > 0
+
+
+def test_a_spec_file_named_like_a_shipped_study_gets_its_own_folder(tmp_path):
+    from unigbp_bench.studies import shipped_specs
+    from unigbp_bench.studies.experiments import study_config
+
+    local = tmp_path / "exp1.toml"
+    local.write_text(shipped_specs()["exp1"].read_text())
+    assert study_config("exp1")[0] == "exp1"
+    folder, _, spec = study_config(str(local))
+    assert folder == "exp1-file" and spec.name == study_config("exp1")[2].name

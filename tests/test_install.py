@@ -46,7 +46,7 @@ def test_readme_states_the_two_commands_and_ci_runs_the_test_one():
     block = re.search(r"## Set-up: two commands.*?```bash\n(.*?)```", readme, re.S).group(1)
     commands = [line.split("#")[0].strip() for line in block.strip().splitlines()]
     assert commands == ["pip install . && unigbp-bench report --out results",
-                        'pip install ".[test]" && pytest']
+                        'pip install ".[test]" && pytest -m "slow or not slow"']
     ci = (ROOT / ".ci" / "run").read_text()
     assert 'pip install --quiet ".[test]"' in ci and '\npytest -m "slow or not slow"\n' in ci
 

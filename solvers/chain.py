@@ -161,12 +161,15 @@ def chain_pass(ulam, ueta, rows):
     mean = np.zeros((C, T1, n))
     informed = np.ones((C, T1), dtype=np.bool_)
     bmsg = np.zeros((C, T1, p, w))  # backward message rows into each node (none into z_T)
-    for ch in range(C):  # the chains are independent (robots): no thread pool, measured to lose under load
-        edge = np.zeros((n + p, 2 * n + 1))
-        node = np.zeros((n + p, w))
-        tmp = np.zeros(n)
+    edge = np.zeros((n + p, 2 * n + 1))
+    node = np.zeros((n + p, w))
+    tmp = np.zeros(n)
+    usq = np.zeros((T1, n, w))
+    for ch in range(C):  # the chains are independent (robots): one thread (a pool lost 50x under load)
         # forward: filtered beliefs
-        _psd_sqrt(ulam[ch, 0], ueta[ch, 0], fwd[ch, 0], 0)
+        for k in range(T1):  # each node's unary in square-root form, once
+            _psd_sqrt(ulam[ch, k], ueta[ch, k], usq[k], 0)
+        fwd[ch, 0] = usq[0]
         for k in range(T):
             edge[:] = 0.0
             edge[:n, :n] = fwd[ch, k, :, :n]
@@ -175,11 +178,11 @@ def chain_pass(ulam, ueta, rows):
             _triangularise(edge, 0, n + p, 0, n)  # eliminate z_k
             node[:] = 0.0
             node[:p, :] = edge[n:, n:]  # the message's rows on z_{k+1}
-            _psd_sqrt(ulam[ch, k + 1], ueta[ch, k + 1], node, p)
+            node[p:p + n] = usq[k + 1]
             _triangularise(node, 0, n + p, 0, n)
             fwd[ch, k + 1] = node[:n]
         # backward: the message from the right into each node, and unary (+) that message
-        _psd_sqrt(ulam[ch, T], ueta[ch, T], right[ch, T], 0)
+        right[ch, T] = usq[T]
         for k in range(T - 1, -1, -1):
             edge[:] = 0.0
             for r in range(p):  # columns reordered so that z_{k+1} comes first: [G | F | c]
@@ -193,7 +196,7 @@ def chain_pass(ulam, ueta, rows):
             bmsg[ch, k] = edge[n:n + p, n:]
             node[:] = 0.0
             node[:p, :] = bmsg[ch, k]
-            _psd_sqrt(ulam[ch, k], ueta[ch, k], node, p)
+            node[p:p + n] = usq[k]
             _triangularise(node, 0, n + p, 0, n)
             right[ch, k] = node[:n]
         # beliefs: filtered (unary + forward message) (+) backward message

@@ -57,8 +57,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from unigbp_bench import factors as fac
-from unigbp_bench.graph import Covariances, Graph, Solution
+from unigbp_bench.graph import Covariances, Graph, Solution, whitened_rows
 from unigbp_bench.settings import GBPSettings
 from unigbp_bench.solvers.chain import chain_pass, psd_sqrt_batch, solve_upper_batch, triangularise_batch, upper_inverse
 from unigbp_bench.solvers.linalg import RTOL, add_at, eliminate, psd_solve
@@ -89,29 +88,6 @@ class GBPDivergence(RuntimeError):
     def __init__(self, iteration: int, reason: str, hint: str):
         self.iteration, self.reason, self.hint = iteration, reason, hint
         super().__init__(f"GBP diverged at iteration {iteration}: {reason}. Try: {hint}")
-
-
-def whitened_rows(graph: Graph, b, flat_values: np.ndarray):
-    """Whitened rows of batch ``b`` linearised at ``flat_values``: rho ~ A v - c with W = U^T U.
-
-    Returns ``A`` (F, d, D) (all slots side by side) and ``c`` (F, d): ``A = U J``,
-    ``c = U (J v0 - rho(v0))`` (``U b`` for a linear factor).
-    """
-    t = b.template
-    F = len(b)
-    if t.linear and b.W.strides[0] == 0 and isinstance(t, fac.LinearTemplate):
-        # one precision and constant Jacobians for the whole batch: whiten once, broadcast
-        U = np.linalg.cholesky(b.W[0]).T
-        A = U @ np.concatenate(t.J, axis=1)
-        return np.broadcast_to(A, (F, *A.shape)), np.asarray(b.params["b"], dtype=np.float64) @ U.T
-    xs = [graph.gather(flat_values, b.var_ids[:, j]) for j in range(t.arity)]
-    J = np.concatenate(t.jacobians(xs, b.params), axis=2)  # (F, d, D)
-    U = np.swapaxes(np.linalg.cholesky(b.W), 1, 2)
-    if t.linear:
-        rhs = np.asarray(b.params["b"], dtype=np.float64)
-    else:
-        rhs = np.einsum("fdk,fk->fd", J, np.concatenate(xs, axis=1)) - t.residual(xs, b.params)
-    return U @ J, np.einsum("fij,fj->fi", U, rhs)
 
 
 @dataclass
@@ -527,18 +503,26 @@ class GBP:
         ids = ch.vids.reshape(-1)
         self.means[ids, :nv] = mean.reshape(-1, nv)
         self.informed[ids] = np.repeat(informed.reshape(-1), q)
-        if q == 1:
+        if q == 1:  # the per-robot beliefs, which the cross factors' messages read next
             R, d = bel[..., :nv].reshape(-1, nv, nv), bel[..., nv].reshape(-1, nv)
             Rt = np.swapaxes(R, 1, 2)
             self.bel_lam[ids, :nv, :nv] = Rt @ R
             self.bel_eta[ids, :nv] = np.einsum("fij,fj->fi", Rt, d)
-        else:  # cluster: marginal beliefs of each robot from the stacked node's covariance
-            cov = self._node_cov(ch)  # (C, T1, n, n)
-            blk = np.stack([cov[:, :, a * nv:(a + 1) * nv, a * nv:(a + 1) * nv] for a in range(q)], axis=2)
-            blk = blk.reshape(-1, nv, nv)
-            lam = np.linalg.solve(blk, np.broadcast_to(np.eye(nv), blk.shape))
-            self.bel_lam[ids, :nv, :nv] = 0.5 * (lam + np.swapaxes(lam, 1, 2))
-            self.bel_eta[ids, :nv] = np.einsum("fij,fj->fi", self.bel_lam[ids, :nv, :nv], mean.reshape(-1, nv))
+        # cluster: nothing in an iteration reads the per-robot marginals; _cluster_beliefs, once, at the end
+
+    def _cluster_beliefs(self):
+        """Each robot's marginal belief (canonical form) from the last stacked pass's node covariances."""
+        ch = self._cluster
+        mean = ch.out[0]
+        C, T1, q = ch.vids.shape
+        nv = ch.nv
+        ids = ch.vids.reshape(-1)
+        cov = self._node_cov(ch)  # (C, T1, n, n)
+        blk = np.stack([cov[:, :, a * nv:(a + 1) * nv, a * nv:(a + 1) * nv] for a in range(q)], axis=2)
+        blk = blk.reshape(-1, nv, nv)
+        lam = np.linalg.solve(blk, np.broadcast_to(np.eye(nv), blk.shape))
+        self.bel_lam[ids, :nv, :nv] = 0.5 * (lam + np.swapaxes(lam, 1, 2))
+        self.bel_eta[ids, :nv] = np.einsum("fij,fj->fi", self.bel_lam[ids, :nv, :nv], mean.reshape(-1, nv))
 
     def _node_cov(self, ch: _Chains) -> np.ndarray:
         bel = ch.out[1]
@@ -936,6 +920,8 @@ class GBP:
             if raise_on_divergence and it >= 10 and delta > 1e6 * scale and delta > 1e4 * min(history):
                 raise GBPDivergence(it, f"the change of the means grew to {delta:.3g}", hint)
         t_iter = time.perf_counter()
+        if s.schedule == "cluster":
+            self._cluster_beliefs()
         residual = self.residual()
         if converged and not residual <= s.residual_tol:
             converged = False

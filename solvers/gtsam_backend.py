@@ -25,7 +25,7 @@ import time
 import gtsam
 import numpy as np
 
-from unigbp_bench.graph import Covariances, Graph, Solution
+from unigbp_bench.graph import Covariances, Graph, Solution, whitened_rows
 from unigbp_bench.settings import GTSAMSettings
 
 #: Graphs with a factor precision above this are eliminated by QR (GTSAM's ``EliminateQR``): its
@@ -65,12 +65,12 @@ def linear_factors(graph: Graph, hard_dynamics: bool = False) -> list:
             for f in range(F):
                 out.append(_jacobian_factor(batch.var_ids[f], [J[f] for J in Js], b_all[f], model))
             continue
-        U = np.swapaxes(np.linalg.cholesky(batch.W), 1, 2)  # W = U^T U
+        A, Ub = whitened_rows(graph, batch, graph.init)  # W = U^T U: rows U J_j, right-hand side U b
         unit = gtsam.noiseModel.Unit.Create(d)
-        UJ = [U @ Jj for Jj in Js]
-        Ub = np.einsum("fij,fj->fi", U, b_all)
+        offs = np.concatenate([[0], np.cumsum(t.dims)])
+        UJ = [A[:, :, offs[j]:offs[j + 1]] for j in range(t.arity)]
         for f in range(F):
-            out.append(_jacobian_factor(batch.var_ids[f], [A[f] for A in UJ], Ub[f], unit))
+            out.append(_jacobian_factor(batch.var_ids[f], [Aj[f] for Aj in UJ], Ub[f], unit))
     return out
 
 

@@ -290,6 +290,29 @@ class Graph:
         return total
 
 
+def whitened_rows(graph: Graph, b: FactorBatch, flat_values: np.ndarray):
+    """Whitened rows of batch ``b`` linearised at ``flat_values``: rho ~ A v - c with W = U^T U.
+
+    Returns ``A`` (F, d, D) (all slots side by side) and ``c`` (F, d): ``A = U J``,
+    ``c = U (J v0 - rho(v0))`` (``U b`` for a linear factor).
+    """
+    t = b.template
+    F = len(b)
+    if t.linear and b.W.strides[0] == 0 and isinstance(t, fac.LinearTemplate):
+        # one precision and constant Jacobians for the whole batch: whiten once, broadcast
+        U = np.linalg.cholesky(b.W[0]).T
+        A = U @ np.concatenate(t.J, axis=1)
+        return np.broadcast_to(A, (F, *A.shape)), np.asarray(b.params["b"], dtype=np.float64) @ U.T
+    xs = [graph.gather(flat_values, b.var_ids[:, j]) for j in range(t.arity)]
+    J = np.concatenate(t.jacobians(xs, b.params), axis=2)  # (F, d, D)
+    U = np.swapaxes(np.linalg.cholesky(b.W), 1, 2)
+    if t.linear:
+        rhs = np.asarray(b.params["b"], dtype=np.float64)
+    else:
+        rhs = np.einsum("fdk,fk->fd", J, np.concatenate(xs, axis=1)) - t.residual(xs, b.params)
+    return U @ J, np.einsum("fij,fj->fi", U, rhs)
+
+
 class Covariances:
     """Marginal covariances of a graph's variables, stored per variable dimension.
 

@@ -118,6 +118,11 @@ class _Batch:
     ep: np.ndarray = None
 
 
+def _slots(eb: _Batch, padded: np.ndarray) -> np.ndarray:
+    """The values of a batch's slots side by side, (F, D_real), from padded per-variable values (V, Dv)."""
+    return np.concatenate([padded[eb.ids[:, p], :d] for p, d in enumerate(eb.dims)], axis=1)
+
+
 @dataclass
 class _Absorbed:
     """A linear factor that absorbed its leaf variable (see the module docstring)."""
@@ -598,7 +603,7 @@ class GBP:
         sHs = float(np.einsum("vi,vij,vj->", s, self.prior_lam, s))
         nonlin = []
         for eb in self.batches:
-            xf, sf = (np.concatenate([v[eb.ids[:, p], :d] for p, d in enumerate(eb.dims)], axis=1) for v in (x, s))
+            xf, sf = _slots(eb, x), _slots(eb, s)
             if eb.linear:
                 As = np.einsum("fij,fj->fi", eb.A, sf)
                 gs += float(np.einsum("fi,fi->", np.einsum("fij,fj->fi", eb.A, xf) - eb.c, As))
@@ -699,7 +704,7 @@ class GBP:
         x = np.where(self.active, padded, 0.0)
         total = float(0.5 * np.einsum("vi,vij,vj->", x, self.prior_lam, x) - np.einsum("vi,vi->", self.prior_eta, x))
         for eb in self.batches:
-            xf = np.concatenate([x[eb.ids[:, p], :d] for p, d in enumerate(eb.dims)], axis=1)
+            xf = _slots(eb, x)
             if eb.linear:
                 r = np.einsum("fij,fj->fi", eb.A, xf) - eb.c
                 total += 0.5 * float(np.einsum("fi,fi->", r, r))
@@ -720,7 +725,7 @@ class GBP:
         g = np.einsum("vij,vj->vi", self.prior_lam, x) - self.prior_eta
         s = np.einsum("vij,vj->vi", np.abs(self.prior_lam), np.abs(x)) + np.abs(self.prior_eta)
         for eb in self.batches:
-            xf = np.concatenate([x[eb.ids[:, p], :d] for p, d in enumerate(eb.dims)], axis=1)
+            xf = _slots(eb, x)
             r = np.einsum("fij,fj->fi", eb.A, xf) - eb.c
             size = np.einsum("fij,fj->fi", np.abs(eb.A), np.abs(xf)) + np.abs(eb.c)
             gf = np.einsum("fij,fi->fj", eb.A, r)

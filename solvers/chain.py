@@ -14,10 +14,15 @@ subtracts two numbers of size 1e12 to get one of size 1 and loses twelve digits;
 rows (entries 1e6 and 1) loses none of them (the condition number is squared in information form,
 not in square-root form). This is the square-root information smoother, written as BP:
 
-* forward message into z_{k+1}: QR of [[R^f_k, 0 | d^f_k], [F_k, G_k | c_k]] eliminating z_k; what
-  is left on z_{k+1}, combined with z_{k+1}'s unary, is R^f_{k+1} (the "filtered" belief);
-* backward message into z_k: the same from the right, with R^c_{k+1} = unary (+) backward message;
-* belief: QR of [[R^f_k | d^f_k], [R^b_k | d^b_k]]; means by back substitution.
+* forward message into z_{k+1}, and z_{k+1}'s filtered belief: QR of the stacked rows
+  [[R^f_k, 0 | d^f_k], [F_k, G_k | c_k], [0, R^u_{k+1} | d^u_{k+1}]] (filtered belief at k, the edge,
+  the unary at k + 1), z_k's columns first. The top n rows are the conditional p(z_k | z_{k+1}),
+  the next n the filtered belief R^f_{k+1}: one QR per edge;
+* backward: the belief of z_{k+1} combined with the conditional is the pairwise belief of
+  (z_k, z_{k+1}); QR with z_{k+1}'s columns first leaves z_k's belief (its marginal) below. This is
+  the forward message times the backward message of BP, computed without forming the backward
+  message itself (the square-root Rauch-Tung-Striebel smoother): one QR per edge instead of three;
+* means by back substitution of each belief.
 
 The kernel is batched over chains (C, T + 1, n); the loop over chains and steps is compiled. numba
 is a dependency because this loop is the engine's hot path: as NumPy it is a few dozen small calls
@@ -41,65 +46,78 @@ def _triangularise(M, r0, nrows, c0, c1):
     Reflections are applied to every column >= c0 (the right-hand side is the last column). After
     it, row r0 + j holds the j-th row of the triangular factor, and the rows below the first
     (c1 - c0) hold zeros in columns c0 .. c1-1: what is left of them involves later columns only.
+    A reflection touches only the rows with a nonzero in its column: stacked triangular factors
+    (the chain's messages and beliefs) are mostly zeros below the diagonal, and skipping them is
+    exact (a zero row is left as it is by every reflection).
     """
     ncols = M.shape[1]
     rend = r0 + nrows
+    live = np.empty(nrows, dtype=np.int64)  # rows below the pivot with a nonzero in the column
     for j in range(c1 - c0):
         col, row = c0 + j, r0 + j
         if row >= rend:
             break
+        m = 0
         s = 0.0
-        for i in range(row, rend):
-            s += M[i, col] * M[i, col]
-        if s == 0.0:
+        for i in range(row + 1, rend):
+            a = M[i, col]
+            if a != 0.0:
+                live[m] = i
+                m += 1
+                s += a * a
+        if m == 0:  # nothing below the pivot: this column is already triangular
             continue
         x0 = M[row, col]
+        s += x0 * x0
         nrm = np.sqrt(s)
         alpha = -nrm if x0 > 0 else nrm
         v0 = x0 - alpha
         vnorm2 = s - x0 * x0 + v0 * v0
-        if vnorm2 == 0.0:
-            continue
         for c in range(col + 1, ncols):
             dot = v0 * M[row, c]
-            for i in range(row + 1, rend):
-                dot += M[i, col] * M[i, c]
+            for t in range(m):
+                dot += M[live[t], col] * M[live[t], c]
+            if dot == 0.0:
+                continue
             f = 2.0 * dot / vnorm2
             M[row, c] -= f * v0
-            for i in range(row + 1, rend):
-                M[i, c] -= f * M[i, col]
+            for t in range(m):
+                M[live[t], c] -= f * M[live[t], col]
         M[row, col] = alpha
-        for i in range(row + 1, rend):
-            M[i, col] = 0.0
+        for t in range(m):
+            M[live[t], col] = 0.0
 
 
 @njit(cache=True)
-def _psd_sqrt(lam, eta, out, r0):
-    """Write a square-root form [R | d] of the PSD pair (lam, eta) into out[r0:r0+n], in place.
+def _psd_sqrt(lam, eta, out):
+    """Write a square-root form [R | d] of the PSD pair (lam, eta) into out[:n, :n + 1], in place.
 
-    Cholesky with a relative pivot test: a pivot below RTOL times its diagonal is a direction with
-    no information and gives a zero row (the limit of a vanishing prior).
+    Cholesky (upper, right-looking, in ``out`` itself) with a relative pivot test: a pivot below
+    RTOL times its diagonal is a direction with no information and gives a zero row (the limit of
+    a vanishing prior).
     """
     n = lam.shape[0]
-    A = lam.copy()
-    h = eta.copy()
+    for i in range(n):
+        for c in range(i):
+            out[i, c] = 0.0
+        for c in range(i, n):
+            out[i, c] = lam[i, c]
+        out[i, n] = eta[i]
     for p in range(n):
-        for c in range(out.shape[1]):
-            out[r0 + p, c] = 0.0
-    for p in range(n):
-        piv = A[p, p]
+        piv = out[p, p]
         if piv <= RTOL * max(lam[p, p], 1e-300):
+            for c in range(p, n + 1):
+                out[p, c] = 0.0
             continue
         r = np.sqrt(piv)
-        out[r0 + p, p] = r
-        for c in range(p + 1, n):
-            out[r0 + p, c] = A[p, c] / r
-        out[r0 + p, n] = h[p] / r
+        for c in range(p, n + 1):
+            out[p, c] /= r
         for a in range(p + 1, n):
-            la = A[a, p] / piv
-            h[a] -= la * h[p]
-            for b in range(p + 1, n):
-                A[a, b] -= la * A[p, b]
+            ra = out[p, a]
+            if ra != 0.0:
+                for b in range(a, n):
+                    out[a, b] -= ra * out[p, b]
+                out[a, n] -= ra * out[p, n]
 
 
 @njit(cache=True)
@@ -127,7 +145,7 @@ def _solve_upper(M, r0, n, out):
 
 @njit(cache=True)
 def chain_pass(ulam, ueta, rows):
-    """One exact forward-backward BP pass along every chain.
+    """One exact pass along every chain: forward messages, then the beliefs from the right end back.
 
     Parameters
     ----------
@@ -144,10 +162,9 @@ def chain_pass(ulam, ueta, rows):
         Belief means (0 where a coordinate is undetermined).
     bel : ndarray, shape (C, T + 1, n, n + 1)
         Square-root beliefs [R | d]: precision R^T R, information R^T d.
-    fwd : ndarray, shape (C, T + 1, n, n + 1)
-        [R | d] of unary (+) forward message at each node (the filtered belief).
-    right : ndarray, shape (C, T + 1, n, n + 1)
-        [R | d] of unary (+) backward message at each node (what node k sends to edge k - 1).
+    cond : ndarray, shape (C, T, n, 2 n + 1)
+        The conditionals p(z_k | z_{k+1}) = [R_kk R_k,k+1 | d] of the forward pass: with the belief of
+        z_{k+1} below them, the pairwise belief of (z_k, z_{k+1}) in square-root form.
     informed : ndarray of bool, shape (C, T + 1)
         False where the belief leaves a direction undetermined.
     """
@@ -155,60 +172,48 @@ def chain_pass(ulam, ueta, rows):
     T = T1 - 1
     p = rows.shape[2]
     w = n + 1
-    fwd = np.zeros((C, T1, n, w))
-    right = np.zeros((C, T1, n, w))
     bel = np.zeros((C, T1, n, w))
+    cond = np.zeros((C, max(T, 0), n, 2 * n + 1))
     mean = np.zeros((C, T1, n))
     informed = np.ones((C, T1), dtype=np.bool_)
-    bmsg = np.zeros((C, T1, p, w))  # backward message rows into each node (none into z_T)
-    edge = np.zeros((n + p, 2 * n + 1))
-    node = np.zeros((n + p, w))
+    edge = np.zeros((2 * n + p, 2 * n + 1))  # [filtered z_k | 0; the edge's rows; 0 | unary z_{k+1}]
+    back = np.zeros((2 * n, 2 * n + 1))  # [R_k,k+1 R_kk | d; belief z_{k+1} | 0]
+    fwd = np.zeros((n, w))  # the filtered belief of the current node: unary (+) forward message
+    usq = np.zeros((n, w))
     tmp = np.zeros(n)
-    usq = np.zeros((T1, n, w))
     for ch in range(C):  # the chains are independent (robots): one thread (a pool lost 50x under load)
-        # forward: filtered beliefs
-        for k in range(T1):  # each node's unary in square-root form, once
-            _psd_sqrt(ulam[ch, k], ueta[ch, k], usq[k], 0)
-        fwd[ch, 0] = usq[0]
+        _psd_sqrt(ulam[ch, 0], ueta[ch, 0], fwd)
         for k in range(T):
+            # eliminating z_k leaves the conditional on top and the message into z_{k+1} below it;
+            # with z_{k+1}'s unary stacked under them, the next columns give z_{k+1}'s filtered belief
             edge[:] = 0.0
-            edge[:n, :n] = fwd[ch, k, :, :n]
-            edge[:n, 2 * n] = fwd[ch, k, :, n]
-            edge[n:, :] = rows[ch, k]
-            _triangularise(edge, 0, n + p, 0, n)  # eliminate z_k
-            node[:] = 0.0
-            node[:p, :] = edge[n:, n:]  # the message's rows on z_{k+1}
-            node[p:p + n] = usq[k + 1]
-            _triangularise(node, 0, n + p, 0, n)
-            fwd[ch, k + 1] = node[:n]
-        # backward: the message from the right into each node, and unary (+) that message
-        right[ch, T] = usq[T]
+            edge[:n, :n] = fwd[:, :n]
+            edge[:n, 2 * n] = fwd[:, n]
+            edge[n:n + p, :] = rows[ch, k]
+            _psd_sqrt(ulam[ch, k + 1], ueta[ch, k + 1], usq)
+            edge[n + p:, n:2 * n] = usq[:, :n]
+            edge[n + p:, 2 * n] = usq[:, n]
+            _triangularise(edge, 0, 2 * n + p, 0, 2 * n)
+            cond[ch, k] = edge[:n]
+            fwd[:, :n] = edge[n:2 * n, n:2 * n]
+            fwd[:, n] = edge[n:2 * n, 2 * n]
+        bel[ch, T] = fwd
+        informed[ch, T] = _solve_upper(bel[ch, T], 0, n, tmp)
+        mean[ch, T] = tmp
         for k in range(T - 1, -1, -1):
-            edge[:] = 0.0
-            for r in range(p):  # columns reordered so that z_{k+1} comes first: [G | F | c]
-                for c in range(n):
-                    edge[r, c] = rows[ch, k, r, n + c]
-                    edge[r, n + c] = rows[ch, k, r, c]
-                edge[r, 2 * n] = rows[ch, k, r, 2 * n]
-            edge[p:p + n, :n] = right[ch, k + 1, :, :n]
-            edge[p:p + n, 2 * n] = right[ch, k + 1, :, n]
-            _triangularise(edge, 0, n + p, 0, n)  # eliminate z_{k+1}: rows n.. involve z_k only
-            bmsg[ch, k] = edge[n:n + p, n:]
-            node[:] = 0.0
-            node[:p, :] = bmsg[ch, k]
-            node[p:p + n] = usq[k]
-            _triangularise(node, 0, n + p, 0, n)
-            right[ch, k] = node[:n]
-        # beliefs: filtered (unary + forward message) (+) backward message
-        for k in range(T1):
-            node[:] = 0.0
-            node[:n] = fwd[ch, k]
-            node[n:n + p] = bmsg[ch, k]
-            _triangularise(node, 0, n + p, 0, n)
-            bel[ch, k] = node[:n]
-            informed[ch, k] = _solve_upper(node, 0, n, tmp)
+            # b(z_k, z_{k+1}) = p(z_k | z_{k+1}) b(z_{k+1}); eliminating z_{k+1} leaves b(z_k)
+            back[:] = 0.0
+            back[:n, :n] = cond[ch, k, :, n:2 * n]
+            back[:n, n:2 * n] = cond[ch, k, :, :n]
+            back[:n, 2 * n] = cond[ch, k, :, 2 * n]
+            back[n:, :n] = bel[ch, k + 1, :, :n]
+            back[n:, 2 * n] = bel[ch, k + 1, :, n]
+            _triangularise(back, 0, 2 * n, 0, 2 * n)
+            bel[ch, k, :, :n] = back[n:, n:2 * n]
+            bel[ch, k, :, n] = back[n:, 2 * n]
+            informed[ch, k] = _solve_upper(bel[ch, k], 0, n, tmp)
             mean[ch, k] = tmp
-    return mean, bel, fwd, right, informed
+    return mean, bel, cond, informed
 
 
 @njit(cache=True)
@@ -224,7 +229,7 @@ def psd_sqrt_batch(lam, eta):
     F, n = eta.shape
     out = np.zeros((F, n, n + 1))
     for f in range(F):
-        _psd_sqrt(lam[f], eta[f], out[f], 0)
+        _psd_sqrt(lam[f], eta[f], out[f])
     return out
 
 

@@ -502,7 +502,7 @@ class GBP:
     def _run_chains(self, ch: _Chains, ulam: np.ndarray, ueta: np.ndarray):
         """One exact pass over chain system ``ch`` with node unaries (C, T1, n, n), (C, T1, n)."""
         ch.out = chain_pass(ulam, ueta, ch.rows)
-        mean, bel, _, _, informed = ch.out
+        mean, bel, _, informed = ch.out
         C, T1, q = ch.vids.shape
         nv = ch.nv
         ids = ch.vids.reshape(-1)
@@ -782,22 +782,18 @@ class GBP:
         return 0.5 * (cov + np.swapaxes(cov, 1, 2))
 
     def _pair_cov(self, ch: _Chains, eb: _Batch) -> np.ndarray:
-        """Pairwise belief covariance of a chain factor's two slots, from the last pass: QR of
-        [filtered belief at k | 0; the edge's rows; 0 | unary (+) message from the right at k+1]."""
-        _, _, fwd, right, _ = ch.out
+        """Pairwise belief covariance of a chain factor's two slots, from the last pass: the
+        conditional p(z_k | z_{k+1}) above the belief of z_{k+1} is the pair's square-root belief,
+        [[R_kk, R_k,k+1], [0, R_{k+1}]], upper triangular; its covariance is R^-1 R^-T."""
+        _, bel, cond, _ = ch.out
         n, nv = ch.n, ch.nv
         pb = next(pl for pl in ch.place if pl[0] is eb)
         _, c, k, a, _, swap = pb
-        rows = ch.rows[c, k]  # (F, p, 2n + 1)
         F = c.size
-        M = np.zeros((F, 2 * n + rows.shape[1], 2 * n + 1))
-        M[:, :n, :n] = fwd[c, k][:, :, :n]
-        M[:, :n, -1] = fwd[c, k][:, :, n]
-        M[:, n:n + rows.shape[1]] = rows
-        M[:, n + rows.shape[1]:, n:2 * n] = right[c, k + 1][:, :, :n]
-        M[:, n + rows.shape[1]:, -1] = right[c, k + 1][:, :, n]
-        triangularise_batch(M, 2 * n)
-        Rinv = upper_inverse(M[:, :2 * n, :2 * n])
+        R = np.zeros((F, 2 * n, 2 * n))
+        R[:, :n] = cond[c, k][:, :, :2 * n]
+        R[:, n:, n:] = bel[c, k + 1][:, :, :n]
+        Rinv = upper_inverse(R)
         S = Rinv @ np.swapaxes(Rinv, 1, 2)
         lo = a[:, None] * nv + np.arange(nv)
         idx = np.concatenate([lo, n + lo], axis=1)  # robot a's block at k, then at k + 1

@@ -30,7 +30,7 @@ def test_chain_pass_gives_exact_means_and_marginals(n, p, T):
     ulam[:, 0] += np.eye(n)  # a prior at the start: the chain is determined
     ueta = rng.normal(size=(C, T + 1, n))
     rows = rng.normal(size=(C, T, p, 2 * n + 1))
-    mean, bel, _, _, informed = chain_pass(ulam, ueta, rows)
+    mean, bel, _, informed = chain_pass(ulam, ueta, rows)
     assert informed.all()
     for c in range(C):
         H, h = dense(ulam[c], ueta[c], rows[c])
@@ -48,7 +48,7 @@ def test_an_undetermined_direction_is_reported():
     ueta = np.ones((1, 2, 2))
     rows = np.zeros((1, 1, 1, 5))
     rows[0, 0, 0, [0, 2]] = [1.0, -1.0]  # z_0[0] - z_1[0] = 0
-    mean, _, _, _, informed = chain_pass(ulam, ueta, rows)
+    mean, _, _, informed = chain_pass(ulam, ueta, rows)
     assert not informed.any()
     assert np.allclose(mean[0, :, 0], 1.0)  # the determined coordinate is still right
 

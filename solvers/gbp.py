@@ -57,10 +57,18 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from unigbp_bench.graph import Covariances, Graph, Solution, whitened_rows
+from unigbp_bench.graph import Covariances, Graph, Solution, linearised_rows, whitened_rows
 from unigbp_bench.settings import GBPSettings
 from unigbp_bench.solvers.chain import chain_pass, psd_sqrt_batch, solve_upper_batch, triangularise_batch, upper_inverse
-from unigbp_bench.solvers.linalg import RTOL, add_at, eliminate, psd_solve
+from unigbp_bench.solvers.linalg import (
+    RTOL,
+    add_at,
+    add_normal_equations,
+    eliminate,
+    factor_gradient,
+    prior_gradient,
+    psd_solve,
+)
 
 CHAIN_SCHEDULES = ("sweep", "robots")
 
@@ -109,6 +117,7 @@ class _Batch:
     real: np.ndarray  # (D_real,) padded joint coordinates of the real ones
     perms: np.ndarray  # (k, D)
     others: np.ndarray  # (k, k - 1)
+    offs: np.ndarray  # (k + 1,) slot p's columns in the real coordinates: offs[p] .. offs[p + 1]
     chain: bool = False  # a pairwise factor between consecutive nodes of a robot's chain
     A: np.ndarray = None
     c: np.ndarray = None
@@ -202,11 +211,10 @@ class GBP:
         multi = []
         for bi, b in enumerate(graph.batches):
             t = b.template
-            if t.arity == 1 and t.linear:
-                A, c = whitened_rows(graph, b, x0)
+            if t.arity == 1 and t.linear:  # canonical form J^T W J, J^T W b straight away: no rows needed
+                J, rhs = linearised_rows(graph, b, x0)
                 d = t.dims[0]
-                add_at(self.unary_lam[:, :d, :d], b.var_ids[:, 0], np.swapaxes(A, 1, 2) @ A)
-                add_at(self.unary_eta[:, :d], b.var_ids[:, 0], np.einsum("fdk,fd->fk", A, c))
+                add_normal_equations(self.unary_lam[:, :d, :d], self.unary_eta[:, :d], b.var_ids[:, 0], J, b.W, rhs)
             else:
                 multi.append(bi)
         uses = np.bincount(np.concatenate([graph.batches[bi].var_ids.ravel() for bi in multi] or [[]]).astype(np.int64),
@@ -260,7 +268,8 @@ class GBP:
         others = np.array([[o for o in range(k) if o != j] for j in range(k)], dtype=np.int64)
         perms = np.array([np.concatenate([np.arange(o * Dv, (o + 1) * Dv) for o in [*others[j], j]])
                           for j in range(k)])
-        return _Batch(index, ids, slots, linear, dims, real, perms, others.reshape(k, k - 1))
+        offs = np.concatenate([[0], np.cumsum(dims)]).astype(np.int64)
+        return _Batch(index, ids, slots, linear, dims, real, perms, others.reshape(k, k - 1), offs)
 
     def _set_rows(self, eb: _Batch, A: np.ndarray, c: np.ndarray):
         """Store a batch's whitened rows and its joint in canonical form (real coordinates)."""
@@ -715,26 +724,22 @@ class GBP:
                 total += 0.5 * float(np.einsum("fi,fij,fj->", rho, b.W, rho))
         return total
 
+    def gradient(self, padded: np.ndarray):
+        """The gradient g of :meth:`energy` at padded values (V, Dv) (nonlinear factors at their
+        linearisation) and its size s, the same sums taken in absolute values: |Lambda||x| + |eta|
+        for the priors and |A|^T (|A||x| + |c|) for every batch. Zero outside ``active``."""
+        x = np.where(self.active, padded, 0.0)
+        g, s = np.empty_like(x), np.empty_like(x)
+        prior_gradient(self.prior_lam, self.prior_eta, x, g, s)
+        for eb in self.batches:
+            factor_gradient(eb.A, eb.c, eb.ids, eb.offs, x, g, s)
+        return np.where(self.active, g, 0.0), np.where(self.active, s, 0.0)
+
     def residual(self) -> float:
         """First-order optimality of the current means: max_i |g_i| / s_i over the coordinates the
-        messages determine, with g the gradient of the energy (nonlinear factors at their
-        linearisation) and s_i the same sum taken in absolute values, |Lambda||x| + |eta| for the
-        priors and |A|^T (|A||x| + |c|) for every batch (the componentwise backward error of the
-        normal equations: ~1e-16 at an exact answer in float64, whatever the precisions)."""
-        x = np.where(self.active, self.means, 0.0)
-        g = np.einsum("vij,vj->vi", self.prior_lam, x) - self.prior_eta
-        s = np.einsum("vij,vj->vi", np.abs(self.prior_lam), np.abs(x)) + np.abs(self.prior_eta)
-        for eb in self.batches:
-            xf = _slots(eb, x)
-            r = np.einsum("fij,fj->fi", eb.A, xf) - eb.c
-            size = np.einsum("fij,fj->fi", np.abs(eb.A), np.abs(xf)) + np.abs(eb.c)
-            gf = np.einsum("fij,fi->fj", eb.A, r)
-            sf = np.einsum("fij,fi->fj", np.abs(eb.A), size)
-            pos = 0
-            for p, d in enumerate(eb.dims):
-                add_at(g[:, :d], eb.ids[:, p], gf[:, pos:pos + d])
-                add_at(s[:, :d], eb.ids[:, p], sf[:, pos:pos + d])
-                pos += d
+        messages determine, with g and s from :meth:`gradient` (the componentwise backward error
+        of the normal equations: ~1e-16 at an exact answer in float64, whatever the precisions)."""
+        g, s = self.gradient(self.means)
         ratio = np.abs(g)[self.active] / np.maximum(s[self.active], np.finfo(float).tiny)
         return float(ratio.max()) if ratio.size else 0.0
 

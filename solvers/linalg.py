@@ -129,19 +129,119 @@ def _psd_solve(M, h, rtol):
 def add_at(target: np.ndarray, ids: np.ndarray, values: np.ndarray) -> None:
     """``target[ids] += values`` with repeated ids summed (the batched ``np.add.at``), in place.
 
-    Ids that are all distinct (one factor per variable in a batch, the usual case) are one fancy
-    assignment; otherwise one ``np.bincount`` per matrix entry (the loop is over the tiny trailing
-    dimensions, never over factors).
+    ``target`` (V, ...) may be a view (e.g. the top-left d x d block of padded precisions) and
+    ``values`` (F, ...) a broadcast; one compiled loop over the factors.
     """
     ids = np.asarray(ids, dtype=np.int64).ravel()
     if ids.size == 0:
         return
-    counts = np.bincount(ids, minlength=target.shape[0])
-    if counts.max() <= 1:
-        target[ids] += values
-        return
-    flat = np.asarray(values, dtype=np.float64).reshape(ids.size, -1)
-    out = np.empty((target.shape[0], flat.shape[1]))
-    for j in range(flat.shape[1]):
-        out[:, j] = np.bincount(ids, weights=flat[:, j], minlength=target.shape[0])
-    target += out.reshape(target.shape)
+    values = np.broadcast_to(values, (ids.size, *target.shape[1:]))
+    if target.ndim == 2:
+        _add_rows2(target, ids, values)
+    else:
+        _add_rows3(target, ids, values)
+
+
+@njit(cache=True)
+def _add_rows2(target, ids, values):
+    for f in range(ids.size):
+        for i in range(values.shape[1]):
+            target[ids[f], i] += values[f, i]
+
+
+@njit(cache=True)
+def _add_rows3(target, ids, values):
+    for f in range(ids.size):
+        for i in range(values.shape[1]):
+            for j in range(values.shape[2]):
+                target[ids[f], i, j] += values[f, i, j]
+
+
+@njit(cache=True)
+def add_normal_equations(lam, eta, ids, J, W, rhs):
+    """``lam[ids[f]] += J_f^T W_f J_f`` and ``eta[ids[f]] += J_f^T W_f rhs_f``, in place.
+
+    A unary factor 0.5 |J v - rhs|_W^2 in canonical form, added to its variable's prior. ``J``
+    (F, d, D), ``W`` (F, d, d) and ``rhs`` (F, d) may be broadcast views; ``lam`` (V, D, D) and
+    ``eta`` (V, D) views of padded arrays.
+    """
+    F, d, D = J.shape
+    WJ = np.empty((d, D))
+    Wr = np.empty(d)
+    for f in range(F):
+        v = ids[f]
+        for a in range(d):
+            acc = 0.0
+            for b in range(d):
+                acc += W[f, a, b] * rhs[f, b]
+            Wr[a] = acc
+            for j in range(D):
+                acc = 0.0
+                for b in range(d):
+                    acc += W[f, a, b] * J[f, b, j]
+                WJ[a, j] = acc
+        for i in range(D):
+            acc = 0.0
+            for a in range(d):
+                acc += J[f, a, i] * Wr[a]
+            eta[v, i] += acc
+            for j in range(D):
+                acc = 0.0
+                for a in range(d):
+                    acc += J[f, a, i] * WJ[a, j]
+                lam[v, i, j] += acc
+
+
+@njit(cache=True)
+def prior_gradient(lam, eta, x, g, s):
+    """The gradient of sum_v 0.5 x_v^T Lambda_v x_v - eta_v^T x_v and its size, written to g and s.
+
+    ``g = Lambda x - eta`` and ``s = |Lambda| |x| + |eta|`` per variable (V, D), in place.
+    """
+    V, D = eta.shape
+    for v in range(V):
+        for i in range(D):
+            gi = -eta[v, i]
+            si = abs(eta[v, i])
+            for j in range(D):
+                gi += lam[v, i, j] * x[v, j]
+                si += abs(lam[v, i, j]) * abs(x[v, j])
+            g[v, i] = gi
+            s[v, i] = si
+
+
+@njit(cache=True)
+def factor_gradient(A, c, ids, offs, x, g, s):
+    """Add the gradient of sum_f 0.5 |A_f x_f - c_f|^2 and its size to g and s (V, Dv), in place.
+
+    ``A`` (F, d, D) and ``c`` (F, d): whitened rows over the factor's slots side by side, slot p in
+    columns offs[p] .. offs[p + 1] of variable ``ids[f, p]``. Per factor, r = A_f x_f - c_f; slot p
+    receives its part of A_f^T r (the gradient) and of |A_f|^T (|A_f| |x_f| + |c_f|) (its size).
+    """
+    F, d, D = A.shape
+    k = ids.shape[1]
+    xf = np.empty(D)
+    r = np.empty(d)
+    size = np.empty(d)
+    for f in range(F):
+        for p in range(k):
+            for j in range(offs[p], offs[p + 1]):
+                xf[j] = x[ids[f, p], j - offs[p]]
+        for i in range(d):
+            ri = -c[f, i]
+            si = abs(c[f, i])
+            for j in range(D):
+                ri += A[f, i, j] * xf[j]
+                si += abs(A[f, i, j]) * abs(xf[j])
+            r[i] = ri
+            size[i] = si
+        for p in range(k):
+            v = ids[f, p]
+            for j in range(offs[p], offs[p + 1]):
+                gj = 0.0
+                sj = 0.0
+                for i in range(d):
+                    gj += A[f, i, j] * r[i]
+                    sj += abs(A[f, i, j]) * size[i]
+                g[v, j - offs[p]] += gj
+                s[v, j - offs[p]] += sj

@@ -290,11 +290,28 @@ class Graph:
         return total
 
 
+def linearised_rows(graph: Graph, b: FactorBatch, flat_values: np.ndarray):
+    """Batch ``b`` linearised at ``flat_values``: rho ~ J v - rhs, before whitening.
+
+    Returns ``J`` (F, d, D) (all slots side by side; a broadcast view for a constant Jacobian) and
+    ``rhs`` (F, d): ``b`` for a linear factor, ``J v0 - rho(v0)`` for a nonlinear one.
+    """
+    t = b.template
+    if isinstance(t, fac.LinearTemplate):  # constant Jacobians: no values needed
+        J = np.concatenate(t.J, axis=1)
+        return np.broadcast_to(J, (len(b), *J.shape)), np.asarray(b.params["b"], dtype=np.float64)
+    xs = [graph.gather(flat_values, b.var_ids[:, j]) for j in range(t.arity)]
+    J = np.concatenate(t.jacobians(xs, b.params), axis=2)  # (F, d, D)
+    if t.linear:
+        return J, np.asarray(b.params["b"], dtype=np.float64)
+    return J, np.einsum("fdk,fk->fd", J, np.concatenate(xs, axis=1)) - t.residual(xs, b.params)
+
+
 def whitened_rows(graph: Graph, b: FactorBatch, flat_values: np.ndarray):
     """Whitened rows of batch ``b`` linearised at ``flat_values``: rho ~ A v - c with W = U^T U.
 
-    Returns ``A`` (F, d, D) (all slots side by side) and ``c`` (F, d): ``A = U J``,
-    ``c = U (J v0 - rho(v0))`` (``U b`` for a linear factor).
+    Returns ``A`` (F, d, D) (all slots side by side) and ``c`` (F, d): ``A = U J``, ``c = U rhs``
+    with J and rhs from :func:`linearised_rows`.
     """
     t = b.template
     F = len(b)
@@ -303,13 +320,8 @@ def whitened_rows(graph: Graph, b: FactorBatch, flat_values: np.ndarray):
         U = np.linalg.cholesky(b.W[0]).T
         A = U @ np.concatenate(t.J, axis=1)
         return np.broadcast_to(A, (F, *A.shape)), np.asarray(b.params["b"], dtype=np.float64) @ U.T
-    xs = [graph.gather(flat_values, b.var_ids[:, j]) for j in range(t.arity)]
-    J = np.concatenate(t.jacobians(xs, b.params), axis=2)  # (F, d, D)
+    J, rhs = linearised_rows(graph, b, flat_values)
     U = np.swapaxes(np.linalg.cholesky(b.W), 1, 2)
-    if t.linear:
-        rhs = np.asarray(b.params["b"], dtype=np.float64)
-    else:
-        rhs = np.einsum("fdk,fk->fd", J, np.concatenate(xs, axis=1)) - t.residual(xs, b.params)
     return U @ J, np.einsum("fij,fj->fi", U, rhs)
 
 

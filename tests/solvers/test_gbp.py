@@ -273,6 +273,21 @@ def test_a_wrong_fixed_point_is_reported_unconverged_with_its_residual():
     assert good.converged and good.residual < 1e-10
 
 
+def test_the_gradient_is_the_energys_derivative():
+    """The compiled gradient against central differences of the energy (quadratic: exact up to rounding)."""
+    g = ub.compile_spec(random_spec(np.random.default_rng(4), robots=2, mode="planning", horizon=6))
+    e = GBP(g)
+    x = np.where(e.active, np.random.default_rng(1).normal(size=e.means.shape), 0.0)
+    grad, size = e.gradient(x)
+    fd = np.zeros_like(x)
+    for v, i in zip(*np.nonzero(e.active), strict=True):
+        step = np.zeros_like(x)
+        step[v, i] = 1e-3
+        fd[v, i] = (e.energy(x + step) - e.energy(x - step)) / 2e-3
+    assert np.abs(grad - fd).max() < 1e-6 * (1 + np.abs(fd).max())
+    assert np.all(size >= np.abs(grad) - 1e-12) and np.all(size[e.active] > 0)
+
+
 def test_the_residual_is_first_order_optimality():
     """At the exact MAP the residual is rounding-sized; moved off it by eps, it grows like eps."""
     g = ub.compile_spec(random_spec(np.random.default_rng(2), robots=2, mode="planning", horizon=10))

@@ -224,6 +224,25 @@ def triangularise_batch(M, n_elim):
 
 
 @njit(cache=True)
+def canonical_at(sq, ids, lam, eta):
+    """Write the canonical forms of square-root pairs [R | d] (F, n, n + 1), Lambda = R^T R and
+    eta = R^T d, into the top-left blocks of ``lam[ids[f]]`` (V, D, D) and ``eta[ids[f]]`` (V, D)."""
+    F, n = sq.shape[0], sq.shape[1]
+    for f in range(F):
+        v = ids[f]
+        for i in range(n):
+            acc = 0.0
+            for r in range(i + 1):
+                acc += sq[f, r, i] * sq[f, r, n]
+            eta[v, i] = acc
+            for j in range(n):
+                acc = 0.0
+                for r in range(min(i, j) + 1):
+                    acc += sq[f, r, i] * sq[f, r, j]
+                lam[v, i, j] = acc
+
+
+@njit(cache=True)
 def psd_sqrt_batch(lam, eta):
     """Square-root forms [R | d] (F, n, n + 1) of PSD pairs (lam (F, n, n), eta (F, n)); see ``_psd_sqrt``."""
     F, n = eta.shape

@@ -51,6 +51,7 @@ residual contradicts is reported unconverged, with the residual.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 
@@ -59,7 +60,14 @@ import scipy.sparse as sp
 
 from unigbp_bench.graph import Covariances, Graph, Solution, linearised_rows, whitened_rows
 from unigbp_bench.settings import GBPSettings
-from unigbp_bench.solvers.chain import chain_pass, psd_sqrt_batch, solve_upper_batch, triangularise_batch, upper_inverse
+from unigbp_bench.solvers.chain import (
+    canonical_at,
+    chain_pass,
+    psd_sqrt_batch,
+    solve_upper_batch,
+    triangularise_batch,
+    upper_inverse,
+)
 from unigbp_bench.solvers.linalg import (
     RTOL,
     add_at,
@@ -130,6 +138,24 @@ class _Batch:
 def _slots(eb: _Batch, padded: np.ndarray) -> np.ndarray:
     """The values of a batch's slots side by side, (F, D_real), from padded per-variable values (V, Dv)."""
     return np.concatenate([padded[eb.ids[:, p], :d] for p, d in enumerate(eb.dims)], axis=1)
+
+
+@functools.lru_cache(maxsize=64)
+def _slot_layout(dims: tuple, Dv: int):
+    """A batch's layout from its slot dimensions (a pure function of them, so computed once each).
+
+    ``real``: the padded joint coordinates (Dv per slot) of the real ones; ``perms``: per target
+    slot j, the padded coordinates with the other slots first and j last; ``others``: the other
+    slots of each slot; ``offs``: slot p's columns in the real coordinates, offs[p] .. offs[p + 1].
+    """
+    k = len(dims)
+    real = np.concatenate([j * Dv + np.arange(d) for j, d in enumerate(dims)])
+    others = np.array([[o for o in range(k) if o != j] for j in range(k)], dtype=np.int64).reshape(k, k - 1)
+    perms = np.array([np.concatenate([np.arange(o * Dv, (o + 1) * Dv) for o in [*others[j], j]]) for j in range(k)])
+    offs = np.concatenate([[0], np.cumsum(dims)]).astype(np.int64)
+    for a in (real, perms, others, offs):
+        a.flags.writeable = False
+    return real, perms, others, offs
 
 
 @dataclass
@@ -262,14 +288,8 @@ class GBP:
     # --- set-up helpers ------------------------------------------------------------------
     def _new_batch(self, index: int, ids: np.ndarray, dims: tuple, linear: bool, first_slot: int) -> _Batch:
         F, k = ids.shape
-        Dv = self.Dv
         slots = first_slot + np.arange(F * k).reshape(F, k)
-        real = np.concatenate([j * Dv + np.arange(d) for j, d in enumerate(dims)])
-        others = np.array([[o for o in range(k) if o != j] for j in range(k)], dtype=np.int64)
-        perms = np.array([np.concatenate([np.arange(o * Dv, (o + 1) * Dv) for o in [*others[j], j]])
-                          for j in range(k)])
-        offs = np.concatenate([[0], np.cumsum(dims)]).astype(np.int64)
-        return _Batch(index, ids, slots, linear, dims, real, perms, others.reshape(k, k - 1), offs)
+        return _Batch(index, ids, slots, linear, dims, *_slot_layout(dims, self.Dv))
 
     def _set_rows(self, eb: _Batch, A: np.ndarray, c: np.ndarray):
         """Store a batch's whitened rows and its joint in canonical form (real coordinates)."""
@@ -316,7 +336,9 @@ class GBP:
         rob, st = self.vrobot[free], self.vstep[free]
         order = np.lexsort((st, rob))
         free, rob, st = free[order], rob[order], st[order]
-        robots, counts = np.unique(rob, return_counts=True)
+        counts = np.bincount(rob)
+        robots = np.flatnonzero(counts)
+        counts = counts[robots]
         dims = self.vdim[free]
         if np.any(dims != dims[0]) or np.any(counts != counts[0]):
             return None
@@ -368,7 +390,7 @@ class GBP:
             C, T = ch.rows.shape[:2]
             flat = ch.rows.reshape(C * T, *ch.rows.shape[2:])  # a view
             edge = c * T + k
-            for av in np.unique(a):  # the sub-block of a stacked node (one value per robot chain)
+            for av in (np.unique(a) if ch.vids.shape[2] > 1 else (0,)):  # a stacked node's sub-block (robot)
                 sel = slice(None) if ch.vids.shape[2] == 1 else a == av
                 r0, c0 = first + av * d, av * nv
                 flat[edge[sel], r0:r0 + d, c0:c0 + nv] = A[sel, :, :nv]
@@ -518,10 +540,7 @@ class GBP:
         self.means[ids, :nv] = mean.reshape(-1, nv)
         self.informed[ids] = np.repeat(informed.reshape(-1), q)
         if q == 1:  # the per-robot beliefs, which the cross factors' messages read next
-            R, d = bel[..., :nv].reshape(-1, nv, nv), bel[..., nv].reshape(-1, nv)
-            Rt = np.swapaxes(R, 1, 2)
-            self.bel_lam[ids, :nv, :nv] = Rt @ R
-            self.bel_eta[ids, :nv] = np.einsum("fij,fj->fi", Rt, d)
+            canonical_at(bel.reshape(-1, nv, nv + 1), ids, self.bel_lam, self.bel_eta)
         # cluster: nothing in an iteration reads the per-robot marginals; _cluster_beliefs, once, at the end
 
     def _cluster_beliefs(self):

@@ -1,6 +1,7 @@
 """``unigbp-bench bench``: GBP and GTSAM side by side, in one process, as ratios.
 
-Every time is the median of several runs after a warm-up. GBP and GTSAM both start from the same
+Every time is the median of several runs after a warm-up; solvers compared in a ratio are timed in
+turn, round after round (a drifting machine slows both alike). GBP and GTSAM both start from the same
 graph IR: "build" is the solver's own set-up (the GBP engine's batched arrays; GTSAM's factors), the
 IR compile is timed once and reported apart. Targets are goals reported against, never asserted.
 """
@@ -53,20 +54,44 @@ def _dev(a, b) -> float:
     return float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
 
 
+def _paired_medians(fns: dict, repeats: int) -> dict:
+    """``{name: (median seconds, outputs of the timed runs)}``: one warm-up each, then ``repeats``
+    rounds that time every function once in turn, so that a machine whose speed drifts (a shared
+    VM) slows all of them alike and the ratios between them stay fair."""
+    for fn in fns.values():
+        fn()
+    times, outs = {name: [] for name in fns}, {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            outs[name].append(fn())
+            times[name].append(time.perf_counter() - t0)
+    return {name: (float(np.median(times[name])), outs[name]) for name in fns}
+
+
 def _compare(graph, schedules: dict, repeats: int, positions_only: bool = False) -> dict:
     """GBP with each schedule against GTSAM on one graph, in one process.
 
     ``schedules`` maps a schedule name to its keywords (tol, damping, ...). Every time is build + solve
-    (median). Ratios against GTSAM's build + optimize (``ratio``) and optimize alone
-    (``ratio_optimize``); the best schedule is the fastest that converged to GTSAM's answer (1e-5).
+    (median over paired rounds, see ``_paired_medians``); a schedule with ``repeat=False`` (a slow one)
+    is timed once, without a warm-up. Ratios against GTSAM's build + optimize (``ratio``) and optimize
+    alone (``ratio_optimize``); the best schedule is the fastest that converged to GTSAM's answer (1e-5).
     """
-    t_gt, ref = _median(lambda: solve_gtsam(graph, covariances=False), repeats)
-    t_opt = float(ref.phases["optimize"])
-    rows = {}
+    fns, once = {"gtsam": lambda: solve_gtsam(graph, covariances=False)}, {}
     for name, kw in schedules.items():
         kw = dict(kw)
-        again = kw.pop("repeat", True)  # slow schedules are timed once, without a warm-up
-        t, sol = _median(lambda kw=kw: _gbp(graph, **kw), repeats if again else 1, warmup=1 if again else 0)
+        (fns if kw.pop("repeat", True) else once)[name] = lambda kw=kw: _gbp(graph, **kw)
+    timed = _paired_medians(fns, repeats)
+    for name, fn in once.items():
+        t0 = time.perf_counter()
+        sol = fn()
+        timed[name] = (time.perf_counter() - t0, [sol])
+    t_gt, refs = timed.pop("gtsam")
+    ref, t_opt = refs[-1], float(np.median([r.phases["optimize"] for r in refs]))
+    rows = {}
+    for name, kw in schedules.items():
+        t, sols = timed[name]
+        sol = sols[-1]
         a, b = (sol.stack("x")[..., :2], ref.stack("x")[..., :2]) if positions_only else (sol.values, ref.values)
         rows[kw.get("schedule", name)] = {
             "seconds": t, "ratio": t / t_gt, "ratio_optimize": t / t_opt, "iterations": sol.iterations,

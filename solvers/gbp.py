@@ -74,6 +74,7 @@ from unigbp_bench.solvers.linalg import (
     add_normal_equations,
     eliminate,
     factor_gradient,
+    gershgorin_bound,
     prior_gradient,
     psd_solve,
 )
@@ -214,18 +215,16 @@ class GBP:
         self.nonlinear = any(not b.template.linear for b in graph.batches)
         for b in graph.batches:
             W = b.W[:1] if b.W.strides[0] == 0 else b.W  # one matrix broadcast to the batch: check it once
-            bound = float(np.max(np.sum(np.abs(W), axis=2))) if len(b) else 0.0  # Gershgorin: >= max eigenvalue
+            bound = gershgorin_bound(W) if len(b) else 0.0  # >= the largest eigenvalue
             stiff = float(np.max(np.linalg.eigvalsh(W))) if bound > MAX_PRECISION else bound
             if stiff > MAX_PRECISION * (1 + 1e-9):
                 raise GBPDivergence(0, f"factor '{b.name}' has precision {stiff:.3g} > {MAX_PRECISION:g}, beyond the "
                                     "range float64 message passing is checked for",
                                     "sigmas >= 1e-6; exact constraints belong to GTSAM (--hard-dynamics)")
         V = graph.n_variables
-        self.vdim = np.asarray(graph.dim, dtype=np.int64)
+        self.vrobot, self.vstep, self.vdim = graph.arrays
         self.Dv = Dv = int(self.vdim.max()) if V else 1
         self.offsets = graph.offsets
-        self.vstep = np.asarray(graph.step, dtype=np.int64)
-        self.vrobot = np.asarray(graph.robot, dtype=np.int64)
 
         pad = np.arange(Dv)[None, :] >= self.vdim[:, None]  # (V, Dv)
         self.real = ~pad

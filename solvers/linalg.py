@@ -158,6 +158,19 @@ def _add_rows3(target, ids, values):
 
 
 @njit(cache=True)
+def gershgorin_bound(W) -> float:
+    """max over the batch and rows of sum_j |W[f, i, j]|: at least the largest eigenvalue of any W[f]."""
+    out = 0.0
+    for f in range(W.shape[0]):
+        for i in range(W.shape[1]):
+            acc = 0.0
+            for j in range(W.shape[2]):
+                acc += abs(W[f, i, j])
+            out = max(out, acc)
+    return out
+
+
+@njit(cache=True)
 def add_normal_equations(lam, eta, ids, J, W, rhs):
     """``lam[ids[f]] += J_f^T W_f J_f`` and ``eta[ids[f]] += J_f^T W_f rhs_f``, in place.
 

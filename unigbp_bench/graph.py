@@ -121,6 +121,7 @@ class Graph:
     _index: dict = field(default_factory=dict)
     _offsets: np.ndarray | None = field(default=None, repr=False)
     _init: np.ndarray | None = field(default=None, repr=False)
+    _arrays: tuple | None = field(default=None, repr=False)
 
     @property
     def spec(self) -> Spec | None:
@@ -152,7 +153,7 @@ class Graph:
             raise ValueError(f"variable {key} exists already")
         vid = len(self.dim)
         self._index[key] = vid
-        self._offsets = self._init = None
+        self._offsets = self._init = self._arrays = None
         self.robot.append(robot)
         self.kind.append(kind)
         self.step.append(step)
@@ -195,6 +196,16 @@ class Graph:
             o.setflags(write=False)
             self._offsets = o
         return self._offsets
+
+    @property
+    def arrays(self) -> tuple:
+        """(robot, step, dim) as read-only int64 arrays of shape (V,) (computed once)."""
+        if self._arrays is None or len(self._arrays[0]) != len(self.dim):
+            a = tuple(np.asarray(v, dtype=np.int64) for v in (self.robot, self.step, self.dim))
+            for v in a:
+                v.setflags(write=False)
+            self._arrays = a
+        return self._arrays
 
     @property
     def init(self) -> np.ndarray:

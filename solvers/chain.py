@@ -217,6 +217,32 @@ def chain_pass(ulam, ueta, rows):
 
 
 @njit(cache=True)
+def conditional_means(R, d, ids, offs, means, out_ids):
+    """Means of variables from their conditionals R_ll z + H rest ~ d, written to means[out_ids[f], :dl].
+
+    ``R`` (F, dl, dl + D) is [R_ll | H] with R_ll upper triangular, ``d`` (F, dl); the rest are the
+    variables ``ids[f, p]`` (their means read from ``means`` (V, Dv)), slot p in columns
+    dl + offs[p] .. dl + offs[p + 1] of H. z = R_ll^-1 (d - H mu_rest); undetermined coordinates get 0.
+    """
+    F, dl = d.shape
+    M = np.empty((dl, dl + 1))
+    z = np.empty(dl)
+    for f in range(F):
+        for i in range(dl):
+            acc = d[f, i]
+            for p in range(ids.shape[1]):
+                v = ids[f, p]
+                for j in range(offs[p], offs[p + 1]):
+                    acc -= R[f, i, dl + j] * means[v, j - offs[p]]
+            for c in range(dl):
+                M[i, c] = R[f, i, c]
+            M[i, dl] = acc
+        _solve_upper(M, 0, dl, z)
+        for i in range(dl):
+            means[out_ids[f], i] = z[i]
+
+
+@njit(cache=True)
 def triangularise_batch(M, n_elim):
     """Householder-triangularise the first ``n_elim`` columns of every M[f] (F, rows, cols), in place."""
     for f in range(M.shape[0]):
@@ -263,16 +289,3 @@ def upper_inverse(R: np.ndarray) -> np.ndarray:
     ok = diag > RTOL * np.maximum(diag.max(axis=-1, keepdims=True), 1e-300)
     Rs = np.where(ok[..., :, None], R, 0.0) + np.where(ok, 0.0, 1.0)[..., :, None] * np.eye(n)
     return np.linalg.solve(Rs, np.broadcast_to(np.eye(n), R.shape))
-
-
-@njit(cache=True)
-def solve_upper_batch(R, b):
-    """x with R[f] x[f] = b[f] for a batch of upper-triangular R (F, n, n); zero pivots give 0."""
-    F, n = b.shape
-    x = np.zeros((F, n))
-    M = np.zeros((n, n + 1))
-    for f in range(F):
-        M[:, :n] = R[f]
-        M[:, n] = b[f]
-        _solve_upper(M, 0, n, x[f])
-    return x

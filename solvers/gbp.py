@@ -63,8 +63,8 @@ from unigbp_bench.settings import GBPSettings
 from unigbp_bench.solvers.chain import (
     canonical_at,
     chain_pass,
+    conditional_means,
     psd_sqrt_batch,
-    solve_upper_batch,
     triangularise_batch,
     upper_inverse,
 )
@@ -168,8 +168,14 @@ class _Absorbed:
     keep: list  # the other slots
     A: np.ndarray  # (F, d, D_all) whitened rows in the batch's slot order (a broadcast view when shared)
     c: np.ndarray  # (F, d) their right-hand side
+    dl: int  # the leaf's dimension
+    leaf_ids: np.ndarray  # (F,)
+    keep_ids: np.ndarray  # (F, k - 1)
+    cols: np.ndarray  # the columns of A in the order leaf, then kept slots
+    keep_offs: np.ndarray  # (k,) kept slot p's columns in H: keep_offs[p] .. keep_offs[p + 1]
     batch: _Batch | None = None  # the message-passing batch on the kept slots (None: it became a prior)
-    cond: np.ndarray = None  # (F, d_leaf, d_leaf + D_keep + 1): the leaf's conditional [R_ll | H | d]
+    cond_R: np.ndarray = None  # (F, d_leaf, d_leaf + D_keep): [R_ll | H] of the leaf's conditional
+    cond_d: np.ndarray = None  # (F, d_leaf): its right-hand side d, R_ll leaf + H rest ~ d
 
 
 @dataclass
@@ -255,7 +261,11 @@ class GBP:
             if leaf is not None:
                 A, c = whitened_rows(graph, b, x0)
                 keep = [j for j in range(t.arity) if j != leaf]
-                ab = _Absorbed(bi, leaf, keep, A, c)
+                offs = np.concatenate([[0], np.cumsum(t.dims)])
+                cols = np.concatenate([np.arange(offs[j], offs[j + 1]) for j in [leaf, *keep]])
+                keep_offs = np.concatenate([[0], np.cumsum([t.dims[j] for j in keep])]).astype(np.int64)
+                ab = _Absorbed(bi, leaf, keep, A, c, t.dims[leaf], b.var_ids[:, leaf], b.var_ids[:, keep], cols,
+                               keep_offs)
                 self.is_leaf[b.var_ids[:, leaf]] = True
                 self.absorbed.append(ab)
                 if len(ab.keep) == 1:
@@ -425,13 +435,11 @@ class GBP:
         for ab in self.absorbed:
             b = self.graph.batches[ab.index]
             dims = b.template.dims
-            offs = np.concatenate([[0], np.cumsum(dims)])
-            cols = np.concatenate([np.arange(offs[j], offs[j + 1]) for j in [ab.leaf, *ab.keep]])
-            leaf_ids, dl = b.var_ids[:, ab.leaf], dims[ab.leaf]
+            cols, dl = ab.cols, ab.dl
             F, d = ab.c.shape
             na = cols.size
-            lam = np.ascontiguousarray(self.unary_lam[leaf_ids, :dl, :dl])
-            sq = psd_sqrt_batch(lam, np.ascontiguousarray(self.unary_eta[leaf_ids, :dl]))
+            lam = np.ascontiguousarray(self.unary_lam[ab.leaf_ids, :dl, :dl])
+            sq = psd_sqrt_batch(lam, np.ascontiguousarray(self.unary_eta[ab.leaf_ids, :dl]))
             rhs = np.concatenate([ab.c, sq[:, :, dl]], axis=1)  # (F, d + dl)
             if ab.A.strides[0] == 0 and np.all(lam == lam[:1]):
                 # one Jacobian and one leaf precision for the whole batch: triangularise [A | I] once,
@@ -443,7 +451,7 @@ class GBP:
                 triangularise_batch(M, dl)
                 t = rhs @ M[0, :, na:].T
                 R_top, R_red = M[0, :dl, :na], M[0, dl:, dl:na]
-                ab.cond = np.concatenate([np.broadcast_to(R_top, (F, *R_top.shape)), t[:, :dl, None]], axis=2)
+                ab.cond_R, ab.cond_d = np.broadcast_to(R_top, (F, *R_top.shape)), t[:, :dl]
                 A, c = np.broadcast_to(R_red, (F, *R_red.shape)), t[:, dl:]
             else:
                 M = np.zeros((F, d + dl, na + 1))
@@ -451,7 +459,7 @@ class GBP:
                 M[:, d:, :dl] = sq[:, :, :dl]
                 M[:, :, -1] = rhs
                 triangularise_batch(M, dl)
-                ab.cond = M[:, :dl].copy()
+                ab.cond_R, ab.cond_d = M[:, :dl, :-1].copy(), M[:, :dl, -1].copy()
                 A, c = np.ascontiguousarray(M[:, dl:, dl:-1]), np.ascontiguousarray(M[:, dl:, -1])
             if ab.batch is None:
                 j = ab.keep[0]
@@ -763,19 +771,13 @@ class GBP:
 
     def _recover_leaves(self, covariances: bool = False):
         """Leaf beliefs from their factor: b(leaf, rest) = p(leaf | rest) b(rest), with the
-        conditional [R_ll | H | d] of the absorption: mean R_ll^-1 (d - H mu_rest), covariance
+        conditional R_ll leaf + H rest ~ d of the absorption: mean R_ll^-1 (d - H mu_rest), covariance
         R_ll^-1 (I + H Sigma_rest H^T) R_ll^-T. Returns {leaf id: covariance} when asked."""
         out = {}
         for ab in self.absorbed:
-            b = self.graph.batches[ab.index]
-            dims = b.template.dims
-            dl = dims[ab.leaf]
-            keep_ids = b.var_ids[:, ab.keep]
-            mu_rest = np.concatenate([self.means[keep_ids[:, p], :dims[j]] for p, j in enumerate(ab.keep)], axis=1)
-            Rll, H, d = ab.cond[:, :, :dl], ab.cond[:, :, dl:-1], ab.cond[:, :, -1]
-            leaf = b.var_ids[:, ab.leaf]
-            self.means[leaf, :dl] = solve_upper_batch(np.ascontiguousarray(Rll),
-                                                      d - np.einsum("fij,fj->fi", H, mu_rest))
+            conditional_means(ab.cond_R, ab.cond_d, ab.keep_ids, ab.keep_offs, self.means, ab.leaf_ids)
+            dl, keep_ids, leaf = ab.dl, ab.keep_ids, ab.leaf_ids
+            Rll, H = ab.cond_R[:, :, :dl], ab.cond_R[:, :, dl:]
             if covariances:
                 Rinv = upper_inverse(Rll)
                 S = self._joint_cov(keep_ids, ab)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from unigbp_bench.solvers.chain import chain_pass, psd_sqrt_batch, solve_upper_batch, triangularise_batch
+from unigbp_bench.solvers.chain import chain_pass, conditional_means, psd_sqrt_batch, triangularise_batch
 
 
 def dense(ulam, ueta, rows):
@@ -67,5 +67,13 @@ def test_square_root_helpers():
     R, d = sq[:, :, :3], sq[:, :, 3]
     assert np.allclose(np.swapaxes(R, 1, 2) @ R, lam, atol=1e-12)
     assert np.allclose(np.einsum("fji,fj->fi", R, d), eta, atol=1e-12)
-    x = solve_upper_batch(np.ascontiguousarray(R), d)
-    assert np.allclose(x, np.linalg.solve(lam, eta[..., None])[..., 0], atol=1e-9)
+    # conditionals R z + H rest = d: z from the rest's means, against a dense solve
+    H = rng.normal(size=(4, 3, 5))
+    means = rng.normal(size=(7, 3))
+    means_before = means.copy()
+    ids = np.array([[2, 4], [3, 2], [2, 2], [4, 3]])  # the rest: not among the outputs
+    offs = np.array([0, 3, 5])
+    conditional_means(np.concatenate([R, H], axis=2), d, ids, offs, means, np.array([0, 1, 5, 6]))
+    for f, out in enumerate([0, 1, 5, 6]):
+        rest = np.concatenate([means_before[ids[f, 0]], means_before[ids[f, 1], :2]])
+        assert np.allclose(means[out], np.linalg.solve(R[f], d[f] - H[f] @ rest), atol=1e-9)

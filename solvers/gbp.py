@@ -72,8 +72,8 @@ from unigbp_bench.solvers.linalg import (
     RTOL,
     add_at,
     add_normal_equations,
-    eliminate,
     factor_gradient,
+    factor_messages,
     gershgorin_bound,
     prior_gradient,
     psd_solve,
@@ -505,29 +505,11 @@ class GBP:
         self.bel_eta = self.prior_eta + inc @ self.msg_eta
 
     def _messages(self, eb: _Batch, sel=slice(None)):
-        """New messages of the factors ``sel`` of a batch to all their slots (damped)."""
+        """New messages of the factors ``sel`` of a batch to all their slots (damped; compiled:
+        :func:`~unigbp_bench.solvers.linalg.factor_messages`)."""
         Lp, ep = self._padded(eb)
-        ids, slots = eb.ids[sel], eb.slots[sel]
-        old_eta, old_lam = self.msg_eta[slots], self.msg_lam[slots]  # (F, k, Dv[, Dv])
-        inc_eta = self.bel_eta[ids] - old_eta
-        inc_lam = self.bel_lam[ids] - old_lam
-        M = Lp[sel].copy()  # (F, k, D, D)
-        h = ep[sel].copy()
-        F, k, D = h.shape
-        Dv = self.Dv
-        for p in range(k - 1):  # the incoming messages of the other slots, on the diagonal
-            o = eb.others[:, p]
-            M[:, :, p * Dv:(p + 1) * Dv, p * Dv:(p + 1) * Dv] += inc_lam[:, o]
-            h[:, :, p * Dv:(p + 1) * Dv] += inc_eta[:, o]
-        S, s = eliminate(M.reshape(F * k, D, D), h.reshape(F * k, D), (k - 1) * Dv, self.rtol)
-        new_lam = S.reshape(F, k, Dv, Dv)
-        new_eta = s.reshape(F, k, Dv)
-        beta = self.settings.damping
-        if beta:
-            new_eta = (1 - beta) * new_eta + beta * old_eta
-            new_lam = (1 - beta) * new_lam + beta * old_lam
-        self.msg_eta[slots] = new_eta
-        self.msg_lam[slots] = new_lam
+        factor_messages(Lp[sel], ep[sel], eb.ids[sel], eb.slots[sel], eb.others, self.bel_lam, self.bel_eta,
+                        self.msg_lam, self.msg_eta, float(self.settings.damping), self.rtol)
         self._messages_sent = True
 
     def iterate_flood(self):

@@ -19,54 +19,71 @@ from numba import njit
 RTOL = 1e-12
 
 
-def eliminate(M: np.ndarray, h: np.ndarray, n_elim: int, rtol: float = RTOL):
-    """Marginalise the first ``n_elim`` coordinates of canonical Gaussians.
+@njit(cache=True)
+def _eliminate(A, n_elim, rtol, diag):
+    """Marginalise the first ``n_elim`` coordinates of [M | h] = A (D, D + 1), in place.
 
-    Parameters
-    ----------
-    M : ndarray, shape (F, D, D)
-        Precisions (symmetric PSD).
-    h : ndarray, shape (F, D)
-        Information vectors.
-    n_elim : int
-        How many leading coordinates to eliminate.
-
-    Returns
-    -------
-    S : ndarray, shape (F, D - n_elim, D - n_elim)
-        The Schur complement M_kk - M_ke M_ee^+ M_ek (symmetrised).
-    s : ndarray, shape (F, D - n_elim)
-        h_k - M_ke M_ee^+ h_e.
+    Afterwards A[n_elim:, n_elim:D] is the Schur complement M_kk - M_ke M_ee^+ M_ek (upper and
+    lower parts both updated) and A[n_elim:, D] is h_k - M_ke M_ee^+ h_e. A pivot not above
+    ``rtol`` times its original diagonal ``diag[p]`` is no information: skipped (pseudo-inverse).
     """
-    return _eliminate(np.ascontiguousarray(M, dtype=np.float64), np.ascontiguousarray(h, dtype=np.float64),
-                      int(n_elim), float(rtol))
+    D = A.shape[0]
+    for p in range(n_elim):
+        piv = A[p, p]
+        if not piv > rtol * diag[p]:
+            continue  # no information along this coordinate: its column is zero too (PSD)
+        inv = 1.0 / piv
+        for i in range(p + 1, D):
+            c = A[i, p] * inv
+            if c != 0.0:
+                for j in range(p + 1, D + 1):
+                    A[i, j] -= c * A[p, j]
 
 
 @njit(cache=True)
-def _eliminate(M, h, n_elim, rtol):
-    F, D, _ = M.shape
-    K = D - n_elim
-    S = np.empty((F, K, K))
-    s = np.empty((F, K))
-    A = np.empty((D, D + 1))  # [M | h]: one rank-1 update per pivot updates both
+def factor_messages(Lp, ep, ids, slots, others, bel_lam, bel_eta, msg_lam, msg_eta, beta, rtol):
+    """Every factor's new messages to each of its slots, damped, written into ``msg_lam``/``msg_eta``.
+
+    For factor f and target slot j: its joint ``Lp[f, j]`` (D, D), ``ep[f, j]`` (D,), padded to Dv
+    per slot and ordered with the other slots first and j last, plus the variable-to-factor
+    messages of the other slots o (belief minus the factor's last message to o) on their diagonal
+    blocks; the first (k - 1) Dv coordinates marginalised out leave the message to j (symmetrised).
+    All k messages of a factor are computed from its old ones before any is replaced, and new =
+    (1 - beta) new + beta old. ``ids``, ``slots`` (F, k): variables and message rows; ``others``
+    (k, k - 1); ``bel_*`` (V, Dv[, Dv]); ``msg_*`` (S, Dv[, Dv]).
+    """
+    F, k, D = ep.shape
+    Dv = bel_eta.shape[1]
+    n = (k - 1) * Dv
+    A = np.empty((D, D + 1))
+    diag = np.empty(D)
+    new_lam = np.empty((k, Dv, Dv))
+    new_eta = np.empty((k, Dv))
     for f in range(F):
-        A[:, :D] = M[f]
-        A[:, D] = h[f]
-        for p in range(n_elim):
-            piv = A[p, p]
-            if not piv > rtol * M[f, p, p]:
-                continue  # no information along this coordinate: its column is zero too (PSD)
-            inv = 1.0 / piv
-            for i in range(p + 1, D):
-                c = A[i, p] * inv
-                if c != 0.0:
-                    for j in range(p + 1, D + 1):
-                        A[i, j] -= c * A[p, j]
-        for i in range(K):
-            s[f, i] = A[n_elim + i, D]
-            for j in range(K):
-                S[f, i, j] = 0.5 * (A[n_elim + i, n_elim + j] + A[n_elim + j, n_elim + i])
-    return S, s
+        for j in range(k):
+            for a in range(D):
+                for b in range(D):
+                    A[a, b] = Lp[f, j, a, b]
+                A[a, D] = ep[f, j, a]
+            for p in range(k - 1):
+                v, sl = ids[f, others[j, p]], slots[f, others[j, p]]
+                for a in range(Dv):
+                    A[p * Dv + a, D] += bel_eta[v, a] - msg_eta[sl, a]
+                    for b in range(Dv):
+                        A[p * Dv + a, p * Dv + b] += bel_lam[v, a, b] - msg_lam[sl, a, b]
+            for a in range(D):
+                diag[a] = A[a, a]
+            _eliminate(A, n, rtol, diag)
+            for a in range(Dv):
+                new_eta[j, a] = A[n + a, D]
+                for b in range(Dv):
+                    new_lam[j, a, b] = 0.5 * (A[n + a, n + b] + A[n + b, n + a])
+        for j in range(k):
+            sl = slots[f, j]
+            for a in range(Dv):
+                msg_eta[sl, a] = (1.0 - beta) * new_eta[j, a] + beta * msg_eta[sl, a]
+                for b in range(Dv):
+                    msg_lam[sl, a, b] = (1.0 - beta) * new_lam[j, a, b] + beta * msg_lam[sl, a, b]
 
 
 def psd_solve(M: np.ndarray, h: np.ndarray, rtol: float = RTOL):

@@ -1,4 +1,5 @@
-"""Batched symmetric eliminations for Gaussian messages in canonical form (eta, Lambda).
+"""Batched kernels on factors in canonical form (eta, Lambda): flooding's messages, the gradient
+of the energy (the convergence verdict), unary factors' normal equations, scatter-adds.
 
 Everything here is batched over a leading dimension F and compiled (numba): the loops over the
 batch and the tiny matrix dimension run in machine code, one implementation per kernel. Pivots are

@@ -204,13 +204,13 @@ def solve_gtsam(graph: Graph, settings: GTSAMSettings | None = None, *, covarian
         marg = (lambda: gtsam.Marginals(nfg, vals)) if covariances else None
     cov = None
     if marg is not None:
-        try:
+        try:  # GTSAM's elimination of the marginals can refuse (IndeterminantLinearSystem) in either call
             m = marg()
+            cov = Covariances.from_list([np.array(m.marginalCovariance(v)) for v in range(graph.n_variables)])
         except RuntimeError as e:
             first = " ".join(str(e).split())[:160]
             raise SolverError(f"GTSAM could not compute the marginal covariances ({first}); solve without "
                               "covariances, or with GBP") from None
-        cov = Covariances.from_list([np.array(m.marginalCovariance(v)) for v in range(graph.n_variables)])
     t_end = time.perf_counter()
     return Solution(graph=graph, values=values, cov=cov, iterations=iterations, converged=converged,
                     final_change=change, seconds=t_end - t0,

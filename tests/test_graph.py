@@ -43,6 +43,9 @@ def test_add_batch_checks_dimensions_and_broadcasts_w():
         g.add_batch(diff, [[ids[0], 4]], np.eye(2), b=np.zeros((1, 2)))
     g.add_batch(diff, np.zeros((0, 2), int), np.eye(2), b=np.zeros((0, 2)))
     assert len(g.batches) == 2, "an empty batch is not added"
+    with pytest.raises(ValueError, match="factor 1 lists one variable twice"):
+        g.add_batch(diff, [[ids[0], ids[1]], [ids[2], ids[2]]], np.eye(2), b=np.zeros((2, 2)))
+    assert len(g.batches) == 2
 
 
 def test_gather_and_block():

@@ -168,6 +168,11 @@ class Graph:
         if np.any(dims != np.asarray(template.dims)):
             raise ValueError(f"{template.name}: variable dimensions {dims[0]} do not match the "
                              f"template's {template.dims}")
+        ids = np.sort(batch.var_ids, axis=1)
+        twice = np.flatnonzero(np.any(ids[:, 1:] == ids[:, :-1], axis=1))
+        if twice.size:  # every backend and the dense reference assume distinct slots
+            raise ValueError(f"{template.name}: factor {int(twice[0])} lists one variable twice "
+                             f"({batch.var_ids[twice[0]].tolist()}); write it as a factor with one slot for it")
         if len(batch):
             self.batches.append(batch)
         return batch

@@ -77,3 +77,62 @@ def test_square_root_helpers():
     for f, out in enumerate([0, 1, 5, 6]):
         rest = np.concatenate([means_before[ids[f, 0]], means_before[ids[f, 1], :2]])
         assert np.allclose(means[out], np.linalg.solve(R[f], d[f] - H[f] @ rest), atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_random_stiff_chains_with_zero_rows_against_dense(seed):
+    """Random determined chains, n = 1..4, T = 0..6, C = 1..3: rank-deficient unaries (a full prior on
+    node 0 only), whole edge rows zero, rows scaled by 1e6 (precision 1e12) next to rows scaled by
+    1e-2. Means: componentwise backward error of the dense normal equations at rounding level;
+    marginals and pairwise (conditional above belief) covariances against the dense inverse."""
+    rng = np.random.default_rng(100 + seed)
+    for _ in range(25):
+        n, p, T, C = int(rng.integers(1, 5)), int(rng.integers(1, 6)), int(rng.integers(0, 7)), int(rng.integers(1, 4))
+        A = rng.normal(size=(C, T + 1, n, n))
+        A[..., rng.integers(0, n + 1):] = 0.0
+        ulam = A @ np.swapaxes(A, -1, -2)
+        ulam[:, 0] += np.eye(n) * 10 ** rng.uniform(-4, 4)
+        ueta = np.einsum("ctij,ctj->cti", ulam, rng.normal(size=(C, T + 1, n)))  # eta in the range of Lambda
+        rows = rng.normal(size=(C, T, p, 2 * n + 1))
+        rows[rng.random((C, T, p)) < 0.3] = 0.0
+        rows[rng.random((C, T, p)) < 0.3] *= 1e6
+        rows[rng.random((C, T, p)) < 0.3] *= 1e-2
+        mean, bel, cond, informed = chain_pass(ulam, ueta, rows)
+        assert mean.shape == (C, T + 1, n) and cond.shape == (C, T, n, 2 * n + 1)
+        for c in range(C):
+            H, h = dense(ulam[c], ueta[c], rows[c])
+            ev = np.linalg.eigvalsh(H)
+            if ev.min() <= 1e-9 * ev.max():
+                continue  # undetermined: see test_attack_failures
+            assert informed[c].all()
+            z = mean[c].ravel()
+            berr = np.abs(H @ z - h) / (np.abs(H) @ np.abs(z) + np.abs(h))
+            assert berr.max() < 1e-13
+            if np.linalg.cond(H) > 1e8:
+                continue  # the dense inverse itself is not a reference there
+            S = np.linalg.inv(H)
+            for k in range(T + 1):
+                R = bel[c, k, :, :n]
+                blk = S[k * n:(k + 1) * n, k * n:(k + 1) * n]
+                assert np.allclose(np.linalg.inv(R.T @ R), blk, rtol=1e-7, atol=1e-9 * np.abs(blk).max())
+            for k in range(T):  # [[R_kk, R_k,k+1], [0, R_k+1]]: the pair's square-root belief
+                Rp = np.zeros((2 * n, 2 * n))
+                Rp[:n] = cond[c, k, :, :2 * n]
+                Rp[n:, n:] = bel[c, k + 1, :, :n]
+                blk = S[k * n:(k + 2) * n, k * n:(k + 2) * n]
+                Ri = np.linalg.inv(Rp)
+                assert np.allclose(Ri @ Ri.T, blk, rtol=1e-7, atol=1e-9 * np.abs(blk).max())
+
+
+def test_single_node_chains():
+    """T = 0: no edges, the belief is the unary itself (C = 2 chains, n = 3)."""
+    rng = np.random.default_rng(5)
+    A = rng.normal(size=(2, 1, 3, 3))
+    ulam = A @ np.swapaxes(A, -1, -2) + np.eye(3)
+    ueta = rng.normal(size=(2, 1, 3))
+    mean, bel, cond, informed = chain_pass(ulam, ueta, np.zeros((2, 0, 1, 7)))
+    assert informed.all() and cond.shape == (2, 0, 3, 7)
+    for c in range(2):
+        assert np.allclose(mean[c, 0], np.linalg.solve(ulam[c, 0], ueta[c, 0]), atol=1e-12)
+        R, d = bel[c, 0, :, :3], bel[c, 0, :, 3]
+        assert np.allclose(R.T @ R, ulam[c, 0], atol=1e-12) and np.allclose(R.T @ d, ueta[c, 0], atol=1e-12)

@@ -344,3 +344,72 @@ def test_without_line_search_a_full_step_cycles_and_is_reported():
                     max_iters=60, covariances=False)
     assert not sol.converged
     assert sol.min_distance() < 1.0  # the cycling state: robots far inside r* = 1.32 m
+
+
+def reversed_order_graph(robots, seed=3):
+    """Hand-built: 2-D states, dynamics written (x_{k+1}, u_k, x_k) with the 1-D leaf u in the middle,
+    a rank-1 pairwise factor on (x_{k+1}, x_k), and (robots > 1) cross factors (x^1_k, x^0_k) at odd
+    steps: chain factors whose slot order is the reverse of the node order, mixed dimensions
+    (padding), a loop through the robots."""
+    rng = np.random.default_rng(seed)
+
+    def spd(d):
+        A = rng.normal(size=(d, d))
+        return A @ A.T + d * np.eye(d)
+
+    g, n, T = Graph(), 2, 5
+    x = [[g.add_variable(r, "x", k, n) for k in range(T + 1)] for r in range(robots)]
+    u = [[g.add_variable(r, "u", k, 1) for k in range(T)] for r in range(robots)]
+    g.add_batch(fac.LinearTemplate("prior", ("x",), (np.eye(n),)), [x[r][0] for r in range(robots)], spd(n),
+                b=rng.normal(size=(robots, n)))
+    dyn = fac.LinearTemplate("dyn", ("x", "u", "x"), (np.eye(n), -rng.normal(size=(n, 1)), -rng.normal(size=(n, n))))
+    ids = [(x[r][k + 1], u[r][k], x[r][k]) for r in range(robots) for k in range(T)]
+    g.add_batch(dyn, ids, spd(n), b=rng.normal(size=(len(ids), n)))
+    g.add_batch(fac.LinearTemplate("effort", ("u",), (np.eye(1),)), [v for ur in u for v in ur], np.array([[2.0]]),
+                b=rng.normal(size=(robots * T, 1)))
+    sm = fac.LinearTemplate("sm", ("x", "x"), (np.array([[1.0, 0.5]]), np.array([[-1.0, 0.2]])))
+    g.add_batch(sm, [(x[r][k + 1], x[r][k]) for r in range(robots) for k in range(T)], np.array([[3.0]]),
+                b=rng.normal(size=(robots * T, 1)))
+    if robots > 1:
+        steps = range(1, T + 1, 2)
+        cross = fac.LinearTemplate("cross", ("x", "x"), (np.eye(n), -np.eye(n)))
+        g.add_batch(cross, [(x[1][k], x[0][k]) for k in steps], 0.7 * np.eye(n), b=rng.normal(size=(len(steps), n)))
+    return g
+
+
+@pytest.mark.parametrize("robots,schedule", [(1, "sweep"), (1, "cluster"), (2, "cluster"), (3, "cluster")])
+def test_reversed_slot_order_chains_give_exact_means_and_covariances(robots, schedule):
+    """Means and every marginal covariance (the leaves' through the pairwise chain belief, _pair_cov,
+    with swapped slots) against the dense normal equations; exact in one pass (tree, or cluster)."""
+    g = reversed_order_graph(robots)
+    H, rhs = g.linearised_system(np.zeros_like(g.init))
+    S, o = np.linalg.inv(H), g.offsets
+    sol = solve_gbp(g, schedule=schedule, tol=1e-13)
+    assert sol.converged and sol.iterations == 1
+    assert max_dev(sol.values, np.linalg.solve(H, rhs)) < 1e-12
+    assert max(max_dev(sol.cov[v], S[o[v]:o[v + 1], o[v]:o[v + 1]]) for v in range(g.n_variables)) < 1e-12
+
+
+def test_reversed_slot_order_loopy_means_and_gradient():
+    """Loopy (3 robots): sweep and flood reach the dense means; the gradient on this graph (leaves
+    absorbed, swapped slots, padding) equals central differences of the energy."""
+    g = reversed_order_graph(3)
+    H, rhs = g.linearised_system(np.zeros_like(g.init))
+    exact = np.linalg.solve(H, rhs)
+    for schedule in ("sweep", "flood"):
+        # flood: raise_on_divergence=False, its first beliefs carry roundoff-sized "indefinite"
+        # precisions (see test_attack_failures.py::test_flood_on_a_tree_does_not_report_roundoff_as_divergence)
+        sol = GBP(g).solve(schedule=schedule, tol=1e-13, max_iters=3000, covariances=False,
+                           raise_on_divergence=False)
+        assert sol.converged and sol.residual < 1e-8
+        assert max_dev(sol.values, exact) < 1e-10, schedule
+    e = GBP(g)
+    x = np.where(e.active, np.random.default_rng(2).normal(size=e.means.shape), 0.0)
+    grad, size = e.gradient(x)
+    fd = np.zeros_like(x)
+    for v, i in zip(*np.nonzero(e.active), strict=True):
+        step = np.zeros_like(x)
+        step[v, i] = 1e-4
+        fd[v, i] = (e.energy(x + step) - e.energy(x - step)) / 2e-4
+    assert np.abs(grad - fd).max() < 1e-7 * (1 + np.abs(fd).max())
+    assert np.all(grad[~e.active] == 0.0) and np.all(size >= np.abs(grad))

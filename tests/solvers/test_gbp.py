@@ -413,3 +413,22 @@ def test_reversed_slot_order_loopy_means_and_gradient():
         fd[v, i] = (e.energy(x + step) - e.energy(x - step)) / 2e-4
     assert np.abs(grad - fd).max() < 1e-7 * (1 + np.abs(fd).max())
     assert np.all(grad[~e.active] == 0.0) and np.all(size >= np.abs(grad))
+
+
+@pytest.mark.parametrize("schedule", ["sweep", "cluster", "flood"])
+def test_a_factor_listing_one_variable_twice(schedule):
+    """rho = x_2 + 2 x_2 - 3 (W = 4) on a scalar chain: the engine sums the slots (its residual and its
+    messages); against least squares on the hand-stacked whitened rows (not linearised_system, which
+    does not accumulate repeated indices: see test_attack_failures.py)."""
+    g = Graph()
+    v = [g.add_variable(0, "x", k, 1) for k in range(4)]
+    g.add_batch(fac.LinearTemplate("prior", ("x",), (np.eye(1),)), [v[0]], np.eye(1), b=np.array([[1.0]]))
+    g.add_batch(fac.LinearTemplate("d", ("x", "x"), (np.eye(1), -np.eye(1))), [(v[k], v[k + 1]) for k in range(3)],
+                np.eye(1), b=np.full((3, 1), 0.5))
+    g.add_batch(fac.LinearTemplate("self", ("x", "x"), (np.eye(1), 2 * np.eye(1))), [(v[2], v[2])], 4 * np.eye(1),
+                b=np.array([[3.0]]))
+    J = np.array([[1, 0, 0, 0], [1, -1, 0, 0], [0, 1, -1, 0], [0, 0, 1, -1], [0, 0, 6, 0]], dtype=float)
+    exact = np.linalg.lstsq(J, np.array([1, 0.5, 0.5, 0.5, 6.0]), rcond=None)[0]
+    sol = solve_gbp(g, schedule=schedule, tol=1e-13, max_iters=500, covariances=False)
+    assert sol.converged and sol.residual < 1e-12
+    assert max_dev(sol.values, exact) < 1e-12

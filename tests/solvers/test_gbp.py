@@ -432,3 +432,29 @@ def test_a_factor_listing_one_variable_twice(schedule):
     sol = solve_gbp(g, schedule=schedule, tol=1e-13, max_iters=500, covariances=False)
     assert sol.converged and sol.residual < 1e-12
     assert max_dev(sol.values, exact) < 1e-12
+
+
+@pytest.mark.parametrize("schedule", ["sweep", "cluster", "flood"])
+def test_a_robot_known_only_through_another_is_solved_exactly(schedule):
+    """Robot 1 has a prior on its second coordinate only; its first is fixed by one rank-1 cross
+    factor to robot 0 at the last step (a tree). In sweep's first pass robot 1's chain is
+    undetermined (its cross message has not arrived); from the second pass on it must be exact:
+    means and covariances against the dense normal equations."""
+    g, n, T = Graph(), 2, 6
+    x = [[g.add_variable(r, "x", k, n) for k in range(T + 1)] for r in range(2)]
+    g.add_batch(fac.LinearTemplate("prior", ("x",), (np.eye(n),)), [x[0][0]], np.eye(n), b=np.array([[1.0, 2.0]]))
+    g.add_batch(fac.LinearTemplate("py", ("x",), (np.array([[0.0, 1.0]]),)), [x[1][0]], np.eye(1), b=np.array([[5.0]]))
+    dyn = fac.LinearTemplate("dyn", ("x", "x"), (np.array([[1.0, 0.0], [0.3, 1.0]]), -np.eye(n)))
+    g.add_batch(dyn, [(x[r][k], x[r][k + 1]) for r in range(2) for k in range(T)], 10 * np.eye(n),
+                b=np.zeros((2 * T, n)))
+    cross = fac.LinearTemplate("cross", ("x", "x"), (np.array([[1.0, 0.0]]), np.array([[-1.0, 0.0]])))
+    g.add_batch(cross, [(x[1][T], x[0][T])], np.eye(1), b=np.array([[0.5]]))
+    H, rhs = g.linearised_system(np.zeros_like(g.init))
+    exact, S, o = np.linalg.solve(H, rhs), np.linalg.inv(H), g.offsets
+    errors = []
+    sol = solve_gbp(g, schedule=schedule, tol=1e-13, max_iters=500,
+                    callback=lambda it, mu: errors.append(max_dev(mu, exact)))
+    assert sol.converged and max_dev(sol.values, exact) < 1e-12
+    assert max(max_dev(sol.cov[v], S[o[v]:o[v + 1], o[v]:o[v + 1]]) for v in range(g.n_variables)) < 1e-12
+    if schedule == "sweep":
+        assert errors[0] > 1.0 and errors[1] < 1e-12  # undetermined first pass, exact second

@@ -52,26 +52,50 @@ def _triangularise(M, r0, nrows, c0, c1):
     A reflection touches only the rows with a nonzero in its column: stacked triangular factors
     (the chain's messages and beliefs) are mostly zeros below the diagonal, and skipping them is
     exact (a zero row is left as it is by every reflection).
+
+    A column that is zero from its pivot row down (a direction nothing determines), or holds only
+    roundoff there (below RTOL of the column's norm before any reflection), is set to exact zeros:
+    its pivot row gets a zero diagonal. That row still holds information on later columns, so it
+    joins their reflections, which fold that information into their pivots and leave the row zero
+    on columns c0 .. c1-1 (a zero row of the factor: the undetermined direction).
     """
     ncols = M.shape[1]
     rend = r0 + nrows
-    live = np.empty(nrows, dtype=np.int64)  # rows below the pivot with a nonzero in the column
+    live = np.empty(nrows, dtype=np.int64)  # rows other than the pivot with a nonzero in the column
+    deferred = np.empty(nrows, dtype=np.int64)  # pivot rows of zero columns (see above)
+    nd = 0
     for j in range(c1 - c0):
         col, row = c0 + j, r0 + j
         if row >= rend:
             break
         m = 0
         s = 0.0
+        for t in range(nd):
+            a = M[deferred[t], col]
+            if a != 0.0:
+                live[m] = deferred[t]
+                m += 1
+                s += a * a
         for i in range(row + 1, rend):
             a = M[i, col]
             if a != 0.0:
                 live[m] = i
                 m += 1
                 s += a * a
-        if m == 0:  # nothing below the pivot: this column is already triangular
-            continue
         x0 = M[row, col]
         s += x0 * x0
+        above = 0.0  # the column's part in the finished rows: with s, its norm before any reflection
+        for i in range(r0, row):
+            above += M[i, col] * M[i, col]
+        if s <= RTOL * RTOL * (s + above):  # nothing but roundoff left below: a zero column
+            M[row, col] = 0.0
+            for t in range(m):
+                M[live[t], col] = 0.0
+            deferred[nd] = row
+            nd += 1
+            continue
+        if m == 0:  # nothing to eliminate in this column
+            continue
         nrm = np.sqrt(s)
         alpha = -nrm if x0 > 0 else nrm
         v0 = x0 - alpha

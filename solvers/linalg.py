@@ -49,8 +49,11 @@ def factor_messages(Lp, ep, ids, slots, others, bel_lam, bel_eta, msg_lam, msg_e
     per slot and ordered with the other slots first and j last, plus the variable-to-factor
     messages of the other slots o (belief minus the factor's last message to o) on their diagonal
     blocks; the first (k - 1) Dv coordinates marginalised out leave the message to j (symmetrised).
-    All k messages of a factor are computed from its old ones before any is replaced, and new =
-    (1 - beta) new + beta old. ``ids``, ``slots`` (F, k): variables and message rows; ``others``
+    A coordinate whose precision cancels to below ``rtol`` times its diagonal in the joint is no
+    information (e.g. the dynamics' message into x_{k+1} before x_k has heard anything is 0 up to
+    roundoff, which could be -1e-16): its row, column and eta entry are set to 0. All k messages of
+    a factor are computed from its old ones before any is replaced, and new = (1 - beta) new +
+    beta old. ``ids``, ``slots`` (F, k): variables and message rows; ``others``
     (k, k - 1); ``bel_*`` (V, Dv[, Dv]); ``msg_*`` (S, Dv[, Dv]).
     """
     F, k, D = ep.shape
@@ -79,6 +82,12 @@ def factor_messages(Lp, ep, ids, slots, others, bel_lam, bel_eta, msg_lam, msg_e
                 new_eta[j, a] = A[n + a, D]
                 for b in range(Dv):
                     new_lam[j, a, b] = 0.5 * (A[n + a, n + b] + A[n + b, n + a])
+            for a in range(Dv):  # what cancelled down to roundoff of the joint's own diagonal is no information
+                if not new_lam[j, a, a] > rtol * diag[n + a]:
+                    new_eta[j, a] = 0.0
+                    for b in range(Dv):
+                        new_lam[j, a, b] = 0.0
+                        new_lam[j, b, a] = 0.0
         for j in range(k):
             sl = slots[f, j]
             for a in range(Dv):

@@ -136,3 +136,59 @@ def test_single_node_chains():
         assert np.allclose(mean[c, 0], np.linalg.solve(ulam[c, 0], ueta[c, 0]), atol=1e-12)
         R, d = bel[c, 0, :, :3], bel[c, 0, :, 3]
         assert np.allclose(R.T @ R, ulam[c, 0], atol=1e-12) and np.allclose(R.T @ d, ueta[c, 0], atol=1e-12)
+
+
+def _rank_deficient_chain():
+    """z_0 fixed by its prior; z_1[0] touched by no factor; z_1[1] = 3 = z_2[1]; z_2[0] ~ 0."""
+    ulam, ueta = np.zeros((1, 3, 2, 2)), np.zeros((1, 3, 2))
+    ulam[0, 0], ueta[0, 0] = np.eye(2), [1.0, 2.0]
+    rows = np.zeros((1, 2, 2, 5))
+    rows[0, 0, 0] = [0, 0, 0, 1, 3]
+    rows[0, 1, 0] = [0, 1, 0, -1, 0]
+    ulam[0, 2] = np.diag([1.0, 0.0])
+    return ulam, ueta, rows
+
+
+def test_an_undetermined_coordinate_leaves_the_others_exact():
+    """A zero column in the middle of an elimination: its row still carries information on later
+    columns and must not be dropped (it was: z_1[1] = z_2[1] came out 0, z_0 lost its prior)."""
+    ulam, ueta, rows = _rank_deficient_chain()
+    mean, bel, _, informed = chain_pass(ulam, ueta, rows)
+    H, h = dense(ulam[0], ueta[0], rows[0])
+    ref = np.linalg.lstsq(H, h, rcond=None)[0]  # [1, 2, *, 3, 0, 3]
+    det = np.r_[0, 1, 3, 4, 5]
+    assert np.allclose(mean[0].ravel()[det], ref[det], atol=1e-12)
+    R0 = bel[0, 0, :, :2]
+    assert np.allclose(R0.T @ R0, np.eye(2), atol=1e-12)
+    assert informed[0].tolist() == [True, False, True]
+
+
+def test_random_rank_deficient_chains():
+    """Sparse random chains with undetermined directions: coordinates outside the null space of the
+    dense normal equations match least squares (to the problem's conditioning), a node all of whose
+    coordinates are determined is reported informed, and no undetermined node is."""
+    rng = np.random.default_rng(1)
+    checked = 0
+    for _ in range(120):
+        n, p, T = int(rng.integers(2, 4)), int(rng.integers(1, 4)), int(rng.integers(1, 5))
+        A = rng.normal(size=(1, T + 1, n, n))
+        A[..., rng.integers(0, n):] = 0
+        ulam = A @ np.swapaxes(A, -1, -2)
+        ueta = np.einsum("ctij,ctj->cti", ulam, rng.normal(size=(1, T + 1, n)))
+        rows = rng.normal(size=(1, T, p, 2 * n + 1))
+        rows[..., :2 * n][rng.random((1, T, p, 2 * n)) < 0.6] = 0
+        mean, _, _, informed = chain_pass(ulam, ueta, rows)
+        H, h = dense(ulam[0], ueta[0], rows[0])
+        _, sv, Vt = np.linalg.svd(H)
+        null = Vt[sv < 1e-9 * max(sv.max(), 1.0)]
+        if len(null) == 0:
+            continue
+        checked += 1
+        det = np.abs(null).sum(0) < 1e-9
+        ref = np.linalg.lstsq(H, h, rcond=None)[0]
+        cond = sv.max() / sv[sv >= 1e-9 * max(sv.max(), 1.0)].min()
+        err = np.abs(mean[0].ravel() - ref)[det].max(initial=0)
+        assert err <= 1e-14 * cond * (1 + np.abs(ref).max()), (err, cond)
+        node_det = det.reshape(T + 1, n).all(1)
+        assert np.array_equal(informed[0], node_det), (informed[0], node_det)
+    assert checked > 50

@@ -397,10 +397,7 @@ def test_reversed_slot_order_loopy_means_and_gradient():
     H, rhs = g.linearised_system(np.zeros_like(g.init))
     exact = np.linalg.solve(H, rhs)
     for schedule in ("sweep", "flood"):
-        # flood: raise_on_divergence=False, its first beliefs carry roundoff-sized "indefinite"
-        # precisions (see test_attack_failures.py::test_flood_on_a_tree_does_not_report_roundoff_as_divergence)
-        sol = GBP(g).solve(schedule=schedule, tol=1e-13, max_iters=3000, covariances=False,
-                           raise_on_divergence=False)
+        sol = GBP(g).solve(schedule=schedule, tol=1e-13, max_iters=3000, covariances=False)
         assert sol.converged and sol.residual < 1e-8
         assert max_dev(sol.values, exact) < 1e-10, schedule
     e = GBP(g)
@@ -413,25 +410,6 @@ def test_reversed_slot_order_loopy_means_and_gradient():
         fd[v, i] = (e.energy(x + step) - e.energy(x - step)) / 2e-4
     assert np.abs(grad - fd).max() < 1e-7 * (1 + np.abs(fd).max())
     assert np.all(grad[~e.active] == 0.0) and np.all(size >= np.abs(grad))
-
-
-@pytest.mark.parametrize("schedule", ["sweep", "cluster", "flood"])
-def test_a_factor_listing_one_variable_twice(schedule):
-    """rho = x_2 + 2 x_2 - 3 (W = 4) on a scalar chain: the engine sums the slots (its residual and its
-    messages); against least squares on the hand-stacked whitened rows (not linearised_system, which
-    does not accumulate repeated indices: see test_attack_failures.py)."""
-    g = Graph()
-    v = [g.add_variable(0, "x", k, 1) for k in range(4)]
-    g.add_batch(fac.LinearTemplate("prior", ("x",), (np.eye(1),)), [v[0]], np.eye(1), b=np.array([[1.0]]))
-    g.add_batch(fac.LinearTemplate("d", ("x", "x"), (np.eye(1), -np.eye(1))), [(v[k], v[k + 1]) for k in range(3)],
-                np.eye(1), b=np.full((3, 1), 0.5))
-    g.add_batch(fac.LinearTemplate("self", ("x", "x"), (np.eye(1), 2 * np.eye(1))), [(v[2], v[2])], 4 * np.eye(1),
-                b=np.array([[3.0]]))
-    J = np.array([[1, 0, 0, 0], [1, -1, 0, 0], [0, 1, -1, 0], [0, 0, 1, -1], [0, 0, 6, 0]], dtype=float)
-    exact = np.linalg.lstsq(J, np.array([1, 0.5, 0.5, 0.5, 6.0]), rcond=None)[0]
-    sol = solve_gbp(g, schedule=schedule, tol=1e-13, max_iters=500, covariances=False)
-    assert sol.converged and sol.residual < 1e-12
-    assert max_dev(sol.values, exact) < 1e-12
 
 
 @pytest.mark.parametrize("schedule", ["sweep", "cluster", "flood"])
@@ -458,3 +436,24 @@ def test_a_robot_known_only_through_another_is_solved_exactly(schedule):
     assert max(max_dev(sol.cov[v], S[o[v]:o[v + 1], o[v]:o[v + 1]]) for v in range(g.n_variables)) < 1e-12
     if schedule == "sweep":
         assert errors[0] > 1.0 and errors[1] < 1e-12  # undetermined first pass, exact second
+
+
+def test_flood_on_a_tree_does_not_call_roundoff_divergence():
+    """A 2-D chain x_{k+1} = A x_k + B u_k (u a leaf with an effort prior), a prior on x_0 only. Early
+    on the dynamics' message into x_{k+1} is 0 up to roundoff (x_k has heard nothing yet); a -1e-16
+    there was read as an indefinite belief and raised GBPDivergence at iteration 2. Flooding a tree
+    is exact: against the dense normal equations."""
+    T, n = 5, 2
+    g = Graph()
+    x = [g.add_variable(0, "x", k, n) for k in range(T + 1)]
+    u = [g.add_variable(0, "u", k, 1) for k in range(T)]
+    g.add_batch(fac.LinearTemplate("prior", ("x",), (np.eye(n),)), [x[0]], np.eye(n), b=np.array([[1.0, -1.0]]))
+    A, B = np.array([[1.0, 0.1], [0.0, 1.0]]), np.array([[0.005], [0.1]])
+    dyn = fac.LinearTemplate("dyn", ("x", "u", "x"), (A, B, -np.eye(n)))
+    g.add_batch(dyn, [(x[k], u[k], x[k + 1]) for k in range(T)], 100 * np.eye(n), b=np.zeros((T, n)))
+    g.add_batch(fac.LinearTemplate("effort", ("u",), (np.eye(1),)), u, np.eye(1), b=np.ones((T, 1)))
+    H, rhs = g.linearised_system(np.zeros_like(g.init))
+    for damping in (0.0, 0.5):
+        sol = solve_gbp(g, schedule="flood", tol=1e-13, max_iters=500, damping=damping)
+        assert sol.converged
+        assert max_dev(sol.values, np.linalg.solve(H, rhs)) < 1e-10

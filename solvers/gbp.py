@@ -112,10 +112,10 @@ class _Batch:
     """One message-passing factor batch (two or more slots once its leaf is absorbed).
 
     ``A``, ``c``: whitened rows at the current linearisation; ``L = A^T A``, ``e = A^T c`` the joint
-    in canonical form. For flooding, the joint is also stored padded to Dv per slot and permuted so
-    that for every target slot j the other slots come first (``others[j]``) and j last: ``Lp``
-    (F, k, D, D), ``ep`` (F, k, D); eliminating the first (k - 1) Dv coordinates of all k copies at
-    once gives the k messages of every factor.
+    in canonical form. For flooding, the joint is also stored padded to Dv per slot, ``Lp``
+    (F, D, D) (one matrix broadcast when the batch shares it) and ``ep`` (F, D); ``perms[j]`` orders
+    its coordinates with the other slots first (``others[j]``) and j last, and eliminating the first
+    (k - 1) Dv of them gives the message to j.
     """
 
     index: int  # position in graph.batches
@@ -311,23 +311,29 @@ class GBP:
 
     @staticmethod
     def _joint(eb: _Batch):
-        """The batch's joint in canonical form, Lambda_f = A^T A and eta_f = A^T c (real coordinates)."""
+        """The batch's joint in canonical form, Lambda_f = A^T A and eta_f = A^T c (real coordinates);
+        a broadcast view of one matrix when the batch shares its rows' Jacobian (stride 0)."""
         if eb.L is None:
-            At = np.swapaxes(eb.A, 1, 2)
-            eb.L, eb.e = At @ eb.A, np.einsum("fkd,fd->fk", At, eb.c)
+            if eb.A.strides[0] == 0:
+                A0 = eb.A[0]
+                eb.L, eb.e = np.broadcast_to(A0.T @ A0, (len(eb.A), A0.shape[1], A0.shape[1])), eb.c @ A0
+            else:
+                At = np.swapaxes(eb.A, 1, 2)
+                eb.L, eb.e = At @ eb.A, np.einsum("fkd,fd->fk", At, eb.c)
         return eb.L, eb.e
 
     def _padded(self, eb: _Batch):
+        """The joint padded to Dv per slot: (F, D, D) (a broadcast view when shared) and (F, D)."""
         if eb.Lp is None:
-            self._joint(eb)
+            L, e = self._joint(eb)
             F, k = eb.ids.shape
             D = k * self.Dv
-            Lpad = np.zeros((F, D, D))
-            Lpad[:, eb.real[:, None], eb.real[None, :]] = eb.L
-            epad = np.zeros((F, D))
-            epad[:, eb.real] = eb.e
-            eb.Lp = Lpad[:, eb.perms[:, :, None], eb.perms[:, None, :]]  # (F, k, D, D)
-            eb.ep = epad[:, eb.perms]
+            shared = L.strides[0] == 0
+            Lpad = np.zeros((1 if shared else F, D, D))
+            Lpad[:, eb.real[:, None], eb.real[None, :]] = L[:1] if shared else L
+            eb.Lp = np.broadcast_to(Lpad, (F, D, D)) if shared else Lpad
+            eb.ep = np.zeros((F, D))
+            eb.ep[:, eb.real] = e
         return eb.Lp, eb.ep
 
     def _find_chains(self) -> _Chains | None:
@@ -508,8 +514,8 @@ class GBP:
         """New messages of the factors ``sel`` of a batch to all their slots (damped; compiled:
         :func:`~unigbp_bench.solvers.linalg.factor_messages`)."""
         Lp, ep = self._padded(eb)
-        factor_messages(Lp[sel], ep[sel], eb.ids[sel], eb.slots[sel], eb.others, self.bel_lam, self.bel_eta,
-                        self.msg_lam, self.msg_eta, float(self.settings.damping), self.rtol)
+        factor_messages(Lp[sel], ep[sel], eb.perms, eb.ids[sel], eb.slots[sel], eb.others, self.bel_lam,
+                        self.bel_eta, self.msg_lam, self.msg_eta, float(self.settings.damping), self.rtol)
         self._messages_sent = True
 
     def iterate_flood(self):

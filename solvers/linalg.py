@@ -42,11 +42,11 @@ def _eliminate(A, n_elim, rtol, diag):
 
 
 @njit(cache=True)
-def factor_messages(Lp, ep, ids, slots, others, bel_lam, bel_eta, msg_lam, msg_eta, beta, rtol):
+def factor_messages(Lp, ep, perms, ids, slots, others, bel_lam, bel_eta, msg_lam, msg_eta, beta, rtol):
     """Every factor's new messages to each of its slots, damped, written into ``msg_lam``/``msg_eta``.
 
-    For factor f and target slot j: its joint ``Lp[f, j]`` (D, D), ``ep[f, j]`` (D,), padded to Dv
-    per slot and ordered with the other slots first and j last, plus the variable-to-factor
+    For factor f and target slot j: its joint ``Lp[f]`` (D, D), ``ep[f]`` (D,), padded to Dv per
+    slot, in the order ``perms[j]`` (the other slots first, j last), plus the variable-to-factor
     messages of the other slots o (belief minus the factor's last message to o) on their diagonal
     blocks; the first (k - 1) Dv coordinates marginalised out leave the message to j (symmetrised).
     A coordinate whose precision cancels to below ``rtol`` times its diagonal in the joint is no
@@ -56,7 +56,8 @@ def factor_messages(Lp, ep, ids, slots, others, bel_lam, bel_eta, msg_lam, msg_e
     beta old. ``ids``, ``slots`` (F, k): variables and message rows; ``others``
     (k, k - 1); ``bel_*`` (V, Dv[, Dv]); ``msg_*`` (S, Dv[, Dv]).
     """
-    F, k, D = ep.shape
+    F, D = ep.shape
+    k = ids.shape[1]
     Dv = bel_eta.shape[1]
     n = (k - 1) * Dv
     A = np.empty((D, D + 1))
@@ -66,9 +67,10 @@ def factor_messages(Lp, ep, ids, slots, others, bel_lam, bel_eta, msg_lam, msg_e
     for f in range(F):
         for j in range(k):
             for a in range(D):
+                pa = perms[j, a]
                 for b in range(D):
-                    A[a, b] = Lp[f, j, a, b]
-                A[a, D] = ep[f, j, a]
+                    A[a, b] = Lp[f, pa, perms[j, b]]
+                A[a, D] = ep[f, pa]
             for p in range(k - 1):
                 v, sl = ids[f, others[j, p]], slots[f, others[j, p]]
                 for a in range(Dv):

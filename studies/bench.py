@@ -44,10 +44,21 @@ def _gbp(graph, schedule="sweep", tol=1e-8, max_iters=5000, damping=0.0):
     return solve_gbp(graph, schedule=schedule, tol=tol, max_iters=max_iters, damping=damping, covariances=False)
 
 
-def _flood_iteration(graph, repeats: int) -> float:
+def _flood_iteration(graph, repeats: int, sample_seconds: float = 0.02) -> float:
+    """Seconds per flood iteration: the median over ``repeats`` samples, each a run of as many
+    iterations as take ``sample_seconds`` (a 0.1 ms iteration timed once is mostly clock noise)."""
     engine = GBP(graph)
-    engine.iterate_flood()
-    return _median(engine.iterate_flood, repeats, warmup=1)[0]
+    t0 = time.perf_counter()
+    engine.iterate_flood()  # warm-up, and a first estimate of the time per iteration
+    per = max(time.perf_counter() - t0, 1e-6)
+    k = max(1, int(sample_seconds / per))
+    samples = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(k):
+            engine.iterate_flood()
+        samples.append((time.perf_counter() - t0) / k)
+    return float(np.median(samples))
 
 
 def _dev(a, b) -> float:
@@ -207,13 +218,14 @@ def scale_case(robot_counts, repeats: int) -> dict:
         rows.append({"robots": R, "factors": g.n_factors, "collision_factors": int(len(pairs)),
                      "all_pairs_would_be": R * (R - 1) // 2 * spec.horizon, "seconds_per_iteration": per_iter,
                      "peak_memory_mb": peak / 2 ** 20})
-    slope = float(np.polyfit(np.log([r["robots"] for r in rows]), np.log([r["seconds_per_iteration"]
-                                                                            for r in rows]), 1)[0])
+    t = np.log([r["seconds_per_iteration"] for r in rows])
+    slope = float(np.polyfit(np.log([r["robots"] for r in rows]), t, 1)[0])
+    slope_factors = float(np.polyfit(np.log([r["factors"] for r in rows]), t, 1)[0])
     last = rows[-1]
     return {"id": "scale", "factors": last["factors"], "variables": None, "gbp_seconds": last["seconds_per_iteration"],
             "gtsam_seconds": None, "ratio": None, "iterations": None, "max_abs_deviation": None,
             "best_schedule": "flood",
-            "loglog_slope": slope, "rows": rows,
+            "loglog_slope": slope, "loglog_slope_vs_factors": slope_factors, "rows": rows,
             "targets": "slope <= 1.15; 128 robots <= 50 ms per iteration"}
 
 

@@ -25,13 +25,12 @@ def _one_factor(rng, k, Dv):
     L = random_spd(rng, 1, D)[0]
     e = rng.normal(size=D)
     others = np.array([[o for o in range(k) if o != j] for j in range(k)], dtype=np.int64).reshape(k, k - 1)
-    perms = [np.concatenate([np.arange(o * Dv, (o + 1) * Dv) for o in [*others[j], j]]) for j in range(k)]
-    Lp = np.stack([L[np.ix_(p, p)] for p in perms])[None]
-    ep = np.stack([e[p] for p in perms])[None]
+    perms = np.array([np.concatenate([np.arange(o * Dv, (o + 1) * Dv) for o in [*others[j], j]]) for j in range(k)])
+    Lp, ep = L[None], e[None]
     bel_lam, bel_eta = random_spd(rng, k, Dv), rng.normal(size=(k, Dv))
     msg_lam, msg_eta = 0.1 * random_spd(rng, k, Dv), rng.normal(size=(k, Dv))
     ids = slots = np.arange(k)[None]
-    return L, e, others, Lp, ep, ids, slots, bel_lam, bel_eta, msg_lam, msg_eta
+    return L, e, others, perms, Lp, ep, ids, slots, bel_lam, bel_eta, msg_lam, msg_eta
 
 
 @pytest.mark.parametrize("k,Dv,beta", [(2, 1, 0.0), (2, 3, 0.0), (3, 2, 0.0), (3, 2, 0.4)])
@@ -39,9 +38,9 @@ def test_factor_messages_are_the_schur_complements(k, Dv, beta):
     """Message to j = the factor's joint plus the other slots' incoming messages, the others marginalised
     out (dense solve), damped against the old message."""
     rng = np.random.default_rng(10 * k + Dv)
-    L, e, others, Lp, ep, ids, slots, bel_lam, bel_eta, msg_lam, msg_eta = _one_factor(rng, k, Dv)
+    L, e, others, perms, Lp, ep, ids, slots, bel_lam, bel_eta, msg_lam, msg_eta = _one_factor(rng, k, Dv)
     old_lam, old_eta = msg_lam.copy(), msg_eta.copy()
-    factor_messages(Lp, ep, ids, slots, others, bel_lam, bel_eta, msg_lam, msg_eta, beta, 1e-12)
+    factor_messages(Lp, ep, perms, ids, slots, others, bel_lam, bel_eta, msg_lam, msg_eta, beta, 1e-12)
     for j in range(k):
         M, h = L.copy(), e.copy()
         for o in others[j]:
@@ -58,14 +57,16 @@ def test_factor_messages_are_the_schur_complements(k, Dv, beta):
 
 def test_an_uninformed_pivot_passes_nothing_on():
     """A coordinate with no information (zero row and column) is skipped: the pseudo-inverse."""
-    Lp = np.zeros((1, 2, 4, 4))
-    Lp[0, :, 3, 3] = 2.0  # the target's own coordinate 1 (the others' coordinates carry nothing)
-    ep = np.zeros((1, 2, 4))
-    ep[0, :, 3] = 1.0
+    Lp = np.zeros((1, 4, 4))
+    Lp[0, 1, 1] = Lp[0, 3, 3] = 2.0  # each slot's coordinate 1; coordinate 0 carries nothing
+    ep = np.zeros((1, 4))
+    ep[0, [1, 3]] = 1.0
     others = np.array([[1], [0]])
+    perms = np.array([[2, 3, 0, 1], [0, 1, 2, 3]])
     zeros = np.zeros((2, 2, 2)), np.zeros((2, 2))
     msg_lam, msg_eta = np.zeros((2, 2, 2)), np.zeros((2, 2))
-    factor_messages(Lp, ep, np.arange(2)[None], np.arange(2)[None], others, *zeros, msg_lam, msg_eta, 0.0, 1e-12)
+    factor_messages(Lp, ep, perms, np.arange(2)[None], np.arange(2)[None], others, *zeros, msg_lam, msg_eta, 0.0,
+                    1e-12)
     assert np.array_equal(msg_lam[0], [[0.0, 0.0], [0.0, 2.0]]) and np.array_equal(msg_eta[0], [0.0, 1.0])
 
 
@@ -100,17 +101,16 @@ def test_factor_messages_batch_with_repeated_variables(k, Dv, beta):
     rng = np.random.default_rng(7 * k + Dv)
     F, V, D = 4, 3, k * Dv
     others = np.array([[o for o in range(k) if o != j] for j in range(k)]).reshape(k, k - 1)
-    perms = [np.concatenate([np.arange(o * Dv, (o + 1) * Dv) for o in [*others[j], j]]) for j in range(k)]
+    perms = np.array([np.concatenate([np.arange(o * Dv, (o + 1) * Dv) for o in [*others[j], j]]) for j in range(k)])
     Ls, es = random_spd(rng, F, D), rng.normal(size=(F, D))
-    Lp = np.stack([np.stack([L[np.ix_(p, p)] for p in perms]) for L in Ls])
-    ep = np.stack([np.stack([e[p] for p in perms]) for e in es])
+    Lp, ep = Ls, es
     ids = rng.integers(0, V, size=(F, k))
     ids[0] = 0
     slots = np.arange(F * k).reshape(F, k)
     bel_lam, bel_eta = 3 * random_spd(rng, V, Dv), rng.normal(size=(V, Dv))
     msg_lam, msg_eta = 0.1 * random_spd(rng, F * k, Dv), rng.normal(size=(F * k, Dv))
     old_lam, old_eta = msg_lam.copy(), msg_eta.copy()
-    factor_messages(Lp, ep, ids, slots, others, bel_lam, bel_eta, msg_lam, msg_eta, beta, 1e-12)
+    factor_messages(Lp, ep, perms, ids, slots, others, bel_lam, bel_eta, msg_lam, msg_eta, beta, 1e-12)
     for f in range(F):
         for j in range(k):
             M, h = Ls[f].copy(), es[f].copy()

@@ -273,17 +273,23 @@ def test_a_wrong_fixed_point_is_reported_unconverged_with_its_residual():
     assert good.converged and good.residual < 1e-10
 
 
+def energy_differences(e: GBP, x: np.ndarray, h: float) -> np.ndarray:
+    """Central differences of the engine's energy at padded values x, on its active coordinates."""
+    fd = np.zeros_like(x)
+    for v, i in zip(*np.nonzero(e.active), strict=True):
+        step = np.zeros_like(x)
+        step[v, i] = h
+        fd[v, i] = (e.energy(x + step) - e.energy(x - step)) / (2 * h)
+    return fd
+
+
 def test_the_gradient_is_the_energys_derivative():
     """The compiled gradient against central differences of the energy (quadratic: exact up to rounding)."""
     g = ub.compile_spec(random_spec(np.random.default_rng(4), robots=2, mode="planning", horizon=6))
     e = GBP(g)
     x = np.where(e.active, np.random.default_rng(1).normal(size=e.means.shape), 0.0)
     grad, size = e.gradient(x)
-    fd = np.zeros_like(x)
-    for v, i in zip(*np.nonzero(e.active), strict=True):
-        step = np.zeros_like(x)
-        step[v, i] = 1e-3
-        fd[v, i] = (e.energy(x + step) - e.energy(x - step)) / 2e-3
+    fd = energy_differences(e, x, 1e-3)
     assert np.abs(grad - fd).max() < 1e-6 * (1 + np.abs(fd).max())
     assert np.all(size >= np.abs(grad) - 1e-12) and np.all(size[e.active] > 0)
 
@@ -403,11 +409,7 @@ def test_reversed_slot_order_loopy_means_and_gradient():
     e = GBP(g)
     x = np.where(e.active, np.random.default_rng(2).normal(size=e.means.shape), 0.0)
     grad, size = e.gradient(x)
-    fd = np.zeros_like(x)
-    for v, i in zip(*np.nonzero(e.active), strict=True):
-        step = np.zeros_like(x)
-        step[v, i] = 1e-4
-        fd[v, i] = (e.energy(x + step) - e.energy(x - step)) / 2e-4
+    fd = energy_differences(e, x, 1e-4)
     assert np.abs(grad - fd).max() < 1e-7 * (1 + np.abs(fd).max())
     assert np.all(grad[~e.active] == 0.0) and np.all(size >= np.abs(grad))
 

@@ -52,6 +52,7 @@ import numpy as np
 from unigbp_bench.graph import FactorBatch, Graph, near_pairs
 from unigbp_bench.settings import CommsSettings, GBPSettings
 from unigbp_bench.solvers.gbp import GBP, _Batch
+from unigbp_bench.solvers.linalg import add_at
 
 #: The counters kept per robot and outer step, in this order (rows of :attr:`DistributedGBP.per_step`).
 COUNTERS = ("messages_internal", "bytes_internal", "messages_external", "bytes_external",
@@ -208,8 +209,8 @@ class DistributedGBP(GBP):
         for _ in range(c.external_iters - 1):
             for i, eb in enumerate(self.cross):  # the beliefs take the latest cross messages in
                 eta, lam = self.msg_eta[eb.slots], self.msg_lam[eb.slots]
-                np.add.at(self.bel_eta, eb.ids.ravel(), (eta - seen[i][0]).reshape(-1, self.Dv))
-                np.add.at(self.bel_lam, eb.ids.ravel(), (lam - seen[i][1]).reshape(-1, self.Dv, self.Dv))
+                add_at(self.bel_eta, eb.ids, (eta - seen[i][0]).reshape(-1, self.Dv))
+                add_at(self.bel_lam, eb.ids, (lam - seen[i][1]).reshape(-1, self.Dv, self.Dv))
                 seen[i] = eta, lam
             for eb in self.cross:
                 self._messages(eb)

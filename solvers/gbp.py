@@ -70,7 +70,6 @@ from unigbp_bench.solvers.chain import (
 )
 from unigbp_bench.solvers.linalg import (
     RTOL,
-    add_at,
     add_normal_equations,
     factor_gradient,
     factor_messages,
@@ -469,10 +468,9 @@ class GBP:
                 A, c = np.ascontiguousarray(M[:, dl:, dl:-1]), np.ascontiguousarray(M[:, dl:, -1])
             if ab.batch is None:
                 j = ab.keep[0]
-                dk = dims[j]
-                At = np.swapaxes(A, 1, 2)
-                add_at(self.prior_lam[:, :dk, :dk], b.var_ids[:, j], At @ A)
-                add_at(self.prior_eta[:, :dk], b.var_ids[:, j], np.einsum("fkd,fd->fk", At, c))
+                dk = dims[j]  # rows already whitened: W = I
+                add_normal_equations(self.prior_lam[:, :dk, :dk], self.prior_eta[:, :dk], b.var_ids[:, j], A,
+                                     np.broadcast_to(np.eye(A.shape[1]), (F, A.shape[1], A.shape[1])), c)
             else:
                 self._set_rows(ab.batch, A, c)
         self._beliefs_from_messages()
@@ -764,9 +762,9 @@ class GBP:
         out = {}
         for ab in self.absorbed:
             conditional_means(ab.cond_R, ab.cond_d, ab.keep_ids, ab.keep_offs, self.means, ab.leaf_ids)
-            dl, keep_ids, leaf = ab.dl, ab.keep_ids, ab.leaf_ids
-            Rll, H = ab.cond_R[:, :, :dl], ab.cond_R[:, :, dl:]
             if covariances:
+                dl, keep_ids, leaf = ab.dl, ab.keep_ids, ab.leaf_ids
+                Rll, H = ab.cond_R[:, :, :dl], ab.cond_R[:, :, dl:]
                 Rinv = upper_inverse(Rll)
                 S = self._joint_cov(keep_ids, ab)
                 inner = np.eye(dl) + H @ S @ np.swapaxes(H, 1, 2)

@@ -234,8 +234,9 @@ def size_sweep(sizes, repeats: int) -> list[dict]:
     out = []
     for N in sizes:
         g = compile_spec(dataclasses.replace(load_spec("exp1"), horizon=N))
-        t_gbp, _ = _median(lambda g=g: _gbp(g), repeats)
-        t_gt, _ = _median(lambda g=g: solve_gtsam(g, covariances=False), repeats)
+        timed = _paired_medians({"gbp": lambda g=g: _gbp(g), "gtsam": lambda g=g: solve_gtsam(g, covariances=False)},
+                                repeats)
+        t_gbp, t_gt = timed["gbp"][0], timed["gtsam"][0]
         out.append({"N": N, "factors": g.n_factors, "gbp_sweep_seconds": t_gbp, "gtsam_seconds": t_gt,
                     "gbp_flood_iteration_seconds": _flood_iteration(g, repeats)})
     return out

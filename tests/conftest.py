@@ -30,3 +30,33 @@ def _dense_gauss_newton(g, x=None, iters=200, tol=1e-11):
 def dense_gauss_newton():
     """The dense Gauss-Newton reference minimiser (see ``_dense_gauss_newton``)."""
     return _dense_gauss_newton
+
+
+_SWAP_TOML = """
+mode = "planning"
+collisions = true
+[time]
+dt = 0.1
+horizon = {horizon}
+[weights]
+Q = [10.0, 10.0, 1.0, 1.0]
+R = [1.0, 1.0]
+{extra}
+[[robots]]
+start = [-2.0, 0.05, 0.0, 0.0]
+goal = [2.0, 0.05]
+[[robots]]
+start = [2.0, -0.05, 0.0, 0.0]
+goal = [-2.0, -0.05]
+"""
+
+
+@pytest.fixture
+def swap_spec(tmp_path):
+    """``swap_spec(horizon, extra="")``: a spec file of two robots swapping places with collision
+    factors (``extra``: more TOML tables, e.g. ``[comms]``); returns its path."""
+    def write(horizon: int, extra: str = ""):
+        path = tmp_path / f"swap-{horizon}.toml"
+        path.write_text(_SWAP_TOML.format(horizon=horizon, extra=extra))
+        return path
+    return write

@@ -28,25 +28,9 @@ def test_gbp_and_gtsam_outputs_agree_through_the_cli(tmp_path):
         np.testing.assert_allclose(za[k], zb[k], atol=1e-8)
 
 
-def test_planning_mode_writes_r_and_reports_min_distance(tmp_path, capsys):
+def test_planning_mode_writes_r_and_reports_min_distance(tmp_path, capsys, swap_spec):
     out = tmp_path / "p.npz"
-    spec = tmp_path / "p.toml"
-    spec.write_text("""
-mode = "planning"
-collisions = true
-[time]
-dt = 0.1
-horizon = 30
-[weights]
-Q = [10.0, 10.0, 1.0, 1.0]
-R = [1.0, 1.0]
-[[robots]]
-start = [-2.0, 0.05, 0.0, 0.0]
-goal = [2.0, 0.05]
-[[robots]]
-start = [2.0, -0.05, 0.0, 0.0]
-goal = [-2.0, -0.05]
-""")
+    spec = swap_spec(30)
     assert cli.main(["solve", str(spec), "--out", str(out)]) == 0
     text = capsys.readouterr().out
     z = np.load(out)

@@ -103,26 +103,8 @@ def test_window_error_reaches_gtsam_on_an_ideal_network():
     assert np.all(np.diff(curve["messages"]) > 0)
 
 
-def test_solve_distributed_cli(tmp_path, capsys):
-    spec = tmp_path / "two.toml"
-    spec.write_text("""
-mode = "planning"
-collisions = true
-[time]
-dt = 0.1
-horizon = 20
-[weights]
-Q = [10.0, 10.0, 1.0, 1.0]
-R = [1.0, 1.0]
-[comms]
-radius = 0.0
-[[robots]]
-start = [-2.0, 0.05, 0.0, 0.0]
-goal = [2.0, 0.05]
-[[robots]]
-start = [2.0, -0.05, 0.0, 0.0]
-goal = [-2.0, -0.05]
-""")
+def test_solve_distributed_cli(tmp_path, capsys, swap_spec):
+    spec = swap_spec(20, "[comms]\nradius = 0.0")
     out = tmp_path / "d.npz"
     assert cli.main(["solve", str(spec), "--distributed", "--out", str(out)]) == 0
     text = capsys.readouterr().out

@@ -1,13 +1,18 @@
 """Figures of a closed-loop study, like the paper's Figs. 2-8 (all from ``trajectories.npz`` arrays).
 
-One colour per controller and one line style per robot, the same in every figure; references in
+One colour per controller, the same in every figure; on maps one line style per robot; references in
 grey; threshold lines in black (dashed r*, dotted 2 x robot radius), never in a controller's colour.
-Maps have equal axes, start (circle) and end (square) markers and a dot every ``TICK_S`` seconds
-along each path; every axes has a legend.
+Where controllers coincide (exp1's gbp, lqr and dlqr), the first one is drawn widest and each later one
+thinner on top, so that every controller stays visible. Maps have equal axes, start (circle) and end
+(square) markers, a dot every ``TICK_S`` seconds along each path and, with two or more robots, a cross
+at each robot's position at the closest approach. Every figure names the seed it shows (the studies
+draw seed 0) and has its legend outside the data; fonts and resolution (:data:`STYLE`, :data:`DPI`)
+are legible on a slide.
 """
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +24,13 @@ COLORS = {"gbp": "C0", "lqr": "C1", "dlqr": "C2", "modular": "C3", "dlqr-optuna"
 ROBOT_STYLES = ("-", "--", "-.", ":")
 REFERENCE = {"color": "0.55", "lw": 3.0, "alpha": 0.45}
 TICK_S = 5.0  # s between time ticks along a path
+DPI = 150  # saved resolution (dots per inch)
+#: matplotlib settings of every figure the toolkit writes: fonts a projector and a printed page can show
+STYLE = {"font.size": 10, "axes.titlesize": 11, "axes.labelsize": 10, "legend.fontsize": 9,
+         "xtick.labelsize": 9, "ytick.labelsize": 9, "figure.titlesize": 12}
+MIN_ASPECT = 0.35  # a map's shorter side is padded to at least this fraction of its longer one
+ZOOM_M = 0.10  # m: the distance figure's zoom shows r* - ZOOM_M .. r* + ZOOM_M around the closest approach
+SHOWN_SEED = 0  # the seed whose runs a study's figures draw (the tables give the mean over every seed)
 
 
 def _plt():
@@ -28,6 +40,14 @@ def _plt():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+@contextmanager
+def figure_style():
+    """Apply :data:`STYLE` to the figures made inside the block."""
+    plt = _plt()
+    with plt.rc_context(STYLE):
+        yield plt
 
 
 def controller_color(controller: str, controllers) -> str:
@@ -44,115 +64,200 @@ def robot_style(i: int) -> str:
     return ROBOT_STYLES[i % len(ROBOT_STYLES)]
 
 
+def layer_widths(controllers, widest: float = 3.4, thinnest: float = 1.1) -> dict:
+    """Line width per controller: the first widest, each later one thinner (drawn on top), so that
+    curves that coincide stay visible as nested bands."""
+    c = list(controllers)
+    if len(c) == 1:
+        return {c[0]: 1.8}
+    return {name: widest - (widest - thinnest) * i / (len(c) - 1) for i, name in enumerate(c)}
+
+
+def map_limits(points: np.ndarray, margin: float = 0.06, min_aspect: float = MIN_ASPECT) -> tuple:
+    """Axis limits ``((x0, x1), (y0, y1))`` of an equal-axes map holding ``points`` (..., 2) (m): the
+    bounding box with a margin, its shorter side padded (about its centre) to at least ``min_aspect``
+    of the longer one, so that a long thin scene is not drawn as a strip."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    lo, hi = p.min(axis=0), p.max(axis=0)
+    span = np.maximum(hi - lo, 1e-9)
+    span = span * (1 + 2 * margin)
+    span = np.maximum(span, min_aspect * span.max())
+    mid = 0.5 * (lo + hi)
+    return (mid[0] - span[0] / 2, mid[0] + span[0] / 2), (mid[1] - span[1] / 2, mid[1] + span[1] / 2)
+
+
 def _path(ax, p, color, ls, label, tick_every, lw=1.4):
     """A path with its end marker and time ticks (the start is drawn once per robot)."""
     ax.plot(p[:, 0], p[:, 1], ls=ls, color=color, lw=lw, label=label)
-    ax.plot(p[::tick_every, 0], p[::tick_every, 1], ".", color=color, ms=4)
-    ax.plot(*p[-1], "s", color=color, ms=5, mfc="none")
+    ax.plot(p[::tick_every, 0], p[::tick_every, 1], "o", color=color, ms=3.5, ls="none")
+    ax.plot(*p[-1], "s", color=color, ms=6, mfc="none")
+
+
+def _marker_handles(closest: bool) -> tuple[list, list]:
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], marker="o", color="k", mfc="none", ls="none", ms=7),
+               Line2D([], [], marker="s", color="k", mfc="none", ls="none"),
+               Line2D([], [], marker="o", color="k", ls="none", ms=3.5)]
+    labels = ["start", "end", f"every {TICK_S:g} s"]
+    if closest:
+        handles.append(Line2D([], [], marker="X", color="k", ls="none", ms=8))
+        labels.append("positions at the closest approach")
+    return handles, labels
+
+
+def _trajectory_map(plt, spec, arrays, controllers, col, tick):
+    """One panel per controller (shared, equal axes): each robot's path over the references."""
+    from matplotlib.lines import Line2D
+
+    ref = arrays["ref"]
+    R = ref.shape[0]
+    ncol = 2 if len(controllers) == 4 else min(len(controllers), 3)
+    nrow = -(-len(controllers) // ncol)
+    pts = np.concatenate([ref[..., :2].reshape(-1, 2)] + [arrays[f"{c}_x_true"][..., :2].reshape(-1, 2)
+                                                          for c in controllers])
+    (x0, x1), (y0, y1) = map_limits(pts)
+    w = 4.2
+    h = max(1.6, w * (y1 - y0) / (x1 - x0)) + 0.7
+    legend_h = 0.75  # inches below the panels for the shared legend
+    fig, axes = plt.subplots(nrow, ncol, figsize=(w * ncol, h * nrow + 0.5 + legend_h), squeeze=False)
+    for ax in axes.ravel()[len(controllers):]:
+        ax.set_visible(False)
+    for ax, c in zip(axes.ravel()[:len(controllers)], controllers, strict=True):
+        x = arrays[f"{c}_x_true"]
+        for i in range(R):
+            ax.plot(ref[i, :, 0], ref[i, :, 1], ls=robot_style(i), **REFERENCE)
+            _path(ax, x[i, :, :2], col[c], robot_style(i), f"{c}, robot {i + 1}", tick, lw=1.8)
+            ax.plot(*x[i, 0, :2], "o", color="k", mfc="none", ms=7)
+        title = c
+        if R > 1:
+            k, d = closest_approach(x)
+            ax.plot(x[:, k, 0], x[:, k, 1], "X", color="k", ms=8, ls="none")
+            title += f": closest {d:.3g} m at t = {arrays['t'][k]:.1f} s"
+        ax.set(xlim=(x0, x1), ylim=(y0, y1), xlabel="x (m)", ylabel="y (m)", title=title)
+        ax.set_aspect("equal", adjustable="box")
+    handles = [Line2D([], [], **REFERENCE)] + [Line2D([], [], color="k", ls=robot_style(i)) for i in range(R)]
+    labels = ["reference"] + [f"robot {i + 1}" for i in range(R)]
+    mh, ml = _marker_handles(R > 1)
+    fig.legend(handles + mh, labels + ml, loc="lower center", ncol=-(-len(labels + ml) // 2), frameon=False)
+    fig.suptitle(f"{spec.name}: true trajectories, seed {SHOWN_SEED}")
+    fig.tight_layout(rect=(0, legend_h / fig.get_figheight(), 1, 1))
+    return fig
 
 
 def build_figures(spec, arrays: dict, controllers) -> dict:
-    """The study's figures as ``{file stem: matplotlib Figure}`` (not saved)."""
+    """The study's figures as ``{file stem: matplotlib Figure}`` (not saved); make them inside
+    :func:`figure_style` for the toolkit's fonts."""
     plt = _plt()
-    from matplotlib.lines import Line2D
-
     t, ref = arrays["t"], arrays["ref"]
     R, n = ref.shape[0], ref.shape[2]
+    controllers = list(controllers)
     col = {c: controller_color(c, controllers) for c in controllers}
+    lw = layer_widths(controllers)
     tick = max(1, int(round(TICK_S / spec.dt)))
+    seed = f"seed {SHOWN_SEED}"
     figs = {}
 
-    fig, ax = plt.subplots(figsize=(6.5, 6))  # Fig. 2 / 8: trajectories vs reference
-    if n >= 2:
-        for i in range(R):
-            ax.plot(ref[i, :, 0], ref[i, :, 1], ls=robot_style(i), label=f"reference, robot {i + 1}", **REFERENCE)
-            for c in controllers:
-                _path(ax, arrays[f"{c}_x_true"][i, :, :2], col[c], robot_style(i), f"{c}, robot {i + 1}", tick,
-                      lw=2.6 if c == "gbp" else 1.4)  # wider: GBP stays visible under the stacks it is compared with
-            ax.plot(*arrays[f"{controllers[0]}_x_true"][i, 0, :2], "o", color="k", mfc="none", ms=7)
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.set(xlabel="x (m)", ylabel="y (m)", title=f"{spec.name}: true trajectories")
+    if n >= 2:  # Fig. 2 / 8: trajectories vs reference
+        figs["trajectories"] = _trajectory_map(plt, spec, arrays, controllers, col, tick)
     else:  # a scalar state: the path against time
+        fig, ax = plt.subplots(figsize=(7.5, 4))
         for i in range(R):
             ax.plot(t, ref[i, :, 0], ls=robot_style(i), label=f"reference, robot {i + 1}", **REFERENCE)
             for c in controllers:
-                ax.plot(t, arrays[f"{c}_x_true"][i, :, 0], ls=robot_style(i), color=col[c], label=f"{c}, robot {i + 1}")
-        ax.set(xlabel="t (s)", ylabel="x", title=f"{spec.name}: true state")
-    handles, labels = ax.get_legend_handles_labels()
-    handles += [Line2D([], [], marker="o", color="k", mfc="none", ls="none"),
-                Line2D([], [], marker="s", color="k", mfc="none", ls="none"),
-                Line2D([], [], marker=".", color="k", ls="none")]
-    labels += ["start", "end", f"every {TICK_S:g} s"]
-    ax.legend(handles, labels, fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
-    ax.margins(0.05)
-    figs["trajectories"] = fig
+                ax.plot(t, arrays[f"{c}_x_true"][i, :, 0], ls=robot_style(i), color=col[c], lw=lw[c],
+                        label=f"{c}, robot {i + 1}")
+        ax.set(xlabel="t (s)", ylabel="x", title=f"{spec.name}: true state, {seed}")
+        ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0))
+        figs["trajectories"] = fig
 
-    fig, axes = plt.subplots(R, 1, figsize=(7, 2.4 * R + 0.6), sharex=True, squeeze=False)  # Fig. 3: inputs
+    fig, axes = plt.subplots(R, 1, figsize=(8, 2.3 * R + 0.9), sharex=True, squeeze=False)  # Fig. 3: inputs
     for i in range(R):
         for c in controllers:
-            axes[i, 0].plot(t[:-1], np.linalg.norm(arrays[f"{c}_u"][i], axis=1), ls=robot_style(i), color=col[c],
-                            label=c)
-        axes[i, 0].set_ylabel(f"|u|, robot {i + 1} (m/s²)")
-        axes[i, 0].legend(fontsize=7, loc="upper right")
+            axes[i, 0].plot(t[:-1], np.linalg.norm(arrays[f"{c}_u"][i], axis=1), color=col[c], lw=lw[c], label=c)
+        axes[i, 0].set_ylabel(f"|u|, robot {i + 1}\n(m/s²)")
+    axes[0, 0].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0))
     axes[-1, 0].set_xlabel("t (s)")
-    axes[0, 0].set_title(f"{spec.name}: input magnitude")
+    axes[0, 0].set_title(f"{spec.name}: input magnitude, {seed}")
     figs["inputs"] = fig
 
     pos = slice(0, min(2, n))
-    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 3.8))  # Fig. 4: instantaneous and cumulative error
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))  # Fig. 4: instantaneous and cumulative error
     for i in range(R):
         for c in controllers:
             e = np.linalg.norm(arrays[f"{c}_x_true"][i, :, pos] - ref[i, :, pos], axis=1)
-            a.plot(t, e, ls=robot_style(i), color=col[c], label=f"{c}, robot {i + 1}")
-            b.plot(t, np.cumsum(e) * spec.dt, ls=robot_style(i), color=col[c], label=f"{c}, robot {i + 1}")
-    a.set(xlabel="t (s)", ylabel="position error (m)", title="instantaneous error")
-    b.set(xlabel="t (s)", ylabel="cumulative error, IAE (m s)", title="cumulative error")
-    a.legend(fontsize=7)
-    b.legend(fontsize=7)
+            a.plot(t, e, ls=robot_style(i), color=col[c], lw=lw[c], label=f"{c}, robot {i + 1}")
+            b.plot(t, np.cumsum(e) * spec.dt, ls=robot_style(i), color=col[c], lw=lw[c], label=f"{c}, robot {i + 1}")
+    a.set(xlabel="t (s)", ylabel="|position - reference| (m)", title="error to the reference")
+    b.set(xlabel="t (s)", ylabel="cumulative error, IAE (m s)", title="cumulative error to the reference")
+    b.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    note = f"{spec.name}, {seed}"
+    if spec.mode == "planning" and R > 1:
+        note += ": planners leave the reference to keep the robots r* apart (distance.png)"
+    fig.suptitle(note)
+    fig.tight_layout()
     figs["error"] = fig
 
     if R > 1:
-        r_star, two_r = spec.weights.safety_radius, 2 * spec.weights.robot_radius
-        i, j = np.triu_indices(R, 1)
-        fig, ax = plt.subplots(figsize=(7, 3.8))  # Fig. 5 / 7: inter-robot distance
-        for c in controllers:
-            x = arrays[f"{c}_x_true"]
-            ax.plot(t, np.linalg.norm(x[i, :, pos] - x[j, :, pos], axis=-1).min(axis=0), color=col[c], label=c)
-        ax.axhline(r_star, color="k", ls="--", lw=1, label=f"r* = {r_star:g} m")
-        ax.axhline(two_r, color="k", ls=":", lw=1, label=f"2 x robot radius = {two_r:g} m")
-        ax.set(xlabel="t (s)", ylabel="min inter-robot distance (m)", title=f"{spec.name}: distance")
-        ax.set_ylim(bottom=0)
-        ax.legend(fontsize=7)
-        figs["distance"] = fig
+        figs["distance"] = _distance_figure(plt, spec, arrays, controllers, col, lw, pos)
 
     if R > 1 and n >= 2 and "gbp" in controllers:
         r_star = spec.weights.safety_radius
-        i, j = np.triu_indices(R, 1)
         x = arrays["gbp_x_true"]  # Fig. 6: the closest approach with safety discs
-        d = np.linalg.norm(x[i, :, pos] - x[j, :, pos], axis=-1).min(axis=0)
-        k = int(np.argmin(d))
-        fig, ax = plt.subplots(figsize=(6, 6))
+        k, dmin = closest_approach(x)
+        fig, ax = plt.subplots(figsize=(6.5, 6))
         for r in range(R):
-            ax.plot(x[r, :, 0], x[r, :, 1], ls=robot_style(r), color=col["gbp"], lw=1, label=f"gbp, robot {r + 1}")
+            ax.plot(x[r, :, 0], x[r, :, 1], ls=robot_style(r), color=col["gbp"], lw=1.2, label=f"gbp, robot {r + 1}")
             ax.add_patch(plt.Circle(x[r, k, :2], spec.weights.robot_radius, color="0.4", alpha=0.35,
                                     label="robot radius" if r == 0 else None))
             ax.add_patch(plt.Circle(x[r, k, :2], r_star / 2, color="k", fill=False, ls="--",
                                     label="r* / 2" if r == 0 else None))
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.set(xlabel="x (m)", ylabel="y (m)")
-        ax.set_title(f"GBP closest approach: {d[k]:.4g} m at t = {t[k]:.1f} s")
-        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
-        ax.margins(0.05)
+        (x0, x1), (y0, y1) = map_limits(x[..., :2])
+        ax.set(xlim=(x0, x1), ylim=(y0, y1), xlabel="x (m)", ylabel="y (m)")
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_title(f"GBP closest approach: {dmin:.4g} m at t = {t[k]:.1f} s, {seed}")
+        ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0))
         figs["closest_approach"] = fig
     return figs
 
 
+def _distance_figure(plt, spec, arrays, controllers, col, lw, pos):
+    """The closest pair's distance against time (Fig. 5 / 7), whole run and zoomed on r*."""
+    t = arrays["t"]
+    R = arrays["ref"].shape[0]
+    r_star, two_r = spec.weights.safety_radius, 2 * spec.weights.robot_radius
+    i, j = np.triu_indices(R, 1)
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4), gridspec_kw={"width_ratios": (3, 2)})
+    d = {c: np.linalg.norm(arrays[f"{c}_x_true"][i, :, pos] - arrays[f"{c}_x_true"][j, :, pos], axis=-1).min(axis=0)
+         for c in controllers}
+    for ax in (a, b):
+        for c in controllers:
+            ax.plot(t, d[c], color=col[c], lw=lw[c], label=f"{c} (min {d[c].min():.4g} m)")
+        ax.axhline(r_star, color="k", ls="--", lw=1, label=f"r* = {r_star:g} m")
+        ax.axhline(two_r, color="k", ls=":", lw=1, label=f"2 x robot radius = {two_r:g} m")
+        ax.set_xlabel("t (s)")
+    a.set(ylabel="distance of the closest pair (m)", title=f"{spec.name}: closest pair, seed {SHOWN_SEED}")
+    a.set_ylim(bottom=0)
+    near = np.flatnonzero(np.min([d[c] for c in controllers], axis=0) < r_star + ZOOM_M)
+    k = int(np.argmin(np.min([d[c] for c in controllers], axis=0)))
+    lo, hi = (near.min(), near.max()) if near.size else (k, k)
+    pad = max(2, (hi - lo) // 4)
+    lo, hi = max(lo - pad, 0), min(hi + pad, len(t) - 1)
+    b.set_xlim(t[lo], t[hi])
+    b.set_ylim(r_star - ZOOM_M, r_star + ZOOM_M)
+    b.set_label("zoom")  # lines run outside this axes on purpose
+    b.set_title(f"zoom: r* ± {100 * ZOOM_M:g} cm")
+    b.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    return fig
+
+
 def study_figures(spec, arrays: dict, folder: Path, controllers) -> list[Path]:
     """Write the study's figures into ``folder``; return their paths."""
-    plt = _plt()
     out = []
-    for stem, fig in build_figures(spec, arrays, list(controllers)).items():
-        out.append(atomic_savefig(fig, Path(folder) / f"{stem}.png", dpi=110, bbox_inches="tight"))
+    with figure_style() as plt:
+        figs = build_figures(spec, arrays, list(controllers))
+    for stem, fig in figs.items():
+        out.append(atomic_savefig(fig, Path(folder) / f"{stem}.png", dpi=DPI, bbox_inches="tight"))
         plt.close(fig)
     return out
 
@@ -184,9 +289,10 @@ def _window(graph) -> tuple:
     return lay.spec, lay.horizon, lay.t0, "r" in lay.steps
 
 
-def draw_solution(sol, ax=None):
-    """Draw one solved window: each robot's planned path, its reference, start and, for two or more
-    robots, the robots' discs (robot radius; dashed: r*/2) at their closest approach.
+def draw_solution(sol, ax=None, overlay=None):
+    """Draw one solved window: each robot's planned path (a dot every ``TICK_S`` s), its reference, its
+    start and, for two or more robots, the robots' discs (robot radius; dashed: r*/2) at their closest
+    approach.
 
     Parameters
     ----------
@@ -194,6 +300,8 @@ def draw_solution(sol, ax=None):
         A solution of a graph compiled from a spec (``sol.graph.spec``).
     ax : matplotlib Axes, optional
         Where to draw (default: a new figure).
+    overlay : unigbp_bench.Solution, optional
+        A second solution of the same window (e.g. GTSAM's), drawn as thin black dashes over the first.
 
     Returns
     -------
@@ -206,21 +314,29 @@ def draw_solution(sol, ax=None):
     if spec is None:
         raise ValueError("draw_solution needs a graph compiled from a spec (compile_spec)")
     if ax is None:
-        _, ax = plt.subplots(figsize=(6, 5.5))
+        _, ax = plt.subplots(figsize=(6.5, 5.5))
     x = sol.stack("x")
     R = x.shape[0]
     planning = spec.mode == "planning"
+    tick = max(1, int(round(TICK_S / spec.dt)))
+    drawn = [x[..., :2].reshape(-1, 2)]
     for i in range(R):
         color = f"C{i}"
         ref = seed_trajectory(spec, i, t0, x[i, 0], N) if planning else \
             spec.robots[i].reference(t0 + spec.dt * np.arange(N + 1))
+        drawn.append(ref[:, :2])
         ax.plot(ref[:, 0], ref[:, 1], color="0.6", lw=3, alpha=0.5,
                 label=("seed (reference or line to the goal)" if planning else "reference") if i == 0 else None)
         if planning and has_plan:
             r = sol.stack("r")[i]
             ax.plot(r[:, 0], r[:, 1], ":", color=color, lw=1, label="plan r" if i == 0 else None)
-        ax.plot(x[i, :, 0], x[i, :, 1], "-", color=color, label=f"robot {i + 1}")
-        ax.plot(*x[i, 0, :2], "o", color=color, ms=5)
+        ax.plot(x[i, :, 0], x[i, :, 1], "-", color=color, lw=2, label=f"robot {i + 1}")
+        ax.plot(x[i, ::tick, 0], x[i, ::tick, 1], "o", color=color, ms=3.5, ls="none",
+                label=f"every {TICK_S:g} s" if i == 0 else None)
+        ax.plot(*x[i, 0, :2], "o", color=color, ms=7, mfc="none", label="start" if i == 0 else None)
+        if overlay is not None:
+            ax.plot(*overlay.stack("x")[i, :, :2].T, "--", color="k", lw=1,
+                    label=overlay.solver.split("-")[0].upper() if i == 0 else None)
     title = f"{spec.name}: {sol.solver}, N = {N}"
     if R > 1:
         k, d = closest_approach(x)
@@ -228,18 +344,20 @@ def draw_solution(sol, ax=None):
             ax.add_patch(plt.Circle(x[i, k, :2], spec.weights.robot_radius, color=f"C{i}", alpha=0.35))
             ax.add_patch(plt.Circle(x[i, k, :2], spec.weights.safety_radius / 2, color=f"C{i}", fill=False,
                                     ls="--"))
+            drawn.append(x[i, k, :2] + spec.weights.robot_radius * np.array([[-1, -1], [1, 1]]))
         title += f"\nclosest approach {d:.3f} m at t = {t0 + k * spec.dt:.1f} s (discs: robot radius; dashed: r*/2)"
-    ax.set_aspect("equal")
-    ax.autoscale_view()
-    ax.set(xlabel="x (m)", ylabel="y (m)", title=title)
-    ax.legend(fontsize=7)
+    (x0, x1), (y0, y1) = map_limits(np.concatenate(drawn))
+    ax.set(xlim=(x0, x1), ylim=(y0, y1), xlabel="x (m)", ylabel="y (m)", title=title)
+    ax.set_aspect("equal", adjustable="box")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0))
     return ax
 
 
-def solution_figure(sol, path) -> Path:
-    """:func:`draw_solution` saved to ``path`` (format from the suffix), atomically; returns the path."""
-    plt = _plt()
-    ax = draw_solution(sol)
-    out = atomic_savefig(ax.figure, path, dpi=110, bbox_inches="tight")
+def solution_figure(sol, path, overlay=None) -> Path:
+    """:func:`draw_solution` (with ``overlay``) saved to ``path`` (format from the suffix), atomically;
+    returns the path."""
+    with figure_style() as plt:
+        ax = draw_solution(sol, overlay=overlay)
+    out = atomic_savefig(ax.figure, path, dpi=DPI, bbox_inches="tight")
     plt.close(ax.figure)
     return out

@@ -9,9 +9,10 @@ from tqdm import tqdm
 
 from unigbp_bench import api, tables
 from unigbp_bench.cache import MISSING, cache_key, entry_path, load, write_entry
-from unigbp_bench.io import atomic_savefig, atomic_write_text, printable
+from unigbp_bench.io import atomic_write_text, printable
 from unigbp_bench.spec import load_spec
 from unigbp_bench.studies import shipped_specs
+from unigbp_bench.studies.figures import solution_figure
 
 
 def compare(spec) -> tuple[dict, object, object]:
@@ -34,34 +35,6 @@ def compare(spec) -> tuple[dict, object, object]:
         "minimum": api.compare_minima(gbp, ref)[1],
     }
     return row, gbp, ref
-
-
-def trajectory_figure(spec, gbp, ref, path: Path) -> Path:
-    """Planned positions, GBP (solid) over GTSAM (dashed), with the references (dotted)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 5))
-    xg, xr = gbp.stack("x"), ref.stack("x")
-    t = spec.dt * np.arange(xg.shape[1])
-    for i, rob in enumerate(spec.robots):
-        (line,) = ax.plot(xg[i, :, 0], xg[i, :, 1], lw=2, label=f"robot {i + 1}: GBP")
-        ax.plot(xr[i, :, 0], xr[i, :, 1], "--", color="k", lw=1, label="GTSAM" if i == 0 else None)
-        if rob.reference is not None:
-            rr = rob.reference(t)
-            ax.plot(rr[:, 0], rr[:, 1], ":", color=line.get_color(), lw=1,
-                    label="reference" if i == 0 else None)
-        ax.plot(*xg[i, 0, :2], "o", color=line.get_color())
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_title(f"{spec.name}: planned window, N = {spec.horizon}")
-    ax.legend(fontsize=8)
-    out = atomic_savefig(fig, path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return out
 
 
 def _radii(spec) -> tuple[float, float]:
@@ -95,7 +68,7 @@ def run_report(out: Path, seeds: int = 2, **executor_options) -> int:
         row = load(entry, key) if fig.exists() else MISSING  # the same spec solved before: resume
         if row is MISSING:
             row, gbp, ref = compare(spec)
-            trajectory_figure(spec, gbp, ref, fig)
+            solution_figure(gbp, fig, overlay=ref)
             write_entry(entry, key, row, {"what": "report-compare", "spec": name})
         rows.append(row)
         figs.append((name, fig))

@@ -1,5 +1,5 @@
-"""Study figures: one colour per controller, one style per robot, legends everywhere, equal map axes,
-nothing outside the axes, no warnings."""
+"""Study figures: one colour per controller, one style per robot, a legend in every figure, equal map
+axes that are never a strip, the seed named, nothing outside the axes but in a zoom, no warnings."""
 
 import warnings
 
@@ -34,20 +34,29 @@ def line_colors(fig, controller):
             if ln.get_label() == controller or ln.get_label().startswith(controller + ",")}
 
 
+def has_legend(fig) -> bool:
+    return bool(fig.legends) or any(ax.get_legend() is not None for ax in fig.axes)
+
+
 @pytest.mark.parametrize("name", ["exp1", "exp3"])
 def test_figures_are_consistent_and_warning_free(name):
     spec = load_spec(name)
     arrays = fake_arrays(spec)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # any matplotlib warning fails the test
-        figs = figures.build_figures(spec, arrays, CONTROLLERS)
+        with figures.figure_style():
+            figs = figures.build_figures(spec, arrays, CONTROLLERS)
         for fig in figs.values():
             fig.canvas.draw()
     assert set(figs) == {"trajectories", "inputs", "error", "distance", "closest_approach"}
     seen = {}
     for stem, fig in figs.items():
+        assert has_legend(fig), stem
         for ax in fig.axes:
-            assert ax.get_legend() is not None, (stem, ax.get_title())
+            if not ax.get_visible():
+                continue
+            if ax.get_label() == "zoom":
+                continue  # a zoom clips its lines on purpose
             x0, x1 = sorted(ax.get_xlim())
             y0, y1 = sorted(ax.get_ylim())
             for ln in ax.get_lines():
@@ -56,7 +65,8 @@ def test_figures_are_consistent_and_warning_free(name):
                     continue  # an axhline: axes coordinates
                 assert np.all((xd >= x0) & (xd <= x1) & (yd >= y0) & (yd <= y1)), (stem, ln.get_label())
         if stem in ("trajectories", "closest_approach"):
-            assert fig.axes[0].get_aspect() == 1.0
+            assert all(ax.get_aspect() == 1.0 for ax in fig.axes if ax.get_visible())
+        assert "seed 0" in " ".join([ax.get_title() for ax in fig.axes] + [fig.get_suptitle()]), stem
         for c in CONTROLLERS:
             cols = line_colors(fig, c)
             if cols:
@@ -68,11 +78,45 @@ def test_figures_are_consistent_and_warning_free(name):
     dist = figs["distance"].axes[0]
     thresholds = [ln for ln in dist.get_lines() if ln.get_label().startswith(("r*", "2 x"))]
     assert len(thresholds) == 2 and all(to_rgba(ln.get_color()) == to_rgba("k") for ln in thresholds)
-    # one line style per robot on the map
-    styles = {ln.get_label(): ln.get_linestyle() for ln in figs["trajectories"].axes[0].get_lines()}
+    # the zoom shows the band around r* that decides safety
+    zoom = figs["distance"].axes[1]
+    r_star = spec.weights.safety_radius
+    np.testing.assert_allclose(zoom.get_ylim(), (r_star - figures.ZOOM_M, r_star + figures.ZOOM_M))
+    # one map panel per controller, one line style per robot, the same in every panel
+    panels = [ax for ax in figs["trajectories"].axes if ax.get_visible()]
+    assert [ax.get_title().split(":")[0] for ax in panels] == CONTROLLERS
+    styles = {ln.get_label(): ln.get_linestyle() for ax in panels for ln in ax.get_lines()}
     assert styles["gbp, robot 1"] == styles["lqr, robot 1"] != styles["gbp, robot 2"]
+    # coinciding controllers stay visible: each later one is drawn thinner
+    widths = [next(ln.get_linewidth() for ln in figs["inputs"].axes[0].get_lines() if ln.get_label() == c)
+              for c in CONTROLLERS]
+    assert widths == sorted(widths, reverse=True) and len(set(widths)) == len(widths)
     for fig in figs.values():
         matplotlib.pyplot.close(fig)
+
+
+def test_map_limits_pad_a_thin_scene_about_its_centre():
+    pts = np.array([[-5.0, -0.5], [5.0, 0.5]])  # 10 m x 1 m
+    (x0, x1), (y0, y1) = figures.map_limits(pts, margin=0.0, min_aspect=0.4)
+    assert (x0, x1) == (-5.0, 5.0)
+    assert (y0, y1) == pytest.approx((-2.0, 2.0))  # 0.4 x 10 m, centred on y = 0
+    (x0, x1), (y0, y1) = figures.map_limits(pts + 1.0, margin=0.1, min_aspect=0.0)
+    assert (x0, x1) == pytest.approx((-5.0, 7.0)) and (y0, y1) == pytest.approx((0.4, 1.6))
+
+
+def test_a_long_thin_scene_is_not_a_strip():
+    spec = load_spec("exp3")
+    arrays = fake_arrays(spec)
+    for c in CONTROLLERS:
+        arrays[f"{c}_x_true"][..., 1] *= 0.05  # flatten the paths to a 10 m x 0.5 m scene
+    with figures.figure_style():
+        fig = figures.build_figures(spec, arrays, CONTROLLERS)["trajectories"]
+    fig.canvas.draw()
+    for ax in fig.axes:
+        if ax.get_visible():
+            box = ax.get_window_extent()
+            assert box.height >= 0.9 * figures.MIN_ASPECT * box.width
+    matplotlib.pyplot.close(fig)
 
 
 def test_verify_series_keeps_every_point_inside(monkeypatch, tmp_path):

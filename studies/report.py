@@ -22,11 +22,14 @@ def compare(spec) -> tuple[dict, object, object]:
     ref = api.solve(graph, solver="gtsam", covariances=tree)
     gbp = api.solve(graph, solver="gbp", covariances=tree)
     xr, xg = ref.trajectories(), gbp.trajectories()
+    dx = np.abs(xr["x"] - xg["x"])
     row = {
         "spec": spec.name, "mode": spec.mode, "robots": spec.n_robots, "factors": graph.n_factors,
         "collisions": spec.collisions, "gbp_schedule": gbp.solver.removeprefix("gbp-"),
         "gbp_iterations": gbp.iterations, "gbp_converged": gbp.converged,
-        "max_dev_x": float(np.max(np.abs(xr["x"] - xg["x"]))),
+        "max_dev_x": float(np.max(dx)),
+        "max_dev_position": float(np.max(dx[..., :min(2, spec.n)])),
+        "max_dev_velocity": float(np.max(dx[..., 2:4])) if spec.n == 4 else float("nan"),
         "max_dev_u": float(np.max(np.abs(xr["u"] - xg["u"]))),
         "max_dev_cov_x": float(np.max(np.abs(xr["cov_x"] - xg["cov_x"]))) if tree else "n/a (loopy)",
         "min_distance_gbp": gbp.min_distance(), "min_distance_gtsam": ref.min_distance(),
@@ -35,6 +38,28 @@ def compare(spec) -> tuple[dict, object, object]:
         "minimum": api.compare_minima(gbp, ref)[1],
     }
     return row, gbp, ref
+
+
+#: the report's two tables (Markdown and LaTeX; ``solve.csv`` has every key): what was solved, and how
+#: far GBP is from GTSAM
+SOLVED = ("spec", "mode", "robots", "factors", "collisions", "gbp_schedule", "gbp_iterations", "gbp_converged",
+          "gbp_seconds", "gtsam_seconds")
+AGREEMENT = ("spec", "max_dev_position", "max_dev_velocity", "max_dev_u", "max_dev_cov_x", "min_distance_gbp",
+             "min_distance_gtsam", "energy_gbp", "energy_gtsam", "minimum")
+TABLE_NOTES = (
+    "Every shipped spec compiled once into the graph IR and solved by the in-house GBP engine and by GTSAM "
+    "(exact sparse solve; Gauss-Newton with line search when there are collision factors).",
+    "Δ is GBP minus GTSAM, the largest absolute difference over all robots and steps: p position, v velocity, "
+    "u input, Σx the state covariance (entries in the state's units squared), compared where the graph is a "
+    "tree (on loopy graphs GBP is exact in the means only).",
+    "The energy is the graph's negative log-density at the answer, E = ½ Σ ρᵀ W ρ over every factor "
+    "(dimensionless). With collision factors it is not convex: \"same minimum\" says whether GBP and GTSAM "
+    "reached the same local minimum (else the lower energy is the better answer; neither is proven global).",
+)
+
+
+def _columns(rows: list[dict], keys) -> list[dict]:
+    return [{k: r[k] for k in keys if k in r} for r in rows]
 
 
 def _radii(spec) -> tuple[float, float]:
@@ -76,16 +101,13 @@ def run_report(out: Path, seeds: int = 2, **executor_options) -> int:
     radii = sorted(radii)
     near = {"min_distance_gbp": radii, "min_distance_gtsam": radii}
     prov = tables.provenance()
-    atomic_write_text(out / "solve.tex", tables.latex(rows, thresholds=near, provenance=prov))
-    md = ["# unigbp_bench report", "",
-          "Every shipped spec compiled once into the graph IR and solved by the in-house GBP engine and "
-          "by GTSAM (exact sparse solve; Gauss-Newton with line search when there are collision factors).",
-          "Deviations are max absolute differences over all robots and steps; covariances are compared "
-          "where the graph is a tree (GBP is only exact in the means on loopy graphs).",
-          "With collision factors the energy is not convex: `minimum` says whether GBP and GTSAM reached the "
-          "same local minimum, or gives both energies (the lower is the better solution; neither is proven "
-          "global).", "",
-          tables.markdown(rows, thresholds=near), "Tables: [solve.csv](solve.csv), [solve.tex](solve.tex)", ""]
+    solved, agreement = _columns(rows, SOLVED), _columns(rows, AGREEMENT)
+    atomic_write_text(out / "solve.tex", "\n".join(
+        [tables.latex(solved, thresholds=near, provenance=prov), tables.latex(agreement, thresholds=near)]))
+    md = ["# unigbp_bench report", "", *TABLE_NOTES, "", "### What was solved", "",
+          tables.markdown(solved, thresholds=near), "### GBP against GTSAM", "",
+          tables.markdown(agreement, thresholds=near),
+          "Tables: [solve.csv](solve.csv) (every column), [solve.tex](solve.tex) (the two tables)", ""]
     for name, fig in figs:
         md += [f"## {name}", "", f"![{name}]({fig.name})", ""]
     md += ["## Theorem 1, claim by claim", "", tables.markdown(claim_rows(claims), digits=3),
@@ -102,7 +124,8 @@ def run_report(out: Path, seeds: int = 2, **executor_options) -> int:
                   f"converged, {eq['flood/2']:.3g} with 2 flood iterations per half step (the paper's budget).")
     md += ["", tables.provenance_markdown(prov)]
     atomic_write_text(out / "REPORT.md", "\n".join(md))
-    print(tables.markdown(rows, thresholds=near))
+    print(tables.markdown(solved, thresholds=near))
+    print(tables.markdown(agreement, thresholds=near))
     print(tables.markdown(claim_rows(claims), digits=3))
     print(printable(f"wrote {out / 'REPORT.md'}"))
     ok = all(r["gbp_converged"] for r in rows) and all(c.ok for c in claims)

@@ -44,7 +44,7 @@ def test_latex_is_booktabs_with_escaped_cells_and_a_provenance_comment():
     assert lines[0].startswith("%") and r"\usepackage{booktabs}" in lines[0]
     assert lines[1] == f"% numpy: {np.__version__}"
     body = [ln for ln in lines if not ln.startswith("%")]
-    assert body[0] == r"\begin{tabular}{llll}" and body[-1] == r"\end{tabular}"
+    assert body[0] == r"\begin{tabular}{llrr}" and body[-1] == r"\end{tabular}"  # numbers right-aligned
     assert [ln for ln in body if ln in (r"\toprule", r"\midrule", r"\bottomrule")] == [r"\toprule", r"\midrule",
                                                                                        r"\bottomrule"]
     for ln in body[2:-1]:

@@ -42,8 +42,13 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "gbp_iterations": ("GBP iterations", ""),
     "gbp_converged": ("GBP converged", ""),
     "max_dev_x": ("Max. |Δx| GBP vs GTSAM", ""),
-    "max_dev_u": ("Max. |Δu| GBP vs GTSAM", ""),
-    "max_dev_cov_x": ("Max. |ΔΣx| GBP vs GTSAM", ""),
+    "max_dev_u": ("Max. |Δu|", "m/s²"),
+    "max_dev_cov_x": ("Max. |ΔΣx|", ""),
+    "max_dev_position": ("Max. |Δp|", "m"),
+    "max_dev_velocity": ("Max. |Δv|", "m/s"),
+    "energy_gbp": ("Energy GBP", ""),
+    "energy_gtsam": ("Energy GTSAM", ""),
+    "minimum": ("Same minimum", ""),
     "min_distance_gbp": ("Min. distance GBP", "m"),
     "min_distance_gtsam": ("Min. distance GTSAM", "m"),
     "gbp_seconds": ("GBP time", "s"),
@@ -132,9 +137,11 @@ def latex(rows: list[dict], digits: int = 4, thresholds: dict | None = None, pro
     if not rows:
         return ""
     keys = list(rows[0])
+    numeric = ["r" if all(isinstance(r[k], int | float) and not isinstance(r[k], bool) for r in rows) else "l"
+               for k in keys]  # numbers right-aligned, text left
     out = [r"% needs \usepackage{booktabs} in the preamble; plain LaTeX otherwise (no other package)"]
     out += [f"% {k}: {v}" for k, v in (provenance or {}).items()]
-    out += [r"\begin{tabular}{" + "l" * len(keys) + "}", r"\toprule",
+    out += [r"\begin{tabular}{" + "".join(numeric) + "}", r"\toprule",
             " & ".join(latex_escape(header(k)) for k in keys) + r" \\", r"\midrule"]
     out += [" & ".join(latex_escape(c) for c in cells) + r" \\" for cells in _cells(rows, digits, thresholds)]
     out += [r"\bottomrule", r"\end{tabular}"]

@@ -76,6 +76,12 @@ def split_values(text: str) -> list[str]:
     return out
 
 
+def overlap(a: str, b: str) -> bool:
+    """Whether spec keys ``a`` and ``b`` set the same value: equal, or one a table above the other
+    (``time`` and ``time.horizon``; ``robots`` and ``robots[0].start``)."""
+    return a == b or any(x.startswith(y) and x[len(y)] in ".[" for x, y in ((a, b), (b, a)) if len(x) > len(y))
+
+
 def parse_grid(texts) -> list[tuple[str, list[str]]]:
     """``["weights.sigma_dynamics=1e-3,1e-2"]`` -> ``[("weights.sigma_dynamics", ["1e-3", "1e-2"])]``.
 
@@ -95,6 +101,13 @@ def parse_grid(texts) -> list[tuple[str, list[str]]]:
             raise SpecError("--grid", key, f"an empty value in {values!r}")
         if key in (k for k, _ in grid):
             raise SpecError("--grid", key, "given twice")
+        for other, _ in grid:
+            if overlap(key, other):
+                raise SpecError("--grid", key, f"overlaps --grid {other}: sweep one of them (each point would set "
+                                "the same spec key twice)")
+        repeated = sorted({v for v in vals if vals.count(v) > 1})
+        if repeated:
+            raise SpecError("--grid", key, f"value {repeated[0]} given twice")
         for v in vals:
             parse_override(f"{key}={v}")
         grid.append((key, vals))
@@ -129,11 +142,21 @@ def plan(spec_arg: str, grid, seeds: int, what: str, sets=(), out: Path = Path("
     if what not in WHAT:
         raise SpecError("--what", "", f"must be one of {', '.join(WHAT)}, got {what!r}")
     keys = [k for k, _ in grid]
+    for text in sets:
+        set_key = text.partition("=")[0].strip()
+        for k in keys:
+            if overlap(set_key, k):
+                raise SpecError("--set", set_key, f"overlaps --grid {k}: the grid would override it")
     settings = dataclasses.asdict(_settings(spec_arg)) if what == "study" else None
-    tasks = []
+    tasks, seen = [], {}
     for values in itertools.product(*(v for _, v in grid)):
         overrides = tuple(sets) + tuple(f"{k}={v}" for k, v in zip(keys, values, strict=True))
         spec = load_spec(spec_arg, overrides)
+        point = ", ".join(f"{k}={v}" for k, v in zip(keys, values, strict=True))
+        if spec.fingerprint() in seen:
+            raise SpecError("--grid", keys[0], f"the points {seen[spec.fingerprint()]} and {point} give the same "
+                            "spec: sweep values that differ")
+        seen[spec.fingerprint()] = point
         for seed in range(seeds):
             key = cache_key(f"sweep-{what}", {"spec": spec.fingerprint(), "seed": seed, "settings": settings})
             tasks.append(Task(tuple(zip(keys, values, strict=True)), seed, overrides, spec, key,

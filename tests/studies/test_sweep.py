@@ -37,12 +37,12 @@ def _no_timing(rows):
 @pytest.fixture
 def flaky(tmp_path, monkeypatch):
     """An importable task that fails for i == 1 and logs every attempt (a module workers can import)."""
-    (tmp_path / "flaky_task_h13.py").write_text(FLAKY)
+    (tmp_path / "sweep_flaky_task.py").write_text(FLAKY)
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")]))
-    mod = importlib.import_module("flaky_task_h13")
+    mod = importlib.import_module("sweep_flaky_task")
     yield mod, tmp_path / "attempts.log"
-    sys.modules.pop("flaky_task_h13", None)
+    sys.modules.pop("sweep_flaky_task", None)
 
 
 def _attempts(log):
@@ -53,9 +53,23 @@ def test_split_values_and_grid_parsing():
     assert sweep.split_values("1e-3,[0, 1],'a,b',{x = 1, y = 2}") == ["1e-3", "[0, 1]", "'a,b'", "{x = 1, y = 2}"]
     assert sweep.parse_grid(["time.horizon=5,10", "robots[0].start=[0,0,0,0],[1,0,0,0]"]) == [
         ("time.horizon", ["5", "10"]), ("robots[0].start", ["[0,0,0,0]", "[1,0,0,0]"])]
-    for bad in (["time.horizon"], ["time.horizon=5,,6"], ["time.horizon=5", "time.horizon=6"], []):
+    for bad in (["time.horizon"], ["time.horizon=5,,6"], ["time.horizon=5", "time.horizon=6"], [],
+                ["time.horizon=10,10"], ["time={dt=0.1,horizon=10}", "time.horizon=20,30"],
+                ["robots=[]", "robots[0].start=[0,0,0,0]"]):
         with pytest.raises(SpecError):
             sweep.parse_grid(bad)
+    assert not sweep.overlap("time.horizon", "time.dt") and not sweep.overlap("robots[1]", "robots[10]")
+    assert sweep.overlap("robots", "robots[0].start") and sweep.overlap("weights.Q", "weights")
+
+
+def test_grid_points_that_give_one_spec_are_refused_before_anything_runs(tmp_path, capsys):
+    out = tmp_path / "sw"
+    for argv, blamed in ((["--grid", "weights.sigma_dynamics=1e-2,0.01"], "--grid"),  # two spellings, one spec
+                         (["--set", "time.horizon=5", "--grid", "time.horizon=6,7"], "--set")):
+        assert cli.main(["sweep", "exp1", *argv, "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and blamed in err, err
+        assert not (out / "tasks").exists() and not (out / "sweep.csv").exists()
 
 
 def test_sweep_table_is_the_direct_solve(tmp_path):

@@ -23,13 +23,12 @@ not in square-root form). This is the square-root information smoother, written 
   the forward message times the backward message of BP, computed without forming the backward
   message itself (the square-root Rauch-Tung-Striebel smoother): one QR per edge instead of three;
 * means by back substitution of the conditionals, from the right end back (the smoother's own
-  recursion). Solving each belief for its mean gives the same numbers but not to the last digit
-  where a coordinate is tiny next to its neighbours: measured on a tracking chain with dynamics
-  precision 1e-8, a componentwise backward error of 8e-8 that way against 3e-16 this way.
+  recursion). Solving each belief for its mean instead loses digits where a coordinate is tiny
+  next to its neighbours; back substitution keeps the componentwise backward error at rounding.
 
-The kernel is batched over chains (C, T + 1, n); the loop over chains and steps is compiled. numba
-is a dependency because this loop is the engine's hot path: as NumPy it is a few dozen small calls
-per step (measured 5-10x slower at 2 x 2000 steps; see README, "The GBP engine").
+The kernel is batched over chains (C, T + 1, n); the loop over chains and steps is compiled: it is
+the engine's hot path, and as NumPy it would be a few dozen small calls per step (the timings are in
+the README, "The GBP engine").
 """
 
 from __future__ import annotations
@@ -37,9 +36,11 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-#: Relative pivot tolerance: a diagonal entry of R below RTOL times its row's scale carries no
-#: information (a direction no factor has reached); its coordinate is left undetermined.
-RTOL = 1e-13
+#: Relative pivot tolerance of square-root factors (R, with Lambda = R^T R): a diagonal entry of R
+#: below ROOT_RTOL times its row's scale carries no information (a direction no factor has reached);
+#: its coordinate is left undetermined. It bounds a square root, so it is tighter than the
+#: canonical-form tolerance :data:`~unigbp_bench.solvers.linalg.PRECISION_RTOL` on precisions.
+ROOT_RTOL = 1e-13
 
 
 @njit(cache=True)
@@ -54,7 +55,7 @@ def _triangularise(M, r0, nrows, c0, c1):
     exact (a zero row is left as it is by every reflection).
 
     A column that is zero from its pivot row down (a direction nothing determines), or holds only
-    roundoff there (below RTOL of the column's norm before any reflection), is set to exact zeros:
+    roundoff there (below ROOT_RTOL of the column's norm before any reflection), is set to exact zeros:
     its pivot row gets a zero diagonal. That row still holds information on later columns, so it
     joins their reflections, which fold that information into their pivots and leave the row zero
     on columns c0 .. c1-1 (a zero row of the factor: the undetermined direction).
@@ -87,7 +88,7 @@ def _triangularise(M, r0, nrows, c0, c1):
         above = 0.0  # the column's part in the finished rows: with s, its norm before any reflection
         for i in range(r0, row):
             above += M[i, col] * M[i, col]
-        if s <= RTOL * RTOL * (s + above):  # nothing but roundoff left below: a zero column
+        if s <= ROOT_RTOL * ROOT_RTOL * (s + above):  # nothing but roundoff left below: a zero column
             M[row, col] = 0.0
             for t in range(m):
                 M[live[t], col] = 0.0
@@ -120,7 +121,7 @@ def _psd_sqrt(lam, eta, out):
     """Write a square-root form [R | d] of the PSD pair (lam, eta) into out[:n, :n + 1], in place.
 
     Cholesky (upper, right-looking, in ``out`` itself) with a relative pivot test: a pivot below
-    RTOL times its diagonal is a direction with no information and gives a zero row (the limit of
+    ROOT_RTOL times its diagonal is a direction with no information and gives a zero row (the limit of
     a vanishing prior).
     """
     n = lam.shape[0]
@@ -132,7 +133,7 @@ def _psd_sqrt(lam, eta, out):
         out[i, n] = eta[i]
     for p in range(n):
         piv = out[p, p]
-        if piv <= RTOL * max(lam[p, p], 1e-300):
+        if piv <= ROOT_RTOL * max(lam[p, p], 1e-300):
             for c in range(p, n + 1):
                 out[p, c] = 0.0
             continue
@@ -154,7 +155,7 @@ def _full_rank(R, n):
     for i in range(n):
         scale = max(scale, abs(R[i, i]))
     for i in range(n):
-        if abs(R[i, i]) <= RTOL * scale or scale == 0.0:
+        if abs(R[i, i]) <= ROOT_RTOL * scale or scale == 0.0:
             return False
     return True
 
@@ -171,7 +172,7 @@ def _solve_upper(M, r0, n, out):
         scale = max(scale, abs(M[r0 + i, i]))
     for i in range(n - 1, -1, -1):
         piv = M[r0 + i, i]
-        if abs(piv) <= RTOL * scale or scale == 0.0:
+        if abs(piv) <= ROOT_RTOL * scale or scale == 0.0:
             out[i] = 0.0
             informed = False
             continue
@@ -221,7 +222,7 @@ def chain_pass(ulam, ueta, rows):
     usq = np.zeros((n, w))
     cm = np.zeros((n, w))  # [R_kk | d - R_k,k+1 mean_{k+1}]
     tmp = np.zeros(n)
-    for ch in range(C):  # the chains are independent (robots): one thread (a pool lost 50x under load)
+    for ch in range(C):  # the chains are independent (robots); one thread: the calls are small
         _psd_sqrt(ulam[ch, 0], ueta[ch, 0], fwd)
         for k in range(T):
             # eliminating z_k leaves the conditional on top and the message into z_{k+1} below it;
@@ -334,6 +335,6 @@ def upper_inverse(R: np.ndarray) -> np.ndarray:
     """
     n = R.shape[-1]
     diag = np.abs(np.diagonal(R, axis1=-2, axis2=-1))
-    ok = diag > RTOL * np.maximum(diag.max(axis=-1, keepdims=True), 1e-300)
+    ok = diag > ROOT_RTOL * np.maximum(diag.max(axis=-1, keepdims=True), 1e-300)
     Rs = np.where(ok[..., :, None], R, 0.0) + np.where(ok, 0.0, 1.0)[..., :, None] * np.eye(n)
     return np.linalg.solve(Rs, np.broadcast_to(np.eye(n), R.shape))

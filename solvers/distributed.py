@@ -22,20 +22,22 @@ crosses robots. Per outer step (one GBP iteration of :meth:`DistributedGBP.solve
 window, or ``positions``) are at most ``radius`` apart, found with a k-d tree
 (:func:`unigbp_bench.graph.near_pairs`); factors between robots that are not neighbours are removed
 from the graph for this control step (gbpplanner creates and deletes them as robots move), so no
-message ever passes between them. ``failure_rate`` gamma: round(gamma R) robots (half up), drawn once
-per engine (one engine = one control step), have every external link off: nothing is sent or
-received on those links. ``drop_probability``: each external message sent is lost independently.
-``delay``: a message sent in exchange t arrives in exchange t + delay. ``stale_policy``: a receiver
-that got nothing in an exchange keeps the last message it received (``reuse``, gbpplanner) or uses
-none, zero information (``zero``). Draws come from ``numpy.random.default_rng([seed, step])``.
+message ever passes between them. Failures (gamma), drops and delays are the
+:class:`~unigbp_bench.solvers.transport.Transport`'s, one per engine (one engine = one control step):
+nothing is sent or received on a blacked-out robot's links. ``stale_policy``: a receiver that got
+nothing in an exchange keeps the last message it received (``reuse``, gbpplanner) or uses none, zero
+information (``zero``).
 
-**Counters.** Per robot and per outer step: internal messages and bytes; external messages and bytes
-sent and received; per robot pair, external messages sent; the number of neighbours. A message's size
-is its canonical form: eta (d values) and the upper triangle of Lambda (d (d + 1) / 2), float64, so
-8 (d + d (d + 1) / 2) bytes (112 bytes for a 4-dimensional state). Dropped messages count as sent,
-not received; a message in flight when the solve ends is neither received nor lost.
+**Structure.** :class:`DistributedGBP` is the engine's chain schedule with a :class:`NetworkExchange`
+as its external step: the exchange holds each owner's copies of the messages and sends them through
+the transport.
 
-**What is not local.** Relinearising the hinges is the engine's (:meth:`GBP._relinearise`): the
+**Counters** (the transport's). Per robot and per outer step: internal messages and bytes; external
+messages and bytes sent and received; per robot pair, external messages sent; the number of
+neighbours. A message's size is its canonical form: eta (d values) and the upper triangle of Lambda
+(d (d + 1) / 2), float64, so 8 (d + d (d + 1) / 2) bytes (112 bytes for a 4-dimensional state).
+
+**What is not local.** Relinearising the hinges is the engine's (:meth:`GBP.relinearise`): the
 linearisation points move towards the belief means with a backtracking line search on the graph's
 energy, a sum over robots of their own factors' energies (one scalar per robot per trial, not counted
 above). With gamma = 0, unlimited radius, no drops and no delay the messages are the centralised
@@ -44,26 +46,21 @@ above). With gamma = 0, unlimited radius, no drops and no delay the messages are
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from unigbp_bench.graph import FactorBatch, Graph, near_pairs
 from unigbp_bench.settings import CommsSettings, GBPSettings
-from unigbp_bench.solvers.gbp import GBP, _Batch
-from unigbp_bench.solvers.linalg import add_at
+from unigbp_bench.solvers.gbp import GBP
+from unigbp_bench.solvers.gbp.batches import MessageBatch
+from unigbp_bench.solvers.gbp.beliefs import MessageState
+from unigbp_bench.solvers.gbp.reduced import ReducedGraph
+from unigbp_bench.solvers.transport import COUNTERS, Transport, message_bytes
 
-#: The counters kept per robot and outer step, in this order (rows of :attr:`DistributedGBP.per_step`).
-COUNTERS = ("messages_internal", "bytes_internal", "messages_external", "bytes_external",
-            "messages_external_received", "bytes_external_received")
-
-
-def message_bytes(d) -> np.ndarray:
-    """Bytes of a message on a d-dimensional variable in canonical form: eta (d) and the upper
-    triangle of Lambda (d (d + 1) / 2), float64. ``d`` may be an array."""
-    d = np.asarray(d, dtype=np.int64)
-    return 8 * (d + d * (d + 1) // 2)
+__all__ = ["COUNTERS", "DistributedGBP", "Link", "NetworkExchange", "message_bytes", "neighbour_matrix",
+           "neighbour_pairs", "npz_arrays", "robot_positions", "solve_distributed", "summary_lines",
+           "within_range"]
 
 
 def robot_positions(graph: Graph) -> np.ndarray:
@@ -115,7 +112,7 @@ def within_range(graph: Graph, neighbours: np.ndarray) -> Graph:
 
 
 @dataclass
-class _Link:
+class Link:
     """The distributed state of one cross batch (F factors, k slots)."""
 
     owner: np.ndarray  # (F,) owning robot
@@ -126,11 +123,124 @@ class _Link:
     held_lam: np.ndarray  # (F, k, Dv, Dv)
     sent_eta: np.ndarray  # (F, k, Dv) the owner's latest factor-to-variable messages
     sent_lam: np.ndarray
-    queue: list = field(default_factory=list)  # in flight: (due, kind, mask (F, k), eta, lam)
+
+
+class NetworkExchange:
+    """The chain schedule's external step over a :class:`~unigbp_bench.solvers.transport.Transport`
+    (see the module docstring); it also counts the chain passes' internal messages.
+
+    Parameters
+    ----------
+    reduced : ReducedGraph
+    state : MessageState
+        The engine's messages and beliefs: each robot's own view of them.
+    transport : Transport
+    """
+
+    def __init__(self, reduced: ReducedGraph, state: MessageState, transport: Transport):
+        self.state, self.transport, self.Dv = state, transport, reduced.Dv
+        Dv = reduced.Dv
+        self.links: dict[int, Link] = {}
+        for eb in reduced.batches:
+            if eb.chain:
+                continue
+            rob = reduced.vrobot[eb.ids]
+            owner = rob.min(axis=1)
+            F, k = eb.ids.shape
+            self.links[eb.index] = Link(owner=owner, robot=rob, external=rob != owner[:, None],
+                                        nbytes=message_bytes(reduced.vdim[eb.ids]),
+                                        held_eta=np.zeros((F, k, Dv)), held_lam=np.zeros((F, k, Dv, Dv)),
+                                        sent_eta=np.zeros((F, k, Dv)), sent_lam=np.zeros((F, k, Dv, Dv)))
+        # a chain pass: 4 internal messages per chain factor, 2 on each of its variables
+        R = transport.n_robots
+        self.robots = np.arange(R)
+        self.chain_messages = np.zeros(R, dtype=np.int64)
+        self.chain_bytes = np.zeros(R, dtype=np.int64)
+        for eb in reduced.batches:
+            if eb.chain:
+                np.add.at(self.chain_messages, reduced.vrobot[eb.ids[:, 0]], 4)
+                np.add.at(self.chain_bytes, reduced.vrobot[eb.ids[:, 0]],
+                          2 * message_bytes(reduced.vdim[eb.ids]).sum(axis=1))
+
+    @property
+    def internal_passes(self) -> int:
+        return self.transport.comms.internal_iters
+
+    @property
+    def exchanges(self) -> int:
+        return self.transport.comms.external_iters
+
+    def after_pass(self) -> None:
+        self.transport.count_internal(self.robots, self.chain_messages, self.chain_bytes)
+
+    def after_exchange(self) -> None:
+        self.transport.end_exchange()
+
+    def end_iteration(self) -> None:
+        self.transport.end_step()
+
+    def exchange(self, eb: MessageBatch, settings: GBPSettings) -> None:
+        """One exchange of a cross batch over the network."""
+        st, tr = self.state, self.transport
+        ln, pol = self.links[eb.index], tr.comms.stale_policy
+        ext = ln.external
+        # variable-to-factor messages, each computed by its variable's robot
+        cur_eta = st.bel_eta[eb.ids] - st.msg_eta[eb.slots]
+        cur_lam = st.bel_lam[eb.ids] - st.msg_lam[eb.slots]
+        ln.held_eta[~ext], ln.held_lam[~ext] = cur_eta[~ext], cur_lam[~ext]
+        up = ext & tr.up(ln.robot, ln.owner[:, None])
+        owner = np.broadcast_to(ln.owner[:, None], ext.shape)
+        tr.send(eb.index, "v2f", up, cur_eta, cur_lam, sender=ln.robot, receiver=owner, nbytes=ln.nbytes)
+        got = np.zeros(ext.shape, dtype=bool)
+        for mask, eta, lam in tr.deliver(eb.index, "v2f", owner, ln.nbytes):
+            ln.held_eta[mask], ln.held_lam[mask] = eta[mask], lam[mask]
+            got |= mask
+        if pol == "zero":
+            ln.held_eta[ext & ~got], ln.held_lam[ext & ~got] = 0.0, 0.0
+        # the owner's update of every slot, from what it holds
+        new_eta, new_lam = self.owner_update(eb, ln, settings.damping)
+        ln.sent_eta, ln.sent_lam = new_eta, new_lam
+        own = eb.slots[~ext]
+        st.msg_eta[own], st.msg_lam[own] = new_eta[~ext], new_lam[~ext]
+        tr.send(eb.index, "f2v", up, new_eta, new_lam, sender=owner, receiver=ln.robot, nbytes=ln.nbytes)
+        got = np.zeros(ext.shape, dtype=bool)
+        for mask, eta, lam in tr.deliver(eb.index, "f2v", ln.robot, ln.nbytes):
+            st.msg_eta[eb.slots[mask]], st.msg_lam[eb.slots[mask]] = eta[mask], lam[mask]
+            got |= mask
+        if pol == "zero":
+            stale = eb.slots[ext & ~got]
+            st.msg_eta[stale], st.msg_lam[stale] = 0.0, 0.0
+        # the internal messages between the factor and its owner's own variables (one each way)
+        tr.count_internal(ln.owner, 2 * np.sum(~ext, axis=1), 2 * np.sum(np.where(ext, 0, ln.nbytes), axis=1))
+        st.sent = True
+
+    def owner_update(self, eb: MessageBatch, ln: Link, damping: float):
+        """The engine's damped factor-to-variable update fed the owner's copies of the incoming
+        messages: one belief per slot, belief = held + sent, so that "belief minus old message" is
+        the held message. Returns the new messages (F, k, Dv), (F, k, Dv, Dv)."""
+        F, k = eb.ids.shape
+        Dv = self.Dv
+        flat = np.arange(F * k).reshape(F, k)
+        msg_eta = ln.sent_eta.reshape(F * k, Dv).copy()
+        msg_lam = ln.sent_lam.reshape(F * k, Dv, Dv).copy()
+        bel_eta = (ln.held_eta + ln.sent_eta).reshape(F * k, Dv)
+        bel_lam = (ln.held_lam + ln.sent_lam).reshape(F * k, Dv, Dv)
+        eb.send(bel_lam, bel_eta, msg_lam, msg_eta, damping, ids=flat, slots=flat)
+        return msg_eta.reshape(F, k, Dv), msg_lam.reshape(F, k, Dv, Dv)
+
+    def hold_current(self, cross: list):
+        """Each owner's copies from the engine's current messages and beliefs (after a warm start)."""
+        st = self.state
+        for eb in cross:
+            ln = self.links[eb.index]
+            ln.sent_eta, ln.sent_lam = st.msg_eta[eb.slots].copy(), st.msg_lam[eb.slots].copy()
+            ln.held_eta = st.bel_eta[eb.ids] - ln.sent_eta
+            ln.held_lam = st.bel_lam[eb.ids] - ln.sent_lam
 
 
 class DistributedGBP(GBP):
-    """GBP on a team of robots with a communication model; see the module docstring.
+    """GBP on a team of robots with a communication model: the chain schedule whose external step is a
+    :class:`NetworkExchange`; see the module docstring.
 
     Parameters
     ----------
@@ -155,188 +265,46 @@ class DistributedGBP(GBP):
 
     def __init__(self, graph: Graph, settings: GBPSettings | None = None, comms: CommsSettings | None = None,
                  positions=None, step: int = 0, **overrides):
-        self.comms = comms or CommsSettings()
+        comms = comms or CommsSettings()
         self.n_robots = R = graph.get_layout().robots
         pos = robot_positions(graph) if positions is None else np.asarray(positions, dtype=np.float64)
         self.positions = pos
-        self.neighbours = neighbour_matrix(pos, self.comms.radius)
+        self.neighbours = neighbour_matrix(pos, comms.radius)
+        self.transport = Transport(comms, R, step)
+        self.network: NetworkExchange | None = None  # set below, once the engine's state exists
         overrides["schedule"] = "robots"
-        super().__init__(within_range(graph, self.neighbours), settings, **overrides)
-        c = self.comms
-        self.rng = np.random.default_rng([c.seed, step])
-        self.blackout = np.zeros(R, dtype=bool)
-        n_off = int(np.floor(c.failure_rate * R + 0.5))
-        if n_off:
-            self.blackout[self.rng.choice(R, size=n_off, replace=False)] = True
-        Dv = self.Dv
-        self.links = {}
-        for eb in self.cross:
-            rob = self.vrobot[eb.ids]
-            owner = rob.min(axis=1)
-            F, k = eb.ids.shape
-            self.links[eb.index] = _Link(owner=owner, robot=rob, external=rob != owner[:, None],
-                                         nbytes=message_bytes(self.vdim[eb.ids]),
-                                         held_eta=np.zeros((F, k, Dv)), held_lam=np.zeros((F, k, Dv, Dv)),
-                                         sent_eta=np.zeros((F, k, Dv)), sent_lam=np.zeros((F, k, Dv, Dv)))
-        # a chain pass: 4 internal messages per chain factor, 2 on each of its variables
-        self._chain_messages = np.zeros(R, dtype=np.int64)
-        self._chain_bytes = np.zeros(R, dtype=np.int64)
-        for eb in self.batches:
-            if eb.chain:
-                np.add.at(self._chain_messages, self.vrobot[eb.ids[:, 0]], 4)
-                np.add.at(self._chain_bytes, self.vrobot[eb.ids[:, 0]],
-                          2 * message_bytes(self.vdim[eb.ids]).sum(axis=1))
-        self.exchange = 0
-        self.per_step: list[np.ndarray] = []  # per outer step: (len(COUNTERS), R) int64
-        self._count = np.zeros((len(COUNTERS), R), dtype=np.int64)
-        self.pair_messages = np.zeros((R, R), dtype=np.int64)  # external messages sent from row to column
-        self._internal_only = False
+        super().__init__(within_range(graph, self.neighbours), settings, exchange=lambda r, st: self.network,
+                         **overrides)
+        self.network = NetworkExchange(self.reduced, self.state, self.transport)
 
-    # --- one outer step ----------------------------------------------------------------------
-    def iterate_chains(self):
-        """``internal_iters`` chain passes, then ``external_iters`` exchanges (see the module docstring)."""
-        c = self.comms
-        self._internal_only = True
-        for _ in range(c.internal_iters - 1):
-            super().iterate_chains()
-            self._count_chain_pass()
-        self._internal_only = False
-        # the cross messages the chain pass's beliefs take in
-        seen = [(self.msg_eta[eb.slots], self.msg_lam[eb.slots]) for eb in self.cross]
-        out = super().iterate_chains()  # the last chain pass and the first exchange
-        self._count_chain_pass()
-        self.exchange += 1
-        for _ in range(c.external_iters - 1):
-            for i, eb in enumerate(self.cross):  # the beliefs take the latest cross messages in
-                eta, lam = self.msg_eta[eb.slots], self.msg_lam[eb.slots]
-                add_at(self.bel_eta, eb.ids, (eta - seen[i][0]).reshape(-1, self.Dv))
-                add_at(self.bel_lam, eb.ids, (lam - seen[i][1]).reshape(-1, self.Dv, self.Dv))
-                seen[i] = eta, lam
-            for eb in self.cross:
-                self._messages(eb)
-            self.exchange += 1
-        self.per_step.append(self._count)
-        self._count = np.zeros_like(self._count)
-        return out
+    @property
+    def comms(self) -> CommsSettings:
+        """The communication model (the transport's; may be replaced between solves)."""
+        return self.transport.comms
 
-    def _count_chain_pass(self):
-        self._count[0] += self._chain_messages
-        self._count[1] += self._chain_bytes
+    @comms.setter
+    def comms(self, value: CommsSettings):
+        self.transport.comms = value
 
-    def _messages(self, eb: _Batch, sel=slice(None)):
-        """One exchange of a cross batch over the network (the engine calls it for every cross batch)."""
-        if self._internal_only:
-            return
-        if sel != slice(None):
-            raise ValueError("the distributed exchange updates whole batches")
-        ln, pol = self.links[eb.index], self.comms.stale_policy
-        ext = ln.external
-        # variable-to-factor messages, each computed by its variable's robot
-        cur_eta = self.bel_eta[eb.ids] - self.msg_eta[eb.slots]
-        cur_lam = self.bel_lam[eb.ids] - self.msg_lam[eb.slots]
-        ln.held_eta[~ext], ln.held_lam[~ext] = cur_eta[~ext], cur_lam[~ext]
-        up = ext & ~self.blackout[ln.robot] & ~self.blackout[ln.owner][:, None]
-        owner = np.broadcast_to(ln.owner[:, None], ext.shape)
-        self._send(ln, "v2f", up, cur_eta, cur_lam, sender=ln.robot, receiver=owner)
-        got = self._deliver(ln, "v2f", owner)
-        if pol == "zero":
-            ln.held_eta[ext & ~got], ln.held_lam[ext & ~got] = 0.0, 0.0
-        # the owner's update of every slot, from what it holds
-        new_eta, new_lam = self._factor_update(eb, ln)
-        ln.sent_eta, ln.sent_lam = new_eta, new_lam
-        own = eb.slots[~ext]
-        self.msg_eta[own], self.msg_lam[own] = new_eta[~ext], new_lam[~ext]
-        self._send(ln, "f2v", up, new_eta, new_lam, sender=owner, receiver=ln.robot)
-        got = self._deliver(ln, "f2v", ln.robot, slots=eb.slots)
-        if pol == "zero":
-            stale = eb.slots[ext & ~got]
-            self.msg_eta[stale], self.msg_lam[stale] = 0.0, 0.0
-        # the internal messages between the factor and its owner's own variables (one each way)
-        np.add.at(self._count[0], ln.owner, 2 * np.sum(~ext, axis=1))
-        np.add.at(self._count[1], ln.owner, 2 * np.sum(np.where(ext, 0, ln.nbytes), axis=1))
-        self._messages_sent = True
+    @property
+    def links(self) -> dict:
+        """Per cross batch index, its :class:`Link`."""
+        return self.network.links
 
-    def _send(self, ln: _Link, kind: str, up, eta, lam, sender, receiver):
-        """Put messages on the links that are up; each survives a drop with 1 - drop_probability."""
-        if not up.any():
-            return
-        s, r, b = sender[up], receiver[up], ln.nbytes[up]
-        np.add.at(self._count[2], s, 1)
-        np.add.at(self._count[3], s, b)
-        np.add.at(self.pair_messages, (s, r), 1)
-        arrive = up.copy()
-        p = self.comms.drop_probability
-        if p > 0.0:
-            arrive[up] = self.rng.random(int(up.sum())) >= p
-        ln.queue.append((self.exchange + self.comms.delay, kind, arrive, eta.copy(), lam.copy()))
-
-    def _deliver(self, ln: _Link, kind: str, receiver, slots=None) -> np.ndarray:
-        """Deliver the ``kind`` messages due now: into the owner's copy (``v2f``) or the receiving
-        robot's message slots (``f2v``). Returns the (F, k) mask of slots that received one."""
-        got = np.zeros(ln.external.shape, dtype=bool)
-        keep = []
-        for item in ln.queue:
-            due, k, mask, eta, lam = item
-            if k != kind or due > self.exchange:
-                keep.append(item)
-                continue
-            if kind == "v2f":
-                ln.held_eta[mask], ln.held_lam[mask] = eta[mask], lam[mask]
-            else:
-                self.msg_eta[slots[mask]], self.msg_lam[slots[mask]] = eta[mask], lam[mask]
-            got |= mask
-            np.add.at(self._count[4], receiver[mask], 1)
-            np.add.at(self._count[5], receiver[mask], ln.nbytes[mask])
-        ln.queue = keep
-        return got
-
-    def _factor_update(self, eb: _Batch, ln: _Link):
-        """The engine's damped factor-to-variable update (:meth:`GBP._messages`), fed the owner's
-        copies of the incoming messages: run on a view of the batch with one belief per slot,
-        belief = held + sent, so that its "belief minus old message" is the held message."""
-        self._padded(eb)
-        F, k = eb.ids.shape
-        flat = np.arange(F * k).reshape(F, k)
-        view = dataclasses.replace(eb, ids=flat, slots=flat)
-        Dv = self.Dv
-        saved = self.bel_eta, self.bel_lam, self.msg_eta, self.msg_lam
-        try:
-            self.msg_eta = ln.sent_eta.reshape(F * k, Dv).copy()
-            self.msg_lam = ln.sent_lam.reshape(F * k, Dv, Dv).copy()
-            self.bel_eta = (ln.held_eta + ln.sent_eta).reshape(F * k, Dv)
-            self.bel_lam = (ln.held_lam + ln.sent_lam).reshape(F * k, Dv, Dv)
-            GBP._messages(self, view)
-            return self.msg_eta.reshape(F, k, Dv), self.msg_lam.reshape(F, k, Dv, Dv)
-        finally:
-            self.bel_eta, self.bel_lam, self.msg_eta, self.msg_lam = saved
+    @property
+    def blackout(self) -> np.ndarray:
+        """(R,) the robots whose external links are off."""
+        return self.transport.blackout
 
     def warm_start(self, prev: GBP, shift: int = 1):
         """:meth:`GBP.warm_start`; each owner's copies start from the carried messages."""
         super().warm_start(prev, shift)
-        for eb in self.cross:
-            ln = self.links[eb.index]
-            ln.sent_eta, ln.sent_lam = self.msg_eta[eb.slots].copy(), self.msg_lam[eb.slots].copy()
-            ln.held_eta = self.bel_eta[eb.ids] - ln.sent_eta
-            ln.held_lam = self.bel_lam[eb.ids] - ln.sent_lam
+        self.network.hold_current(self.cross)
 
-    # --- what was sent -------------------------------------------------------------------------
     def report(self) -> dict:
-        """The counters: per robot totals (R,), per step and robot (steps, R), totals and maxima.
-
-        Keys: every name of :data:`COUNTERS` (per robot, summed over the outer steps), ``per_step_<name>``
-        (steps, R), ``total_<name>``, ``max_<name>`` (the largest robot's), ``pair_messages`` (R, R),
-        ``neighbours`` (R,), ``blackout`` (R,), ``steps`` and ``exchanges``.
-        """
-        steps = np.array(self.per_step, dtype=np.int64).reshape(-1, len(COUNTERS), self.n_robots)
-        out = {"steps": len(self.per_step), "exchanges": self.exchange, "pair_messages": self.pair_messages.copy(),
-               "neighbours": self.neighbours.sum(axis=1), "blackout": self.blackout.copy()}
-        for i, name in enumerate(COUNTERS):
-            per_robot = steps[:, i].sum(axis=0)
-            out[name] = per_robot
-            out[f"per_step_{name}"] = steps[:, i]
-            out[f"total_{name}"] = int(per_robot.sum())
-            out[f"max_{name}"] = int(per_robot.max()) if per_robot.size else 0
-        return out
+        """The transport's counters (see :meth:`~unigbp_bench.solvers.transport.Transport.report`) with
+        ``neighbours`` (R,), the number of each robot's neighbours."""
+        return self.transport.report(self.neighbours.sum(axis=1))
 
 
 def solve_distributed(graph: Graph, settings: GBPSettings | None = None, comms: CommsSettings | None = None, *,

@@ -2,8 +2,8 @@
 and a one-line notice before the first use compiles them.
 
 numba compiles a kernel on its first call with given argument types and caches the machine code beside
-the module (``__pycache__``); a fresh installation compiles every kernel it uses once, which takes seconds
-(about 20 s on 2 cores for a full run), and every later process loads them. The notice tells a person
+the module (``__pycache__``); a fresh installation compiles every kernel it uses once, which takes seconds,
+and every later process loads them. The notice tells a person
 at a terminal why the first command waits; it says nothing when stderr is not a terminal (logs, CI).
 """
 

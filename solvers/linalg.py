@@ -15,9 +15,11 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-#: Relative pivot tolerance. Precisions from 1e-4 to 1e12 are fine; a pivot 1e-12 of its own
-#: diagonal is indistinguishable from roundoff in float64 anyway.
-RTOL = 1e-12
+#: Relative pivot tolerance of canonical forms (precision matrices Lambda): a pivot below
+#: PRECISION_RTOL times its own diagonal entry is taken as no information. Precisions from 1e-4 to
+#: 1e12 are fine; a pivot 1e-12 of its diagonal is indistinguishable from roundoff in float64.
+#: (Square-root factors have their own, :data:`~unigbp_bench.solvers.chain.ROOT_RTOL`.)
+PRECISION_RTOL = 1e-12
 
 
 @njit(cache=True)
@@ -98,7 +100,7 @@ def factor_messages(Lp, ep, perms, ids, slots, others, bel_lam, bel_eta, msg_lam
                     msg_lam[sl, a, b] = (1.0 - beta) * new_lam[j, a, b] + beta * msg_lam[sl, a, b]
 
 
-def psd_solve(M: np.ndarray, h: np.ndarray, rtol: float = RTOL):
+def psd_solve(M: np.ndarray, h: np.ndarray, rtol: float = PRECISION_RTOL):
     """Solve M x = h for a batch of symmetric matrices by LDL^T with relative pivot tests.
 
     Parameters

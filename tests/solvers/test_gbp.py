@@ -8,6 +8,7 @@ from unigbp_bench import factors as fac
 from unigbp_bench.graph import Graph
 from unigbp_bench.randspec import random_spec
 from unigbp_bench.solvers import GBP, GBPDivergence, solve_gbp, solve_gtsam
+from unigbp_bench.solvers.gbp import FloodSchedule
 
 
 def max_dev(a, b):
@@ -253,19 +254,21 @@ def test_stiff_exp1_spec_file_solves_with_both_solvers(tmp_path):
     assert max_dev(gbp.stack("x"), gt.stack("x")) < 1e-8
 
 
-class _StaleDynamics(GBP):
-    """A broken engine: flooding never updates the dynamics factors' messages. The means settle
+class _StaleDynamics(FloodSchedule):
+    """A broken schedule: flooding that never updates the dynamics factors' messages. The means settle
     (nothing changes any more), at a point that is not the MAP: a wrong fixed point."""
 
-    def _messages(self, eb, sel=slice(None)):
-        if self.graph.batches[eb.index].name != "dynamics":
-            super()._messages(eb, sel)
+    def update(self, eb, settings):
+        if self.reduced.graph.batches[eb.index].name != "dynamics":
+            super().update(eb, settings)
 
 
 def test_a_wrong_fixed_point_is_reported_unconverged_with_its_residual():
     g = ub.compile_spec(random_spec(np.random.default_rng(5), robots=1, mode="tracking", horizon=8))
     ref = solve_gtsam(g, covariances=False)
-    sol = _StaleDynamics(g).solve(schedule="flood", tol=1e-12, max_iters=200, covariances=False)
+    broken = GBP(g)
+    broken.schedules["flood"] = _StaleDynamics(broken.reduced, broken.state)
+    sol = broken.solve(schedule="flood", tol=1e-12, max_iters=200, covariances=False)
     assert sol.final_change < 1e-12, "the means did settle"
     assert max_dev(sol.values, ref.values) > 1e-3, "... at a wrong point"
     assert not sol.converged and sol.residual > 1e-4

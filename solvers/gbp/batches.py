@@ -1,0 +1,137 @@
+"""Message-passing factor batches, in the layout the compiled kernels read.
+
+A :class:`MessageBatch` is one factor batch of the graph (two or more slots, once a leaf is absorbed)
+with its message rows in the global message arrays; an :class:`AbsorbedFactor` is a linear factor
+that absorbed its leaf variable (see :mod:`.reduced`).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+
+from unigbp_bench.solvers.linalg import PRECISION_RTOL, factor_messages
+
+
+@functools.lru_cache(maxsize=64)
+def slot_layout(dims: tuple, Dv: int):
+    """A batch's layout from its slot dimensions (a pure function of them, so computed once each).
+
+    ``real``: the padded joint coordinates (Dv per slot) of the real ones; ``perms``: per target
+    slot j, the padded coordinates with the other slots first and j last; ``others``: the other
+    slots of each slot; ``offs``: slot p's columns in the real coordinates, offs[p] .. offs[p + 1].
+    """
+    k = len(dims)
+    real = np.concatenate([j * Dv + np.arange(d) for j, d in enumerate(dims)])
+    others = np.array([[o for o in range(k) if o != j] for j in range(k)], dtype=np.int64).reshape(k, k - 1)
+    perms = np.array([np.concatenate([np.arange(o * Dv, (o + 1) * Dv) for o in [*others[j], j]]) for j in range(k)])
+    offs = np.concatenate([[0], np.cumsum(dims)]).astype(np.int64)
+    for a in (real, perms, others, offs):
+        a.flags.writeable = False
+    return real, perms, others, offs
+
+
+@dataclass
+class MessageBatch:
+    """One message-passing factor batch (two or more slots once its leaf is absorbed).
+
+    ``A``, ``c``: whitened rows at the current linearisation; :meth:`joint` is ``L = A^T A``,
+    ``e = A^T c``, the joint in canonical form. For flooding, :meth:`padded` is the joint padded to
+    Dv per slot, (F, D, D) (one matrix broadcast when the batch shares it) and (F, D); ``perms[j]``
+    orders its coordinates with the other slots first (``others[j]``) and j last, and eliminating
+    the first (k - 1) Dv of them gives the message to j.
+    """
+
+    index: int  # position in graph.batches
+    ids: np.ndarray  # (F, k)
+    slots: np.ndarray  # (F, k) rows in the global message arrays
+    linear: bool
+    dims: tuple
+    real: np.ndarray  # (D_real,) padded joint coordinates of the real ones
+    perms: np.ndarray  # (k, D)
+    others: np.ndarray  # (k, k - 1)
+    offs: np.ndarray  # (k + 1,) slot p's columns in the real coordinates: offs[p] .. offs[p + 1]
+    chain: bool = False  # a pairwise factor between consecutive nodes of a robot's chain
+    A: np.ndarray = None
+    c: np.ndarray = None
+    L: np.ndarray = None
+    e: np.ndarray = None
+    Lp: np.ndarray = None
+    ep: np.ndarray = None
+
+    @classmethod
+    def new(cls, index: int, ids: np.ndarray, dims: tuple, linear: bool, first_slot: int, Dv: int) -> MessageBatch:
+        """A batch on variables ``ids`` (F, k) whose message rows start at ``first_slot``."""
+        F, k = ids.shape
+        slots = first_slot + np.arange(F * k).reshape(F, k)
+        return cls(index, ids, slots, linear, dims, *slot_layout(dims, Dv))
+
+    def set_rows(self, A: np.ndarray, c: np.ndarray):
+        """Store whitened rows; the canonical and padded forms are made again when needed."""
+        self.A, self.c = A, c
+        self.L = self.e = self.Lp = self.ep = None
+
+    def joint(self):
+        """The joint in canonical form, Lambda_f = A^T A and eta_f = A^T c (real coordinates); a
+        broadcast view of one matrix when the batch shares its rows' Jacobian (stride 0)."""
+        if self.L is None:
+            if self.A.strides[0] == 0:
+                A0 = self.A[0]
+                self.L, self.e = np.broadcast_to(A0.T @ A0, (len(self.A), A0.shape[1], A0.shape[1])), self.c @ A0
+            else:
+                At = np.swapaxes(self.A, 1, 2)
+                self.L, self.e = At @ self.A, np.einsum("fkd,fd->fk", At, self.c)
+        return self.L, self.e
+
+    def padded(self, Dv: int):
+        """The joint padded to Dv per slot: (F, D, D) (a broadcast view when shared) and (F, D)."""
+        if self.Lp is None:
+            L, e = self.joint()
+            F, k = self.ids.shape
+            D = k * Dv
+            shared = L.strides[0] == 0
+            Lpad = np.zeros((1 if shared else F, D, D))
+            Lpad[:, self.real[:, None], self.real[None, :]] = L[:1] if shared else L
+            self.Lp = np.broadcast_to(Lpad, (F, D, D)) if shared else Lpad
+            self.ep = np.zeros((F, D))
+            self.ep[:, self.real] = e
+        return self.Lp, self.ep
+
+    def send(self, bel_lam, bel_eta, msg_lam, msg_eta, damping: float, ids=None, slots=None, sel=slice(None)):
+        """New damped messages of the factors ``sel`` to all their slots, written into ``msg_*``
+        (compiled: :func:`~unigbp_bench.solvers.linalg.factor_messages`).
+
+        ``ids`` and ``slots`` (F, k) say where each slot's belief and old message are read (default:
+        the batch's own variables and message rows); a variable-to-factor message is belief minus
+        old message.
+        """
+        ids = self.ids if ids is None else ids
+        slots = self.slots if slots is None else slots
+        Lp, ep = self.padded(bel_eta.shape[1])
+        factor_messages(Lp[sel], ep[sel], self.perms, ids[sel], slots[sel], self.others, bel_lam, bel_eta,
+                        msg_lam, msg_eta, float(damping), PRECISION_RTOL)
+
+    def slot_values(self, padded: np.ndarray) -> np.ndarray:
+        """The values of the slots side by side, (F, D_real), from padded per-variable values (V, Dv)."""
+        return np.concatenate([padded[self.ids[:, p], :d] for p, d in enumerate(self.dims)], axis=1)
+
+
+@dataclass
+class AbsorbedFactor:
+    """A linear factor that absorbed its leaf variable (see :mod:`.reduced`)."""
+
+    index: int  # position in graph.batches
+    leaf: int  # the leaf's slot
+    keep: list  # the other slots
+    A: np.ndarray  # (F, d, D_all) whitened rows in the batch's slot order (a broadcast view when shared)
+    c: np.ndarray  # (F, d) their right-hand side
+    dl: int  # the leaf's dimension
+    leaf_ids: np.ndarray  # (F,)
+    keep_ids: np.ndarray  # (F, k - 1)
+    cols: np.ndarray  # the columns of A in the order leaf, then kept slots
+    keep_offs: np.ndarray  # (k,) kept slot p's columns in H: keep_offs[p] .. keep_offs[p + 1]
+    batch: MessageBatch | None = None  # the message-passing batch on the kept slots (None: it became a prior)
+    cond_R: np.ndarray = None  # (F, d_leaf, d_leaf + D_keep): [R_ll | H] of the leaf's conditional
+    cond_d: np.ndarray = None  # (F, d_leaf): its right-hand side d, R_ll leaf + H rest ~ d

@@ -1,0 +1,77 @@
+"""The state GBP iterates: factor-to-variable messages, beliefs, means and the linearisation point."""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from unigbp_bench.solvers.gbp.batches import MessageBatch
+from unigbp_bench.solvers.gbp.reduced import ReducedGraph
+from unigbp_bench.solvers.linalg import PRECISION_RTOL, psd_solve
+
+
+class MessageState:
+    """Messages and beliefs on a reduced graph, in canonical form, padded to Dv per variable.
+
+    Attributes
+    ----------
+    msg_eta, msg_lam : ndarray, shapes (S, Dv), (S, Dv, Dv)
+        The latest factor-to-variable message of every slot (rows: ``MessageBatch.slots``).
+    bel_eta, bel_lam : ndarray, shapes (V, Dv), (V, Dv, Dv)
+        Beliefs: priors plus incoming messages.
+    means : ndarray, shape (V, Dv)
+    lin_point : ndarray, shape (V, Dv)
+        Where the nonlinear factors are linearised.
+    informed : ndarray of bool, shape (V,)
+        The last chain pass determined the variable.
+    sent : bool
+        Some message has been sent (before that, beliefs are the priors).
+    """
+
+    def __init__(self, reduced: ReducedGraph):
+        self.reduced = reduced
+        S, Dv, V = reduced.n_slots, reduced.Dv, reduced.graph.n_variables
+        self.sent = False
+        self.msg_eta = np.zeros((S, Dv))
+        self.msg_lam = np.zeros((S, Dv, Dv))
+        self.means = reduced.padded(reduced.graph.init)
+        self.lin_point = self.means.copy()
+        self.informed = np.zeros(V, dtype=bool)
+        self.bel_lam, self.bel_eta = reduced.prior_lam.copy(), reduced.prior_eta.copy()
+        self.incidence = {}  # cross_only -> (V, S) sparse incidence of message slots on variables
+
+    def slot_incidence(self, cross_only: bool = False):
+        """(V, S) sparse incidence of message slots on variables (all slots, or the cross factors')."""
+        if cross_only not in self.incidence:
+            r = self.reduced
+            slot_var = np.zeros(r.n_slots, dtype=np.int64)
+            use = np.zeros(r.n_slots)
+            for eb in r.batches:
+                slot_var[eb.slots.ravel()] = eb.ids.ravel()
+                use[eb.slots.ravel()] = 0.0 if (cross_only and eb.chain) else 1.0
+            self.incidence[cross_only] = sp.csr_matrix((use, (slot_var, np.arange(r.n_slots))),
+                                                       shape=(r.graph.n_variables, r.n_slots))
+        return self.incidence[cross_only]
+
+    def refresh_beliefs(self, cross_only: bool = False):
+        """Beliefs = priors + the incoming messages (of every factor, or of the cross factors only)."""
+        r = self.reduced
+        S, Dv = r.n_slots, r.Dv
+        if not self.sent:
+            self.bel_lam, self.bel_eta = r.prior_lam.copy(), r.prior_eta.copy()
+            return
+        inc = self.slot_incidence(cross_only)
+        self.bel_lam = r.prior_lam + (inc @ self.msg_lam.reshape(S, Dv * Dv)).reshape(-1, Dv, Dv)
+        self.bel_eta = r.prior_eta + inc @ self.msg_eta
+
+    def update(self, eb: MessageBatch, damping: float, sel=slice(None)):
+        """New damped messages of the factors ``sel`` of a batch to all their slots."""
+        eb.send(self.bel_lam, self.bel_eta, self.msg_lam, self.msg_eta, damping, sel=sel)
+        self.sent = True
+
+    def belief_means(self):
+        """(means (V, Dv), informed (V,), indefinite (V,)) of the current beliefs."""
+        mu, informed, indefinite = psd_solve(self.bel_lam, self.bel_eta, PRECISION_RTOL)
+        # keep the last point where unknown; leaves are recovered from their factor
+        mu = np.where((informed & ~self.reduced.is_leaf)[:, None], mu, self.means)
+        return mu, informed, indefinite

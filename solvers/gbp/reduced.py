@@ -1,0 +1,228 @@
+"""The reduced graph: what a factor graph of robots looks like to the engine after two set-up steps.
+
+1. **Unary linear factors** never change their message: they are folded once into a constant prior
+   on their variable (canonical form: Lambda, eta).
+2. **Leaves** (a variable in exactly one multi-variable linear factor: u in the dynamics, r in the
+   planning tracking factor, y in the measurement) send that factor a constant message, their prior.
+   The factor absorbs its leaf once, in square-root form: its whitened rows [U J | U b] are stacked
+   with the leaf prior's square root and triangularised (Householder QR) on the leaf's columns.
+   The top rows are the leaf's conditional given the other slots (its belief is recovered from it
+   at the end: ``b(leaf, rest) = p(leaf | rest) b(rest)``); the rows below are the factor on the
+   remaining slots. Dynamics (x, u, x) becomes a pairwise factor on (x_k, x_{k+1}); the tracking
+   and measurement factors become priors on x_k. No precision is subtracted from another: a stiff
+   factor (sigma_dynamics = 1e-6, precision 1e12) next to a unit one keeps every digit.
+
+What is left is, for every robot, a chain in time (:mod:`.chains`), plus cross factors. The one
+mutation is :meth:`ReducedGraph.set_prior` (the closed loop's carried-over prior); :meth:`refresh`
+re-reads numbers the graph changed in place, :meth:`relinearise_at` moves the nonlinear factors.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from unigbp_bench.graph import Graph, linearised_rows, whitened_rows
+from unigbp_bench.solvers.chain import conditional_means, psd_sqrt_batch, triangularise_batch
+from unigbp_bench.solvers.gbp.batches import AbsorbedFactor, MessageBatch
+from unigbp_bench.solvers.gbp.divergence import GBPDivergence
+from unigbp_bench.solvers.linalg import add_normal_equations, gershgorin_bound
+from unigbp_bench.spec import MAX_PRECISION
+
+
+class ReducedGraph:
+    """A graph with its unary factors folded and its leaves absorbed (see the module docstring).
+
+    Parameters
+    ----------
+    graph : Graph
+
+    Attributes
+    ----------
+    batches : list of MessageBatch
+        The factors that pass messages, in graph order; their message rows are 0 .. ``n_slots``.
+    absorbed : list of AbsorbedFactor
+    prior_lam, prior_eta : ndarray, shapes (V, Dv, Dv), (V, Dv)
+        The constant priors: unary factors plus the absorbed factors that became unary.
+    active : ndarray of bool, shape (V, Dv)
+        The coordinates the messages determine (real, not a leaf's).
+    """
+
+    def __init__(self, graph: Graph):
+        self.graph = graph
+        self.nonlinear = any(not b.template.linear for b in graph.batches)
+        self.check_precisions()
+        V = graph.n_variables
+        self.vrobot, self.vstep, self.vdim = graph.arrays
+        self.Dv = Dv = int(self.vdim.max()) if V else 1
+        self.offsets = graph.offsets
+        self.real = np.arange(Dv)[None, :] < self.vdim[:, None]  # (V, Dv)
+        self.unary_eta = np.zeros((V, Dv))
+        self.unary_lam = np.zeros((V, Dv, Dv))
+        self.fold_unary()  # unary linear factors: a constant prior per variable (set_prior may replace it)
+        self.row_listeners = []  # chain systems holding copies of the chain batches' rows (see set_rows)
+        x0 = graph.init
+        multi = [bi for bi, b in enumerate(graph.batches) if not (b.template.arity == 1 and b.template.linear)]
+        uses = np.bincount(np.concatenate([graph.batches[bi].var_ids.ravel() for bi in multi] or [[]]).astype(np.int64),
+                           minlength=V)
+        self.is_leaf = np.zeros(V, dtype=bool)
+        self.absorbed: list[AbsorbedFactor] = []
+        self.batches: list[MessageBatch] = []
+        n_slots = 0
+        for bi in multi:
+            b = graph.batches[bi]
+            t = b.template
+            leaf = next((j for j in range(t.arity) if np.all(uses[b.var_ids[:, j]] == 1)), None) if t.linear else None
+            ab = None
+            if leaf is not None:
+                A, c = whitened_rows(graph, b, x0)
+                keep = [j for j in range(t.arity) if j != leaf]
+                offs = np.concatenate([[0], np.cumsum(t.dims)])
+                cols = np.concatenate([np.arange(offs[j], offs[j + 1]) for j in [leaf, *keep]])
+                keep_offs = np.concatenate([[0], np.cumsum([t.dims[j] for j in keep])]).astype(np.int64)
+                ab = AbsorbedFactor(bi, leaf, keep, A, c, t.dims[leaf], b.var_ids[:, leaf], b.var_ids[:, keep], cols,
+                                    keep_offs)
+                self.is_leaf[b.var_ids[:, leaf]] = True
+                self.absorbed.append(ab)
+                if len(ab.keep) == 1:
+                    continue
+                ids, dims = b.var_ids[:, ab.keep], tuple(t.dims[j] for j in ab.keep)
+            else:
+                ids, dims = b.var_ids, t.dims
+            eb = MessageBatch.new(bi, ids, dims, t.linear, n_slots, Dv)
+            n_slots += eb.slots.size
+            if ab is not None:
+                ab.batch = eb
+            else:
+                eb.set_rows(*whitened_rows(graph, b, x0))
+            self.batches.append(eb)
+        self.n_slots = n_slots
+        self.active = self.real & ~self.is_leaf[:, None]  # coordinates the messages determine
+        self.prior_lam, self.prior_eta = self.unary_lam.copy(), self.unary_eta.copy()
+        self.absorb_leaves()
+
+    # --- set-up -------------------------------------------------------------------------------
+    def check_precisions(self):
+        """Refuse a factor precision beyond ``MAX_PRECISION`` (checked once per shared matrix)."""
+        for b in self.graph.batches:
+            W = b.W[:1] if b.W.strides[0] == 0 else b.W  # one matrix broadcast to the batch: check it once
+            bound = gershgorin_bound(W) if len(b) else 0.0  # >= the largest eigenvalue
+            stiff = float(np.max(np.linalg.eigvalsh(W))) if bound > MAX_PRECISION else bound
+            if stiff > MAX_PRECISION * (1 + 1e-9):
+                raise GBPDivergence(0, f"factor '{b.name}' has precision {stiff:.3g} > {MAX_PRECISION:g}, beyond the "
+                                    "range float64 message passing is checked for",
+                                    "sigmas >= 1e-6; exact constraints belong to GTSAM (--hard-dynamics)")
+
+    def fold_unary(self):
+        """The unary linear factors in canonical form, J^T W J and J^T W b per variable (no rows needed);
+        the padding coordinates get a unit precision."""
+        Dv = self.Dv
+        self.unary_eta[:] = 0.0
+        self.unary_lam[:] = 0.0
+        self.unary_lam[:, np.arange(Dv), np.arange(Dv)] = (~self.real).astype(float)
+        x0 = self.graph.init
+        for b in self.graph.batches:
+            t = b.template
+            if t.arity == 1 and t.linear:
+                J, rhs = linearised_rows(self.graph, b, x0)
+                d = t.dims[0]
+                add_normal_equations(self.unary_lam[:, :d, :d], self.unary_eta[:, :d], b.var_ids[:, 0], J, b.W, rhs)
+
+    def absorb_leaves(self):
+        """Absorb every leaf into its factor (square-root form, with the leaf's current prior) and
+        rebuild the priors: unary factors plus the absorbed factors that became unary."""
+        self.prior_lam, self.prior_eta = self.unary_lam.copy(), self.unary_eta.copy()
+        for ab in self.absorbed:
+            b = self.graph.batches[ab.index]
+            dims = b.template.dims
+            cols, dl = ab.cols, ab.dl
+            F, d = ab.c.shape
+            na = cols.size
+            lam = np.ascontiguousarray(self.unary_lam[ab.leaf_ids, :dl, :dl])
+            sq = psd_sqrt_batch(lam, np.ascontiguousarray(self.unary_eta[ab.leaf_ids, :dl]))
+            rhs = np.concatenate([ab.c, sq[:, :, dl]], axis=1)  # (F, d + dl)
+            if ab.A.strides[0] == 0 and np.all(lam == lam[:1]):
+                # one Jacobian and one leaf precision for the whole batch: triangularise [A | I] once,
+                # its identity block becomes Q^T, and every factor's right-hand side is Q^T r
+                M = np.zeros((1, d + dl, na + d + dl))
+                M[0, :d, :na] = ab.A[0][:, cols]
+                M[0, d:, :dl] = sq[0, :, :dl]
+                M[0, :, na:] = np.eye(d + dl)
+                triangularise_batch(M, dl)
+                t = rhs @ M[0, :, na:].T
+                R_top, R_red = M[0, :dl, :na], M[0, dl:, dl:na]
+                ab.cond_R, ab.cond_d = np.broadcast_to(R_top, (F, *R_top.shape)), t[:, :dl]
+                A, c = np.broadcast_to(R_red, (F, *R_red.shape)), t[:, dl:]
+            else:
+                M = np.zeros((F, d + dl, na + 1))
+                M[:, :d, :na] = ab.A[:, :, cols]
+                M[:, d:, :dl] = sq[:, :, :dl]
+                M[:, :, -1] = rhs
+                triangularise_batch(M, dl)
+                ab.cond_R, ab.cond_d = M[:, :dl, :-1].copy(), M[:, :dl, -1].copy()
+                A, c = np.ascontiguousarray(M[:, dl:, dl:-1]), np.ascontiguousarray(M[:, dl:, -1])
+            if ab.batch is None:
+                j = ab.keep[0]
+                dk = dims[j]  # rows already whitened: W = I
+                add_normal_equations(self.prior_lam[:, :dk, :dk], self.prior_eta[:, :dk], b.var_ids[:, j], A,
+                                     np.broadcast_to(np.eye(A.shape[1]), (F, A.shape[1], A.shape[1])), c)
+            else:
+                self.set_rows(ab.batch, A, c)
+
+    def set_rows(self, eb: MessageBatch, A: np.ndarray, c: np.ndarray):
+        """Give a batch new whitened rows; the chain systems holding a chain batch's rows copy them."""
+        eb.set_rows(A, c)
+        if eb.chain:
+            for ch in self.row_listeners:
+                ch.place_rows(eb)
+
+    # --- changing the numbers -----------------------------------------------------------------
+    def set_prior(self, vids, lam: np.ndarray, eta: np.ndarray):
+        """Replace the constant prior (the sum of unary linear factors) of variables ``vids``:
+        ``lam`` (len(vids), d, d) and ``eta`` (len(vids), d) in canonical form."""
+        vids = np.atleast_1d(np.asarray(vids, dtype=np.int64))
+        d = int(self.vdim[vids[0]])
+        self.unary_lam[vids, :d, :d] = lam
+        self.unary_eta[vids, :d] = eta
+        self.absorb_leaves()
+
+    def refresh(self, lin_point: np.ndarray):
+        """Re-read every factor's precision and parameters from the graph (same variables and factors,
+        numbers changed in place): unary factors folded again, leaves re-absorbed, the other linear
+        factors' rows rebuilt, the nonlinear ones relinearised at ``lin_point`` (padded)."""
+        self.check_precisions()
+        self.fold_unary()
+        g, x0 = self.graph, self.graph.init
+        for ab in self.absorbed:
+            ab.A, ab.c = whitened_rows(g, g.batches[ab.index], x0)
+        absorbed = {id(ab.batch) for ab in self.absorbed if ab.batch is not None}
+        for eb in self.batches:
+            if eb.linear and id(eb) not in absorbed:
+                self.set_rows(eb, *whitened_rows(g, g.batches[eb.index], x0))
+        if self.nonlinear:
+            self.relinearise_at(lin_point)
+        self.absorb_leaves()
+
+    def relinearise_at(self, point: np.ndarray):
+        """The nonlinear factors' rows linearised at padded values ``point`` (V, Dv)."""
+        flat = self.flat(point)
+        for eb in self.batches:
+            if not eb.linear:
+                self.set_rows(eb, *whitened_rows(self.graph, self.graph.batches[eb.index], flat))
+
+    # --- values ---------------------------------------------------------------------------------
+    def padded(self, flat: np.ndarray) -> np.ndarray:
+        """Stacked values (total_dim,) as padded per-variable values (V, Dv), zero in the padding."""
+        out = np.zeros((self.graph.n_variables, self.Dv))
+        cols = self.offsets[:-1, None] + np.arange(self.Dv)
+        out[self.real] = flat[cols[self.real]]
+        return out
+
+    def flat(self, padded: np.ndarray) -> np.ndarray:
+        """Padded values (V, Dv) as the stacked vector (total_dim,)."""
+        return padded[self.real]
+
+    def recover_leaf_means(self, means: np.ndarray):
+        """Write every leaf's mean into ``means`` (V, Dv) from its conditional R_ll leaf + H rest ~ d:
+        R_ll^-1 (d - H mu_rest)."""
+        for ab in self.absorbed:
+            conditional_means(ab.cond_R, ab.cond_d, ab.keep_ids, ab.keep_offs, means, ab.leaf_ids)

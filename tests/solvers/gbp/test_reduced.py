@@ -1,0 +1,63 @@
+"""The reduced graph: leaves absorbed (their means and covariances recovered from the conditional) and
+its one mutation, ``set_prior``, against a graph built with that prior from the start."""
+
+import numpy as np
+
+from unigbp_bench import factors as fac
+from unigbp_bench.graph import Graph
+from unigbp_bench.solvers import GBP
+
+
+def max_dev(a, b):
+    return float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+
+
+def chain_graph(x0_prior, u_priors, T=4, n=2):
+    """One robot, x_{k+1} = A x_k + B u_k with the leaves u_k; priors (W, b) on x_0 and on each u_k."""
+    g = Graph()
+    x = [g.add_variable(0, "x", k, n) for k in range(T + 1)]
+    u = [g.add_variable(0, "u", k, 1) for k in range(T)]
+    W0, b0 = x0_prior
+    g.add_batch(fac.LinearTemplate("prior", ("x",), (np.eye(n),)), [x[0]], W0[None], b=b0[None])
+    A, B = np.array([[1.0, 0.1], [0.0, 1.0]]), np.array([[0.005], [0.1]])
+    dyn = fac.LinearTemplate("dyn", ("x", "u", "x"), (A, B, -np.eye(n)))
+    g.add_batch(dyn, [(x[k], u[k], x[k + 1]) for k in range(T)], 50 * np.eye(n), b=np.zeros((T, n)))
+    Wu = np.array([w for w, _ in u_priors]).reshape(T, 1, 1)
+    bu = np.array([b for _, b in u_priors]).reshape(T, 1)
+    g.add_batch(fac.LinearTemplate("effort", ("u",), (np.eye(1),)), u, Wu, b=bu)
+    return g, x, u
+
+
+def dense(g):
+    H, rhs = g.linearised_system(np.zeros_like(g.init))
+    return np.linalg.solve(H, rhs), np.linalg.inv(H)
+
+
+def test_leaves_are_absorbed_and_recovered_exactly():
+    g, x, u = chain_graph((np.eye(2), np.array([1.0, -1.0])), [(1.0, 0.5)] * 4)
+    eng = GBP(g)
+    assert eng.is_leaf[u].all() and not eng.is_leaf[x].any()
+    exact, S = dense(g)
+    sol = eng.solve(tol=1e-13)
+    o = g.offsets
+    assert max_dev(sol.values, exact) < 1e-12
+    assert max(max_dev(sol.cov[v], S[o[v]:o[v + 1], o[v]:o[v + 1]]) for v in u) < 1e-12
+
+
+def test_set_prior_equals_a_graph_built_with_that_prior():
+    """A new prior on x_0 and on the leaf u_1 (canonical form: Lambda = W, eta = W b)."""
+    old_u = [(1.0, 0.5)] * 4
+    g, x, u = chain_graph((np.eye(2), np.array([1.0, -1.0])), old_u)
+    W0, b0 = np.array([[3.0, 0.5], [0.5, 2.0]]), np.array([0.2, 0.7])
+    new_u = [old_u[0], (4.0, -2.0), *old_u[2:]]
+    target, _, _ = chain_graph((W0, b0), new_u)
+    exact, S = dense(target)
+    eng = GBP(g)
+    eng.solve(tol=1e-13)
+    eng.set_prior([x[0]], W0[None], (W0 @ b0)[None])
+    eng.set_prior([u[1]], np.array([[[4.0]]]), np.array([[4.0 * -2.0]]))
+    sol = eng.solve(tol=1e-13)
+    o = target.offsets
+    assert sol.converged and max_dev(sol.values, exact) < 1e-12
+    assert max(max_dev(sol.cov[v], S[o[v]:o[v + 1], o[v]:o[v + 1]]) for v in range(g.n_variables)) < 1e-12
+    assert max_dev(sol.values, dense(g)[0]) > 1e-3, "the new prior must move the answer, or nothing is tested"

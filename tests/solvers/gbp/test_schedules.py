@@ -1,0 +1,255 @@
+"""The schedule contract, every schedule alike (chain under both names, cluster, flood, and distributed:
+the chain schedule over a transport), on tiny hand-made graphs against a dense solve; then what is
+particular to each schedule."""
+
+import numpy as np
+import pytest
+
+import unigbp_bench as ub
+from unigbp_bench import api
+from unigbp_bench import factors as fac
+from unigbp_bench.graph import Graph
+from unigbp_bench.randspec import random_spec
+from unigbp_bench.solvers import GBP, solve_gbp, solve_gtsam
+from unigbp_bench.solvers.distributed import DistributedGBP
+
+SCHEDULES = ["sweep", "robots", "cluster", "flood", "distributed"]
+
+
+def max_dev(a, b):
+    return float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+
+
+def cov_dev(sol_a, sol_b):
+    return max(max_dev(ca, cb) for ca, cb in zip(sol_a.cov, sol_b.cov, strict=True))
+
+
+def team_graph(cross_steps, prior=True, robots=2, T=4, n=2, seed=0):
+    """Two robots' chains x_{k+1} = A x_k + B u_k (u a leaf with an effort prior), a prior on each x_0
+    (or, ``prior=False``, on robot 0's only), and a linear cross factor x^0_k - x^1_k ~ b at each of
+    ``cross_steps``: a tree with one cross step, loopy with more."""
+    rng = np.random.default_rng(seed)
+    g = Graph()
+    x = [[g.add_variable(r, "x", k, n) for k in range(T + 1)] for r in range(robots)]
+    u = [[g.add_variable(r, "u", k, 1) for k in range(T)] for r in range(robots)]
+    M = rng.normal(size=(n, n))
+    g.add_batch(fac.LinearTemplate("prior", ("x",), (np.eye(n),)), [x[r][0] for r in range(robots if prior else 1)],
+                M @ M.T + n * np.eye(n), b=rng.normal(size=(robots if prior else 1, n)))
+    A, B = np.array([[1.0, 0.2], [0.0, 1.0]]), np.array([[0.02], [0.2]])
+    dyn = fac.LinearTemplate("dyn", ("x", "u", "x"), (A, B, -np.eye(n)))
+    g.add_batch(dyn, [(x[r][k], u[r][k], x[r][k + 1]) for r in range(robots) for k in range(T)], 10 * np.eye(n),
+                b=np.zeros((robots * T, n)))
+    g.add_batch(fac.LinearTemplate("effort", ("u",), (np.eye(1),)), [v for ur in u for v in ur], np.eye(1),
+                b=rng.normal(size=(robots * T, 1)))
+    if len(cross_steps):
+        cross = fac.LinearTemplate("cross", ("x", "x"), (np.eye(n), -np.eye(n)))
+        g.add_batch(cross, [(x[0][k], x[1][k]) for k in cross_steps], 2.0 * np.eye(n),
+                    b=rng.normal(size=(len(cross_steps), n)))
+    return g
+
+
+def engine(g, schedule, **settings):
+    if schedule == "distributed":  # the chain schedule, every external message through the transport
+        return DistributedGBP(g, positions=np.zeros((2, 2)), **settings)
+    return GBP(g, schedule=schedule, **settings)
+
+
+def dense(g):
+    H, rhs = g.linearised_system(np.zeros_like(g.init))
+    return np.linalg.solve(H, rhs), np.linalg.inv(H), g.offsets
+
+
+def dense_cov_dev(sol, S, o):
+    return max(max_dev(sol.cov[v], S[o[v]:o[v + 1], o[v]:o[v + 1]]) for v in range(sol.graph.n_variables))
+
+
+@pytest.mark.parametrize("schedule", SCHEDULES)
+def test_exact_on_a_tree(schedule):
+    g = team_graph([2])
+    assert g.is_tree()
+    exact, S, o = dense(g)
+    eng = engine(g, schedule)
+    sol = eng.solve(tol=1e-13, max_iters=500)
+    assert sol.converged
+    assert max_dev(sol.values, exact) < 1e-11
+    assert dense_cov_dev(sol, S, o) < 1e-11
+    assert eng.covariances_exact() and api.covariances_exact(sol)
+
+
+@pytest.mark.parametrize("schedule", SCHEDULES)
+def test_the_fixed_point_on_a_loopy_graph_is_the_dense_solution(schedule):
+    g = team_graph([1, 3])
+    assert not g.is_tree()
+    exact, _, _ = dense(g)
+    sol = engine(g, schedule).solve(tol=1e-13, max_iters=3000, covariances=False)
+    assert sol.converged and sol.residual < 1e-10
+    assert max_dev(sol.values, exact) < 1e-10
+
+
+@pytest.mark.parametrize("schedule", SCHEDULES)
+def test_covariance_flags_say_whether_they_are_exact(schedule):
+    """On a loopy graph only the cluster schedule's covariances are exact; the flag says so, agrees
+    with the solution's (``api.covariances_exact``), and an approximate one is really off."""
+    g = team_graph([1, 3])
+    _, S, o = dense(g)
+    eng = engine(g, schedule)
+    sol = eng.solve(tol=1e-13, max_iters=3000)
+    assert eng.covariances_exact() == (schedule == "cluster") == api.covariances_exact(sol)
+    if eng.covariances_exact():
+        assert dense_cov_dev(sol, S, o) < 1e-11
+    else:
+        assert dense_cov_dev(sol, S, o) > 1e-6
+
+
+@pytest.mark.parametrize("schedule", SCHEDULES)
+def test_the_verdict(schedule):
+    """Converged means first-order optimal; a graph with an undetermined direction (robot 1 has no
+    prior and no link) is never called converged, however long it runs."""
+    g = team_graph([1, 3])
+    tol = GBP(g).settings.residual_tol
+    sol = engine(g, schedule).solve(tol=1e-13, max_iters=3000, covariances=False)
+    assert sol.converged and sol.residual <= tol
+    free = team_graph([], prior=False)
+    sol = engine(free, schedule).solve(tol=1e-13, max_iters=30, covariances=False, raise_on_divergence=False)
+    assert not sol.converged and sol.iterations == 30
+
+
+@pytest.mark.parametrize("schedule", SCHEDULES)
+def test_a_warm_start_from_the_solution_converges_at_once_to_it(schedule):
+    g = team_graph([1, 3])
+    first = engine(g, schedule)
+    a = first.solve(tol=1e-12, max_iters=3000, covariances=False)
+    again = engine(g, schedule)
+    again.warm_start(first, shift=0)
+    b = again.solve(tol=1e-12, max_iters=3000, covariances=False)
+    assert a.converged and b.converged and b.iterations == 1
+    assert max_dev(a.values, b.values) < 1e-12
+
+
+def test_robots_is_the_sweep_schedule_under_another_name():
+    g = team_graph([1, 3])
+    a, b = GBP(g, schedule="sweep"), GBP(g, schedule="robots")
+    sa, sb = a.solve(tol=1e-12, max_iters=3000), b.solve(tol=1e-12, max_iters=3000)
+    assert a.schedule("robots") is a.schedule("sweep")
+    assert sa.iterations == sb.iterations and np.array_equal(sa.values, sb.values)
+    assert sa.solver == "gbp-sweep" and sb.solver == "gbp-robots"
+
+
+# --- what is particular to each schedule -----------------------------------------------------------
+
+
+@pytest.mark.parametrize("mode,extra", [("tracking", 0), ("planning", 2)])
+def test_flooding_is_exact_after_diameter_iterations_on_a_chain(mode, extra):
+    """One robot, N steps: messages need N factor hops from x_0 to x_N (plus 2 through r in planning)."""
+    N = 25
+    spec = random_spec(np.random.default_rng(7), robots=1, mode=mode, horizon=N)
+    g = ub.compile_spec(spec)
+    ref = solve_gtsam(g)
+    errors = []
+    sol = solve_gbp(g, schedule="flood", max_iters=N + extra, tol=1e-300,
+                    callback=lambda it, mu: errors.append(max_dev(mu, ref.values)))
+    assert sol.iterations == N + extra
+    assert errors[-1] < 1e-9
+    assert cov_dev(sol, ref) < 1e-9
+    assert errors[0] > 1e-6, "one iteration cannot be exact: the test would not notice a broken schedule"
+
+
+@pytest.mark.parametrize("mode", ["tracking", "planning"])
+def test_sweep_is_exact_after_one_forward_backward_pass(mode):
+    spec = random_spec(np.random.default_rng(3), robots=3, mode=mode, horizon=40)
+    g = ub.compile_spec(spec)
+    ref = solve_gtsam(g)
+    sol = solve_gbp(g, schedule="sweep", max_iters=1, tol=1e-300)
+    assert sol.iterations == 1
+    assert max_dev(sol.values, ref.values) < 1e-9
+    assert cov_dev(sol, ref) < 1e-9
+
+
+@pytest.mark.parametrize("schedule", ["sweep", "cluster"])
+def test_one_exact_pass_on_trees(schedule):
+    spec = random_spec(np.random.default_rng(9), robots=3, mode="planning", horizon=30)
+    g = ub.compile_spec(spec, collisions=False)
+    ref = solve_gtsam(g)
+    sol = solve_gbp(g, schedule=schedule)
+    assert sol.iterations == 1 and sol.converged
+    assert max_dev(sol.values, ref.values) < 1e-9
+    assert cov_dev(sol, ref) < 1e-9
+
+
+def test_cluster_covariances_are_exact_on_a_loopy_graph():
+    """Robots of one step as one node: a junction tree, so even the loopy graph's variances are exact
+    (the per-robot schedule, loopy BP, gets exact means but not exact variances on the same graph)."""
+    spec = ub.load_spec("exp3")
+    g0 = ub.compile_spec(spec)
+    g = g0.linearised(solve_gtsam(g0, covariances=False).values)  # the hinge frozen: linear and loopy
+    assert not g.is_tree()
+    ref = solve_gtsam(g)
+    cl = solve_gbp(g, schedule="cluster")
+    assert cl.iterations == 1 and cl.converged
+    assert max_dev(cl.values, ref.values) < 1e-8
+    assert cov_dev(cl, ref) < 1e-8
+    rb = solve_gbp(g, schedule="robots", tol=1e-12, max_iters=5000)
+    X = g.ids("x").ravel()
+    var_rb = np.array([np.trace(rb.cov[v]) for v in X])
+    var_ref = np.array([np.trace(ref.cov[v]) for v in X])
+    assert max_dev(rb.values, ref.values) < 1e-8
+    assert np.max(np.abs(var_rb / var_ref - 1)) > 1e-5
+
+
+def test_chain_schedules_refuse_a_graph_without_chains():
+    """Two non-leaf variables of one robot at one step: no chain in time; flooding still solves it."""
+    g = Graph()
+    a, b = g.add_variable(0, "x", 0, 1), g.add_variable(0, "r", 0, 1)
+    g.add_batch(fac.LinearTemplate("prior", ("x",), (np.eye(1),)), [a, b], 1.0, b=np.array([[1.0], [3.0]]))
+    diff = fac.LinearTemplate("diff", ("x", "r"), (np.eye(1), -np.eye(1)))
+    g.add_batch(diff, [(a, b), (a, b)], 1.0, b=np.zeros((2, 1)))
+    for schedule in ("sweep", "cluster"):
+        with pytest.raises(ValueError, match="flood"):
+            solve_gbp(g, schedule=schedule)
+    H, rhs = g.linearised_system(np.zeros(2))
+    assert max_dev(solve_gbp(g, schedule="flood", tol=1e-13).values, np.linalg.solve(H, rhs)) < 1e-10
+
+
+@pytest.mark.parametrize("schedule", ["sweep", "cluster", "flood"])
+def test_a_robot_known_only_through_another_is_solved_exactly(schedule):
+    """Robot 1 has a prior on its second coordinate only; its first is fixed by one rank-1 cross
+    factor to robot 0 at the last step (a tree). In sweep's first pass robot 1's chain is
+    undetermined (its cross message has not arrived); from the second pass on it must be exact:
+    means and covariances against the dense normal equations."""
+    g, n, T = Graph(), 2, 6
+    x = [[g.add_variable(r, "x", k, n) for k in range(T + 1)] for r in range(2)]
+    g.add_batch(fac.LinearTemplate("prior", ("x",), (np.eye(n),)), [x[0][0]], np.eye(n), b=np.array([[1.0, 2.0]]))
+    g.add_batch(fac.LinearTemplate("py", ("x",), (np.array([[0.0, 1.0]]),)), [x[1][0]], np.eye(1), b=np.array([[5.0]]))
+    dyn = fac.LinearTemplate("dyn", ("x", "x"), (np.array([[1.0, 0.0], [0.3, 1.0]]), -np.eye(n)))
+    g.add_batch(dyn, [(x[r][k], x[r][k + 1]) for r in range(2) for k in range(T)], 10 * np.eye(n),
+                b=np.zeros((2 * T, n)))
+    cross = fac.LinearTemplate("cross", ("x", "x"), (np.array([[1.0, 0.0]]), np.array([[-1.0, 0.0]])))
+    g.add_batch(cross, [(x[1][T], x[0][T])], np.eye(1), b=np.array([[0.5]]))
+    exact, S, o = dense(g)
+    errors = []
+    sol = solve_gbp(g, schedule=schedule, tol=1e-13, max_iters=500,
+                    callback=lambda it, mu: errors.append(max_dev(mu, exact)))
+    assert sol.converged and max_dev(sol.values, exact) < 1e-12
+    assert dense_cov_dev(sol, S, o) < 1e-12
+    if schedule == "sweep":
+        assert errors[0] > 1.0 and errors[1] < 1e-12  # undetermined first pass, exact second
+
+
+def test_flood_on_a_tree_does_not_call_roundoff_divergence():
+    """A 2-D chain x_{k+1} = A x_k + B u_k (u a leaf with an effort prior), a prior on x_0 only. Early
+    on the dynamics' message into x_{k+1} is 0 up to roundoff (x_k has heard nothing yet), which must
+    not be read as an indefinite belief. Flooding a tree is exact: against the dense normal equations."""
+    T, n = 5, 2
+    g = Graph()
+    x = [g.add_variable(0, "x", k, n) for k in range(T + 1)]
+    u = [g.add_variable(0, "u", k, 1) for k in range(T)]
+    g.add_batch(fac.LinearTemplate("prior", ("x",), (np.eye(n),)), [x[0]], np.eye(n), b=np.array([[1.0, -1.0]]))
+    A, B = np.array([[1.0, 0.1], [0.0, 1.0]]), np.array([[0.005], [0.1]])
+    dyn = fac.LinearTemplate("dyn", ("x", "u", "x"), (A, B, -np.eye(n)))
+    g.add_batch(dyn, [(x[k], u[k], x[k + 1]) for k in range(T)], 100 * np.eye(n), b=np.zeros((T, n)))
+    g.add_batch(fac.LinearTemplate("effort", ("u",), (np.eye(1),)), u, np.eye(1), b=np.ones((T, 1)))
+    H, rhs = g.linearised_system(np.zeros_like(g.init))
+    for damping in (0.0, 0.5):
+        sol = solve_gbp(g, schedule="flood", tol=1e-13, max_iters=500, damping=damping)
+        assert sol.converged
+        assert max_dev(sol.values, np.linalg.solve(H, rhs)) < 1e-10

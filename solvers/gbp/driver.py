@@ -317,6 +317,7 @@ class GBP:
         sched = self.schedule(s.schedule)
         self.current = sched
         exact, relin_fraction, hint = sched.exact(), sched.relin_fraction(s), sched.hint(s)
+        solves_linearised = sched.solves_linearised()
         history, converged, delta, it, stuck = [], False, np.inf, 0, 0
         scale = 1.0 + float(np.max(np.abs(st.means))) if st.means.size else 1.0
         for it in range(1, s.max_iters + 1):
@@ -337,6 +338,12 @@ class GBP:
                 r.recover_leaf_means(st.means)
                 callback(it, r.flat(st.means))
             if exact and np.all(informed):
+                converged, delta = True, 0.0
+                break
+            if r.nonlinear and solves_linearised and np.all(informed) and r.same_rows_at(mu):
+                # the means minimise the model linearised at the means themselves: a fixed point of
+                # Gauss-Newton, reached without another pass (the residual below still judges it)
+                st.lin_point = mu.copy()
                 converged, delta = True, 0.0
                 break
             # a nonlinear fixed point also needs the linearisation point to have caught up

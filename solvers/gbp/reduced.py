@@ -209,6 +209,17 @@ class ReducedGraph:
             if not eb.linear:
                 self.set_rows(eb, *whitened_rows(self.graph, self.graph.batches[eb.index], flat))
 
+    def same_rows_at(self, point: np.ndarray) -> bool:
+        """Whether the nonlinear factors linearised at padded values ``point`` give exactly the rows they
+        have now (a hinge inactive at both points: zero rows), i.e. the same linear model."""
+        flat = self.flat(point)
+        for eb in self.batches:
+            if not eb.linear:
+                A, c = whitened_rows(self.graph, self.graph.batches[eb.index], flat)
+                if not (np.array_equal(A, eb.A) and np.array_equal(c, eb.c)):
+                    return False
+        return True
+
     # --- values ---------------------------------------------------------------------------------
     def padded(self, flat: np.ndarray) -> np.ndarray:
         """Stacked values (total_dim,) as padded per-variable values (V, Dv), zero in the padding."""

@@ -55,6 +55,9 @@ class Schedule(Protocol):
     def exact(self) -> bool:
         """One iteration solves the linearised graph once every variable is informed."""
 
+    def solves_linearised(self) -> bool:
+        """One iteration gives the exact minimiser of the graph as linearised now (nonlinear graphs too)."""
+
     def relin_fraction(self, settings: GBPSettings) -> float:
         """The fraction of the way to the means a relinearisation moves."""
 
@@ -91,6 +94,9 @@ class BeliefSchedule:
         return None
 
     def exact(self) -> bool:
+        return False
+
+    def solves_linearised(self) -> bool:
         return False
 
     def relin_fraction(self, settings: GBPSettings) -> float:
@@ -247,6 +253,9 @@ class ChainSchedule(BeliefSchedule):
     def exact(self) -> bool:
         return not self.cross
 
+    def solves_linearised(self) -> bool:
+        return not self.cross
+
     def chain_pass(self):
         """Every robot's chain exactly, the cross factors' latest messages as priors."""
         st, r, ch = self.state, self.reduced, self.chains
@@ -302,6 +311,9 @@ class ClusterSchedule(BeliefSchedule):
 
     def exact(self) -> bool:
         return not self.reduced.nonlinear
+
+    def solves_linearised(self) -> bool:
+        return True
 
     def relin_fraction(self, settings: GBPSettings) -> float:
         return 1.0

@@ -134,6 +134,18 @@ def test_chain_schedules_reach_the_gtsam_solution_on_collision_specs(name, sched
     if schedule == "cluster":  # Gauss-Newton on an exact inner solve: as many steps as GTSAM's, about
         assert sol.iterations <= 2 * ref.iterations + 5
 
+def test_hinges_inactive_at_the_answer_cost_one_exact_pass():
+    """exp3's first 2 s: the robots never come within r*, so the collision hinges are zero at the seed and
+    at the answer; the cluster pass solves that linear model exactly, and the driver says so after it."""
+    spec = ub.load_spec("exp3", overrides=["time.horizon=20"])
+    g = ub.compile_spec(spec)
+    free = solve_gtsam(ub.compile_spec(spec, collisions=False), covariances=False)
+    sol = solve_gbp(g, schedule="cluster", covariances=False)
+    assert sol.converged and sol.iterations == 1 and sol.residual < 1e-8
+    assert max_dev(sol.values, free.values) < 1e-9
+    assert ub.solve(spec, "gtsam").min_distance() > spec.weights.safety_radius  # inactive indeed
+
+
 def scalar_lqr_graph(sigma_dynamics: float, N: int = 30) -> Graph:
     """GTSAM's scalar LQR example with soft dynamics: x_{k+1} = x_k + 0.1 u_k, x_0 = 1, Q = R = 1."""
     g = Graph()

@@ -259,11 +259,26 @@ def test_the_tutorial_runs_and_draws_every_figure_it_shows(tmp_path, monkeypatch
         warnings.simplefilter("error", UserWarning)  # matplotlib's (missing glyphs, bad layouts)
         ns = run_tutorial(tmp_path / "figures")
     shown = re.findall(r"!\[[^\]]*\]\(tutorial/([^)]+)\)", TUTORIAL.read_text(encoding="utf-8"))
-    assert len(shown) == 6
+    steps = re.findall(r"^## Step (\d+)\.", TUTORIAL.read_text(encoding="utf-8"), re.M)
+    assert len(steps) == 8 and all(f"step{n}_graph.png" in shown for n in steps)  # a factor graph per step
     assert sorted(p.name for p in (tmp_path / "figures").iterdir()) == sorted(shown)
     # the numbers the prose quotes
     assert abs(ns["mean_gbp"][2] - 3.409091) < 1e-6 and abs(ns["var_gbp"][2] - 0.409091) < 1e-6
     assert ns["to_variable"][(1, 1)] == pytest.approx((1.6, 0.8))
+
+
+@pytest.mark.slow
+def test_every_tutorial_step_runs_alone(tmp_path, monkeypatch):
+    """A teacher can run one step: the first block (imports and helpers), then that step's blocks only."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("TUTORIAL_FIGURES", str(tmp_path))
+    parts = re.split(r"^## (Step \d+)\..*$", TUTORIAL.read_text(encoding="utf-8"), flags=re.M)
+    (first,) = [b for lang, b in _FENCE.findall(parts[0]) if lang == "python"]
+    for step, body in zip(parts[1::2], parts[2::2], strict=True):
+        namespace: dict = {"__name__": "tutorial"}
+        exec(compile(first, "tutorial.md, first block", "exec"), namespace)  # noqa: S102
+        for i, block in enumerate(b for lang, b in _FENCE.findall(body) if lang == "python"):
+            exec(compile(block, f"tutorial.md, {step}, block {i + 1}", "exec"), namespace)  # noqa: S102
 
 
 if __name__ == "__main__":

@@ -1,0 +1,101 @@
+"""State estimators of the closed loop: the GBP controller's message from the past, and the Kalman
+filter (filterpy) of the classical and modular stacks.
+
+Both estimate with the model of :func:`~unigbp_bench.baselines.kalman.spec_noise`: process covariance
+sigma_dynamics^2 I, measurement covariance the spec's plus sigma_measurement^2 I, start prior
+N(start, sigma_start^2 I). A step without a measurement (``time.measurement_period``) skips the update.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from unigbp_bench.baselines.kalman import kalman_filter, make_filter, spec_noise
+from unigbp_bench.control.plant import measured
+from unigbp_bench.graph import compile_spec, retarget
+from unigbp_bench.solvers.gbp import GBP
+from unigbp_bench.spec import Spec
+
+
+class PastMessage:
+    """The receding window's state from the past: x_k's belief from its start prior and its measurement,
+    and the message it sends x_{k+1} through the dynamics factor with u_k fixed at the applied input.
+
+    The factors before x_k (start prior N(prior_mean, prior_cov); the sensor node y_k with its prior at
+    z_k and the measurement factor, when ``has_z``) and the dynamics factor with the input clamped
+    (``dynamics_known_input``) form a two-step estimation graph per robot, with none of the window's
+    control costs; the engine solves it exactly (one chain pass) and x_{k+1}'s belief there is the
+    dynamics factor's message to it. In Kalman filter terms the pair is (x_k|k, P_k|k) and
+    (x_k+1|k, P_k+1|k) with process covariance sigma_dynamics^2 I. The graph is compiled once and
+    retargeted at every call (:func:`~unigbp_bench.graph.retarget`, :meth:`GBP.refresh`).
+
+    Calling it with ``prior_mean`` (R, n), ``prior_cov`` (R, n, n), ``z`` (R, m_y) (read when ``has_z``)
+    and the applied input ``u`` (R, m) returns ``x_filt, P_filt, x_pred, P_pred``: (R, n), (R, n, n),
+    (R, n), (R, n, n).
+    """
+
+    def __init__(self, spec: Spec):
+        self.spec = spec
+        self.graph = self.engine = None
+
+    def __call__(self, prior_mean, prior_cov, z, has_z: bool, u) -> tuple:
+        spec = self.spec
+        R, m_y = spec.n_robots, spec.m_y
+        zk = np.zeros((R, 2, m_y))
+        zk[:, 0] = z
+        mask = np.zeros((R, 2), bool)
+        mask[:, 0] = has_z
+        window = dict(t0=0.0, starts=prior_mean, start_cov=prior_cov, measurements={"z": zk, "mask": mask},
+                      known_inputs=np.asarray(u, dtype=np.float64).reshape(R, 1, spec.m))
+        if self.graph is None:  # a sensor node at x_k always: unmeasured, its prior says nothing
+            self.graph = compile_spec(spec, horizon=1, objective=False, collisions=False,
+                                      **dict(window, measurements={"z": zk, "mask": mask | [True, False]}))
+            retarget(self.graph, **window)
+            self.engine = GBP(self.graph, schedule="sweep")
+        else:
+            retarget(self.graph, **window)
+            self.engine.refresh()
+        sol = self.engine.solve()  # a tree: exact in one pass (x_{k+1}, a leaf, from its conditional)
+        g = self.graph
+        X0, X1 = [g.id(i, "x", 0) for i in range(R)], [g.id(i, "x", 1) for i in range(R)]
+        return sol.stack("x")[:, 0], sol.cov.take(X0), sol.stack("x")[:, 1], sol.cov.take(X1)
+
+
+class KalmanBank:
+    """One filterpy Kalman filter per robot, each started at its robot's start state.
+
+    Parameters
+    ----------
+    spec : Spec
+        Dynamics, sensor matrix, robots and the noise model (:func:`spec_noise`).
+    """
+
+    def __init__(self, spec: Spec):
+        Q_proc, R_meas, P0 = spec_noise(spec)
+        self.filters = [make_filter(spec.A_d, spec.B_d, r.start, P0, Q_proc, R_meas, spec.sensor)
+                        for r in spec.robots]
+
+    def update(self, z: np.ndarray, has_z: bool) -> np.ndarray:
+        """Absorb z_k (R, m_y) when ``has_z`` (else keep the prediction); returns x_k|k (R, n)."""
+        for i, kf in enumerate(self.filters):
+            kf.update(z[i] if has_z else None)  # None: no measurement, keep the prediction
+        return np.array([kf.x for kf in self.filters])
+
+    def predict(self, u: np.ndarray) -> None:
+        """Predict step k+1 with the applied inputs u_k (R, m)."""
+        for i, kf in enumerate(self.filters):
+            kf.predict(u=u[i])
+
+
+def kalman_replay(spec: Spec, u: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """The Kalman filter (filterpy) fed a run's applied inputs and measurements: x_k|k, (R, K+1, n).
+
+    ``u`` (R, K, m) and ``z`` (R, K+1, m_y) as a :class:`~unigbp_bench.control.loop.Run` holds them; the
+    steps without a measurement (``time.measurement_period``) skip the update. The model is
+    :func:`spec_noise`'s, the start the spec's. What the receding GBP controller's ``x_filt`` must equal
+    (verify's T1-closed-loop).
+    """
+    Q_proc, R_meas, P0 = spec_noise(spec)
+    mask = np.array([measured(spec, k) for k in range(z.shape[1])])
+    return np.array([kalman_filter(spec.A_d, spec.B_d, u[i], z[i], r.start, P0, Q_proc, R_meas, H=spec.sensor,
+                                   mask=mask).mu for i, r in enumerate(spec.robots)])

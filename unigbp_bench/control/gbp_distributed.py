@@ -1,0 +1,59 @@
+"""The distributed GBP controller: the receding window run by the robots over a network.
+
+Each control step the neighbours are found from the robots' true positions (k-d tree,
+``comms.radius``) and the window has collision factors between neighbours only: they appear and
+disappear as robots come in and out of range. So each step's window is compiled anew, as a new
+:class:`~unigbp_bench.solvers.distributed.DistributedGBP` (its blackouts drawn for that step), and
+warm-started from the previous window shifted by one step; a message still in flight
+(``comms.delay``) when the window moves is lost. Estimation, carry and the action are the centralised
+controller's (:class:`~unigbp_bench.control.gbp_receding.RecedingGBP`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from unigbp_bench.control.gbp_receding import RecedingGBP
+from unigbp_bench.control.loop import LoopSettings, Observation
+from unigbp_bench.graph import Graph, compile_spec
+from unigbp_bench.solvers.distributed import DistributedGBP, neighbour_pairs
+from unigbp_bench.spec import Spec
+
+#: The per-robot counters of each step's engine report recorded in ``Run.comms``.
+RECORDED = ("messages_external", "bytes_external", "messages_external_received", "messages_internal",
+            "neighbours", "blackout")
+
+
+class DistributedRecedingGBP(RecedingGBP):
+    """The distributed receding-window GBP controller (see the module docstring).
+
+    Its ``Run.comms`` holds, per control step k and robot (arrays (K+1, R)): ``messages_external``,
+    ``bytes_external`` (sent), ``messages_external_received``, ``messages_internal``, ``neighbours``,
+    ``blackout``, from each step's :meth:`DistributedGBP.report`.
+    """
+
+    def reset(self, spec: Spec, settings: LoopSettings) -> None:
+        if settings.comms is None or settings.policy != "receding":
+            raise ValueError("the distributed GBP controller runs the receding policy with comms settings")
+        super().reset(spec, settings)
+        self.counts = {key: [] for key in RECORDED}
+
+    def next_window(self, obs: Observation, window: dict) -> tuple[Graph, DistributedGBP]:
+        """Step ``obs.k``'s window with collision factors between the robots within ``comms.radius``
+        of each other now (every step of the window), warm-started from the previous one."""
+        spec, s, N = self.spec, self.settings, self.settings.window
+        pairs = (neighbour_pairs(obs.positions, s.comms.radius, N) if spec.collisions and spec.n_robots > 1
+                 else None)
+        g = compile_spec(spec, horizon=N, collision_pairs=pairs, **window)
+        engine = DistributedGBP(g, s.gbp_settings(spec), comms=s.comms, positions=obs.positions, step=obs.k)
+        if self.engine is not None:
+            engine.warm_start(self.engine, shift=1)
+        return g, engine
+
+    def solved(self, obs: Observation) -> None:
+        rep = self.engine.report()
+        for key in RECORDED:
+            self.counts[key].append(rep[key])
+
+    def record(self) -> dict:
+        return {**super().record(), "comms": {key: np.array(v) for key, v in self.counts.items()}}

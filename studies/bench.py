@@ -181,7 +181,7 @@ def stiff_case(repeats: int) -> dict:
 
 
 def closed_loop_case() -> dict:
-    from unigbp_bench.studies.closed_loop import LoopSettings, run_controller
+    from unigbp_bench.control import LoopSettings, run_controller
 
     spec = load_spec("exp1")
     t0 = time.perf_counter()
@@ -205,7 +205,7 @@ def closed_loop_planning_case(name: str, steps: int | None = None) -> dict:
     settings: receding window N = 50, converged each step), the first ``steps`` control steps, one after
     the other in this process: wall seconds and Gauss-Newton iterations per control step of each (the
     modular stack's iterations are its planner's; ``Run.gbp_iterations``)."""
-    from unigbp_bench.studies.closed_loop import MODULAR, run_controller
+    from unigbp_bench.control import MODULAR, run_controller
     from unigbp_bench.studies.experiments import STUDIES
 
     cfg = STUDIES[name]

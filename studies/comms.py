@@ -38,12 +38,12 @@ import numpy as np
 from tqdm import tqdm
 
 from unigbp_bench import tables
+from unigbp_bench.control import LoopSettings, run_controller
 from unigbp_bench.graph import compile_spec
 from unigbp_bench.io import atomic_savefig, atomic_write_text
 from unigbp_bench.settings import CommsSettings
 from unigbp_bench.solvers.distributed import DistributedGBP, neighbour_pairs
 from unigbp_bench.spec import Spec, load_spec, parse_spec
-from unigbp_bench.studies.closed_loop import LoopSettings, run_controller
 
 SPACING = 2.0  # m between neighbours along the circle
 MIN_CIRCLE = 3.0  # m: the smallest circle (small teams)

@@ -27,11 +27,7 @@ from tqdm import tqdm
 
 from unigbp_bench import tables
 from unigbp_bench.cache import MISSING, cache_key, cached, entry_path, load, write_entry
-from unigbp_bench.executor import Outcome, run_tasks
-from unigbp_bench.io import atomic_savez, atomic_write_text, printable
-from unigbp_bench.spec import Spec, load_spec
-from unigbp_bench.studies import tuning
-from unigbp_bench.studies.closed_loop import (
+from unigbp_bench.control import (
     CONTROLLERS,
     MODULAR,
     LoopSettings,
@@ -41,6 +37,10 @@ from unigbp_bench.studies.closed_loop import (
     references,
     run_controller,
 )
+from unigbp_bench.executor import Outcome, run_tasks
+from unigbp_bench.io import atomic_savez, atomic_write_text, printable
+from unigbp_bench.spec import Spec, load_spec
+from unigbp_bench.studies import tuning
 
 STUDIES = {
     "exp1": {"spec": "exp1", "controllers": ("gbp", "lqr", "dlqr"), "tune": True,

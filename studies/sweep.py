@@ -110,7 +110,7 @@ def _study_config(spec_arg: str) -> dict | None:
 
 
 def _settings(spec_arg: str):
-    from unigbp_bench.studies.closed_loop import LoopSettings
+    from unigbp_bench.control import LoopSettings
 
     cfg = _study_config(spec_arg)
     return cfg["settings"] if cfg else LoopSettings()
@@ -156,7 +156,7 @@ def solve_metrics(spec: Spec, seed: int) -> dict:
 
 def study_metrics(spec: Spec, seed: int, settings) -> dict:
     """Each controller in closed loop with noise seed ``seed``: ``<controller>_<metric>`` over the robots."""
-    from unigbp_bench.studies.closed_loop import n_steps, references, run_controller
+    from unigbp_bench.control import n_steps, references, run_controller
     from unigbp_bench.studies.experiments import METRICS, metrics
 
     ref = references(spec, n_steps(spec))

@@ -34,7 +34,7 @@ def tune_dlqr(spec: Spec, settings, trials: int = 30) -> dict:
     """Best (a, b) and the objective before/after; deterministic (TPE sampler seeded)."""
     import optuna
 
-    from unigbp_bench.studies.closed_loop import n_steps, references, run_controller
+    from unigbp_bench.control import n_steps, references, run_controller
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     ref = references(spec, n_steps(spec))

@@ -295,7 +295,7 @@ def t1_claims(cases: Cases) -> list[Claim]:
 def _loop_settings(spec: Spec, window: int, **options):
     """The closed-loop GBP controller verify runs: converged each step, ``sweep`` for tracking specs and
     ``cluster`` for planning specs (as the studies)."""
-    from unigbp_bench.studies.closed_loop import LoopSettings
+    from unigbp_bench.control import LoopSettings
 
     return LoopSettings(window=min(window, spec.horizon), schedule="cluster" if spec.mode == "planning" else "sweep",
                         **options)
@@ -314,8 +314,8 @@ def _closed_loop_cases(cases: Cases) -> dict[str, Spec]:
 
 
 def t1_closed_loop_claims(cases: Cases) -> list[Claim]:
+    from unigbp_bench.control import kalman_replay, run_controller
     from unigbp_bench.settings import CommsSettings
-    from unigbp_bench.studies.closed_loop import kalman_replay, run_controller
 
     devs, ablation, full = {}, {}, {}
     for name, spec in _closed_loop_cases(cases).items():
@@ -506,7 +506,7 @@ def t4_claims(cases: Cases) -> list[Claim]:
 
 
 def t4_closed_loop_claims(cases: Cases) -> list[Claim]:
-    from unigbp_bench.studies.closed_loop import run_controller
+    from unigbp_bench.control import run_controller
 
     base = dataclasses.replace(cases.shipped["exp1"], duration=10.0)
     per_sensor = {}

@@ -143,8 +143,8 @@ def test_an_entry_under_another_key_or_format_is_not_reused(tmp_path):
 
 
 def test_study_runs_come_back_bit_exact_and_corrupt_ones_rerun(tmp_path, monkeypatch, capsys):
+    from unigbp_bench.control import LoopSettings, run_controller
     from unigbp_bench.studies import experiments
-    from unigbp_bench.studies.closed_loop import LoopSettings, run_controller
 
     spec = load_spec("exp1", ["time.duration=0.5", "time.horizon=10"])
     s = LoopSettings(window=10)

@@ -132,7 +132,7 @@ def test_study_duration_is_checked_before_work(duration, words, tmp_path, capsys
 
 
 def test_check_duration_counts_steps_like_the_closed_loop():
-    from unigbp_bench.studies.closed_loop import n_steps
+    from unigbp_bench.control import n_steps
 
     spec = ub.load_spec(shipped_specs()["exp1"])
     for d in (0.1, 0.25, 3.0, 3600.0):

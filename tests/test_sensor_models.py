@@ -12,9 +12,9 @@ import pytest
 
 from unigbp_bench import api
 from unigbp_bench.baselines.kalman import kalman_filter, naive_filterpy_rts, rts_smoother, spec_noise
+from unigbp_bench.control import LoopSettings, draw_noise, n_steps, noise_free, run_controller
 from unigbp_bench.graph import compile_spec
 from unigbp_bench.spec import SpecError, parse_spec
-from unigbp_bench.studies.closed_loop import LoopSettings, draw_noise, n_steps, noise_free, run_controller
 
 FULL_COV = [[4e-4, 1e-4], [1e-4, 2e-4]]
 

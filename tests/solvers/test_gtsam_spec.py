@@ -406,7 +406,7 @@ def test_kept_cache_equals_a_fresh_compile_on_retargeted_windows(case):
         spec = random_spec(np.random.default_rng(7), robots=3, mode="planning", horizon=15, collisions=True)
         windows, horizon = 4, 15
     else:
-        from unigbp_bench.studies.closed_loop import run_references
+        from unigbp_bench.control import run_references
 
         spec, windows, horizon = run_references(ub.load_spec(case)), 3, 50
         gtsam_spec._CACHES.clear()
@@ -458,7 +458,7 @@ def test_warm_start_reaches_the_cold_answer(name):
     from the spec's seed (a fresh compile's loop). Iterations: the same (2: one step and the check) on
     windows without active hinges; with them Gauss-Newton converges linearly (the hinge's curvature is
     not in its model) and the start changes the count by a few either way."""
-    from unigbp_bench.studies.closed_loop import run_references
+    from unigbp_bench.control import run_references
 
     spec = run_references(ub.load_spec(name))
     t = 10.0 if name == "exp2" else 3.5  # into the robots' closest approach: hinges become active
@@ -488,7 +488,7 @@ def test_warm_start_saves_iterations_over_a_closed_loop_approach():
     steps 40-90, the Kalman filter's estimates as starts): warm-started from the previous plan, fewer
     Gauss-Newton iterations in all than from the seed, at the same minima (measured: 1098 against 1216;
     the approach alone, steps 25-65, costs more warm, 904 against 876: see the test above)."""
-    from unigbp_bench.studies.closed_loop import run_controller, run_references
+    from unigbp_bench.control import run_controller, run_references
     from unigbp_bench.studies.experiments import STUDIES
 
     base = ub.load_spec("exp3")

@@ -9,10 +9,10 @@ import pytest
 
 import unigbp_bench as ub
 from unigbp_bench import cli
+from unigbp_bench.control import LoopSettings, run_controller
 from unigbp_bench.settings import CommsSettings
 from unigbp_bench.solvers import solve_gtsam
 from unigbp_bench.studies import comms as study
-from unigbp_bench.studies.closed_loop import LoopSettings, run_controller
 
 
 def test_circle_swap_geometry():

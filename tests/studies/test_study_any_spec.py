@@ -8,8 +8,8 @@ import pytest
 import tomli_w
 
 from unigbp_bench import cli
+from unigbp_bench.control import CONTROLLERS, LoopSettings, n_steps, noise_free, references, run_controller
 from unigbp_bench.spec import load_spec
-from unigbp_bench.studies.closed_loop import CONTROLLERS, LoopSettings, n_steps, noise_free, references, run_controller
 
 GOALS = [(4.0, 0.0), (0.0, 4.0), (-4.0, -4.0)]
 

@@ -187,7 +187,7 @@ def test_a_bad_grid_value_runs_nothing(tmp_path, capsys):
 
 
 def test_study_sweep_columns_per_controller(tmp_path):
-    from unigbp_bench.studies.closed_loop import n_steps, references, run_controller
+    from unigbp_bench.control import n_steps, references, run_controller
     from unigbp_bench.studies.experiments import STUDIES, metrics
 
     out = tmp_path / "sw"

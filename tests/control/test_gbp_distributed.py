@@ -1,0 +1,33 @@
+"""The distributed GBP controller: the Kalman filter it carries (T1), and the network's counters."""
+
+import dataclasses
+
+import numpy as np
+
+from unigbp_bench.control import LoopSettings, kalman_replay, n_steps, run_controller
+from unigbp_bench.settings import CommsSettings
+from unigbp_bench.spec import load_spec
+
+
+def test_distributed_gbp_carries_the_kalman_filter():
+    spec = dataclasses.replace(load_spec("exp3"), duration=2.0)
+    s = LoopSettings(window=12, iters=3, schedule="robots", comms=CommsSettings(radius=10.0))
+    run = run_controller(spec, "gbp", s, seed=0)
+    assert np.abs(run.x_filt - kalman_replay(spec, run.u, run.z)).max() < 1e-10
+
+
+def test_the_run_records_each_steps_counters():
+    """One row per control step (the last one too) and robot; with two robots in range each has one
+    neighbour and sends and receives external messages; out of range neither does."""
+    spec = dataclasses.replace(load_spec("exp3"), duration=0.5)
+    K = n_steps(spec)
+    for radius, neighbours in ((100.0, 1), (0.0, 0)):
+        s = LoopSettings(window=6, iters=2, comms=CommsSettings(radius=radius))
+        c = run_controller(spec, "gbp", s, seed=0).comms
+        assert list(c) == ["messages_external", "bytes_external", "messages_external_received",
+                           "messages_internal", "neighbours", "blackout"]
+        assert all(v.shape == (K + 1, 2) for v in c.values())
+        assert np.all(c["neighbours"] == neighbours) and not c["blackout"].any()
+        assert np.all((c["messages_external"] > 0) == bool(neighbours))
+        assert np.all((c["messages_external_received"] > 0) == bool(neighbours))
+        assert np.all(c["messages_internal"] > 0)

@@ -36,6 +36,8 @@ class RecedingGBP:
     ----------
     graph, engine : Graph, GBP
         The current window and its engine (None before the first step).
+    starts, covs : ndarray (R, n), (R, n, n)
+        The next window's start prior: the message from the past (or, ``carry="belief"``, the belief of x_1).
     x_filt : ndarray (R, K+1, n)
         x_k's belief from the past at every step (``Run.x_filt``).
     """
@@ -52,8 +54,8 @@ class RecedingGBP:
         self.graph = self.engine = None
         self.iterations = 0
 
-    def window(self, k: int, obs: Observation) -> dict:
-        """The retarget / compile arguments of the window from step k: t0 (s), the start prior (means
+    def window(self, obs: Observation) -> dict:
+        """The retarget / compile arguments of the window from step ``obs.k``: t0 (s), the start prior (means
         (R, n), covariances (R, n, n)) and the measurement of x_0 (z (R, N+1, m_y), mask (R, N+1))."""
         spec, N = self.spec, self.settings.window
         R, m_y = spec.n_robots, spec.m_y
@@ -61,7 +63,7 @@ class RecedingGBP:
         zk[:, 0] = obs.z
         mask = np.zeros((R, N + 1), bool)
         mask[:, 0] = obs.has_z
-        return dict(t0=k * spec.dt, starts=self.starts, start_cov=self.covs, measurements={"z": zk, "mask": mask})
+        return dict(t0=obs.k * spec.dt, starts=self.starts, start_cov=self.covs, measurements={"z": zk, "mask": mask})
 
     def next_window(self, obs: Observation, window: dict) -> tuple[Graph, GBP]:
         """The graph and engine of step ``obs.k``'s window: the previous one retargeted and advanced in
@@ -80,7 +82,7 @@ class RecedingGBP:
         """Iterate step k's window; sets the estimate and x_filt[:, k]; returns the input u_k (R, m)
         (zeros at k = K) and the message from the past (mean (R, n), covariance (R, n, n))."""
         k, R = obs.k, self.spec.n_robots
-        self.graph, self.engine = self.next_window(obs, self.window(k, obs))
+        self.graph, self.engine = self.next_window(obs, self.window(obs))
         self.iterations += iterate(self.engine, self.settings)
         self.solved(obs)
         g = self.graph

@@ -48,6 +48,7 @@ class Claim:
     ok: bool = False
     value: float | None = None  # a report row's headline figure (``unit`` says what it is)
     unit: str = ""
+    deviation_label: str = ""  # a report row: what its max_abs_deviation is, when it is a deviation worth showing
 
     def __post_init__(self):
         if self.kind == "must-hold":
@@ -61,7 +62,7 @@ class Claim:
         return {"id": self.id, "statement": self.statement, "kind": self.kind, "ok": self.ok,
                 "max_abs_deviation": _num(self.max_abs_deviation), "tolerance": self.tolerance,
                 "value": None if self.value is None else _num(self.value), "unit": self.unit,
-                "cases": self.cases, "detail": _jsonable(self.detail)}
+                "deviation_label": self.deviation_label, "cases": self.cases, "detail": _jsonable(self.detail)}
 
 
 def _num(v):
@@ -228,7 +229,8 @@ def t0_claims(cases: Cases) -> list[Claim]:
               "report", max(loopy_cov_dev.values()), None, len(loopy),
               {"per_spec": loopy, "max_abs_deviation_per_spec": loopy_cov_dev,
                "note": "max_abs_deviation = max |cov_gbp - cov_true| over the states; value = min(var_gbp / var_true)"},
-              value=worst_ratio, unit="min position variance ratio GBP / exact"),
+              value=worst_ratio, unit="min position variance ratio GBP / exact",
+              deviation_label="max |Σ_GBP - Σ_exact|"),
     ]
 
 
@@ -397,7 +399,8 @@ def t2_claims(cases: Cases) -> list[Claim]:
               "gain (exp1 weights)", "report", max(series.values()), None, len(series),
               {"max_abs_gain_difference_by_N": series,
                "note": "max_abs_deviation = the largest gap (the shortest N); value = the gap at the longest N"},
-              value=series[max(series)], unit=f"max |K_0(N) - K_dlqr| at N = {max(series)}"),
+              value=series[max(series)], unit=f"max |K_0(N) - K_dlqr| at N = {max(series)}",
+              deviation_label=f"at N = {min(series)}"),
     ]
 
 
@@ -502,7 +505,8 @@ def t4_claims(cases: Cases) -> list[Claim]:
                   {"gap_by_measurement_precision": by_solver,
                    "note": "max_abs_deviation = the largest gap over precisions and solvers; value = the GTSAM "
                    "gap at the lowest precision; it shrinks as precision grows"},
-                  value=series[precisions[0]], unit=f"m/s^2, |du_0| at precision {precisions[0]} (1/m^2)")]
+                  value=series[precisions[0]], unit=f"m/s^2, |du_0| at precision {precisions[0]} (1/m^2)",
+                  deviation_label="largest over precisions and solvers")]
 
 
 def t4_closed_loop_claims(cases: Cases) -> list[Claim]:
@@ -543,7 +547,8 @@ def t4_closed_loop_claims(cases: Cases) -> list[Claim]:
                   {"per_sensor": per_sensor,
                    "note": "max_abs_deviation = max |window belief of x_k - filtered x_k| over steps, states and "
                    "sensors; value = GBP's tracking RMSE over KF + LQR's with the position-only sensor"},
-                  value=ratio, unit="tracking RMSE GBP / KF+LQR, position-only sensor")]
+                  value=ratio, unit="tracking RMSE GBP / KF+LQR, position-only sensor",
+                  deviation_label="max |window belief of x_k - filtered x_k|")]
 
 
 # --------------------------------------------------------------------------------------------
@@ -648,12 +653,15 @@ def t5_claims(cases: Cases) -> list[Claim]:
               f"{T5_SIZES[0]}..{T5_SIZES[-1]} robots): the fitted log-log slope", "report", slope, None,
               len(per_robot), {"per_team_size": per_robot, "slope_all": slope, "slope_8_and_more": slope_big,
                                "note": "max_abs_deviation = the slope of log(bytes per robot per step) against "
-                               "log(robots); 0 is flat, 1 would be all-to-all"}),
+                               "log(robots); 0 is flat, 1 would be all-to-all"},
+              value=slope, unit="log-log slope of bytes per robot per outer step against team size (0: flat)"),
         Claim("T5-dropout", f"Minimum distance in closed loop and the first window's error against GTSAM as the "
               f"failure rate gamma grows ({study.BASE_ROBOTS}-robot circle swap)", "report",
               drop[f"{study.GAMMAS[-1]:g}"]["window_error_vs_gtsam"], None, len(drop),
               {"per_gamma": drop, "note": "max_abs_deviation = the window error at the largest gamma; the "
-               "window's hinges are linearised at GTSAM's solution (one MAP)"}),
+               "window's hinges are linearised at GTSAM's solution (one MAP)"},
+              value=drop[f"{study.GAMMAS[-1]:g}"]["window_error_vs_gtsam"],
+              unit=f"first window's max |x_GBP - x_GTSAM| at gamma = {study.GAMMAS[-1]:g}"),
     ]
 
 
@@ -689,17 +697,34 @@ def run_claims(seeds: int = 2, progress: bool = True, executor: str = "local", j
     return claims
 
 
+VERDICTS = {("must-hold", True): "holds", ("must-hold", False): "FAILS",
+            ("must-fail", True): "fails, as stated", ("must-fail", False): "HOLDS (stated to fail)",
+            ("report", True): "reported", ("report", False): "not finite"}
+
+
 def claim_rows(claims: list[Claim]) -> list[dict]:
+    """One table row per claim: its verdict and its figure, with what that figure is.
+
+    A must-hold or must-fail claim's figure is its largest absolute deviation, judged against the
+    tolerance; a report claim's is its headline value (``unit``), with the deviation beside it where
+    the claim has one (``deviation_label``).
+    """
     rows = []
     for c in claims:
         solvers = [k for k in ("gbp", "gtsam") if k in c.detail]
         per = "; ".join(f"{s}: {_worst(c.detail[s]):.2e}" for s in solvers)
         if c.id.startswith("T0") and c.kind == "must-hold":
             per = "gbp vs gtsam"
-        rows.append({"id": c.id, "kind": c.kind, "ok": c.ok, "max abs deviation": c.max_abs_deviation,
-                     "tolerance": "-" if c.tolerance is None else c.tolerance,
-                     "value": "-" if c.value is None else c.value, "unit": c.unit or "-", "cases": c.cases,
-                     "by solver": per or "-"})
+        if c.kind == "report" and c.value is not None:
+            figure, what = c.value, c.unit
+            if c.deviation_label:
+                what += f"; {c.deviation_label}: {tables.fmt(float(c.max_abs_deviation), 3)}"
+        else:
+            figure, what = c.max_abs_deviation, "max abs deviation" + (" (must exceed the tolerance)"
+                                                                      if c.kind == "must-fail" else "")
+        rows.append({"id": c.id, "kind": c.kind, "verdict": VERDICTS[(c.kind, c.ok)], "figure": figure,
+                     "what the figure is": what, "tolerance": "-" if c.tolerance is None else c.tolerance,
+                     "cases": c.cases, "by solver": per or "-"})
     return rows
 
 
@@ -803,12 +828,10 @@ def write_outputs(claims: list[Claim], out: Path) -> None:
         md += [text, ""]
         for c in claims:
             if c.id.startswith(key):
-                verdict = "holds" if c.kind == "must-hold" and c.ok else \
-                    "shown false, as expected" if c.kind == "must-fail" and c.ok else \
-                    "measured" if c.kind == "report" else "FAILED"
+                row = claim_rows([c])[0]
                 tol = "" if c.tolerance is None else f" (tolerance {c.tolerance:g})"
-                md.append(f"- `{c.id}`: {c.statement}. Largest deviation {c.max_abs_deviation:.3g}{tol} "
-                          f"over {c.cases} cases: **{verdict}**.")
+                md.append(f"- `{c.id}`: {c.statement}. {row['what the figure is'].capitalize()}: "
+                          f"{tables.fmt(float(row['figure']), 3)}{tol}, over {c.cases} cases: **{row['verdict']}**.")
         if key == "T0":
             md += ["", "![GBP error per iteration](verify_gbp_error.png)"]
         if key == "T4":

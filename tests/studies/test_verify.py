@@ -7,6 +7,7 @@ import pytest
 
 from unigbp_bench import cli
 from unigbp_bench.spec import load_spec
+from unigbp_bench.studies import verify
 from unigbp_bench.studies.verify import Claim, paper_eq25_graph
 
 REQUIRED = {"T0-means": "must-hold", "T0-covariances-tree": "must-hold", "T0-covariances-loopy": "report",
@@ -31,6 +32,22 @@ def verify_run(tmp_path_factory):
     return rc, out
 
 
+def test_claim_rows_give_each_figure_with_what_it_is():
+    claims = [verify.Claim("a", "", "must-hold", 3e-15, 1e-8, 2),
+              verify.Claim("b", "", "must-fail", 0.28, 1e-8, 2),
+              verify.Claim("c", "", "report", 0.17, None, 3, value=0.09, unit="variance ratio",
+                           deviation_label="max |dS|"),
+              verify.Claim("d", "", "report", 0.22, None, 5, value=0.22, unit="log-log slope")]
+    rows = {r["id"]: r for r in verify.claim_rows(claims)}
+    assert (rows["a"]["verdict"], rows["a"]["figure"], rows["a"]["what the figure is"]) == \
+        ("holds", 3e-15, "max abs deviation")
+    assert rows["b"]["verdict"] == "fails, as stated" and rows["b"]["figure"] == 0.28
+    assert (rows["c"]["figure"], rows["c"]["what the figure is"]) == (0.09, "variance ratio; max |dS|: 0.17")
+    assert (rows["d"]["verdict"], rows["d"]["figure"], rows["d"]["what the figure is"]) == \
+        ("reported", 0.22, "log-log slope")
+    assert verify.claim_rows([verify.Claim("e", "", "must-hold", 1.0, 1e-8, 1)])[0]["verdict"] == "FAILS"
+
+
 def test_verify_exits_0_and_writes_the_contract(verify_run):
     rc, out = verify_run
     assert rc == 0
@@ -39,10 +56,11 @@ def test_verify_exits_0_and_writes_the_contract(verify_run):
     assert set(REQUIRED) <= set(claims)
     for cid, kind in REQUIRED.items():
         c = claims[cid]
-        assert set(c) == {"id", "statement", "kind", "ok", "max_abs_deviation", "tolerance", "value", "unit", "cases",
-                          "detail"}
-        # a report row's headline figure has its own column; max_abs_deviation is one everywhere
+        assert set(c) == {"id", "statement", "kind", "ok", "max_abs_deviation", "tolerance", "value", "unit",
+                          "deviation_label", "cases", "detail"}
+        # a report row's headline figure has its own column; a deviation label only on report rows
         assert (c["value"] is not None and bool(c["unit"])) == (kind == "report")
+        assert not c["deviation_label"] or kind == "report"
         assert c["kind"] == kind and c["ok"] is True and c["cases"] >= 1
         if kind != "report":
             assert c["tolerance"] == 1e-8

@@ -830,7 +830,8 @@ def write_outputs(claims: list[Claim], out: Path) -> None:
             if c.id.startswith(key):
                 row = claim_rows([c])[0]
                 tol = "" if c.tolerance is None else f" (tolerance {c.tolerance:g})"
-                md.append(f"- `{c.id}`: {c.statement}. {row['what the figure is'].capitalize()}: "
+                what = row["what the figure is"]
+                md.append(f"- `{c.id}`: {c.statement}. {what[:1].upper() + what[1:]}: "
                           f"{tables.fmt(float(row['figure']), 3)}{tol}, over {c.cases} cases: **{row['verdict']}**.")
         if key == "T0":
             md += ["", "![GBP error per iteration](verify_gbp_error.png)"]

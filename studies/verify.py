@@ -735,54 +735,68 @@ def _worst(d) -> float:
 
 
 def _error_curves(path: Path):
-    """GBP's max error against the GTSAM solution, per iteration and schedule, on exp1."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """GBP's error against the GTSAM solution per iteration and schedule on exp1: positions (m) and
+    inputs (m/s²) in two panels."""
+    from unigbp_bench.studies.figures import DPI, figure_style
 
     g = compile_spec(load_spec("exp1"))
     ref = solve_gtsam(g, covariances=False)
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    for schedule in ("flood", "sweep"):
-        err: list[float] = []
-        solve_gbp(g, schedule=schedule, tol=1e-13, max_iters=400, covariances=False,
-                  callback=lambda it, mu, err=err: err.append(_dev(mu, ref.values)))
-        ax.semilogy(np.arange(1, len(err) + 1), np.maximum(err, 1e-16), "o-" if schedule == "sweep" else "-",
-                    label=schedule)
-    ax.axhline(TOL, color="k", ls=":", label="tolerance 1e-8")
-    ax.set_xlabel("iteration (sweep: one forward-backward pass)")
-    ax.set_ylabel("max |GBP - GTSAM|")
-    ax.set_title("exp1 (N = 200, 2 robots): GBP error by schedule")
-    ax.legend()
-    atomic_savefig(fig, path, dpi=110, bbox_inches="tight")
+    offs = g.offsets
+    cols = {kind: (offs[g.ids(kind)[g.ids(kind) >= 0]][:, None] + np.arange(2)).ravel() for kind in ("x", "u")}
+
+    def part(values, kind):  # the first two components (position; input) of every variable of a kind
+        return np.asarray(values)[cols[kind]]
+
+    with figure_style() as plt:
+        fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), sharex=True)
+        for schedule, style in (("flood", {"ls": "-", "lw": 2.6}), ("sweep", {"ls": "--", "marker": "o", "lw": 1.2})):
+            err = {"p": [], "u": []}
+
+            def record(it, mu, err=err):
+                err["p"].append(_dev(part(mu, "x"), part(ref.values, "x")))
+                err["u"].append(_dev(part(mu, "u"), part(ref.values, "u")))
+
+            solve_gbp(g, schedule=schedule, tol=1e-13, max_iters=400, covariances=False, callback=record)
+            for ax, key in zip(axes, ("p", "u"), strict=True):
+                ax.semilogy(np.arange(1, len(err[key]) + 1), np.maximum(err[key], 1e-16), label=schedule, **style)
+        for ax, what in zip(axes, ("max |p_GBP - p_GTSAM| (m)", "max |u_GBP - u_GTSAM| (m/s²)"), strict=True):
+            ax.axhline(TOL, color="k", ls=":", lw=1, label=f"tolerance {TOL:g}")
+            ax.set(xlabel="iteration (sweep: one forward-backward pass)", ylabel=what)
+        axes[0].set_title("positions")
+        axes[1].set_title("inputs")
+        axes[1].legend(loc="upper left", bbox_to_anchor=(1.02, 1.0))
+        fig.suptitle("exp1 (N = 200, 2 robots): GBP error against GTSAM by schedule")
+        fig.tight_layout()
+    atomic_savefig(fig, path, dpi=DPI, bbox_inches="tight")
     plt.close(fig)
 
 
 def _series_figure(claims: list[Claim], path: Path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from unigbp_bench.studies.figures import DPI, figure_style
 
     c2 = next(c for c in claims if c.id == "T2-dlqr-limit")
     c4 = next(c for c in claims if c.id == "T4-joint-gap")
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.5))
-    s2 = c2.detail["max_abs_gain_difference_by_N"]
-    a.loglog([int(k) for k in s2], list(s2.values()), "o-", label="exp1 weights")
-    a.margins(0.08)  # keep the end points (N = 5 included) inside the axes
-    a.set_xlabel("horizon N")
-    a.set_ylabel("max |K_0(N) - K_dlqr|")
-    a.set_title("T2: the first gain tends to dlqr")
-    a.legend()
-    for solver, s4 in c4.detail["gap_by_measurement_precision"].items():
-        b.loglog([float(k) for k in s4], list(s4.values()), "o-" if solver == "gtsam" else "x--", label=solver)
-    b.set_xlabel("measurement precision (1 / std^2)")
-    b.set_ylabel("|u_0 joint - u_0 KF+LQR|")
-    b.set_title("T4: joint MAP vs certainty equivalence")
-    b.margins(0.08)
-    b.legend()
-    atomic_savefig(fig, path, dpi=110, bbox_inches="tight")
+    with figure_style() as plt:
+        fig, (a, b) = plt.subplots(1, 2, figsize=(11, 3.8))
+        s2 = c2.detail["max_abs_gain_difference_by_N"]
+        a.loglog([int(k) for k in s2], list(s2.values()), "o-", label="exp1 weights")
+        a.margins(0.08)  # keep the end points (N = 5 included) inside the axes
+        a.set_xlabel("horizon N (steps)")
+        a.set_ylabel("max |K_0(N) - K_dlqr|\n(gain entries, 1/s² and 1/s)")
+        a.set_title("T2: the first gain tends to dlqr")
+        a.legend()
+        gaps = c4.detail["gap_by_measurement_precision"]
+        for solver, s4 in sorted(gaps.items(), key=lambda kv: kv[0] != "gtsam"):  # the reference wide, below
+            style = {"ls": "-", "marker": "o", "lw": 2.6, "ms": 7} if solver == "gtsam" else \
+                {"ls": "--", "marker": "x", "lw": 1.2, "ms": 7}
+            b.loglog([float(k) for k in s4], list(s4.values()), label=solver, **style)
+        b.set_xlabel("measurement precision, 1 / std² (1/m²)")
+        b.set_ylabel("|u_0 joint - u_0 KF+LQR| (m/s²)")
+        b.set_title("T4: joint MAP vs certainty equivalence")
+        b.margins(0.08)
+        b.legend()
+        fig.tight_layout()
+    atomic_savefig(fig, path, dpi=DPI, bbox_inches="tight")
     plt.close(fig)
 
 

@@ -303,6 +303,7 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
                 row[key] = float(vals.mean())
                 row[f"{key}_std"] = float(vals.std())
             rows.append(row)
+    team = team_rows(per)
     arrays = {"t": spec.dt * np.arange(K + 1), "ref": ref}
     for c, run in first.items():
         arrays.update({f"{c}_x_true": run.x_true, f"{c}_u": run.u, f"{c}_x_est": run.x_est, f"{c}_plan": run.plan})
@@ -318,27 +319,61 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
         summary["equivalence_noise_free"] = cached(cache, "equivalence", _study_inputs(spec, s),
                                                    lambda: equivalence_check(spec, s.window))
         atomic_write_text(folder / "equivalence.json", json.dumps(summary["equivalence_noise_free"], indent=2))
-    gbp_min = min(r["min_distance"] for r in rows if r["controller"] == "gbp")
-    summary["gbp_min_distance"] = gbp_min
-    summary["gbp_time_below_r_star"] = max(r["time_below_r_star"] for r in rows if r["controller"] == "gbp")
+    gbp_team = next(r for r in team if r["controller"] == "gbp")
+    summary["gbp_min_distance"] = gbp_team["min_distance_worst"]  # the worst seed's closest approach
+    summary["gbp_min_distance_mean"] = gbp_team["min_distance"]
+    summary["gbp_time_below_r_star"] = gbp_team["time_below_r_star_worst"]  # the worst seed's
+    summary["gbp_time_below_r_star_mean"] = gbp_team["time_below_r_star"]
     summary["two_radii"] = 2 * spec.weights.robot_radius
+    summary["r_star"] = spec.weights.safety_radius
     from unigbp_bench.studies.figures import study_figures
 
     figs = study_figures(spec, arrays, folder, list(controllers))
-    atomic_write_text(folder / "metrics.md", _metrics_md(name, cfg, spec, rows, summary, figs))
+    atomic_write_text(folder / "metrics_team.csv", tables.csv_text(team))
+    atomic_write_text(folder / "metrics.md", _metrics_md(name, cfg, spec, rows, team, summary, figs))
     return summary
+
+
+#: the metrics of the whole team, one row per controller (the per-robot rows repeat them)
+TEAM_METRICS = ("min_distance", "time_below_r_star", "seconds_per_step", "iterations_per_step")
+
+
+def team_rows(per: dict) -> list[dict]:
+    """One row per controller from ``{controller: [per-seed list of per-robot metric dicts]}``: the
+    closest approach of any two robots (``min_distance``) and the longest time any robot spends
+    inside r* (``time_below_r_star``), each as mean and std over the seeds and as the worst seed's
+    (``_worst``: the smallest distance, the longest time); wall time and solver iterations per step."""
+    out = []
+    for c, runs in per.items():
+        seeds = {"min_distance": [min(r["min_distance"] for r in robots) for robots in runs],
+                 "time_below_r_star": [max(r["time_below_r_star"] for r in robots) for robots in runs],
+                 "seconds_per_step": [robots[0]["seconds_per_step"] for robots in runs],
+                 "iterations_per_step": [robots[0]["iterations_per_step"] for robots in runs]}
+        row = {"controller": c}
+        for k, v in seeds.items():
+            row[k], row[f"{k}_std"] = float(np.mean(v)), float(np.std(v))
+        row["min_distance_worst"] = float(min(seeds["min_distance"]))
+        row["time_below_r_star_worst"] = float(max(seeds["time_below_r_star"]))
+        out.append(row)
+    return out
+
+
+def _cell(v: float, std: float, digits: int, near=()) -> str:
+    """``"mean ± std"``, or ``n/a`` for a metric that does not apply (NaN)."""
+    if not np.isfinite(v):
+        return "n/a"
+    return f"{tables.fmt(v, digits, near)} ± {tables.fmt(std, 2)}"
 
 
 def mean_std_rows(rows: list[dict], keys, spec: Spec) -> list[dict]:
     """Rows of "mean ± std" cells for ``keys``; a minimum distance keeps the digits that tell it from
     r* and from 2 x robot radius (:func:`unigbp_bench.tables.fmt`)."""
     near = {"min_distance": (spec.weights.safety_radius, 2 * spec.weights.robot_radius)}
-    return [{"controller": r["controller"], "robot": r["robot"],
-             **{k: f"{tables.fmt(r[k], 4, near.get(k, ()))} ± {tables.fmt(r[k + '_std'], 2)}" for k in keys}}
-            for r in rows]
+    return [{**{k: r[k] for k in ("controller", "robot") if k in r},
+             **{k: _cell(r[k], r[k + "_std"], 4, near.get(k, ())) for k in keys}} for r in rows]
 
 
-def _metrics_md(name, cfg, spec, rows, summary, figs) -> str:
+def _metrics_md(name, cfg, spec, rows, team, summary, figs) -> str:
     s = cfg["settings"]
     gs = s.gbp_settings(spec)
     budget = (f"converged each step (tol {gs.tol:g}, {gs.schedule} schedule)" if s.iters is None
@@ -358,13 +393,16 @@ def _metrics_md(name, cfg, spec, rows, summary, figs) -> str:
                                         "window, from the KF estimate), then the finite-horizon tracking LQR on "
                                         "the plan." if MODULAR in cfg["controllers"] else "")
           + " Same noise draws for every controller.", "",
-          "Tracking, effort, estimation and wall time:", "", table(TRACKING_METRICS), "",
-          "Planning and safety (error to own plan: to the state it planned one step earlier; collisions: "
+          "The team, per controller (mean ± std over the seeds; worst seed: the smallest distance, the longest "
+          "time):", "", tables.markdown(team_table(team, spec)), "",
+          "Tracking, effort and estimation, per robot:", "",
+          table([k for k in TRACKING_METRICS if k not in TEAM_METRICS]), "",
+          "Planning, per robot (error to own plan: to the state it planned one step earlier; collisions: "
           "times it came closer than 2 x robot radius to another robot; arrival: staying within "
           f"{ARRIVAL_TOL:g} m of the reference's resting end point, n/a when it has none or never arrives):", "",
-          table([k for k in METRICS if k not in TRACKING_METRICS]), "",
-          "Tables: [metrics.csv](metrics.csv) (every digit, the keys as written here in snake_case), "
-          "[metrics.tex](metrics.tex) (booktabs).", ""]
+          table([k for k in METRICS if k not in TRACKING_METRICS and (k not in TEAM_METRICS or spec.n_robots > 2)]),
+          "", "Tables: [metrics.csv](metrics.csv) (per robot, every digit, the keys as written here in snake_case), "
+          "[metrics_team.csv](metrics_team.csv), [metrics.tex](metrics.tex) (booktabs).", ""]
     if name == "exp1":
         paper = [{"controller": f"{c} (paper's Table I)", **v} for c, v in PAPER_TABLE_I.items()]
         md += ["The paper's Table I, as printed (its metrics are not defined and its public code computes none "
@@ -383,17 +421,41 @@ def _metrics_md(name, cfg, spec, rows, summary, figs) -> str:
         elif not summary["optuna_available"]:
             md += ["(The Optuna-tuned LQR row needs the optional extra: `pip install \".[tune]\"`.)", ""]
     if spec.n_robots > 1:
-        near = (spec.weights.safety_radius, summary["two_radii"])
-        md += [f"GBP minimum inter-robot distance: {tables.fmt(summary['gbp_min_distance'], 4, near)} m "
-               f"(2 x robot radius = "
-               f"{summary['two_radii']:g} m, r* = {spec.weights.safety_radius:g} m); longest time inside r*: "
-               f"{summary['gbp_time_below_r_star']:.2f} s.", ""]
+        md += [gbp_safety_line(summary, spec.weights.safety_radius) + ".", ""]
         if summary["gbp_min_distance"] < summary["two_radii"]:
             why = "" if spec.collisions else " (this spec has no collision factors: nothing tells them apart)"
             md += [f"**The GBP robots collide in this run{why}.**", ""]
     md += [f"![{f.stem}]({f.name})" for f in figs]
     md += ["", tables.provenance_markdown()]
     return "\n".join(md) + "\n"
+
+
+def team_table(team: list[dict], spec: Spec) -> list[dict]:
+    """The team rows as Markdown/LaTeX cells (mean ± std, the worst seed beside)."""
+    near = (spec.weights.safety_radius, 2 * spec.weights.robot_radius)
+    out = []
+    for r in team:
+        row = {"controller": r["controller"]}
+        if spec.n_robots > 1:
+            row["min_distance"] = _cell(r["min_distance"], r["min_distance_std"], 4, near)
+            row["min_distance_worst"] = tables.fmt(r["min_distance_worst"], 4, near)
+            row["time_below_r_star"] = _cell(r["time_below_r_star"], r["time_below_r_star_std"], 2)
+            row["time_below_r_star_worst"] = tables.fmt(r["time_below_r_star_worst"], 2, [0.0])
+        row["seconds_per_step"] = _cell(r["seconds_per_step"], r["seconds_per_step_std"], 3)
+        row["iterations_per_step"] = _cell(r["iterations_per_step"], r["iterations_per_step_std"], 3)
+        out.append(row)
+    return out
+
+
+def gbp_safety_line(summary: dict, r_star: float) -> str:
+    """GBP's closest approach and time inside r* over the seeds, each as mean and worst seed."""
+    near = (r_star, summary["two_radii"])
+    d_mean, d_worst = (tables.fmt(summary[k], 4, near) for k in ("gbp_min_distance_mean", "gbp_min_distance"))
+    t_mean, t_worst = (tables.fmt(summary[k], 2, [0.0]) for k in ("gbp_time_below_r_star_mean",
+                                                                  "gbp_time_below_r_star"))
+    return (f"GBP closest approach over {summary['seeds']} seed(s): mean {d_mean} m, worst seed {d_worst} m "
+            f"(2 x robot radius {summary['two_radii']:g} m, r* = {r_star:g} m); time inside r*: mean {t_mean} s, "
+            f"worst seed {t_worst} s")
 
 
 def run_studies(names, out: Path, seeds: int = 1, progress: bool = True, duration: float | None = None,

@@ -76,7 +76,7 @@ def run_report(out: Path, seeds: int = 2, **executor_options) -> int:
     by default a local pool of every core) run the verify stages and each study's (seed, controller) runs
     as parallel tasks; every task is seeded, so the tables are those of a serial run but for wall times.
     """
-    from unigbp_bench.studies.experiments import STUDIES, STUDY_SEEDS, run_study
+    from unigbp_bench.studies.experiments import STUDIES, STUDY_SEEDS, gbp_safety_line, run_study
     from unigbp_bench.studies.verify import cached_claims, claim_rows, write_outputs
 
     claims = cached_claims(out, seeds, **executor_options)
@@ -115,9 +115,7 @@ def run_report(out: Path, seeds: int = 2, **executor_options) -> int:
     md += ["## The paper's experiments in closed loop", ""]
     for sm in studies:
         title = STUDIES[sm["study"]]["title"]
-        md.append(f"- [{title}]({sm['study']}/metrics.md): GBP minimum inter-robot distance "
-                  f"{tables.fmt(sm['gbp_min_distance'], 4, radii)} m (2 x robot radius {sm['two_radii']:g} m), "
-                  f"longest time inside r* {tables.fmt(sm['gbp_time_below_r_star'], 2, [0.0])} s.")
+        md.append(f"- [{title}]({sm['study']}/metrics.md): {gbp_safety_line(sm, sm['r_star'])}.")
     if "equivalence_noise_free" in studies[0]:
         eq = studies[0]["equivalence_noise_free"]
         md.append(f"- T2 in closed loop (exp1, noise-free): max abs du GBP vs LQR = {eq['sweep/converged']:.2g} "

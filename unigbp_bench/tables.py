@@ -24,6 +24,8 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "avg_effort": ("Avg. effort", "m/s²"),
     "min_distance": ("Min. distance", "m"),
     "time_below_r_star": ("Time inside r*", "s"),
+    "min_distance_worst": ("Min. distance, worst seed", "m"),
+    "time_below_r_star_worst": ("Time inside r*, worst seed", "s"),
     "estimate_rmse": ("Estimate RMSE", "m"),
     "velocity_estimate_rmse": ("Velocity estimate RMSE", "m/s"),
     "seconds_per_step": ("Wall time per step", "s"),

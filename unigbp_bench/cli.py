@@ -244,8 +244,7 @@ def _executor_options(args, default_jobs: int | None) -> dict:
 def _cmd_solve(args) -> int:
     from unigbp_bench.io import check_output_file
     from unigbp_bench.limits import check_solve
-    from unigbp_bench.spec import load_spec
-    from unigbp_bench.studies import find_spec
+    from unigbp_bench.spec import find_spec, load_spec
 
     # everything a user can get wrong is refused here, before the graph is built (and the solvers imported)
     _refuse_incompatible(args)
@@ -365,8 +364,7 @@ def _solve_distributed(args, graph) -> int:
 
 
 def _cmd_specs(args) -> int:
-    from unigbp_bench.spec import load_spec
-    from unigbp_bench.studies import shipped_specs
+    from unigbp_bench.spec import load_spec, shipped_specs
 
     for name, path in shipped_specs().items():
         spec = load_spec(path)
@@ -383,8 +381,7 @@ def _cmd_verify(args) -> int:
 
 def _cmd_study(args) -> int:
     from unigbp_bench.limits import check_duration
-    from unigbp_bench.spec import load_spec
-    from unigbp_bench.studies import find_spec
+    from unigbp_bench.spec import find_spec, load_spec
 
     if args.name == ["comms"]:
         from unigbp_bench.studies.comms import run_comms

@@ -1,22 +1,70 @@
-"""Solver settings: the one home of every solver option and its default.
+"""Solver settings: the one home of every solver option, its default, its range and its meaning.
 
-The spec's ``[solver]`` table, the CLI flags and Python keywords all produce a :class:`GBPSettings`
-(or :class:`GTSAMSettings`) from these defaults with :meth:`GBPSettings.replace`; no other module
-writes a default of its own.
+The spec's ``[solver]`` and ``[comms]`` tables, the CLI flags and Python keywords all produce a
+:class:`GBPSettings`, :class:`GTSAMSettings` or :class:`CommsSettings` from these defaults with
+``replace``; no other module writes a default of its own. Each field carries its meaning
+(``metadata["help"]``, one line: the CLI's ``--help``, the starter spec's comments) and, where it has
+one, its range (``metadata["range"]``, a :class:`Range`: the constructor and the spec loader both
+check it, with the same rule text).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 #: GBP message schedules (see :mod:`unigbp_bench.solvers.gbp`).
 SCHEDULES = ("sweep", "robots", "cluster", "flood")
 #: GTSAM methods for graphs with nonlinear factors.
 METHODS = ("gauss-newton", "lm")
+#: What a robot uses for an external message that did not arrive (see :class:`CommsSettings`).
+STALE_POLICIES = ("reuse", "zero")
 
 
-class _Replace:
+@dataclass(frozen=True)
+class Range:
+    """The values a numeric option may take: ``low <= v`` (``low < v`` when ``low_open``) and
+    ``v <= high`` (``v < high`` when ``high_open``); None: no bound on that side.
+
+    ``note`` follows the lower bound's rule (e.g. ``" (inf: unlimited)"``).
+    """
+
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+    note: str = ""
+
+    def broken(self, v) -> str | None:
+        """The rule ``v`` breaks (``"must be >= 0"``, ``"must be in [0, 1)"``), or None when it is in range.
+
+        Below the lower bound the rule names that bound alone; above the upper one, the interval.
+        """
+        if self.low is not None and (v <= self.low if self.low_open else v < self.low):
+            return f"must be {'>' if self.low_open else '>='} {self.low:g}{self.note}"
+        if self.high is not None and (v >= self.high if self.high_open else v > self.high):
+            lo = "(" if self.low_open else "["
+            hi = ")" if self.high_open else "]"
+            return f"must be in {lo}{self.low:g}, {self.high:g}{hi}"
+        return None
+
+
+def option(default, meaning: str, bounds: Range | None = None, choices: tuple[str, ...] | None = None):
+    """A settings field: its default, its one-line meaning and its range or choices (as field metadata)."""
+    meta = {"help": meaning}
+    if bounds is not None:
+        meta["range"] = bounds
+    if choices is not None:
+        meta["choices"] = choices
+    return field(default=default, metadata=meta)
+
+
+def help_of(cls, name: str) -> str:
+    """The one-line meaning of option ``name`` of settings class ``cls``."""
+    return {f.name: f.metadata["help"] for f in dataclasses.fields(cls)}[name]
+
+
+class _Settings:
     def replace(self, **changes):
         """A copy with ``changes`` applied; keys whose value is None are left as they are."""
         unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
@@ -24,9 +72,23 @@ class _Replace:
             raise TypeError(f"unknown {type(self).__name__} option(s): {', '.join(sorted(unknown))}")
         return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})
 
+    def __post_init__(self):
+        """Every field against its choices, its type (an integer field takes an int) and its range."""
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            choices = f.metadata.get("choices")
+            if choices is not None and v not in choices:
+                raise ValueError(f"{f.name} must be one of {choices}, got {v!r}")
+            if f.type == "int" and (isinstance(v, bool) or not isinstance(v, int)):
+                raise ValueError(f"{f.name} must be an integer, got {v!r}")
+            rng = f.metadata.get("range")
+            rule = None if rng is None else rng.broken(v)
+            if rule is not None or (rng is not None and v != v):  # NaN is in no range
+                raise ValueError(f"{f.name} {rule or 'must be a number'}, got {v!r}")
+
 
 @dataclass(frozen=True)
-class GBPSettings(_Replace):
+class GBPSettings(_Settings):
     """Options of the GBP engine.
 
     Attributes
@@ -40,7 +102,7 @@ class GBPSettings(_Replace):
         Iterations (a chain schedule's iteration is one forward-backward pass).
     tol : float
         Convergence: the change of the belief means (and, with nonlinear factors, the distance of the
-        linearisation point to them) below ``tol`` (max abs).
+        linearisation point to them) below ``tol`` (max abs); 0 runs ``max_iters`` iterations.
     damping : float
         Message damping beta in [0, 1) of messages that are passed iteratively (flood; the
         inter-robot messages of ``robots``); fixed points are unchanged.
@@ -57,32 +119,24 @@ class GBPSettings(_Replace):
         energy relative to the size of its terms (componentwise backward error) below this.
     """
 
-    schedule: str = "sweep"
-    max_iters: int = 2000
-    tol: float = 1e-9
-    damping: float = 0.0
-    relinearise_every: int = 1
-    relin_step: float = 0.5
-    line_search: bool = True
-    residual_tol: float = 1e-8
-
-    def __post_init__(self):
-        if self.schedule not in SCHEDULES:
-            raise ValueError(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
-        if not (isinstance(self.max_iters, int) and self.max_iters >= 1):
-            raise ValueError(f"max_iters must be an integer >= 1, got {self.max_iters!r}")
-        if not 0.0 <= self.damping < 1.0:
-            raise ValueError(f"damping must be in [0, 1), got {self.damping}")
-        if not 0.0 < self.relin_step <= 1.0:
-            raise ValueError(f"relin_step must be in (0, 1], got {self.relin_step}")
-        if not (isinstance(self.relinearise_every, int) and self.relinearise_every >= 1):
-            raise ValueError(f"relinearise_every must be an integer >= 1, got {self.relinearise_every!r}")
-        if not (self.tol >= 0.0 and self.residual_tol > 0.0):
-            raise ValueError(f"tol must be >= 0 and residual_tol > 0, got {self.tol}, {self.residual_tol}")
+    schedule: str = option("sweep", "message schedule: sweep/robots (each robot's chain exactly, then between "
+                           "robots), cluster (one node per step; small teams), flood (textbook)", choices=SCHEDULES)
+    max_iters: int = option(2000, "GBP iteration limit (a chain schedule's iteration is one forward-backward pass)",
+                            Range(low=1))
+    tol: float = option(1e-9, "stop when the belief means change by less than this (max abs)", Range(low=0.0))
+    damping: float = option(0.0, "message damping in [0, 1) of the messages passed iteratively",
+                            Range(low=0.0, high=1.0, high_open=True))
+    relinearise_every: int = option(1, "move the linearisation point of the collision hinge every k iterations",
+                                    Range(low=1))
+    relin_step: float = option(0.5, "fraction of the way from the linearisation point to the belief means, (0, 1]",
+                               Range(low=0.0, high=1.0, low_open=True))
+    line_search: bool = option(True, "accept a new linearisation point only if the energy does not grow")
+    residual_tol: float = option(1e-8, "the verdict: first-order optimality (relative gradient) below this",
+                                 Range(low=0.0, low_open=True))
 
 
 @dataclass(frozen=True)
-class GTSAMSettings(_Replace):
+class GTSAMSettings(_Settings):
     """Options of the GTSAM backend.
 
     Attributes
@@ -98,22 +152,15 @@ class GTSAMSettings(_Replace):
         Dynamics as exact constraints (``noiseModel.Constrained``).
     """
 
-    method: str = "gauss-newton"
-    max_iters: int = 200
-    tol: float = 1e-9
-    hard_dynamics: bool = False
-
-    def __post_init__(self):
-        if self.method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
-
-
-#: What a robot uses for an external message that did not arrive (see :class:`CommsSettings`).
-STALE_POLICIES = ("reuse", "zero")
+    method: str = option("gauss-newton", "nonlinear graphs: Gauss-Newton with backtracking, or GTSAM's "
+                         "Levenberg-Marquardt", choices=METHODS)
+    max_iters: int = option(200, "Gauss-Newton steps")
+    tol: float = option(1e-9, "stop when the step is below this (max abs)")
+    hard_dynamics: bool = option(False, "dynamics as exact constraints, noiseModel.Constrained")
 
 
 @dataclass(frozen=True)
-class CommsSettings(_Replace):
+class CommsSettings(_Settings):
     """The communication model of distributed GBP (:mod:`unigbp_bench.solvers.distributed`).
 
     Attributes
@@ -140,28 +187,18 @@ class CommsSettings(_Replace):
         Exchanges of the inter-robot messages per outer step.
     """
 
-    radius: float = float("inf")
-    failure_rate: float = 0.0
-    drop_probability: float = 0.0
-    delay: int = 0
-    stale_policy: str = "reuse"
-    seed: int = 0
-    internal_iters: int = 1
-    external_iters: int = 1
-
-    def __post_init__(self):
-        if not (self.radius >= 0.0):
-            raise ValueError(f"radius must be >= 0 (inf: unlimited), got {self.radius}")
-        if not 0.0 <= self.failure_rate <= 1.0:
-            raise ValueError(f"failure_rate must be in [0, 1], got {self.failure_rate}")
-        if not 0.0 <= self.drop_probability < 1.0:
-            raise ValueError(f"drop_probability must be in [0, 1), got {self.drop_probability}")
-        for name in ("delay", "seed", "internal_iters", "external_iters"):
-            v, low = getattr(self, name), 0 if name in ("delay", "seed") else 1
-            if isinstance(v, bool) or not isinstance(v, int) or v < low:
-                raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
-        if self.stale_policy not in STALE_POLICIES:
-            raise ValueError(f"stale_policy must be one of {STALE_POLICIES}, got {self.stale_policy!r}")
+    radius: float = option(float("inf"), "communication radius (m), inf: unlimited",
+                           Range(low=0.0, note=" (inf: unlimited)"))
+    failure_rate: float = option(0.0, "gamma: the fraction of robots with every external link off each step",
+                                 Range(low=0.0, high=1.0))
+    drop_probability: float = option(0.0, "each external message is lost with this probability",
+                                     Range(low=0.0, high=1.0, high_open=True))
+    delay: int = option(0, "exchanges an external message takes to arrive (0: the same exchange)", Range(low=0))
+    stale_policy: str = option("reuse", "a message that did not arrive: reuse the last one received, or zero "
+                               "(no information)", choices=STALE_POLICIES)
+    seed: int = option(0, "seeds the blackouts and drops", Range(low=0))
+    internal_iters: int = option(1, "chain passes per outer step", Range(low=1))
+    external_iters: int = option(1, "exchanges of the inter-robot messages per outer step", Range(low=1))
 
     @property
     def ideal(self) -> bool:

@@ -1,35 +1,14 @@
 """Commented starter specs, as ``unigbp-bench init [--mode tracking|planning] FILE`` writes them.
 
 Every optional key is listed, commented out, with its default taken from
-:data:`unigbp_bench.spec.DEFAULTS`, so the starter cannot disagree with the loader: uncommenting a
-line changes nothing until its value is edited.
+:data:`unigbp_bench.spec.DEFAULTS` and its meaning from :data:`unigbp_bench.spec.MEANINGS` (both read
+from the field metadata of the spec model and the settings classes), so the starter cannot disagree
+with the loader: uncommenting a line changes nothing until its value is edited.
 """
 
 from __future__ import annotations
 
-from unigbp_bench.spec import DEFAULTS, MODES
-
-#: One-line meanings of the optional keys (docs/model.md, section 8 has the full table).
-MEANINGS = {
-    "sigma_start": "start prior, standard deviation",
-    "sigma_dynamics": "dynamics factor x_{k+1} - A_d x_k - B_d u_k",
-    "sigma_measurement": "measurement factor y_k - x_k",
-    "sigma_reference": "planning: prior of the plan r_k on its seed",
-    "sigma_reference_ends": "planning: the same at k = 0 and k = N",
-    "sigma_collision": "collision hinge",
-    "safety_radius": "r* (m): the collision hinge is active below this distance",
-    "robot_radius": "robot radius (m), for figures and checks; < safety_radius",
-    "measurement_std": "sensor noise (standard deviation), a scalar or 4 values",
-    "process_std": "plant noise in the closed loop, a scalar or 4 values",
-    "seed": "random seed of the simulated noise",
-    "schedule": '"sweep" (forward-backward in time, exact on trees) or "flood" (synchronous)',
-    "max_iters": "GBP iteration limit",
-    "tol": "stop when the belief means change by less than this",
-    "damping": "message damping in [0, 1)",
-    "relinearise_every": "re-linearise the collision hinge every k iterations",
-    "relin_step": "fraction of the way to the belief means, (0, 1]",
-    "line_search": "accept a new linearisation point only if the energy does not grow",
-}
+from unigbp_bench.spec import DEFAULTS, MEANINGS, MODES
 
 _HEADER = """\
 # A unigbp_bench problem spec, written by `unigbp-bench init --mode {mode}`.
@@ -112,7 +91,7 @@ def _optional(section: str) -> list[str]:
         table, _, name = key.partition(".")
         if table != section or name == "S":  # S defaults to Q: written out in the header
             continue
-        lines.append(_line(f"# {name} = {_toml(value)}", MEANINGS.get(name, "see docs/model.md, section 8")))
+        lines.append(_line(f"# {name} = {_toml(value)}", MEANINGS[key]))
     return lines
 
 

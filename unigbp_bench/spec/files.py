@@ -1,0 +1,176 @@
+"""Spec files: reading one safely, finding a shipped one by name, and loading either into a :class:`Spec`.
+
+The shipped specs are data files of ``unigbp_bench.studies.specs``; their folder is located without
+importing :mod:`unigbp_bench.studies` (the core never imports the studies).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import stat
+import tomllib
+from pathlib import Path
+
+from unigbp_bench.io import printable
+from unigbp_bench.spec.errors import SpecError
+from unigbp_bench.spec.model import Spec
+from unigbp_bench.spec.overrides import apply_overrides
+from unigbp_bench.spec.schema import MAX_NESTING, parse_spec
+
+MAX_SPEC_BYTES = 1 << 20  # a spec file is read only up to 1 MiB (the shipped ones are < 2 KiB)
+
+
+def _shipped_dir() -> Path:
+    """The folder of the shipped specs, ``<unigbp_bench.studies>/specs``, found without importing the studies."""
+    found = importlib.util.find_spec("unigbp_bench.studies")
+    return Path(next(iter(found.submodule_search_locations))).resolve() / "specs"
+
+
+#: The folder of the shipped specs (``studies/specs/*.toml``).
+SPEC_DIR = _shipped_dir()
+
+
+def shipped_specs() -> dict[str, Path]:
+    """Name -> path of every shipped spec (``exp1``, ``exp2``, ...)."""
+    return {p.stem: p for p in sorted(SPEC_DIR.glob("*.toml"))}
+
+
+def looks_like_path(text: str) -> bool:
+    """True when ``text`` names a file: it contains a path separator or ends in ``.toml``."""
+    text = str(text)
+    return os.sep in text or (os.altsep is not None and os.altsep in text) or text.endswith(".toml")
+
+
+def find_spec(name_or_path) -> Path:
+    """The file a spec argument means, by one rule that a file in the working folder cannot bend.
+
+    * A :class:`~pathlib.Path`, or a string that looks like a path (``./exp1``, ``dir/x``,
+      ``my.toml``): that file. ``exp1.toml`` with no such file in the working folder is the shipped
+      ``exp1``.
+    * Any other string is a shipped spec's name: ``exp1`` is always the shipped exp1, whatever
+      files or folders called ``exp1`` the working folder holds (a study's output folder
+      included). To read a local file of that name, write ``./exp1``.
+
+    Raises
+    ------
+    SpecError
+        A bare name that is not a shipped spec (one line; it says how to name a file instead).
+    """
+    shipped = shipped_specs()
+    if isinstance(name_or_path, Path) or looks_like_path(name_or_path):
+        p = Path(name_or_path)
+        if not p.exists() and str(p.parent) == "." and p.name.endswith(".toml") and p.name[:-5] in shipped:
+            return shipped[p.name[:-5]]
+        return p
+    name = str(name_or_path)
+    if name in shipped:
+        return shipped[name]
+
+    local = f"; to read the file {name!r} here, write ./{name}" if Path(name).exists() else \
+        "; a spec file is given as a path (with a / or ending in .toml)"
+    raise SpecError(printable(name), "", "no shipped spec of that name (`unigbp-bench specs` lists them: "
+                    + ", ".join(shipped) + ")" + printable(local))
+
+
+def read_spec_file(path: Path, shown: str | None = None) -> str:
+    """The text of a spec file, read without blocking and never more than :data:`MAX_SPEC_BYTES`.
+
+    Only a regular file is read: a folder, a device (``/dev/zero``), a FIFO or a socket is refused
+    before it is opened for reading, and the open is non-blocking, so a FIFO that appears in between
+    cannot hang the reader either.
+
+    Parameters
+    ----------
+    path : Path
+        The file.
+    shown : str, optional
+        The name error messages use (default: ``path.name``).
+
+    Raises
+    ------
+    SpecError
+        Missing, not a regular file, larger than the cap, unreadable or not UTF-8 (one line).
+    """
+    shown = path.name if shown is None else shown
+    try:
+        st = os.stat(path)
+        if stat.S_ISDIR(st.st_mode):
+            raise SpecError(shown, "", "is a folder, not a spec file")
+        if not stat.S_ISREG(st.st_mode):
+            raise SpecError(shown, "", "is not a regular file (a device, FIFO or socket); a spec is read "
+                            "only from a regular file")
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOCTTY", 0))
+        try:
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
+                raise SpecError(shown, "", "is not a regular file; a spec is read only from a regular file")
+            chunks, size = [], 0
+            while size <= MAX_SPEC_BYTES:
+                chunk = os.read(fd, MAX_SPEC_BYTES + 1 - size)
+                if not chunk:
+                    break
+                chunks.append(chunk)
+                size += len(chunk)
+        finally:
+            os.close(fd)
+    except FileNotFoundError:
+        raise SpecError(shown, "", "no such file (and no shipped spec of that name; "
+                        "`unigbp-bench specs` lists them)") from None
+    except OSError as e:
+        raise SpecError(shown, "", f"cannot read: {e.strerror}") from None
+    if size > MAX_SPEC_BYTES:
+        raise SpecError(shown, "", f"larger than {MAX_SPEC_BYTES // 1024} KiB, the most a spec file may be")
+    try:
+        return b"".join(chunks).decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise SpecError(shown, "", f"not UTF-8 text (byte {e.start})") from None
+
+
+def load_spec(path: str | Path, overrides=()) -> Spec:
+    """Read and validate a spec file; a bare name (``exp1``) finds a shipped spec.
+
+    The keys, their defaults and their meaning are listed in docs/model.md, section 8;
+    ``unigbp-bench init FILE`` writes a commented starter.
+
+    Parameters
+    ----------
+    path : str or Path
+        A TOML file, or the name of a shipped spec (``"exp1"``, ``"exp2"``, ``"exp3"``; see
+        ``unigbp-bench specs``). A string is a file path when it looks like one (it contains a path
+        separator or ends in ``.toml``), otherwise a shipped spec's name
+        (:func:`find_spec`); a :class:`~pathlib.Path` is always a file path.
+    overrides : sequence of str
+        ``KEY=VALUE`` texts applied to the document before validation (see
+        :func:`apply_overrides`), as ``--set`` does.
+
+    Returns
+    -------
+    Spec
+        Validated and immutable: weights as (n, n) / (m, m) precision matrices, sigmas as standard
+        deviations, continuous-time ``A`` (n, n) and ``B`` (n, m), ``dt`` (s), ``horizon`` N (steps).
+
+    Raises
+    ------
+    SpecError
+        When the file is missing, not a regular file, too large, nested too deep, is not TOML, or
+        breaks a rule (one-line message naming the file and the key, e.g.
+        ``error: exp1.toml: weights.Q: expected 4 values, got 3``).
+
+    Examples
+    --------
+    >>> import unigbp_bench as ub
+    >>> spec = ub.load_spec("exp1")
+    >>> spec.mode, spec.n_robots, spec.horizon, spec.dt
+    ('tracking', 2, 200, 0.1)
+    """
+    p = find_spec(path)
+    shown = printable(p.name)
+    text = read_spec_file(p, shown)
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SpecError(shown, "", f"not valid TOML: {e}") from None
+    except RecursionError:
+        raise SpecError(shown, "", f"tables and arrays nested too deep (at most {MAX_NESTING})") from None
+    return parse_spec(apply_overrides(doc, overrides), source=shown)
+

@@ -1,0 +1,86 @@
+"""``--set KEY=VALUE``: overrides of the raw TOML document, validated afterwards by the same schema."""
+
+from __future__ import annotations
+
+import copy
+import re
+import tomllib
+
+from unigbp_bench.spec.errors import SpecError
+
+OVERRIDE_SOURCE = "--set"
+
+
+def parse_override(text: str) -> tuple[list[str | int], object]:
+    """``"weights.sigma_dynamics=1e-4"`` -> (``["weights", "sigma_dynamics"]``, ``1e-4``).
+
+    The key is dotted, with ``[i]`` for an element of an array of tables (``robots[0].start``). The
+    value is a TOML value (``1e-4``, ``100``, ``true``, ``[0, 0, 0, 0]``, ``"flood"``); a bare word
+    that is not TOML (``flood``) is taken as a string.
+
+    Raises
+    ------
+    SpecError
+        One line naming the override, when it is not ``KEY=VALUE`` or the key is malformed.
+    """
+    key, sep, raw = text.partition("=")
+    key, raw = key.strip(), raw.strip()
+    if not sep or not key or not raw:
+        raise SpecError(OVERRIDE_SOURCE, key or text, f"expected KEY=VALUE, got {text!r}")
+    path: list[str | int] = []
+    for part in key.split("."):
+        m = re.fullmatch(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)", part)
+        if m is None:
+            raise SpecError(OVERRIDE_SOURCE, key, "not a dotted spec key (e.g. weights.sigma_dynamics, "
+                            "robots[0].start)")
+        path.append(m.group(1))
+        path += [int(i) for i in re.findall(r"\[(\d+)\]", m.group(2))]
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_\-]*", raw):
+            raise SpecError(OVERRIDE_SOURCE, key, f"not a TOML value: {raw!r}") from None
+        value = raw
+    return path, value
+
+
+def _key_text(path) -> str:
+    """``["robots", 0, "start"]`` -> ``"robots[0].start"``."""
+    return "".join(f"[{p}]" if isinstance(p, int) else ("." if i else "") + p for i, p in enumerate(path))
+
+
+def apply_overrides(doc: dict, overrides=()) -> dict:
+    """A copy of the TOML document ``doc`` with each ``KEY=VALUE`` of ``overrides`` set.
+
+    Missing tables on the way are created (``solver.damping=0.5`` on a spec without ``[solver]``);
+    whether the key exists and the value is valid is then :func:`parse_spec`'s to say, so a bad key
+    or value is refused with the loader's own one-line message.
+
+    Raises
+    ------
+    SpecError
+        When an override is malformed or walks through something that is not a table or array.
+    """
+    doc = copy.deepcopy(doc)
+    for text in overrides or ():
+        path, value = parse_override(text)
+        node = doc
+        for i, step in enumerate(path):
+            last = i == len(path) - 1
+            where = _key_text(path[: i + 1])
+            if isinstance(step, int):
+                if not isinstance(node, list) or not -len(node) <= step < len(node):
+                    size = len(node) if isinstance(node, list) else 0
+                    raise SpecError(OVERRIDE_SOURCE, where, f"no such element (the spec has {size})")
+                if last:
+                    node[step] = value
+                else:
+                    node = node[step]
+                continue
+            if not isinstance(node, dict):
+                raise SpecError(OVERRIDE_SOURCE, where, f"{_key_text(path[:i])} is not a table")
+            if last:
+                node[step] = value
+            else:
+                node = node.setdefault(step, [] if isinstance(path[i + 1], int) else {})
+    return doc

@@ -19,10 +19,10 @@ GBP engine on the *same* graph (it reproduces a bug of a template, so it is not 
   ``EliminateQR``, when a precision exceeds ``QR_ABOVE`` or Cholesky refuses).
   With nonlinear factors the linear ones are wrapped in ``LinearContainerFactor`` (linearised
   about 0) and the ``NonlinearFactorGraph`` is solved by Gauss-Newton,
-  ``values.retract(graph.linearize(values).optimize())`` (REFERENCE-NOTES: ~20x faster than
-  GTSAM's optimizers around Python callbacks) with a backtracking line search on
-  ``graph.error`` (a full step can cycle between two hinge active sets: measured on exp2), or by
-  ``LevenbergMarquardtOptimizer``.
+  ``values.retract(graph.linearize(values).optimize())``, a loop of our own rather than GTSAM's
+  optimizers, so that each step linearises the Python ``CustomFactor`` callbacks once and the step
+  rule is ours: a backtracking line search on ``graph.error`` (a full step can cycle between two
+  hinge active sets), or by ``LevenbergMarquardtOptimizer``.
 
 GTSAM keys are the IR variable ids. ``gtsam.Marginals`` (Cholesky) gives the covariances; where a
 precision exceeds ``QR_ABOVE`` or Cholesky refuses, the graph linearised at the solution is eliminated

@@ -25,15 +25,14 @@ GIB = 1024 ** 3
 MAX_SEEDS = 1000  # verify / study: noise seeds or random specs per mode
 MAX_STUDY_STEPS = 36_000  # closed-loop control steps (one hour at dt = 0.1 s)
 
-#: Measured peak memory over 8 * sum_f (D_f^2 + D_f) bytes (D_f: the factor's total variable dimension),
-#: plus a per-variable overhead of the Python graph: solves of 200 to 160000 variables, n = 4 to 100,
-#: 1 to 16 robots, peaks of 30 MB to 0.8 GB (resource.ru_maxrss) gave 7 to 11.5 (GBP) and 2 to 8.7
-#: (GTSAM, with marginals); the constants sit at the top of those ranges.
+#: Peak memory per float of 8 * sum_f (D_f^2 + D_f) bytes (D_f: the factor's total variable dimension),
+#: plus a per-variable overhead of the Python graph: upper bounds of the peak (resource.ru_maxrss) over
+#: that size across small and large solves, so that the estimate errs on the side of refusing.
 BYTES_PER_FLOAT = {"gbp": 8 * 12, "gtsam": 8 * 10}
 BYTES_PER_VARIABLE = 600
 
-#: Variables on one gtsam.Marginals recursion per 8 MiB of stack: measured to crash between 160001
-#: and 200001 variables (a 1-robot chain, 8 MiB stack) and not with a 16 MiB stack; half that is allowed.
+#: Variables one gtsam.Marginals recursion may hold per 8 MiB of stack: its recursion depth grows with the
+#: chain's length, and this is half the length at which a 1-robot chain overflows an 8 MiB stack.
 GTSAM_MARGINAL_VARIABLES_PER_8MIB = 80_000
 
 

@@ -322,7 +322,7 @@ MUTANTS = {
         n, 1.01 * (np.eye(n) if C is None else C)), _measure_case),
     "collision radius 1.1 r*": (fac, "Collision", lambda n, radius: _ORIG["Collision"](n, 1.1 * radius), _swap_case),
     "collision Jacobian x 0.5": (fac, "Collision", _HalfJacobian, _swap_case),
-    "compile step: seed + 1 cm in x": (ir, "seed_trajectory", _seed_shifted, _planning_case),
+    "compile step: seed + 1 cm in x": (ir.seeds, "seed_trajectory", _seed_shifted, _planning_case),
 }
 
 

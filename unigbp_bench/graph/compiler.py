@@ -1,0 +1,230 @@
+"""The spec compiler: a :class:`~unigbp_bench.spec.Spec` and one window's arguments -> the graph IR
+(docs/model.md#2-variables-of-one-window and #3-factors), and a compiled window moved forward in place."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from unigbp_bench import factors as fac
+from unigbp_bench.graph.ir import Graph, Layout, Window, copy_array, copy_measurements
+from unigbp_bench.graph.seeds import window_targets
+from unigbp_bench.spec import Spec
+
+
+def _start_precision(spec: Spec, start_cov) -> np.ndarray:
+    """The start priors' precision: sigma_start^-2 I, or each robot's ``start_cov`` (R, n, n) inverted."""
+    eye = np.eye(spec.n)
+    if start_cov is None:
+        return spec.weights.sigma_start ** -2 * eye
+    W = np.linalg.solve(np.asarray(start_cov, dtype=np.float64), np.broadcast_to(eye, (spec.n_robots, *eye.shape)))
+    return 0.5 * (W + np.swapaxes(W, 1, 2))
+
+
+def sensor_precision(spec: Spec) -> np.ndarray:
+    """The sensor prior's precision, the measurement covariance inverted (m_y, m_y), symmetric."""
+    W = np.linalg.solve(spec.noise.measurement_covariance(), np.eye(spec.m_y))
+    return 0.5 * (W + W.T)
+
+
+def retarget(graph: Graph, *, t0: float, starts, start_cov=None, measurements=None, known_inputs=None) -> Graph:
+    """Rewrite a compiled window's numbers in place: the window of the same spec and horizon starting at
+    ``t0``, from ``starts`` (with ``start_cov``), with ``measurements`` and ``known_inputs``, on the same
+    variables and factors (a receding window moved forward; :meth:`GBP.advance` then re-reads it).
+
+    The start priors, the tracking factors' or reference priors' targets (:func:`window_targets`), the
+    sensor priors, the clamped inputs' targets and the initial values are rewritten. ``measurements``
+    must mark only steps that have a sensor node; a sensor node left unmarked gets a zero-precision
+    prior (it says nothing), and the graph then has a node that :func:`compile_spec` would not build, so
+    its ``layout.window`` is cleared for good (an independent compiler cannot rebuild it; GBP solves it
+    as it is). Otherwise ``layout.window`` and ``layout.t0`` follow the new window.
+
+    Raises
+    ------
+    ValueError
+        For a graph that :func:`compile_spec` did not build, or a measurement without a sensor node.
+    """
+    lay = graph.layout
+    if lay is None or lay.spec is None:
+        raise ValueError("retarget needs a window compiled by compile_spec")
+    spec, N, R, n = lay.spec, lay.horizon, lay.spec.n_robots, lay.spec.n
+    starts = np.array(starts, dtype=np.float64)
+    refs = window_targets(spec, t0, starts, N)
+    by = {b.name: b for b in graph.batches}
+    by["start"].W = np.broadcast_to(_start_precision(spec, start_cov), by["start"].W.shape)
+    by["start"].params["b"] = starts
+    for name in ("tracking", "reference_prior"):
+        if name in by:
+            by[name].params["b"] = refs.reshape(-1, n)
+    if "dynamics_known_input" in by:
+        known = np.asarray(known_inputs, dtype=np.float64).reshape(R, N, spec.m)
+        by["dynamics_known_input"].params["b"] = (known @ spec.B_d.T).reshape(-1, n)
+    robot, step = graph.arrays[:2]
+    init = np.array(graph.init)
+    o = graph.offsets
+    for k in ("x", "r"):
+        ids = graph.ids(k) if k in lay.steps else None
+        if ids is not None:
+            init[(o[ids][..., None] + np.arange(n)).reshape(-1)] = refs.reshape(-1)
+    silenced = False
+    if "sensor_prior" in by:
+        b = by["sensor_prior"]
+        yv = b.var_ids[:, 0]
+        z = np.asarray(measurements["z"], dtype=np.float64) if measurements is not None else None
+        mask = np.zeros((R, N + 1), bool) if measurements is None else np.asarray(measurements["mask"], bool)
+        has_node = np.zeros((R, N + 1), bool)
+        has_node[robot[yv], step[yv]] = True
+        if np.any(mask & ~has_node):
+            raise ValueError("retarget: a measurement at a step without a sensor node; compile the window again")
+        on = mask[robot[yv], step[yv]]
+        silenced = not bool(np.all(on))
+        b.W = np.where(on[:, None, None], sensor_precision(spec), 0.0)
+        if z is not None:
+            b.params["b"] = np.where(on[:, None], z[robot[yv], step[yv]], 0.0)
+            init[(o[yv][:, None] + np.arange(spec.m_y)).reshape(-1)] = b.params["b"].reshape(-1)
+    elif measurements is not None and np.any(measurements["mask"]):
+        raise ValueError("retarget: a measurement at a step without a sensor node; compile the window again")
+    graph.set_init(init)
+    window = None if (silenced or lay.window is None) else dataclasses.replace(
+        lay.window, t0=float(t0), starts=starts.copy(), start_cov=copy_array(start_cov),
+        measurements=copy_measurements(measurements), known_inputs=copy_array(known_inputs))
+    known = lay.known_inputs if known_inputs is None else copy_array(known_inputs)
+    graph.layout = dataclasses.replace(lay, t0=float(t0), window=window, known_inputs=known)
+    return graph
+
+
+def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | None = None,
+                 measurements=None, known_inputs=None, collisions: bool | None = None,
+                 objective: bool = True, start_cov=None, collision_pairs=None) -> Graph:
+    """Compile a spec into the graph IR of one planning window (docs/model.md#2-variables-of-one-window and #3-factors).
+
+    Parameters
+    ----------
+    spec : Spec
+    t0 : float
+        Window start time (s); references are evaluated at t0 + k dt.
+    starts : array (robots, n), optional
+        Start states (default: the spec's ``start``).
+    horizon : int, optional
+        N (default: the spec's ``time.horizon``).
+    measurements : dict, optional
+        ``{"z": (robots, N+1, m_y), "mask": (robots, N+1) bool}``: a sensor node y_k (m_y,) with its
+        prior and measurement factor y_k - C x_k (C = ``spec.sensor``) for every step where the mask is set.
+    known_inputs : array (robots, N, m), optional
+        Clamp the inputs: no u variables; dynamics use ``dynamics_known_input`` with b = B_d u_k.
+    collisions : bool, optional
+        Add collision factors (default: the spec's ``collisions``).
+    collision_pairs : array of int (P, 3), optional
+        Only these collision factors, as rows (i, j, k) with i < j, k >= 1 (e.g. from
+        :func:`near_pairs`); default: every pair at every step k = 1..N.
+    start_cov : array (robots, n, n), optional
+        Covariance of each start prior (default sigma_start^2 I); the closed loop passes the previous
+        window's belief here.
+    objective : bool
+        Add the control objective (effort, tracking, reference priors). ``False`` leaves the pure
+        estimation graph: start prior, dynamics and measurements (docs/model.md#t1).
+
+    Returns
+    -------
+    Graph
+        Variables x (n,) at k = 0..N, u (m,) at k = 0..N-1 (unless ``known_inputs``), r (n,) at
+        k = 0..N (planning mode), y (n,) where measured, for every robot; factor batches as listed in
+        docs/model.md, section 3. ``graph.layout`` keeps the spec, N, t0, the steps of each kind and
+        the arguments of this call (``layout.window``, a :class:`Window`).
+
+    Examples
+    --------
+    >>> import unigbp_bench as ub
+    >>> graph = ub.compile_spec(ub.load_spec("exp1"), horizon=10)
+    >>> graph.n_variables, [b.name for b in graph.batches]
+    (42, ['start', 'dynamics', 'effort', 'tracking'])
+    """
+    N = spec.horizon if horizon is None else int(horizon)
+    n, m, R = spec.n, spec.m, spec.n_robots
+    w = spec.weights
+    A_d, B_d = spec.A_d, spec.B_d
+    planning = spec.mode == "planning"
+    collide = spec.collisions if collisions is None else collisions
+    starts = np.array([r.start for r in spec.robots]) if starts is None else np.array(starts, float)  # a copy
+    window = Window(t0=float(t0), starts=copy_array(starts), horizon=horizon if horizon is None else int(horizon),
+                    measurements=copy_measurements(measurements), known_inputs=copy_array(known_inputs),
+                    collisions=collisions, objective=bool(objective),
+                    start_cov=copy_array(start_cov),
+                    collision_pairs=None if collision_pairs is None else np.array(collision_pairs, dtype=np.int64))
+    g = Graph()
+    ks = np.arange(N + 1)
+    steps = {"x": list(ks)}
+    if known_inputs is None:
+        steps["u"] = list(ks[:-1])
+    if planning and objective:
+        steps["r"] = list(ks)
+    g.layout = Layout(robots=R, steps={k: tuple(int(s) for s in v) for k, v in steps.items()}, spec=spec,
+                      horizon=N, t0=t0, mode=spec.mode, known_inputs=known_inputs, window=window)
+
+    refs = window_targets(spec, t0, starts, N)  # (R, N+1, n)
+    for i in range(R):
+        for k in ks:
+            g.add_variable(i, "x", int(k), n, init=refs[i, k])
+        if known_inputs is None:
+            for k in ks[:-1]:
+                g.add_variable(i, "u", int(k), m)
+        if planning and objective:
+            for k in ks:
+                g.add_variable(i, "r", int(k), n, init=refs[i, k])
+    X = np.array([[g.id(i, "x", int(k)) for k in ks] for i in range(R)])  # (R, N+1)
+
+    eye = np.eye(n)
+    g.add_batch(fac.start(n), X[:, 0], _start_precision(spec, start_cov), b=starts)
+
+    W_dyn = w.sigma_dynamics ** -2 * eye
+    if known_inputs is None:
+        U = np.array([[g.id(i, "u", int(k)) for k in ks[:-1]] for i in range(R)])
+        ids = np.stack([X[:, :-1], U, X[:, 1:]], axis=-1).reshape(-1, 3)
+        g.add_batch(fac.dynamics(A_d, B_d), ids, W_dyn, b=np.zeros((len(ids), n)))
+        if objective:
+            g.add_batch(fac.effort(m), U.reshape(-1), w.R, b=np.zeros((U.size, m)))
+    else:
+        known = np.asarray(known_inputs, dtype=np.float64).reshape(R, N, m)
+        ids = np.stack([X[:, :-1], X[:, 1:]], axis=-1).reshape(-1, 2)
+        g.add_batch(fac.dynamics_known_input(A_d), ids, W_dyn, b=(known @ B_d.T).reshape(-1, n))
+
+    W_track = np.broadcast_to(w.Q, (R, N + 1, n, n)).copy()
+    W_track[:, -1] = w.S
+    if planning and objective:
+        Rv = np.array([[g.id(i, "r", int(k)) for k in ks] for i in range(R)])
+        sig = np.full(N + 1, w.sigma_reference)
+        sig[0] = sig[-1] = w.sigma_reference_ends
+        W_ref = np.tile((sig ** -2)[:, None, None] * eye, (R, 1, 1))
+        g.add_batch(fac.reference_prior(n), Rv.reshape(-1), W_ref, b=refs.reshape(-1, n))
+        g.add_batch(fac.plan_tracking(n), np.stack([X, Rv], axis=-1).reshape(-1, 2),
+                    W_track.reshape(-1, n, n), b=np.zeros((X.size, n)))
+    elif objective:
+        g.add_batch(fac.tracking(n), X.reshape(-1), W_track.reshape(-1, n, n), b=refs.reshape(-1, n))
+
+    if measurements is not None:
+        # y_k = C x_k + v_k (docs/model.md): sensor nodes of dimension m_y, precision measurement_cov^-1
+        C, m_y = spec.sensor, spec.m_y
+        z = np.asarray(measurements["z"], dtype=np.float64)
+        mask = np.asarray(measurements["mask"], dtype=bool)
+        Y, Xm, Z = [], [], []
+        for i in range(R):
+            for k in np.flatnonzero(mask[i]):
+                Y.append(g.add_variable(i, "y", int(k), m_y, init=z[i, k]))
+                Xm.append(X[i, k])
+                Z.append(z[i, k])
+        if Y:
+            g.add_batch(fac.sensor_prior(m_y), Y, sensor_precision(spec), b=np.array(Z))
+            g.add_batch(fac.measurement(n, C), np.stack([Y, Xm], axis=-1), w.sigma_measurement ** -2 * np.eye(m_y),
+                        b=np.zeros((len(Y), m_y)))
+
+    if collide and R > 1:
+        if collision_pairs is None:
+            i, j = np.triu_indices(R, 1)
+            ids = np.stack([X[i][:, 1:], X[j][:, 1:]], axis=-1).reshape(-1, 2)
+        else:
+            P = np.asarray(collision_pairs, dtype=np.int64).reshape(-1, 3)
+            ids = np.stack([X[P[:, 0], P[:, 2]], X[P[:, 1], P[:, 2]]], axis=-1)
+        W_col = np.full((len(ids), 1, 1), w.sigma_collision ** -2)
+        g.add_batch(fac.Collision(n, w.safety_radius), ids, W_col)
+    return g

@@ -49,3 +49,25 @@ def test_solution_unpacks_a_hand_built_graph():
     assert sol.converged
     assert np.allclose(sol.stack("x"), np.arange(16.0).reshape(2, 4, 2))
     assert sol.stack_cov("x").shape == (2, 4, 2, 2) and np.allclose(sol.stack_cov("x"), np.eye(2))
+
+
+def test_a_distributed_solve_carries_its_comms_report():
+    """``distributed=True``: the robots schedule over the spec's network; on the ideal network the answer is the
+    central MAP, and the counters ride on the Solution (as ``solve --distributed`` prints and writes them)."""
+    from unigbp_bench.solvers.distributed import solve_distributed
+
+    spec = ub.load_spec("exp1")
+    sol = ub.solve(spec, distributed=True, covariances=False, tol=1e-12)
+    ref = ub.solve(spec, solver="gtsam", covariances=False)
+    assert sol.solver == "gbp-distributed" and sol.converged
+    assert np.max(np.abs(sol.values - ref.values)) < 1e-8
+    direct, report = solve_distributed(ub.compile_spec(spec), spec.solver.replace(tol=1e-12), spec.comms,
+                                       covariances=False)
+    assert np.array_equal(sol.values, direct.values)
+    assert sol.comms.keys() == report.keys()
+    assert np.array_equal(sol.comms["messages_external"], report["messages_external"])
+    assert ub.solve(spec, covariances=False).comms is None
+    with pytest.raises(ValueError, match="robots schedule"):
+        ub.solve(spec, solver="gtsam", distributed=True)
+    with pytest.raises(ValueError, match="robots schedule"):
+        ub.solve(spec, distributed=True, schedule="flood")

@@ -143,8 +143,20 @@ def test_the_cli_knows_every_study_and_its_spec():
     """`study` checks --duration on the shipped spec of the study's name before loading the closed-loop code."""
     from unigbp_bench.studies.experiments import STUDIES
 
-    assert tuple(STUDIES) == cli.STUDY_NAMES
+    assert cli.study_names() == ("exp1", "exp2", "exp3") == tuple(STUDIES)
     assert all(cfg["spec"] == name for name, cfg in STUDIES.items())
+    assert set(cli.study_names()) <= set(shipped_specs())
+
+
+def test_the_parser_loads_no_study_code():
+    """``--help`` stays fast: building the parser imports neither the studies nor the solvers."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from unigbp_bench import cli; cli.build_parser(); "
+            "print(sorted(m for m in sys.modules if m.startswith(('unigbp_bench.studies', 'unigbp_bench.solvers'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
 
 
 def test_running_out_of_memory_anyway_is_one_line_and_exit_1(monkeypatch, capsys):

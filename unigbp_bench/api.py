@@ -14,7 +14,7 @@ import numpy as np
 
 from unigbp_bench.graph import Graph, Solution, compile_spec
 from unigbp_bench.io import atomic_savez, printable
-from unigbp_bench.settings import GBPSettings, GTSAMSettings
+from unigbp_bench.settings import CommsSettings, GBPSettings, GTSAMSettings
 from unigbp_bench.spec import Spec, load_spec
 
 SOLVERS = ("gbp", "gtsam", "gtsam-ir")
@@ -32,7 +32,7 @@ def as_graph(problem) -> Graph:
 
 
 def solve(problem, solver: str = "gbp", *, covariances: bool = True, settings=None, initial=None,
-          **options) -> Solution:
+          distributed: bool = False, comms: CommsSettings | None = None, **options) -> Solution:
     """Solve one planning window with GBP or GTSAM: the MAP of the graph's energy.
 
     ``"gtsam"`` is the independent reference: the graph's spec and window compiled again, straight into
@@ -65,6 +65,13 @@ def solve(problem, solver: str = "gbp", *, covariances: bool = True, settings=No
         default the graph's initial values (the spec's seed). Only the path to the answer changes: a
         start near it saves iterations with collision factors; a linear graph is one exact step from
         anywhere. (GBP starts from its messages: ``GBP.warm_start`` / ``GBP.advance``.)
+    distributed : bool
+        GBP run by the robots (:mod:`unigbp_bench.solvers.distributed`): each robot its own chain, the
+        messages between robots over the network ``comms``; ``Solution.comms`` holds the message and
+        byte counters per robot, ``Solution.iterations`` counts outer steps. Needs ``solver="gbp"``
+        and the robots schedule (``schedule`` None, ``"robots"`` or ``"sweep"``).
+    comms : CommsSettings, optional
+        With ``distributed``: the network (default the spec's ``[comms]`` table, else no faults).
     **options
         Fields of :class:`~unigbp_bench.settings.GBPSettings` (``schedule``, ``max_iters``, ``tol``,
         ``damping``, ``relinearise_every``, ``relin_step``, ``line_search``, ``residual_tol``) or of
@@ -97,6 +104,10 @@ def solve(problem, solver: str = "gbp", *, covariances: bool = True, settings=No
     (2,)
     """
     graph = as_graph(problem)
+    if distributed:
+        return _solve_distributed(graph, solver, covariances, settings, initial, comms, options)
+    if comms is not None:
+        raise ValueError("comms= is for distributed=True")
     if solver == "gbp":
         from unigbp_bench.solvers.gbp import solve_gbp
 
@@ -116,6 +127,23 @@ def solve(problem, solver: str = "gbp", *, covariances: bool = True, settings=No
     raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
 
 
+def _solve_distributed(graph: Graph, solver: str, covariances: bool, settings, initial, comms, options) -> Solution:
+    """``solve(..., distributed=True)``: the robots schedule over the network ``comms``."""
+    from unigbp_bench.solvers.distributed import solve_distributed
+
+    if solver != "gbp" or initial is not None or options.get("hard_dynamics") or \
+            options.pop("schedule", None) not in (None, "robots", "sweep"):
+        raise ValueError("distributed=True runs GBP's robots schedule (solver=\"gbp\"; no initial=, "
+                         "hard_dynamics or another schedule)")
+    options.pop("hard_dynamics", None)
+    spec = graph.spec
+    base = settings or (spec.solver if spec is not None else GBPSettings())
+    comms = comms or (spec.comms if spec is not None else CommsSettings())
+    sol, report = solve_distributed(graph, base.replace(**options), comms, covariances=covariances)
+    sol.comms = report
+    return sol
+
+
 def covariances_exact(sol: Solution) -> bool:
     """Whether ``sol.cov`` are the exact marginals of its (linearised) graph: GTSAM's always are, and so
     are GBP's with the ``cluster`` schedule (a junction tree of the time chain); with the other schedules
@@ -126,8 +154,13 @@ def covariances_exact(sol: Solution) -> bool:
 def write_npz(sol: Solution, path, **extra) -> Path:
     """Write ``x``, ``u``, ``r`` (planning mode), ``cov_x``, ``cov_exact`` (False: GBP on a loopy graph,
     approximate covariances), ``iterations``, ``converged`` and the solver's name, seconds and final
-    change, atomically; ``extra`` arrays beside them."""
+    change, atomically; a distributed solve's counters
+    (:func:`~unigbp_bench.solvers.distributed.npz_arrays`) and ``extra`` arrays beside them."""
     arrays = dict(sol.trajectories())
+    if sol.comms is not None:
+        from unigbp_bench.solvers.distributed import npz_arrays
+
+        extra = {**npz_arrays(sol.comms), **extra}
     if sol.cov is not None:
         arrays["cov_exact"] = np.bool_(covariances_exact(sol))
     arrays.update(iterations=np.int64(sol.iterations), converged=np.bool_(sol.converged),
@@ -138,7 +171,7 @@ def write_npz(sol: Solution, path, **extra) -> Path:
 
 
 def summary(sol: Solution) -> str:
-    """The one-paragraph summary ``unigbp-bench solve`` prints."""
+    """The one-paragraph summary ``unigbp-bench solve`` prints (with a distributed solve's counters)."""
     spec = sol.graph.spec
     name = printable(spec.name) if spec is not None else "graph"
     lines = [f"{name}: {sol.solver}, {sol.graph.n_variables} variables, {sol.graph.n_factors} factors",
@@ -161,6 +194,10 @@ def summary(sol: Solution) -> str:
             if dmin < 2 * radius:
                 line += ": the robots overlap" + ("" if spec.collisions else " (no collision factors)")
         lines.append(line)
+    if sol.comms is not None:
+        from unigbp_bench.solvers.distributed import summary_lines
+
+        lines.append(summary_lines(sol.comms))
     return "\n".join(lines)
 
 

@@ -7,12 +7,13 @@ a study claim failed); 2 bad input (spec, option, file), reported on one line wi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 
 from unigbp_bench.io import ensure_writable, printable
-from unigbp_bench.limits import GIB, MAX_SEEDS, MAX_STUDY_STEPS
-from unigbp_bench.settings import SCHEDULES
+from unigbp_bench.limits import DEFAULT_SEEDS, GIB, MAX_SEEDS, MAX_STUDY_STEPS
+from unigbp_bench.settings import SCHEDULES, GBPSettings, GTSAMSettings, help_of
 from unigbp_bench.spec import DEFAULTS
 
 EPILOG = """\
@@ -31,8 +32,12 @@ A spec is a TOML file (docs/model.md, section 8 lists every key) or the name of 
 """
 
 
-#: The closed-loop studies (``unigbp_bench.studies.experiments.STUDIES``); each runs the shipped spec of its name.
-STUDY_NAMES = ("exp1", "exp2", "exp3")
+def study_names() -> tuple[str, ...]:
+    """The closed-loop studies ``study all`` runs (``unigbp_bench.studies.experiments.STUDIES``), each on the
+    shipped spec of its name; imported only when asked, so that ``--help`` loads no study code."""
+    from unigbp_bench.studies.experiments import STUDIES
+
+    return tuple(STUDIES)
 
 
 class UsageError(Exception):
@@ -64,8 +69,21 @@ def _positive_float(text: str) -> float:
     return _number(text, float, lambda v: 0 < v < float("inf"), "must be a finite number > 0")
 
 
-def _fraction(text: str) -> float:
-    return _number(text, float, lambda v: 0.0 <= v < 1.0, "must be in [0, 1)")
+def _setting(cls, name: str):
+    """An option value checked against the range of field ``name`` of settings class ``cls`` (its one home)."""
+    bounds = next(f.metadata["range"] for f in dataclasses.fields(cls) if f.name == name)
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        rule = bounds.broken(v) if v == v else "must be a number"
+        if rule is not None:
+            raise argparse.ArgumentTypeError(f"{rule}, got {text}")
+        return v
+
+    return parse
 
 
 def _seeds(text: str) -> int:
@@ -90,22 +108,22 @@ def build_parser() -> argparse.ArgumentParser:
                    "compiled again, independently, into GTSAM's own factors and solved by GTSAM), gtsam-ir "
                    "(GTSAM on the very graph GBP solves, same factor code: a fast linear-algebra "
                    "cross-check) (default: %(default)s)")
+    gbp, gtsam = DEFAULTS, {f.name: f.default for f in dataclasses.fields(GTSAMSettings)}
     s.add_argument("--schedule", choices=SCHEDULES,
-                   help="GBP only: message schedule: sweep/robots (each robot's chain exactly, then messages "
-                   "between robots), cluster (all robots of a step as one node; small teams), flood (textbook) "
-                   f"(default: the spec's solver.schedule, else {DEFAULTS['solver.schedule']})")
+                   help=f"GBP only: {help_of(GBPSettings, 'schedule')} (default: the spec's solver.schedule, else "
+                   f"{gbp['solver.schedule']})")
     s.add_argument("--max-iters", type=_positive_int, metavar="K",
-                   help=f"iteration limit (default: GBP the spec's solver.max_iters, else "
-                   f"{DEFAULTS['solver.max_iters']}; GTSAM 200 Gauss-Newton steps)")
+                   help=f"iteration limit (default: GBP the spec's solver.max_iters, else {gbp['solver.max_iters']}; "
+                   f"GTSAM {gtsam['max_iters']} Gauss-Newton steps)")
     s.add_argument("--tol", type=_positive_float, metavar="T",
                    help=f"stop when the means change by less than T (default: GBP the spec's solver.tol, else "
-                   f"{DEFAULTS['solver.tol']:g}; GTSAM 1e-9)")
-    s.add_argument("--damping", type=_fraction, metavar="B",
-                   help=f"GBP only: message damping in [0, 1) (default: the spec's solver.damping, else "
-                   f"{DEFAULTS['solver.damping']:g})")
+                   f"{gbp['solver.tol']:g}; GTSAM {gtsam['tol']:g})")
+    s.add_argument("--damping", type=_setting(GBPSettings, "damping"), metavar="B",
+                   help=f"GBP only: {help_of(GBPSettings, 'damping')} (default: the spec's solver.damping, else "
+                   f"{gbp['solver.damping']:g})")
     s.add_argument("--hard-dynamics", action="store_true",
-                   help="GTSAM only: dynamics as exact constraints, noiseModel.Constrained (default: off, "
-                   "soft dynamics with weights.sigma_dynamics)")
+                   help=f"GTSAM only: {help_of(GTSAMSettings, 'hard_dynamics')} (default: off, soft dynamics with "
+                   "weights.sigma_dynamics)")
     s.add_argument("--out", metavar="FILE.npz", help="write the solution here: a regular file; a symbolic link is "
                    "written through; a folder, device or FIFO is refused (default: not written)")
     s.add_argument("--no-covariances", action="store_true",
@@ -138,7 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "Prints a table; writes DIR/verify.json and DIR/verify.md (a walkthrough with figures). "
                        "Exit code 0 when every claim is ok, 1 otherwise.")
     v.add_argument("--out", metavar="DIR", default="results", help="output folder (default: %(default)s)")
-    v.add_argument("--seeds", type=_seeds, default=2, metavar="K",
+    v.add_argument("--seeds", type=_seeds, default=DEFAULT_SEEDS["verify"], metavar="K",
                    help=f"random specs per mode, 1 to {MAX_SEEDS} (default: %(default)s)")
     _add_executor(v, jobs_default="every core: the stages in parallel")
 
@@ -154,7 +172,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "degrades (gamma, radius, team size)")
     st.add_argument("--seeds", type=_seeds, metavar="K",
                     help=f"noise seeds, 1 to {MAX_SEEDS}, so that mean ± std means something "
-                    "(default: 5; study comms: 2)")
+                    f"(default: {DEFAULT_SEEDS['study']}; study comms: {DEFAULT_SEEDS['comms']})")
     st.add_argument("--duration", type=_positive_float, metavar="S",
                     help=f"closed-loop length in seconds, one control step to {MAX_STUDY_STEPS} steps "
                     "(default: the spec's time.duration)")
@@ -198,8 +216,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--grid", action="append", metavar="KEY=V1,V2,...", required=True,
                     help="a swept spec key and its values, as TOML (repeatable: the grid is their product; "
                     "required, no default)")
-    sw.add_argument("--seeds", type=_seeds, default=1, metavar="K",
-                    help=f"seeds per grid point, 1 to {MAX_SEEDS} (default: 1)")
+    sw.add_argument("--seeds", type=_seeds, default=DEFAULT_SEEDS["sweep"], metavar="K",
+                    help=f"seeds per grid point, 1 to {MAX_SEEDS} (default: %(default)s)")
     sw.add_argument("--what", choices=("solve", "study"), default="solve",
                     help="solve: one window by GTSAM and GBP; study: the closed loop per controller "
                     "(default: %(default)s)")
@@ -248,6 +266,8 @@ def _cmd_solve(args) -> int:
 
     # everything a user can get wrong is refused here, before the graph is built (and the solvers imported)
     _refuse_incompatible(args)
+    if args.distributed:
+        _refuse_for_distributed(args)
     if args.plot:
         _check_plot_path(args.plot)
     path = find_spec(args.spec)
@@ -262,16 +282,13 @@ def _cmd_solve(args) -> int:
     from unigbp_bench.solvers.gbp import GBPDivergence
     from unigbp_bench.solvers.gtsam_backend import SolverError
 
-    graph = api.as_graph(spec)
-    if args.distributed:
-        return _solve_distributed(args, graph)
     try:
         options = {"max_iters": args.max_iters, "tol": args.tol, "covariances": covariances}
         if args.solver == "gbp":
-            options.update(schedule=args.schedule, damping=args.damping)
+            options.update(schedule=args.schedule, damping=args.damping, distributed=args.distributed)
         else:
             options.update(hard_dynamics=args.hard_dynamics or None)
-        sol = api.solve(graph, solver=args.solver, **options)
+        sol = api.solve(spec, solver=args.solver, **options)
     except (GBPDivergence, SolverError) as e:
         print(printable(f"error: {args.spec}: {e}"), file=sys.stderr)
         return 1
@@ -285,9 +302,10 @@ def _cmd_solve(args) -> int:
 
         print(printable(f"  plotted         {solution_figure(sol, args.plot)}"))
     if not sol.converged:
-        print(printable(f"warning: {args.spec}: not converged after {sol.iterations} iterations (final change "
-                        f"{sol.final_change:.3g}); try --max-iters, --damping 0.5 or --schedule sweep"),
-              file=sys.stderr)
+        steps, hint = ("outer steps", "") if args.distributed else \
+            ("iterations", "; try --max-iters, --damping 0.5 or --schedule sweep")
+        print(printable(f"warning: {args.spec}: not converged after {sol.iterations} {steps} (final change "
+                        f"{sol.final_change:.3g}){hint}"), file=sys.stderr)
         return 1
     return 0
 
@@ -331,36 +349,11 @@ def _cmd_init(args) -> int:
     return 0
 
 
-def _solve_distributed(args, graph) -> int:
-    """``solve --distributed``: :class:`~unigbp_bench.solvers.distributed.DistributedGBP` with the spec's
-    ``[comms]`` table; the counters are printed and written beside the solution."""
-    from unigbp_bench import api
-    from unigbp_bench.settings import CommsSettings, GBPSettings
-    from unigbp_bench.solvers.distributed import npz_arrays, solve_distributed, summary_lines
-    from unigbp_bench.solvers.gbp import GBPDivergence
-
+def _refuse_for_distributed(args) -> None:
+    """``solve --distributed`` runs GBP's robots schedule: refuse, in one line, the options it cannot take."""
     if args.solver != "gbp" or args.hard_dynamics or args.schedule not in (None, "robots", "sweep"):
         raise UsageError("error: --distributed runs GBP's robots schedule (no --solver gtsam, --hard-dynamics "
                          "or another --schedule) (see `unigbp-bench solve --help`)")
-    spec = graph.spec
-    base = spec.solver if spec is not None else GBPSettings()
-    comms = spec.comms if spec is not None else CommsSettings()
-    try:
-        sol, report = solve_distributed(graph, base.replace(max_iters=args.max_iters, tol=args.tol,
-                                                            damping=args.damping), comms)
-    except GBPDivergence as e:
-        print(f"error: {args.spec}: {e}", file=sys.stderr)
-        return 1
-    print(api.summary(sol))
-    print(summary_lines(report))
-    if args.out:
-        path = api.write_npz(sol, args.out, **npz_arrays(report))
-        print(f"  wrote           {path}" + ("" if sol.converged else "  (converged = False)"))
-    if not sol.converged:
-        print(f"warning: {args.spec}: not converged after {sol.iterations} outer steps (final change "
-              f"{sol.final_change:.3g})", file=sys.stderr)
-        return 1
-    return 0
 
 
 def _cmd_specs(args) -> int:
@@ -386,13 +379,13 @@ def _cmd_study(args) -> int:
     if args.name == ["comms"]:
         from unigbp_bench.studies.comms import run_comms
 
-        return run_comms(ensure_writable(args.out), seeds=args.seeds or 2, spec=args.spec,
+        return run_comms(ensure_writable(args.out), seeds=args.seeds or DEFAULT_SEEDS["comms"], spec=args.spec,
                          max_robots=args.max_robots)
     if "comms" in args.name:
         raise UsageError("error: study comms runs on its own (its own sweeps); give it alone")
     # a shipped study runs the shipped spec of its own name (studies.experiments.STUDIES, tested), whatever the
     # working folder holds; every spec, --set and --duration is checked before the closed-loop code is loaded
-    names = [n for name in args.name for n in (list(STUDY_NAMES) if name == "all" else [name])]
+    names = [n for name in args.name for n in (list(study_names()) if name == "all" else [name])]
     options = _executor_options(args, None)
     for n in names:
         path = find_spec(n)
@@ -402,15 +395,15 @@ def _cmd_study(args) -> int:
         print(printable(f"{n}: spec file {path}"))
     from unigbp_bench.studies.experiments import run_studies
 
-    return run_studies(names, ensure_writable(args.out), seeds=args.seeds or 5, duration=args.duration,
-                       overrides=args.overrides or (), carry=args.carry, **options)
+    return run_studies(names, ensure_writable(args.out), seeds=args.seeds or DEFAULT_SEEDS["study"],
+                       duration=args.duration, overrides=args.overrides or (), carry=args.carry, **options)
 
 
 def _cmd_sweep(args) -> int:
     from unigbp_bench.studies.sweep import run_sweep
 
     options = _executor_options(args, None)
-    return run_sweep(args.spec, args.grid, ensure_writable(args.out), seeds=args.seeds or 5, what=args.what,
+    return run_sweep(args.spec, args.grid, ensure_writable(args.out), seeds=args.seeds, what=args.what,
                      sets=args.overrides or [], retries=args.retries, **options)
 
 

@@ -23,6 +23,9 @@ from unigbp_bench.spec import Spec
 
 GIB = 1024 ** 3
 MAX_SEEDS = 1000  # verify / study: noise seeds or random specs per mode
+#: ``--seeds`` when not given, per command: verify's random specs per mode, a study's noise seeds (the comms
+#: study's, whose sweeps are longer), a sweep's seeds per grid point
+DEFAULT_SEEDS = {"verify": 2, "study": 5, "comms": 2, "sweep": 1}
 MAX_STUDY_STEPS = 36_000  # closed-loop control steps (one hour at dt = 0.1 s)
 
 #: Peak memory per float of 8 * sum_f (D_f^2 + D_f) bytes (D_f: the factor's total variable dimension),

@@ -79,6 +79,9 @@ class Solution:
     phases : dict of str -> float
         Seconds per phase (``build``, ``iterate``, ``unpack`` for GBP; ``build``, ``optimize``,
         ``unpack`` for GTSAM).
+    comms : dict or None
+        Distributed GBP (``api.solve(..., distributed=True)``): the message and byte counters per robot
+        (:meth:`~unigbp_bench.solvers.distributed.DistributedGBP.report`); None for a central solve.
     """
 
     graph: Graph
@@ -92,6 +95,7 @@ class Solution:
     history: list = field(default_factory=list)
     residual: float = float("nan")
     phases: dict = field(default_factory=dict)
+    comms: dict | None = None
 
     def value(self, robot: int, kind: str, step: int) -> np.ndarray:
         """The mean of variable (robot, kind, step), shape (dim,); ``kind`` is "x", "u", "r" or "y"."""

@@ -224,6 +224,30 @@ def test_the_required_keys_are_required():
         assert err.value.key == key.replace("[i]", "[0]") and "missing" in err.value.message
 
 
+def test_each_option_has_one_meaning_shown_by_the_starter_and_the_cli():
+    """The field metadata (spec model and settings classes) is the one home of an option's meaning: the starter
+    spec's comment and ``solve --help`` show that text, and the docs table lists the option."""
+    from unigbp_bench import cli
+    from unigbp_bench.settings import GBPSettings, help_of
+    from unigbp_bench.spec import DEFAULTS, MEANINGS
+    from unigbp_bench.starter import starter_spec
+
+    rows = spec_table()
+    text = starter_spec("tracking") + starter_spec("planning")
+    shown = 0
+    for key in DEFAULTS:
+        table, _, name = key.partition(".")
+        if table in ("weights", "noise", "solver") and name != "S":
+            assert f"# {MEANINGS[key]}" in text, key
+            shown += 1
+        assert key in rows
+    assert shown >= 15
+    solve = next(a for a in cli.build_parser()._subparsers._group_actions[0].choices.items() if a[0] == "solve")[1]
+    helps = " ".join(" ".join((a.help or "").split()) for a in solve._actions)
+    for name in ("schedule", "damping"):
+        assert help_of(GBPSettings, name) in helps, name
+
+
 # --------------------------------------------------------------------------------------------
 # the public API's docstrings
 # --------------------------------------------------------------------------------------------

@@ -12,7 +12,7 @@ import unigbp_bench as ub
 from unigbp_bench import cli, limits
 from unigbp_bench.randspec import random_spec
 from unigbp_bench.solvers import solve_gbp
-from unigbp_bench.studies import shipped_specs
+from unigbp_bench.spec import shipped_specs
 
 
 def _doc(mode="tracking", robots=1, horizon=10, n=4):

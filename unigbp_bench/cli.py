@@ -384,7 +384,7 @@ def _cmd_study(args) -> int:
     if "comms" in args.name:
         raise UsageError("error: study comms runs on its own (its own sweeps); give it alone")
     # a shipped study runs the shipped spec of its own name (studies.experiments.STUDIES, tested), whatever the
-    # working folder holds; every spec, --set and --duration is checked before the closed-loop code is loaded
+    # working folder holds; every spec, --set and --duration is checked before any study runs
     names = [n for name in args.name for n in (list(study_names()) if name == "all" else [name])]
     options = _executor_options(args, None)
     for n in names:

@@ -3,11 +3,11 @@
 import copy
 import tomllib
 
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from unigbp_bench.spec import Spec, SpecError, load_spec, parse_spec
-from unigbp_bench.studies import find_spec
+from unigbp_bench.spec import Spec, SpecError, find_spec, load_spec, parse_spec
 
 BASES = [tomllib.loads(find_spec(n).read_text()) for n in ("exp1", "exp3")]
 
@@ -41,6 +41,7 @@ def check(doc, source="fuzz.toml"):
 
 
 # derandomize: CI runs the same examples every time (run with --hypothesis-seed=random to explore)
+@pytest.mark.slow
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
 @given(base=st.sampled_from(BASES), data=st.data(), op=st.sampled_from(["replace", "delete", "add"]))
 def test_mutations_of_valid_specs(base, data, op):
@@ -59,6 +60,7 @@ def test_mutations_of_valid_specs(base, data, op):
     check(doc)
 
 
+@pytest.mark.slow
 @settings(max_examples=200, deadline=None, derandomize=True)
 @given(st.dictionaries(st.sampled_from(["name", "mode", "time", "weights", "robots", "model", "noise",
                                         "solver", "collisions", "x"]), values, max_size=8))

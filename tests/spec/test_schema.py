@@ -10,8 +10,7 @@ import pytest
 import tomli_w
 
 from unigbp_bench import cli
-from unigbp_bench.spec import SpecError, load_spec, parse_spec
-from unigbp_bench.studies import find_spec, shipped_specs
+from unigbp_bench.spec import SpecError, find_spec, load_spec, parse_spec, shipped_specs
 
 
 def exp1_doc():

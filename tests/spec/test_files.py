@@ -9,8 +9,7 @@ import pytest
 import tomli_w
 
 from unigbp_bench import cli
-from unigbp_bench.spec import MAX_NESTING, MAX_SPEC_BYTES, SpecError, load_spec, parse_spec
-from unigbp_bench.studies import find_spec, shipped_specs
+from unigbp_bench.spec import MAX_NESTING, MAX_SPEC_BYTES, SpecError, find_spec, load_spec, parse_spec, shipped_specs
 
 
 def exp1_doc():
@@ -101,6 +100,7 @@ def test_robot_radius_default_follows_safety_radius():
         parse_spec(doc, "x.toml")
 
 
+@pytest.mark.slow
 def test_a_shipped_name_is_never_shadowed_by_a_local_file(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     doc = exp1_doc()
@@ -142,6 +142,7 @@ def test_control_characters_never_reach_the_terminal(tmp_path, capsys):
     assert "no such file" in err and "\x1b" not in err and err.count("\n") == 1 and "\\x1b[2Jb\\nc.toml" in err
 
 
+@pytest.mark.slow
 def test_a_study_run_twice_into_the_working_folder(tmp_path, monkeypatch, capsys):
     """`study exp3 --out .` makes a folder ./exp3; the second run must still find the shipped exp3."""
     monkeypatch.chdir(tmp_path)

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 
 from unigbp_bench import cli
-from unigbp_bench.spec import SpecError, apply_overrides, load_spec, parse_override, parse_spec
-from unigbp_bench.studies import shipped_specs
+from unigbp_bench.spec import SpecError, apply_overrides, load_spec, parse_override, parse_spec, shipped_specs
 
 
 def test_overrides_equal_an_edited_file(tmp_path):
@@ -62,6 +61,10 @@ def test_cli_set_exit_2_and_nothing_run(tmp_path, capsys):
     assert cli.main(["solve", "exp1", "--set", "weights.sigma_dynamics=-1", "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "weights.sigma_dynamics" in err and not out.exists()
+
+
+@pytest.mark.slow
+def test_cli_set_on_every_study_exit_2_and_nothing_run(tmp_path, capsys):
     assert cli.main(["study", "all", "--set", "robots[1].start=[0,0,0]", "--out", str(tmp_path / "r")]) == 2
     assert "robots[1].start" in capsys.readouterr().err and not (tmp_path / "r" / "exp1").exists()
 

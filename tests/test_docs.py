@@ -277,6 +277,7 @@ def test_the_public_api_is_documented_and_its_examples_run():
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_the_tutorial_runs_and_draws_every_figure_it_shows(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     with warnings.catch_warnings():

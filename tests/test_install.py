@@ -32,6 +32,7 @@ def test_ci_runs_against_a_non_editable_install():
     assert (SPEC_DIR / "exp1.toml").is_file() and "site-packages" in SPEC_DIR.parts
 
 
+@pytest.mark.slow
 def test_solve_a_shipped_spec_by_name_from_another_folder(tmp_path):
     exe = Path(sys.executable).with_name("unigbp-bench")
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "unigbp_bench.cli"]

@@ -3,6 +3,7 @@
 import re
 
 import numpy as np
+import pytest
 
 import unigbp_bench as ub
 from unigbp_bench import api, cli
@@ -47,6 +48,7 @@ def _crossed_seed(g, amplitude=0.6):
     return x0
 
 
+@pytest.mark.slow
 def test_two_local_minima_of_one_collision_graph_are_told_apart(dense_gauss_newton):
     """The swap has (at least) two local minima: passing as the references suggest, and crossed over. A
     dense Gauss-Newton from the two seeds finds both (dense gradient ~ 0, Gauss-Newton Hessian positive

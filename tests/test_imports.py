@@ -7,7 +7,7 @@ import pytest
 
 
 @pytest.mark.parametrize("module", ["unigbp_bench.spec", "unigbp_bench.graph", "unigbp_bench.settings",
-                                    "unigbp_bench.api", "unigbp_bench.cli", "unigbp_bench"])
+                                    "unigbp_bench.api", "unigbp_bench.cli", "unigbp_bench.cli_parser", "unigbp_bench"])
 def test_a_core_module_imports_no_study_and_no_solver(module):
     code = (f"import sys, {module}; print(sorted(m for m in sys.modules "
             "if m.startswith(('unigbp_bench.studies', 'unigbp_bench.solvers', 'unigbp_bench.control'))))")

@@ -12,7 +12,7 @@ import unigbp_bench as ub
 from unigbp_bench import cli, limits
 from unigbp_bench.randspec import random_spec
 from unigbp_bench.solvers import solve_gbp
-from unigbp_bench.studies import shipped_specs
+from unigbp_bench.spec import shipped_specs
 
 
 def _doc(mode="tracking", robots=1, horizon=10, n=4):
@@ -67,6 +67,7 @@ def test_counts_match_the_compiler_for_random_specs():
 def test_estimate_bounds_the_measured_peak(doc):
     """Measured with tracemalloc (every NumPy buffer): the estimate is above the peak, within 3x."""
     spec = ub.parse_spec(doc, "m.toml")
+    solve_gbp(ub.compile_spec(spec), max_iters=3)  # compiles the kernels first: their compile is not the solve's memory
     tracemalloc.start()
     try:
         solve_gbp(ub.compile_spec(spec), max_iters=3)
@@ -90,6 +91,7 @@ def test_a_million_steps_is_refused_up_front(tmp_path, capsys):
     assert "6000004 variables" in err  # x and r: 2 x 1000001 each, u: 2 x 1000000
 
 
+@pytest.mark.slow
 def test_ten_thousand_robots_are_refused_up_front(tmp_path, capsys):
     f = tmp_path / "crowd.toml"
     f.write_text(tomli_w.dumps(_doc("planning", 10_000, 20)))
@@ -143,8 +145,20 @@ def test_the_cli_knows_every_study_and_its_spec():
     """`study` checks --duration on the shipped spec of the study's name before loading the closed-loop code."""
     from unigbp_bench.studies.experiments import STUDIES
 
-    assert tuple(STUDIES) == cli.STUDY_NAMES
+    assert cli.study_names() == ("exp1", "exp2", "exp3") == tuple(STUDIES)
     assert all(cfg["spec"] == name for name, cfg in STUDIES.items())
+    assert set(cli.study_names()) <= set(shipped_specs())
+
+
+def test_the_parser_loads_no_study_code():
+    """``--help`` stays fast: building the parser imports neither the studies nor the solvers."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from unigbp_bench import cli; cli.build_parser(); "
+            "print(sorted(m for m in sys.modules if m.startswith(('unigbp_bench.studies', 'unigbp_bench.solvers'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
 
 
 def test_running_out_of_memory_anyway_is_one_line_and_exit_1(monkeypatch, capsys):

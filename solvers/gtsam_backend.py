@@ -2,9 +2,9 @@
 
 ``solve_gtsam`` (solver ``"gtsam"``) solves a graph compiled by ``compile_spec`` with the *independent*
 compilation of :mod:`unigbp_bench.solvers.gtsam_spec` (the spec straight into GTSAM's own factors, no
-code shared with the IR or its templates); a graph without a spec window (hand-built, or changed by a
-study: ``Graph.linearised``) falls back to the IR path below, and its ``Solution.solver`` says
-``"gtsam-ir"``.
+code shared with the IR or its templates), given the spec it was compiled from (the graph does not
+point back at it); a graph without a spec window (hand-built, or changed by a study:
+``Graph.linearised``) falls back to the IR path below, and its ``Solution.solver`` says ``"gtsam-ir"``.
 
 ``solve_gtsam_ir`` (solver ``"gtsam-ir"``) is the IR path, a fast linear-algebra cross-check of the
 GBP engine on the *same* graph (it reproduces a bug of a template, so it is not the reference):
@@ -40,6 +40,7 @@ import scipy.linalg
 
 from unigbp_bench.graph import Covariances, Graph, Solution, whitened_rows
 from unigbp_bench.settings import GTSAMSettings
+from unigbp_bench.spec import Spec
 
 #: Graphs with a factor precision above this are eliminated by QR (GTSAM's ``EliminateQR``): its
 #: default Cholesky squares the condition number and refuses (or loses) the soft directions next to
@@ -207,16 +208,27 @@ def _flat(graph: Graph, get) -> np.ndarray:
     return np.concatenate([np.asarray(get(v), dtype=np.float64).ravel() for v in range(graph.n_variables)])
 
 
-def solve_gtsam(graph: Graph, settings: GTSAMSettings | None = None, *, covariances: bool = True,
-                initial=None, **overrides) -> Solution:
-    """The GTSAM reference: the independent compilation of the graph's spec window
+def solve_gtsam(graph: Graph, settings: GTSAMSettings | None = None, *, spec: Spec | None = None,
+                covariances: bool = True, initial=None, **overrides) -> Solution:
+    """The GTSAM reference: the independent compilation of ``spec`` and the graph's window
     (:func:`unigbp_bench.solvers.gtsam_spec.solve_window`, ``Solution.solver == "gtsam"``) when
-    ``graph`` came from ``compile_spec``; else (a hand-built or frozen graph) :func:`solve_gtsam_ir`,
-    ``Solution.solver == "gtsam-ir"``. Same parameters as :func:`solve_gtsam_ir`."""
+    ``graph`` came from ``compile_spec(spec, ...)``; else (a hand-built or frozen graph)
+    :func:`solve_gtsam_ir`, ``Solution.solver == "gtsam-ir"``. Same parameters as :func:`solve_gtsam_ir`.
+
+    Raises
+    ------
+    ValueError
+        For a compiled graph without its ``spec``: the independent compilation needs it, and the IR
+        path is not independent, so it is not taken in its place (ask :func:`solve_gtsam_ir` for that).
+    """
     from unigbp_bench.solvers import gtsam_spec
 
     if gtsam_spec.has_window(graph):
-        return gtsam_spec.solve_window(graph, settings, covariances=covariances, initial=initial, **overrides)
+        if spec is None:
+            raise ValueError("this graph was compiled from a spec: pass spec= (the spec it was compiled from) for "
+                             "the independent GTSAM compilation, or solve its IR with solve_gtsam_ir (gtsam-ir)")
+        return gtsam_spec.solve_window(graph, settings, spec=spec, covariances=covariances, initial=initial,
+                                       **overrides)
     return solve_gtsam_ir(graph, settings, covariances=covariances, initial=initial, **overrides)
 
 

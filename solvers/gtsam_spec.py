@@ -994,15 +994,16 @@ def solve_spec_gtsam(spec: Spec, graph: Graph, settings: GTSAMSettings | None = 
 
 
 def has_window(graph: Graph) -> bool:
-    """Whether ``graph`` came from ``compile_spec`` unchanged (its layout keeps the spec and the window),
-    so that the independent compilation can build the same window."""
+    """Whether ``graph`` came from ``compile_spec`` unchanged (its layout keeps the window's arguments),
+    so that the independent compilation, given the spec, can build the same window."""
     lay = graph.layout
-    return lay is not None and lay.spec is not None and lay.window is not None
+    return lay is not None and lay.window is not None
 
 
-def solve_window(graph: Graph, settings: GTSAMSettings | None = None, *, covariances: bool = True,
+def solve_window(graph: Graph, settings: GTSAMSettings | None = None, *, spec: Spec, covariances: bool = True,
                  initial=None, cache: bool = True, **overrides) -> Solution:
-    """:func:`solve_spec_gtsam` on the window ``graph`` was compiled from (``graph.layout.window``).
+    """:func:`solve_spec_gtsam` on the window ``graph`` was compiled from (``graph.layout.window``), of
+    ``spec`` (the spec ``graph`` was compiled from: the graph does not point back at it).
 
     ``initial`` (a (total_dim,) vector in ``graph``'s layout, e.g. the previous plan moved one step:
     :func:`unigbp_bench.graph.shift_values`) is where Gauss-Newton starts, default the spec's seed;
@@ -1016,5 +1017,9 @@ def solve_window(graph: Graph, settings: GTSAMSettings | None = None, *, covaria
     if not has_window(graph):
         raise ValueError("this graph was not compiled from a spec by compile_spec (or was changed since): "
                          "the independent GTSAM compilation needs the spec and the window; use gtsam-ir")
-    return solve_spec_gtsam(graph.layout.spec, graph, settings, covariances=covariances, initial=initial,
-                            cache=cache, **graph.layout.window.kwargs(), **overrides)
+    lay = graph.layout
+    if lay.robots != spec.n_robots or lay.mode != spec.mode:
+        raise ValueError(f"spec {spec.name!r} ({spec.n_robots} robots, {spec.mode}) is not the spec this graph "
+                         f"was compiled from ({lay.robots} robots, {lay.mode})")
+    return solve_spec_gtsam(spec, graph, settings, covariances=covariances, initial=initial,
+                            cache=cache, **lay.window.kwargs(), **overrides)

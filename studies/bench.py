@@ -32,10 +32,10 @@ from unigbp_bench.solvers.gtsam_spec import solve_window
 from unigbp_bench.spec import load_spec, parse_spec
 
 
-def solve_gtsam(graph, **kw):
+def solve_gtsam(graph, spec, **kw):
     """The independent GTSAM, built from the spec at every call (no :class:`WindowCache` kept between
     the timed rounds: its build is the whole compilation)."""
-    return solve_window(graph, cache=False, **kw)
+    return solve_window(graph, spec=spec, cache=False, **kw)
 
 
 def _median(fn, repeats: int, warmup: int = 1):
@@ -90,7 +90,7 @@ def _paired_medians(fns: dict, repeats: int) -> dict:
     return {name: (float(np.median(times[name])), outs[name]) for name in fns}
 
 
-def _compare(graph, schedules: dict, repeats: int, positions_only: bool = False) -> dict:
+def _compare(graph, spec, schedules: dict, repeats: int, positions_only: bool = False) -> dict:
     """GBP with each schedule against GTSAM on one graph, in one process.
 
     ``schedules`` maps a schedule name to its keywords (tol, damping, ...). Every time is build + solve
@@ -98,7 +98,7 @@ def _compare(graph, schedules: dict, repeats: int, positions_only: bool = False)
     is timed once, without a warm-up. Ratios against GTSAM's build + optimize (``ratio``) and optimize
     alone (``ratio_optimize``); the best schedule is the fastest that converged to GTSAM's answer (1e-5).
     """
-    fns = {"gtsam": lambda: solve_gtsam(graph, covariances=False),
+    fns = {"gtsam": lambda: solve_gtsam(graph, spec, covariances=False),
            "gtsam-ir": lambda: solve_gtsam_ir(graph, covariances=False)}
     once = {}
     for name, kw in schedules.items():
@@ -144,7 +144,7 @@ def linear_case(repeats: int) -> dict:
     spec = load_spec("exp1")  # 2 robots, dt = 0.1, N = 200, tracking
     t_ir, g = _median(lambda: compile_spec(spec), repeats)
     flood = _flood_iteration(g, 5 * repeats)
-    return {"id": "linear-200", **_compare(g, _schedules(1e-8), repeats), "ir_compile_seconds": t_ir,
+    return {"id": "linear-200", **_compare(g, spec, _schedules(1e-8), repeats), "ir_compile_seconds": t_ir,
             "flood_seconds_per_iteration": flood, "flood_us_per_factor_iteration": 1e6 * flood / g.n_factors,
             "targets": "ratio <= 0.25 (best schedule, build + optimize); flood <= 1 us per factor-iteration"}
 
@@ -154,7 +154,7 @@ def paper_case(repeats: int) -> dict:
     g = compile_spec(spec)
     flood = _flood_iteration(g, repeats)
     # flooding a 2000-step chain to convergence takes more than 2000 iterations: its time per iteration only
-    return {"id": "paper-2000", **_compare(g, _schedules(1e-6, flood=False), repeats),
+    return {"id": "paper-2000", **_compare(g, spec, _schedules(1e-6, flood=False), repeats),
             "flood_seconds_per_iteration": flood, "flood_us_per_factor_iteration": 1e6 * flood / g.n_factors,
             "speedup_vs_public_code_iteration": 5.5 / flood,
             "targets": "ratio <= 0.15 (best schedule); one flood iteration <= 10 ms (public code: 5.5 s)"}
@@ -163,8 +163,8 @@ def paper_case(repeats: int) -> dict:
 def collision_case(repeats: int) -> dict:
     spec = load_spec("exp3")  # crossing lines, collision factors, N = 200
     g = compile_spec(spec)
-    case = _compare(g, _schedules(1e-9, flood_damping=0.5), max(1, repeats // 2), positions_only=True)
-    return {"id": "collision-200", **case, "min_distance_gtsam": solve_gtsam(g, covariances=False).min_distance(),
+    case = _compare(g, spec, _schedules(1e-9, flood_damping=0.5), max(1, repeats // 2), positions_only=True)
+    return {"id": "collision-200", **case, "min_distance_gtsam": solve_gtsam(g, spec, covariances=False).min_distance(),
             "targets": "ratio <= 0.5 (best schedule), positions to 1e-5"}
 
 
@@ -173,8 +173,8 @@ def stiff_case(repeats: int) -> dict:
     spec = load_spec("exp1")
     spec = dataclasses.replace(spec, weights=dataclasses.replace(spec.weights, sigma_dynamics=1e-6))
     g = compile_spec(spec)
-    case = _compare(g, _schedules(1e-8, flood=False), repeats)
-    gt = solve_gtsam(g, covariances=False)
+    case = _compare(g, spec, _schedules(1e-8, flood=False), repeats)
+    gt = solve_gtsam(g, spec, covariances=False)
     u_gbp = _gbp(g, schedule=case["best_schedule"]).stack("u")
     return {"id": "stiff-exp1", **case, "u_max_abs_deviation": _dev(u_gbp, gt.stack("u")),
             "targets": "both solve it; inputs agree"}
@@ -284,8 +284,10 @@ def size_sweep(sizes, repeats: int) -> list[dict]:
     """GBP (sweep to 1e-8, and one flood iteration) and GTSAM times against graph size (exp1, N varied)."""
     out = []
     for N in sizes:
-        g = compile_spec(dataclasses.replace(load_spec("exp1"), horizon=N))
-        timed = _paired_medians({"gbp": lambda g=g: _gbp(g), "gtsam": lambda g=g: solve_gtsam(g, covariances=False),
+        spec = dataclasses.replace(load_spec("exp1"), horizon=N)
+        g = compile_spec(spec)
+        timed = _paired_medians({"gbp": lambda g=g: _gbp(g),
+                                 "gtsam": lambda g=g, spec=spec: solve_gtsam(g, spec, covariances=False),
                                  "gtsam-ir": lambda g=g: solve_gtsam_ir(g, covariances=False)}, repeats)
         t_gbp, t_gt = timed["gbp"][0], timed["gtsam"][0]
         out.append({"N": N, "factors": g.n_factors, "gbp_sweep_seconds": t_gbp, "gtsam_seconds": t_gt,

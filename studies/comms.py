@@ -142,7 +142,7 @@ def window_error(spec: Spec, comms: CommsSettings, iters: int = ERROR_ITERS) -> 
     from unigbp_bench.solvers.gtsam_spec import solve_window
 
     g = first_window(spec, comms.radius)
-    g = g.linearised(solve_window(g, covariances=False).values)  # the independent compilation's solution
+    g = g.linearised(solve_window(g, spec=spec, covariances=False).values)  # the independent compilation's solution
     ref = solve_gtsam_ir(g, covariances=False)  # the frozen graph exists only as IR
     engine = DistributedGBP(g, spec.solver, comms=comms)
     errors: list[float] = []
@@ -160,7 +160,7 @@ def local_minima(spec: Spec, comms: CommsSettings) -> dict:
 
     engine = DistributedGBP(first_window(spec, comms.radius), spec.solver, comms=comms)
     sol = engine.solve(covariances=False)
-    ref = solve_gtsam(engine.graph, covariances=False)
+    ref = solve_gtsam(engine.graph, spec=spec, covariances=False)
     return {"gbp_energy": engine.graph.energy(sol.values), "gtsam_energy": engine.graph.energy(ref.values),
             "gbp_converged": sol.converged, "gtsam_converged": ref.converged,
             "max_abs_difference": float(np.max(np.abs(sol.values - ref.values)))}

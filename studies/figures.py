@@ -283,10 +283,10 @@ def closest_approach(x: np.ndarray) -> tuple[int, float]:
     return (int(np.argmin(per_step)), dmin) if x.shape[0] > 1 else (0, dmin)
 
 
-def _window(graph) -> tuple:
-    """(spec, horizon N, start time t0 (s), has plan variables r) of a compiled graph (its layout)."""
-    lay = graph.get_layout()
-    return lay.spec, lay.horizon, lay.t0, "r" in lay.steps
+def _window(sol) -> tuple:
+    """(spec, horizon N, start time t0 (s), has plan variables r) of a solution of a compiled graph."""
+    lay = sol.graph.get_layout()
+    return sol.spec, lay.horizon, lay.t0, "r" in lay.steps
 
 
 def draw_solution(sol, ax=None, overlay=None):
@@ -297,7 +297,7 @@ def draw_solution(sol, ax=None, overlay=None):
     Parameters
     ----------
     sol : unigbp_bench.Solution
-        A solution of a graph compiled from a spec (``sol.graph.spec``).
+        A solution of a graph compiled from a spec, with the spec (``sol.spec``: ``api.solve`` sets it).
     ax : matplotlib Axes, optional
         Where to draw (default: a new figure).
     overlay : unigbp_bench.Solution, optional
@@ -310,9 +310,9 @@ def draw_solution(sol, ax=None, overlay=None):
     from unigbp_bench.graph import seed_trajectory
 
     plt = _plt()
-    spec, N, t0, has_plan = _window(sol.graph)
+    spec, N, t0, has_plan = _window(sol)
     if spec is None:
-        raise ValueError("draw_solution needs a graph compiled from a spec (compile_spec)")
+        raise ValueError("draw_solution needs a solution with its spec (api.solve of a spec, or spec=)")
     if ax is None:
         _, ax = plt.subplots(figsize=(6.5, 5.5))
     x = sol.stack("x")

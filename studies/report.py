@@ -19,8 +19,8 @@ def compare(spec) -> tuple[dict, object, object]:
     """Solve one spec with GTSAM and GBP; the comparison row and both solutions."""
     graph = api.as_graph(spec)
     tree = graph.is_tree()
-    ref = api.solve(graph, solver="gtsam", covariances=tree)
-    gbp = api.solve(graph, solver="gbp", covariances=tree)
+    ref = api.solve(graph, solver="gtsam", spec=spec, covariances=tree)
+    gbp = api.solve(graph, solver="gbp", spec=spec, covariances=tree)
     xr, xg = ref.trajectories(), gbp.trajectories()
     dx = np.abs(xr["x"] - xg["x"])
     row = {

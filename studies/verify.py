@@ -148,7 +148,7 @@ def backend_deviation(spec: Spec, covariances: bool = False, **window) -> dict:
     "gtsam": Solution}``. With collision hinges, GBP solves the graph with the hinges frozen at GTSAM's
     solution x* (a linear graph whose MAP is x* exactly when the IR's hinge agrees with docs/model.md)."""
     g = compile_spec(spec, **window)
-    ref = solve_gtsam(g, covariances=covariances, tol=1e-13, max_iters=500)
+    ref = solve_gtsam(g, spec=spec, covariances=covariances, tol=1e-13, max_iters=500)
     frozen = any(not b.template.linear for b in g.batches)
     sol = solve_gbp(g.linearised(ref.values) if frozen else g, schedule="sweep", tol=1e-11, max_iters=5000,
                     covariances=covariances)
@@ -179,7 +179,7 @@ def t0_claims(cases: Cases) -> list[Claim]:
     mean_dev, cov_dev, detail = {}, {}, {}
     for name, spec in cases.linear().items():
         g = compile_spec(spec)
-        ref = solve_gtsam(g)
+        ref = solve_gtsam(g, spec=spec)
         for schedule in ("sweep", "flood") if name == "exp1" else ("sweep",):
             sol = solve_gbp(g, schedule=schedule, tol=1e-11, max_iters=5000)
             key = f"{name}/{schedule}"
@@ -200,7 +200,7 @@ def t0_claims(cases: Cases) -> list[Claim]:
     loopy, loopy_dev, loopy_cov_dev = {}, {}, {}
     for name, spec in cases.colliding.items():
         g_nl = compile_spec(spec)
-        sol_nl = solve_gtsam(g_nl, covariances=False, tol=1e-13, max_iters=500)
+        sol_nl = solve_gtsam(g_nl, spec=spec, covariances=False, tol=1e-13, max_iters=500)
         g = g_nl.linearised(sol_nl.values)
         ref = solve_gtsam_ir(g)
         sol = solve_gbp(g, schedule="sweep", tol=1e-11, max_iters=5000)
@@ -268,12 +268,12 @@ def t1_claims(cases: Cases) -> list[Claim]:
     specs.update({f"{name}/position-sensor": position_sensor(spec) for name, spec in cases.tracking().items()})
     for name, spec in specs.items():
         R = spec.n_robots
-        u = solve_gtsam(compile_spec(spec), covariances=False).stack("u")  # plausible inputs
+        u = solve_gtsam(compile_spec(spec), spec=spec, covariances=False).stack("u")  # plausible inputs
         z = np.array([simulate_measurements(spec, i, u[i], rng)[1] for i in range(R)])
         g = compile_spec(spec, objective=False, known_inputs=u,
                          measurements={"z": z, "mask": np.ones(z.shape[:2], bool)})
         Q_proc, R_meas, P0 = spec_noise(spec)
-        sols = {"gbp": solve_gbp(g, tol=1e-12), "gtsam": solve_gtsam(g)}
+        sols = {"gbp": solve_gbp(g, tol=1e-12), "gtsam": solve_gtsam(g, spec=spec)}
         for i in range(R):
             run = kalman_filter(spec.A_d, spec.B_d, u[i], z[i], spec.robots[i].start, P0, Q_proc, R_meas,
                                 H=spec.sensor)
@@ -371,11 +371,12 @@ def t2_claims(cases: Cases) -> list[Claim]:
             g = compile_spec(spec)
             u_lqr = _lqr_inputs(spec, lambda i, s=spec: spec_lqr(s, i, soft=True))
             soft["gbp"][f"{name}/sigma_dyn={sd:g}"] = _dev(solve_gbp(g, covariances=False).stack("u"), u_lqr)
-            soft["gtsam"][f"{name}/sigma_dyn={sd:g}"] = _dev(solve_gtsam(g, covariances=False).stack("u"), u_lqr)
+            soft["gtsam"][f"{name}/sigma_dyn={sd:g}"] = _dev(solve_gtsam(g, spec=spec, covariances=False).stack("u"),
+                                                             u_lqr)
     hard = {"gtsam": {}, "gbp_sigma_dynamics_1e-5": {}}
     for name, spec in cases.tracking().items():
         u_lqr = _lqr_inputs(spec, lambda i, s=spec: spec_lqr(s, i, soft=False))
-        hard["gtsam"][name] = _dev(solve_gtsam(compile_spec(spec), hard_dynamics=True, covariances=False)
+        hard["gtsam"][name] = _dev(solve_gtsam(compile_spec(spec), spec=spec, hard_dynamics=True, covariances=False)
                                    .stack("u"), u_lqr)
         near = compile_spec(_with(spec, sigma_dynamics=1e-5))
         hard["gbp_sigma_dynamics_1e-5"][name] = _dev(solve_gbp(near, covariances=False).stack("u"), u_lqr)
@@ -419,7 +420,7 @@ def paper_eq25_graph(spec: Spec) -> Graph:
     g = Graph()
     ks = np.arange(N + 1)
     g.layout = Layout(robots=R, steps={"x": tuple(range(N + 1)), "u": tuple(range(N)), "r": tuple(range(N + 1))},
-                      spec=spec, horizon=N, mode="paper-eq25")
+                      horizon=N, mode="paper-eq25")
     refs = np.array([rob.reference(spec.dt * ks) for rob in spec.robots])
     for i in range(R):
         for k in ks:
@@ -494,7 +495,7 @@ def t4_claims(cases: Cases) -> list[Claim]:
         u_ce = spec_lqr(spec, 0).policy(0, x_hat)[:spec.m]
         gaps = {}
         for solver, sol in (("gbp", solve_gbp(g, covariances=False)),
-                            ("gtsam", solve_gtsam(g, covariances=False))):
+                            ("gtsam", solve_gtsam(g, spec=spec, covariances=False))):
             gaps[solver] = float(np.linalg.norm(sol.value(0, "u", 0) - u_ce))
             by_solver[solver][f"{1 / std ** 2:.3g}"] = gaps[solver]
         series[f"{1 / std ** 2:.3g}"] = gaps["gtsam"]
@@ -568,14 +569,14 @@ def t5_claims(cases: Cases) -> list[Claim]:
     # (a) ideal network: the distributed fixed point is the centralised one and GTSAM's
     equal, detail = {}, {}
     rng = np.random.default_rng(20240605)
-    graphs = {name: compile_spec(spec) for name, spec in cases.shipped.items()}
+    graphs = {name: (compile_spec(spec), spec) for name, spec in cases.shipped.items()}
     for s in range(2):
         spec = random_spec(rng, robots=2 + s, mode="planning", horizon=int(rng.integers(8, 16)), collisions=True)
-        graphs[f"random-planning-collisions-{s}"] = compile_spec(spec)
-    for name, g in graphs.items():
+        graphs[f"random-planning-collisions-{s}"] = (compile_spec(spec), spec)
+    for name, (g, spec) in graphs.items():
         dist, rep = solve_distributed(g, **tight)
         central = solve_gbp(g, schedule="robots", **tight)
-        ref = solve_gtsam(g, covariances=False, tol=1e-13, max_iters=500)
+        ref = solve_gtsam(g, spec=spec, covariances=False, tol=1e-13, max_iters=500)
         row = {"distributed_vs_central": _dev(dist.values, central.values),
                "distributed_vs_gtsam": _dev(dist.values, ref.values), "iterations": dist.iterations,
                "converged": dist.converged, "external_messages": rep["total_messages_external"]}
@@ -739,8 +740,9 @@ def _error_curves(path: Path):
     inputs (m/s²) in two panels."""
     from unigbp_bench.studies.figures import DPI, figure_style
 
-    g = compile_spec(load_spec("exp1"))
-    ref = solve_gtsam(g, covariances=False)
+    spec = load_spec("exp1")
+    g = compile_spec(spec)
+    ref = solve_gtsam(g, spec=spec, covariances=False)
     offs = g.offsets
     cols = {kind: (offs[g.ids(kind)[g.ids(kind) >= 0]][:, None] + np.arange(2)).ravel() for kind in ("x", "u")}
 

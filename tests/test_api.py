@@ -20,11 +20,11 @@ def test_caller_options_win_over_the_spec(tmp_path):
     spec = ub.load_spec("exp1")
     spec = dataclasses.replace(spec, solver=spec.solver.replace(schedule="flood", max_iters=3))
     g = ub.compile_spec(spec)
-    from_spec = ub.solve(g, covariances=False)
+    from_spec = ub.solve(g, spec=spec, covariances=False)
     assert from_spec.solver == "gbp-flood" and from_spec.iterations == 3 and not from_spec.converged
-    caller = ub.solve(g, schedule="sweep", covariances=False)  # max_iters still the spec's 3
+    caller = ub.solve(g, spec=spec, schedule="sweep", covariances=False)  # max_iters still the spec's 3
     assert caller.solver == "gbp-sweep" and caller.converged and caller.iterations == 1
-    ref = ub.solve(g, solver="gtsam", covariances=False)
+    ref = ub.solve(g, solver="gtsam", spec=spec, covariances=False)
     assert np.max(np.abs(caller.values - ref.values)) < 1e-9
 
 
@@ -71,3 +71,23 @@ def test_a_distributed_solve_carries_its_comms_report():
         ub.solve(spec, solver="gtsam", distributed=True)
     with pytest.raises(ValueError, match="robots schedule"):
         ub.solve(spec, distributed=True, schedule="flood")
+
+
+def test_the_independent_gtsam_needs_the_spec_beside_a_compiled_graph():
+    """The IR does not point back at its spec: a compiled graph asked for "gtsam" without ``spec=`` is refused
+    (not quietly solved by the IR path), a hand-built one falls back to "gtsam-ir", a wrong spec is refused."""
+    spec = ub.load_spec("exp1")
+    g = ub.compile_spec(spec, horizon=20)
+    assert not hasattr(g.layout, "spec") and not hasattr(g, "spec")
+    with pytest.raises(ValueError, match="pass spec="):
+        ub.solve(g, solver="gtsam", covariances=False)
+    ref = ub.solve(g, solver="gtsam", spec=spec, covariances=False)
+    ir = ub.solve(g, solver="gtsam-ir", covariances=False)
+    assert ref.solver == "gtsam" and ir.solver == "gtsam-ir" and ref.spec is spec and ir.spec is None
+    assert np.max(np.abs(ref.values - ir.values)) < 1e-9
+    with pytest.raises(ValueError, match="is not the spec this graph was compiled from"):
+        ub.solve(g, solver="gtsam", spec=ub.load_spec("exp2"), covariances=False)
+    with pytest.raises(ValueError, match="spec= goes with a Graph"):
+        ub.solve(spec, spec=spec)
+    frozen = g.linearised(ref.values)
+    assert ub.solve(frozen, solver="gtsam", covariances=False).solver == "gtsam-ir"

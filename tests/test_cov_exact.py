@@ -12,7 +12,7 @@ def test_gbp_covariances_on_a_loopy_graph_are_flagged(tmp_path):
     spec = dataclasses.replace(load_spec("exp3"), horizon=15)
     graph = api.as_graph(spec)
     assert not graph.is_tree()  # the collision factors close cycles between the two robots' chains
-    gbp, gtsam = api.solve(graph, solver="gbp"), api.solve(graph, solver="gtsam")
+    gbp, gtsam = api.solve(graph, solver="gbp"), api.solve(graph, solver="gtsam", spec=spec)
     z = np.load(api.write_npz(gbp, tmp_path / "gbp.npz"))
     assert z["cov_exact"].item() is False and "approximate" in api.summary(gbp)
     assert np.load(api.write_npz(gtsam, tmp_path / "gtsam.npz"))["cov_exact"].item() is True

@@ -53,7 +53,7 @@ def test_the_tracking_starter_solves_to_the_gtsam_map():
 
     spec = ub.parse_spec(tomllib.loads(starter_spec("tracking")), "my.toml")
     graph = ub.compile_spec(spec)
-    gbp, ref = ub.solve(graph, solver="gbp"), ub.solve(graph, solver="gtsam")
+    gbp, ref = ub.solve(graph, solver="gbp"), ub.solve(graph, solver="gtsam", spec=spec)
     assert gbp.converged
     np.testing.assert_allclose(gbp.values, ref.values, atol=1e-8)
 

@@ -31,12 +31,12 @@ def test_solve_prints_the_energy_of_its_solution(tmp_path, capsys):
     assert abs(printed - 0.5 * total) <= 1e-9 * 0.5 * total
 
 
-def _swap_graph():
+def _swap_spec():
     doc = {"mode": "planning", "collisions": True, "time": {"dt": 0.1, "horizon": 30},
            "weights": {"Q": [10.0, 10, 1, 1], "R": [1.0, 1]},
            "robots": [{"start": [-2.0, 0.2, 0, 0], "goal": [2.0, 0.2]},
                       {"start": [2.0, -0.2, 0, 0], "goal": [-2.0, -0.2]}]}
-    return ub.compile_spec(ub.parse_spec(doc, "swap.toml"))
+    return ub.parse_spec(doc, "swap.toml")
 
 
 def _crossed_seed(g, amplitude=0.6):
@@ -54,8 +54,9 @@ def test_two_local_minima_of_one_collision_graph_are_told_apart(dense_gauss_newt
     dense Gauss-Newton from the two seeds finds both (dense gradient ~ 0, Gauss-Newton Hessian positive
     definite); GBP and GTSAM from the spec's seed reach the first, and the comparison calls that the same
     minimum, and the crossed one a different minimum, with both energies."""
-    g = _swap_graph()
-    ref = solve_gtsam(g, covariances=False)
+    spec = _swap_spec()
+    g = ub.compile_spec(spec)
+    ref = solve_gtsam(g, spec=spec, covariances=False)
     gbp = solve_gbp(g, covariances=False)
     assert ref.converged and gbp.converged
     assert api.compare_minima(gbp, ref) == (True, "same local minimum")

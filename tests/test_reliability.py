@@ -37,12 +37,13 @@ def _tracking_doc(sigma):
 @pytest.mark.parametrize("sigma", [1e-6, 1e-4, 1.0, 1e4])
 def test_extreme_precisions_agree_with_gtsam_or_fail_loudly(sigma):
     """sigma_dynamics and sigma_start from 1e-6 (precision 1e12) to 1e4 (1e-8)."""
-    g = ub.compile_spec(ub.parse_spec(_tracking_doc(sigma), "x.toml"))
+    spec = ub.parse_spec(_tracking_doc(sigma), "x.toml")
+    g = ub.compile_spec(spec)
     try:
-        ref = solve_gtsam(g, covariances=False)
+        ref = solve_gtsam(g, spec=spec, covariances=False)
     except SolverError as e:  # GTSAM's Cholesky refuses some of these: say so, on one line
         assert "\n" not in str(e) and "precisions" in str(e)
-        ref = solve_gtsam(g, covariances=False, hard_dynamics=True) if sigma < 1e-5 else None
+        ref = solve_gtsam(g, spec=spec, covariances=False, hard_dynamics=True) if sigma < 1e-5 else None
     try:
         sol = solve_gbp(g, covariances=False, tol=1e-10)
     except GBPDivergence as e:
@@ -70,7 +71,7 @@ def test_precisions_float64_cannot_resolve_are_refused(sigma, tmp_path, capsys):
 def test_robot_starting_inside_the_safety_radius():
     spec = two_robot_spec([[0.0, 0.0, 0, 0], [0.5, 0.0, 0, 0]], [[4.0, 0.0], [-4.0, 0.0]])
     g = ub.compile_spec(spec)
-    ref = solve_gtsam(g, covariances=False)
+    ref = solve_gtsam(g, spec=spec, covariances=False)
     sol = solve_gbp(g, covariances=False)
     assert ref.converged and sol.converged
     assert np.abs(sol.stack("x")[..., :2] - ref.stack("x")[..., :2]).max() < 1e-5
@@ -83,7 +84,7 @@ def test_two_robots_at_exactly_the_same_position():
     spec = two_robot_spec([[0.0, 0.0, 0, 0], [0.0, 0.0, 0, 0]], [[3.0, 0.0], [3.0, 0.0]])
     g = ub.compile_spec(spec)
     sol = solve_gbp(g, covariances=False, max_iters=3000)
-    ref = solve_gtsam(g, covariances=False)
+    ref = solve_gtsam(g, spec=spec, covariances=False)
     assert np.all(np.isfinite(sol.values))
     assert sol.converged, sol.final_change
     np.testing.assert_allclose(sol.stack("x")[..., :2], ref.stack("x")[..., :2], atol=1e-5)

@@ -41,7 +41,7 @@ def estimate_all(spec, mask, seed=0, inputs=True):
     z = rng.normal(scale=0.3, size=(1, N + 1, spec.m_y))
     g = compile_spec(spec, objective=False, known_inputs=u, measurements={"z": z, "mask": mask[None]})
     gbp = api.solve(g, solver="gbp", tol=1e-13, max_iters=5000)
-    gtsam = api.solve(g, solver="gtsam")
+    gtsam = api.solve(g, solver="gtsam", spec=spec)
     Q_proc, R_meas, P0 = spec_noise(spec)
     run = kalman_filter(spec.A_d, spec.B_d, u[0], z[0], spec.robots[0].start, P0, Q_proc, R_meas,
                         H=spec.sensor, mask=mask)

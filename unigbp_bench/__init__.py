@@ -5,7 +5,7 @@ Data flow: spec (TOML) -> graph IR -> solver (GBP or GTSAM) -> study -> report.
 >>> import unigbp_bench as ub
 >>> spec = ub.load_spec("exp1")                     # a shipped spec, or a path
 >>> graph = ub.compile_spec(spec)                   # the graph IR
->>> sol = ub.solve(graph, solver="gbp")             # or solver="gtsam"
+>>> sol = ub.solve(graph, solver="gbp")             # or solver="gtsam", spec=spec
 >>> sol.trajectories()["u"].shape                   # (robots, N, m)
 (2, 200, 2)
 """

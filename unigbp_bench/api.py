@@ -20,27 +20,40 @@ from unigbp_bench.spec import Spec, load_spec
 SOLVERS = ("gbp", "gtsam", "gtsam-ir")
 
 
-def as_graph(problem) -> Graph:
-    """A Graph from a Graph, a Spec, or a spec path / shipped name."""
+def as_problem(problem, spec: Spec | None = None) -> tuple[Graph, Spec | None]:
+    """(graph, spec) from a Graph (with the ``spec`` it was compiled from, if any), a Spec, or a spec path /
+    shipped name (compiled with :func:`compile_spec`)."""
     if isinstance(problem, Graph):
-        return problem
+        if spec is not None and not isinstance(spec, Spec):
+            raise TypeError(f"spec= expects a Spec, got {type(spec).__name__}")
+        return problem, spec
+    if spec is not None:
+        raise ValueError("spec= goes with a Graph; a spec or a spec path is its own spec")
     if isinstance(problem, str | Path):
         problem = load_spec(problem)
     if isinstance(problem, Spec):
-        return compile_spec(problem)
+        return compile_spec(problem), problem
     raise TypeError(f"expected a Graph, a Spec or a spec path, got {type(problem).__name__}")
 
 
-def solve(problem, solver: str = "gbp", *, covariances: bool = True, settings=None, initial=None,
-          distributed: bool = False, comms: CommsSettings | None = None, **options) -> Solution:
+def as_graph(problem) -> Graph:
+    """A Graph from a Graph, a Spec, or a spec path / shipped name."""
+    return as_problem(problem)[0]
+
+
+def solve(problem, solver: str = "gbp", *, spec: Spec | None = None, covariances: bool = True, settings=None,
+          initial=None, distributed: bool = False, comms: CommsSettings | None = None, **options) -> Solution:
     """Solve one planning window with GBP or GTSAM: the MAP of the graph's energy.
 
-    ``"gtsam"`` is the independent reference: the graph's spec and window compiled again, straight into
+    ``"gtsam"`` is the independent reference: the spec and the graph's window compiled again, straight into
     GTSAM's own factors (:mod:`unigbp_bench.solvers.gtsam_spec`), the answer returned on ``graph``'s
-    variables. A graph without a spec window (built by hand, or changed by a study, e.g.
-    ``Graph.linearised``) has nothing to compile again: it is solved on its IR and ``Solution.solver``
-    says ``"gtsam-ir"``. ``"gtsam-ir"`` always solves the IR itself (the same templates as GBP: a fast
-    linear-algebra cross-check, not an independent one).
+    variables. The graph never points back at its spec, so give the spec: as ``problem`` (a spec or a spec
+    file, compiled here), or beside a compiled graph as ``spec=``; a compiled graph without it is refused
+    (ValueError), rather than quietly solved by the IR path, which is not independent. A graph without a
+    spec window (built by hand, or changed by a study, e.g. ``Graph.linearised``) has nothing to compile
+    again: it is solved on its IR and ``Solution.solver`` says ``"gtsam-ir"``. ``"gtsam-ir"`` always
+    solves the IR itself (the same templates as GBP: a fast linear-algebra cross-check, not an
+    independent one).
 
     The graph's variables, factors and energy are defined in docs/model.md, sections 2-3. GBP
     passes messages until its verdict (the means settle and the energy's gradient vanishes); GTSAM
@@ -53,6 +66,10 @@ def solve(problem, solver: str = "gbp", *, covariances: bool = True, settings=No
     problem : Graph, Spec, str or Path
         A graph (``compile_spec`` or built by hand), a validated spec, or a spec file path / the name
         of a shipped spec (``"exp1"``).
+    spec : Spec, optional
+        With a graph ``problem``: the spec it was compiled from, whose ``[solver]`` table GBP starts from,
+        whose ``[comms]`` table a distributed solve uses and which ``"gtsam"`` compiles again
+        (``Solution.spec``).
     solver : {"gbp", "gtsam", "gtsam-ir"}
         The backend.
     covariances : bool
@@ -103,9 +120,17 @@ def solve(problem, solver: str = "gbp", *, covariances: bool = True, settings=No
     >>> gbp.value(0, "u", 0).shape                    # robot 0's first input [ax, ay] (m/s²)
     (2,)
     """
-    graph = as_graph(problem)
+    graph, spec = as_problem(problem, spec)
+    sol = _solve(graph, spec, solver, covariances, settings, initial, distributed, comms, options)
+    sol.spec = spec
+    return sol
+
+
+def _solve(graph: Graph, spec: Spec | None, solver: str, covariances: bool, settings, initial, distributed: bool,
+           comms, options: dict) -> Solution:
+    """:func:`solve` on a graph and its spec (None: a graph alone)."""
     if distributed:
-        return _solve_distributed(graph, solver, covariances, settings, initial, comms, options)
+        return _solve_distributed(graph, spec, solver, covariances, settings, initial, comms, options)
     if comms is not None:
         raise ValueError("comms= is for distributed=True")
     if solver == "gbp":
@@ -114,20 +139,20 @@ def solve(problem, solver: str = "gbp", *, covariances: bool = True, settings=No
         if initial is not None:
             raise ValueError("initial= is for the GTSAM solvers; GBP warm-starts from an engine's messages "
                              "(GBP.warm_start, GBP.advance)")
-
-        spec = graph.spec
         base = settings or (spec.solver if spec is not None else GBPSettings())
         return solve_gbp(graph, base.replace(**options), covariances=covariances)
     if solver in ("gtsam", "gtsam-ir"):
         from unigbp_bench.solvers.gtsam_backend import solve_gtsam, solve_gtsam_ir
 
-        run = solve_gtsam if solver == "gtsam" else solve_gtsam_ir
-        return run(graph, (settings or GTSAMSettings()).replace(**options), covariances=covariances,
-                   initial=initial)
+        gtsam_settings = (settings or GTSAMSettings()).replace(**options)
+        if solver == "gtsam":
+            return solve_gtsam(graph, gtsam_settings, spec=spec, covariances=covariances, initial=initial)
+        return solve_gtsam_ir(graph, gtsam_settings, covariances=covariances, initial=initial)
     raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
 
 
-def _solve_distributed(graph: Graph, solver: str, covariances: bool, settings, initial, comms, options) -> Solution:
+def _solve_distributed(graph: Graph, spec: Spec | None, solver: str, covariances: bool, settings, initial, comms,
+                       options: dict) -> Solution:
     """``solve(..., distributed=True)``: the robots schedule over the network ``comms``."""
     from unigbp_bench.solvers.distributed import solve_distributed
 
@@ -136,7 +161,6 @@ def _solve_distributed(graph: Graph, solver: str, covariances: bool, settings, i
         raise ValueError("distributed=True runs GBP's robots schedule (solver=\"gbp\"; no initial=, "
                          "hard_dynamics or another schedule)")
     options.pop("hard_dynamics", None)
-    spec = graph.spec
     base = settings or (spec.solver if spec is not None else GBPSettings())
     comms = comms or (spec.comms if spec is not None else CommsSettings())
     sol, report = solve_distributed(graph, base.replace(**options), comms, covariances=covariances)
@@ -172,7 +196,7 @@ def write_npz(sol: Solution, path, **extra) -> Path:
 
 def summary(sol: Solution) -> str:
     """The one-paragraph summary ``unigbp-bench solve`` prints (with a distributed solve's counters)."""
-    spec = sol.graph.spec
+    spec = sol.spec
     name = printable(spec.name) if spec is not None else "graph"
     lines = [f"{name}: {sol.solver}, {sol.graph.n_variables} variables, {sol.graph.n_factors} factors",
              f"  iterations      {sol.iterations}",

@@ -66,7 +66,7 @@ def test_retarget_rewrites_the_window_compile_spec_builds(name):
                     measurements={"z": z, "mask": mask})
     g = ub.compile_spec(spec, horizon=N, **args(0.0))
     new = args(0.7)
-    ub.graph.retarget(g, **new)
+    ub.graph.retarget(g, spec, **new)
     ref = ub.compile_spec(spec, horizon=N, **new)
     np.testing.assert_array_equal(g.init, ref.init)
     for a, b in zip(g.batches, ref.batches, strict=True):
@@ -78,9 +78,9 @@ def test_retarget_rewrites_the_window_compile_spec_builds(name):
     # a step without its measurement: the sensor node stays, saying nothing, and the window is no
     # longer one compile_spec builds
     quiet = dict(new, measurements={"z": new["measurements"]["z"], "mask": np.zeros((R, N + 1), bool)})
-    ub.graph.retarget(g, **quiet)
+    ub.graph.retarget(g, spec, **quiet)
     sens = next(b for b in g.batches if b.name == "sensor_prior")
     assert np.all(sens.W == 0) and g.layout.window is None
-    ub.graph.retarget(g, **new)  # measured again: the numbers of the compiled window once more
+    ub.graph.retarget(g, spec, **new)  # measured again: the numbers of the compiled window once more
     np.testing.assert_array_equal(sens.W, ref.batches[[b.name for b in ref.batches].index("sensor_prior")].W)
     np.testing.assert_array_equal(g.init, ref.init)

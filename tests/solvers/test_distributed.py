@@ -41,8 +41,9 @@ def active_hinges(sol):
 
 @pytest.mark.parametrize("robots", [2, 3])
 def test_ideal_network_equals_central_gbp_and_gtsam(robots):
-    g = ub.compile_spec(crossing_spec(robots))
-    ref = solve_gtsam(g, covariances=False, tol=1e-13, max_iters=500)
+    spec = crossing_spec(robots)
+    g = ub.compile_spec(spec)
+    ref = solve_gtsam(g, spec=spec, covariances=False, tol=1e-13, max_iters=500)
     central = solve_gbp(g, schedule="robots", covariances=False, tol=1e-12, max_iters=5000)
     dist, rep = solve_distributed(g, covariances=False, tol=1e-12, max_iters=5000)
     assert active_hinges(ref) > 0, "the robots must meet, or the test checks nothing loopy"
@@ -65,7 +66,7 @@ def test_ideal_network_equals_central_and_gtsam_on_random_specs(seed):
     central = solve_gbp(g_nl, schedule="robots", covariances=False, tol=1e-12, max_iters=5000)
     assert dist.converged and dist.residual < 1e-8
     assert max_dev(dist.values, central.values) < 1e-12
-    g = g_nl.linearised(solve_gtsam(g_nl, covariances=False, tol=1e-13, max_iters=500).values)
+    g = g_nl.linearised(solve_gtsam(g_nl, spec=spec, covariances=False, tol=1e-13, max_iters=500).values)
     ref = solve_gtsam(g, covariances=False)
     dist, _ = solve_distributed(g, covariances=False, tol=1e-12, max_iters=5000)
     assert dist.converged
@@ -78,11 +79,11 @@ def test_no_link_gives_each_robot_its_single_robot_solution(comms):
     g = ub.compile_spec(spec)
     sol, rep = solve_distributed(g, covariances=False, comms=CommsSettings(**comms), tol=1e-12)
     assert rep["total_messages_external"] == 0 and rep["total_messages_external_received"] == 0
-    together = solve_gtsam(g, covariances=False)
+    together = solve_gtsam(g, spec=spec, covariances=False)
     assert max_dev(sol.stack("x"), together.stack("x")) > 1e-3, "the team solution must differ, or nothing is tested"
     for i, rob in enumerate(spec.robots):
         alone = dataclasses.replace(spec, robots=(rob,), collisions=False)
-        ref = solve_gtsam(ub.compile_spec(alone), covariances=False)
+        ref = solve_gtsam(ub.compile_spec(alone), spec=alone, covariances=False)
         assert max_dev(sol.stack("x")[i], ref.stack("x")[0]) < 1e-9
         assert max_dev(sol.stack("u")[i], ref.stack("u")[0]) < 1e-9
 

@@ -114,8 +114,9 @@ def test_gauss_newton_optimizer_alone_does_not_converge_on_exp2():
     params.setAbsoluteErrorTol(0.0)
     params.setErrorTol(0.0)
     gn = sg.flat(gtsam.GaussNewtonOptimizer(fg, sg.initial, params).optimize())
-    g = ub.compile_spec(ub.load_spec("exp2"))
-    ours = gtsam_spec.solve_window(g, covariances=False)
+    spec = ub.load_spec("exp2")
+    g = ub.compile_spec(spec)
+    ours = gtsam_spec.solve_window(g, spec=spec, covariances=False)
     assert ours.converged
     pos = gtsam_spec._ir_positions(g, sg)
     gn_ir = np.concatenate([gn[sg.offsets[p]:sg.offsets[p + 1]] for p in pos])
@@ -143,9 +144,8 @@ def test_shipped_specs_agree_without_collisions(name):
 
 def test_swap_with_active_hinges_agrees_frozen_at_the_independent_map():
     d = _check(verify.SWAP, covariances=False)
-    g = d["gtsam"].graph
     xs = d["gtsam"].stack("x")[:, :, :2]
-    assert np.min(np.linalg.norm(xs[0] - xs[1], axis=1)) < g.spec.weights.safety_radius  # hinges active
+    assert np.min(np.linalg.norm(xs[0] - xs[1], axis=1)) < verify.SWAP.weights.safety_radius  # hinges active
 
 
 @pytest.mark.slow
@@ -183,7 +183,7 @@ def test_random_specs_agree(seed):
 def test_hard_dynamics_and_collision_pairs_and_t0():
     spec = random_spec(np.random.default_rng(9), robots=1, mode="tracking", horizon=10)
     g = ub.compile_spec(spec)
-    a, b = ub.solve(g, solver="gtsam", hard_dynamics=True), solve_gtsam_ir(g, hard_dynamics=True)
+    a, b = ub.solve(g, spec=spec, solver="gtsam", hard_dynamics=True), solve_gtsam_ir(g, hard_dynamics=True)
     assert a.solver == "gtsam-hard" and b.solver == "gtsam-ir-hard"
     np.testing.assert_allclose(a.values, b.values, atol=1e-9)
     x, u = a.stack("x")[0], a.stack("u")[0]
@@ -195,8 +195,9 @@ def test_hard_dynamics_and_collision_pairs_and_t0():
 
 
 def test_hard_dynamics_with_hinges_match_the_ir_path():
-    g = ub.compile_spec(verify.SWAP)
-    a = ub.solve(g, solver="gtsam", hard_dynamics=True, covariances=False)
+    spec = verify.SWAP
+    g = ub.compile_spec(spec)
+    a = ub.solve(g, spec=spec, solver="gtsam", hard_dynamics=True, covariances=False)
     b = solve_gtsam_ir(g, hard_dynamics=True, covariances=False)
     assert a.converged and b.converged
     np.testing.assert_allclose(a.values, b.values, atol=1e-8)
@@ -205,22 +206,24 @@ def test_hard_dynamics_with_hinges_match_the_ir_path():
 
 
 def test_lm_reaches_the_same_minimum_as_the_gauss_newton_loop():
-    g = ub.compile_spec(verify.SWAP)
-    gn = gtsam_spec.solve_window(g, covariances=False)
-    lm = gtsam_spec.solve_window(g, GTSAMSettings(method="lm", max_iters=100), covariances=False)
+    spec = verify.SWAP
+    g = ub.compile_spec(spec)
+    gn = gtsam_spec.solve_window(g, spec=spec, covariances=False)
+    lm = gtsam_spec.solve_window(g, GTSAMSettings(method="lm", max_iters=100), spec=spec, covariances=False)
     assert gn.converged and lm.final_change < 1e-7  # LM stops near it (its step bound), as on the IR
     np.testing.assert_allclose(lm.values, gn.values, atol=1e-7)
     assert np.isclose(g.energy(lm.values), g.energy(gn.values), rtol=1e-12)
 
 
 def test_api_falls_back_to_the_ir_for_graphs_without_a_window():
-    g = ub.compile_spec(verify.SWAP)
-    assert ub.solve(g, solver="gtsam", covariances=False).solver == "gtsam"
+    spec = verify.SWAP
+    g = ub.compile_spec(spec)
+    assert ub.solve(g, spec=spec, solver="gtsam", covariances=False).solver == "gtsam"
     assert ub.solve(g, solver="gtsam-ir", covariances=False).solver == "gtsam-ir"
     frozen = g.linearised(g.init)
     assert frozen.layout.window is None and ub.solve(frozen, solver="gtsam", covariances=False).solver == "gtsam-ir"
     with pytest.raises(ValueError, match="gtsam-ir"):
-        gtsam_spec.solve_window(frozen)
+        gtsam_spec.solve_window(frozen, spec=spec)
     paper = verify.paper_eq25_graph(dataclasses.replace(ub.load_spec("exp1"), horizon=5))
     assert ub.solve(paper, solver="gtsam", covariances=False).solver == "gtsam-ir"
 
@@ -230,7 +233,7 @@ def test_a_graph_changed_after_compiling_is_refused():
     g = ub.compile_spec(spec)
     g.add_variable(0, "y", 3, 4)
     with pytest.raises(SolverError, match="independent compilation"):
-        gtsam_spec.solve_window(g)
+        gtsam_spec.solve_window(g, spec=spec)
 
 
 def test_a_factor_added_after_compiling_is_refused():
@@ -238,7 +241,7 @@ def test_a_factor_added_after_compiling_is_refused():
     g = ub.compile_spec(spec)
     g.add_batch(fac.effort(spec.m), [g.id(0, "u", 0)], np.eye(spec.m), b=np.ones((1, spec.m)))
     with pytest.raises(SolverError, match="factors"):
-        gtsam_spec.solve_window(g)
+        gtsam_spec.solve_window(g, spec=spec)
 
 
 def test_solve_spec_gtsam_takes_the_window_as_keywords():
@@ -257,7 +260,7 @@ def test_the_window_is_a_copy_of_the_callers_arrays():
     starts = np.array([r.start for r in spec.robots])
     g = ub.compile_spec(spec, starts=starts)
     starts[:] = 99.0
-    np.testing.assert_allclose(gtsam_spec.solve_window(g, covariances=False).values,
+    np.testing.assert_allclose(gtsam_spec.solve_window(g, spec=spec, covariances=False).values,
                                solve_gbp(g, covariances=False, tol=1e-12).values, atol=TOL)
 
 
@@ -383,13 +386,13 @@ def _receding(spec, horizon, steps, t_first=0.0, drift=0.05):
         t0 = t_first + s * spec.dt
         starts = starts_at(t0, s)
         if s:
-            ir.retarget(g, t0=t0, starts=starts)
+            ir.retarget(g, spec, t0=t0, starts=starts)
         yield g, {"t0": t0, "starts": starts}
 
 
-def _active_hinges(sol):
+def _active_hinges(sol, spec):
     x = sol.stack("x")[:, :, :2]
-    return int(np.sum(np.linalg.norm(x[0] - x[1], axis=1) < sol.graph.spec.weights.safety_radius))
+    return int(np.sum(np.linalg.norm(x[0] - x[1], axis=1) < spec.weights.safety_radius))
 
 
 def _fresh(spec, g, window, **kw):
@@ -414,8 +417,8 @@ def test_kept_cache_equals_a_fresh_compile_on_retargeted_windows(case):
     drift = 0.05 if case == "random" else None
     for s, (g, window) in enumerate(_receding(spec, horizon, windows, t_first=t_first, drift=drift)):
         tight = {"tol": 1e-12, "max_iters": 2000}  # GN converges linearly at active hinges: to its floor
-        sol = gtsam_spec.solve_window(g, GTSAMSettings(**tight), covariances=False)
-        assert case == "random" or _active_hinges(sol) >= 1
+        sol = gtsam_spec.solve_window(g, GTSAMSettings(**tight), spec=spec, covariances=False)
+        assert case == "random" or _active_hinges(sol, spec) >= 1
         ref, iters, sg = _fresh(spec, g, window, **tight)
         assert sol.converged
         # the same system, eliminated in another order (the states last): the same answer
@@ -444,7 +447,7 @@ def test_kept_cache_equals_a_fresh_compile_on_retargeted_windows(case):
 def test_the_cache_is_gtsam_ir_and_dense_gauss_newton_on_the_swap(dense_gauss_newton):
     spec = verify.SWAP
     for g, _window in _receding(spec, 20, 3, drift=0.02):
-        sol = gtsam_spec.solve_window(g, covariances=False)
+        sol = gtsam_spec.solve_window(g, spec=spec, covariances=False)
         ir_sol = solve_gtsam_ir(g, covariances=False, initial=sol.values)  # the IR path, from our answer
         np.testing.assert_allclose(ir_sol.values, sol.values, atol=1e-8)
         x = dense_gauss_newton(g, sol.values)  # stays there: a stationary point of the IR's energy
@@ -468,14 +471,14 @@ def test_warm_start_reaches_the_cold_answer(name):
     for s in range(8):
         window = {"t0": t + s * spec.dt, "starts": starts}
         if s:
-            ir.retarget(g, **window)
+            ir.retarget(g, spec, **window)
         cold, cold_iters, _ = _fresh(spec, g, window)
         initial = None if prev is None else ir.shift_values(g, prev.values, 1)
-        warm = ub.solve(g, solver="gtsam", covariances=False, initial=initial)
+        warm = ub.solve(g, spec=spec, solver="gtsam", covariances=False, initial=initial)
         assert warm.converged
         assert abs(g.energy(warm.values) - g.energy(cold)) <= 1e-10 * max(1.0, g.energy(cold))
         np.testing.assert_allclose(warm.values, cold, atol=1e-6)  # GN's own accuracy at active hinges
-        active.append(_active_hinges(warm))
+        active.append(_active_hinges(warm, spec))
         if prev is not None and active[-1] == active[-2] == 0:
             assert warm.iterations <= cold_iters
         prev, starts = warm, warm.stack("x")[:, 1]
@@ -500,9 +503,9 @@ def test_warm_start_saves_iterations_over_a_closed_loop_approach():
         if g is None:
             g = ub.compile_spec(spec, horizon=50, **window)
         else:
-            ir.retarget(g, **window)
-        cold = gtsam_spec.solve_window(g, covariances=False)
-        warm = gtsam_spec.solve_window(g, covariances=False,
+            ir.retarget(g, spec, **window)
+        cold = gtsam_spec.solve_window(g, spec=spec, covariances=False)
+        warm = gtsam_spec.solve_window(g, spec=spec, covariances=False,
                                        initial=None if prev is None else ir.shift_values(g, prev.values, 1))
         e_cold = g.energy(cold.values)
         assert warm.converged and abs(g.energy(warm.values) - e_cold) <= 1e-10 * max(1.0, e_cold)
@@ -511,19 +514,22 @@ def test_warm_start_saves_iterations_over_a_closed_loop_approach():
 
 
 def test_initial_is_checked_and_only_for_gtsam():
-    g = ub.compile_spec(verify.SWAP)
+    spec = verify.SWAP
+    g = ub.compile_spec(spec)
     with pytest.raises(ValueError, match="initial"):
-        gtsam_spec.solve_window(g, initial=np.zeros(3))
+        gtsam_spec.solve_window(g, spec=spec, initial=np.zeros(3))
     with pytest.raises(ValueError, match="initial"):
-        ub.solve(g, solver="gtsam", initial=np.full(g.offsets[-1], np.nan))
+        ub.solve(g, spec=spec, solver="gtsam", initial=np.full(g.offsets[-1], np.nan))
     with pytest.raises(ValueError, match="GTSAM"):
         ub.solve(g, solver="gbp", initial=g.init)
-    ref = gtsam_spec.solve_window(g, covariances=False, cache=False)
-    again = ub.solve(g, solver="gtsam", covariances=False, initial=ref.values)  # at the answer: one pass + check
+    ref = gtsam_spec.solve_window(g, spec=spec, covariances=False, cache=False)
+    again = ub.solve(g, spec=spec, solver="gtsam", covariances=False,
+                     initial=ref.values)  # at the answer: one pass + check
     assert again.iterations <= 2 and np.abs(again.values - ref.values).max() < 1e-8
-    lin = ub.compile_spec(dataclasses.replace(ub.load_spec("exp1"), horizon=6))  # linear: any start
-    a = ub.solve(lin, solver="gtsam", covariances=False)
-    b = ub.solve(lin, solver="gtsam", covariances=False, initial=np.ones(lin.offsets[-1]))
+    lin_spec = dataclasses.replace(ub.load_spec("exp1"), horizon=6)
+    lin = ub.compile_spec(lin_spec)  # linear: any start
+    a = ub.solve(lin, spec=lin_spec, solver="gtsam", covariances=False)
+    b = ub.solve(lin, spec=lin_spec, solver="gtsam", covariances=False, initial=np.ones(lin.offsets[-1]))
     np.testing.assert_allclose(a.values, b.values, atol=1e-10)
 
 

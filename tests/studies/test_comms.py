@@ -114,8 +114,8 @@ def test_solve_distributed_cli(tmp_path, capsys, swap_spec):
     assert z["messages_internal"].min() > 0 and int(z["outer_steps"]) == int(z["iterations"])
     loaded = ub.load_spec(spec)
     for i, rob in enumerate(loaded.robots):  # out of range: each robot plans alone
-        alone = solve_gtsam(ub.compile_spec(dataclasses.replace(loaded, robots=(rob,), collisions=False)),
-                            covariances=False)
+        one = dataclasses.replace(loaded, robots=(rob,), collisions=False)
+        alone = solve_gtsam(ub.compile_spec(one), spec=one, covariances=False)
         np.testing.assert_allclose(z["x"][i], alone.stack("x")[0], atol=1e-8)
 
 

@@ -50,10 +50,10 @@ class PastMessage:
         if self.graph is None:  # a sensor node at x_k always: unmeasured, its prior says nothing
             self.graph = compile_spec(spec, horizon=1, objective=False, collisions=False,
                                       **dict(window, measurements={"z": zk, "mask": mask | [True, False]}))
-            retarget(self.graph, **window)
+            retarget(self.graph, spec, **window)
             self.engine = GBP(self.graph, schedule="sweep")
         else:
-            retarget(self.graph, **window)
+            retarget(self.graph, spec, **window)
             self.engine.refresh()
         sol = self.engine.solve()  # a tree: exact in one pass (x_{k+1}, a leaf, from its conditional)
         g = self.graph

@@ -71,7 +71,7 @@ class RecedingGBP:
         if self.engine is None:
             g = compile_spec(self.spec, horizon=self.settings.window, **window)
             return g, GBP(g, self.settings.gbp_settings(self.spec))
-        retarget(self.graph, **window)
+        retarget(self.graph, self.spec, **window)
         self.engine.advance(1)
         return self.graph, self.engine
 

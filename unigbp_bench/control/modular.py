@@ -53,9 +53,9 @@ class ModularStack:
         if self.planner is None or self.planner.layout.horizon != N:
             self.planner, initial = compile_spec(self.spec, horizon=N, **window), None
         else:  # the same window one step later: its numbers rewritten in place, the previous plan shifted
-            retarget(self.planner, **window)
+            retarget(self.planner, self.spec, **window)
             initial = shift_values(self.planner, self.solution.values)
-        self.solution = api.solve(self.planner, solver="gtsam", covariances=False, initial=initial)
+        self.solution = api.solve(self.planner, solver="gtsam", spec=self.spec, covariances=False, initial=initial)
         self.iterations += self.solution.iterations
         xp = self.solution.stack("x")  # (R, N+1, n)
         u = self.gains(N).first_input(self.estimate, xp)

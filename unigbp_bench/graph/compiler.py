@@ -28,10 +28,12 @@ def sensor_precision(spec: Spec) -> np.ndarray:
     return 0.5 * (W + W.T)
 
 
-def retarget(graph: Graph, *, t0: float, starts, start_cov=None, measurements=None, known_inputs=None) -> Graph:
+def retarget(graph: Graph, spec: Spec, *, t0: float, starts, start_cov=None, measurements=None,
+             known_inputs=None) -> Graph:
     """Rewrite a compiled window's numbers in place: the window of the same spec and horizon starting at
     ``t0``, from ``starts`` (with ``start_cov``), with ``measurements`` and ``known_inputs``, on the same
     variables and factors (a receding window moved forward; :meth:`GBP.advance` then re-reads it).
+    ``spec`` is the spec ``graph`` was compiled from.
 
     The start priors, the tracking factors' or reference priors' targets (:func:`window_targets`), the
     sensor priors, the clamped inputs' targets and the initial values are rewritten. ``measurements``
@@ -46,9 +48,9 @@ def retarget(graph: Graph, *, t0: float, starts, start_cov=None, measurements=No
         For a graph that :func:`compile_spec` did not build, or a measurement without a sensor node.
     """
     lay = graph.layout
-    if lay is None or lay.spec is None:
-        raise ValueError("retarget needs a window compiled by compile_spec")
-    spec, N, R, n = lay.spec, lay.horizon, lay.spec.n_robots, lay.spec.n
+    if lay is None or "x" not in lay.steps or lay.robots != spec.n_robots or lay.mode != spec.mode:
+        raise ValueError("retarget needs a window compiled by compile_spec from this spec")
+    N, R, n = lay.horizon, spec.n_robots, spec.n
     starts = np.array(starts, dtype=np.float64)
     refs = window_targets(spec, t0, starts, N)
     by = {b.name: b for b in graph.batches}
@@ -130,8 +132,8 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
     Graph
         Variables x (n,) at k = 0..N, u (m,) at k = 0..N-1 (unless ``known_inputs``), r (n,) at
         k = 0..N (planning mode), y (n,) where measured, for every robot; factor batches as listed in
-        docs/model.md, section 3. ``graph.layout`` keeps the spec, N, t0, the steps of each kind and
-        the arguments of this call (``layout.window``, a :class:`Window`).
+        docs/model.md, section 3. ``graph.layout`` keeps N, t0, the steps of each kind and the
+        arguments of this call (``layout.window``, a :class:`Window`), never the spec itself.
 
     Examples
     --------
@@ -159,8 +161,8 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
         steps["u"] = list(ks[:-1])
     if planning and objective:
         steps["r"] = list(ks)
-    g.layout = Layout(robots=R, steps={k: tuple(int(s) for s in v) for k, v in steps.items()}, spec=spec,
-                      horizon=N, t0=t0, mode=spec.mode, known_inputs=known_inputs, window=window)
+    g.layout = Layout(robots=R, steps={k: tuple(int(s) for s in v) for k, v in steps.items()}, horizon=N,
+                      t0=t0, mode=spec.mode, known_inputs=known_inputs, window=window)
 
     refs = window_targets(spec, t0, starts, N)  # (R, N+1, n)
     for i in range(R):

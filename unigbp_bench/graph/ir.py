@@ -17,7 +17,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from unigbp_bench import factors as fac
-from unigbp_bench.spec import Spec
 
 KINDS = ("x", "u", "r", "y")
 
@@ -59,8 +58,8 @@ class Window:
     """The arguments of :func:`compile_spec` that define one window, as the caller passed them.
 
     Kept on the compiled graph's layout (``graph.layout.window``) so that a second, independent
-    compiler (:mod:`unigbp_bench.solvers.gtsam_spec`) can build the same window from the spec without
-    reading the IR. Arrays are copies (None where the caller left the default).
+    compiler (:mod:`unigbp_bench.solvers.gtsam_spec`), given the spec, can build the same window
+    without reading the IR. Arrays are copies (None where the caller left the default).
     """
 
     t0: float = 0.0
@@ -99,8 +98,6 @@ class Layout:
     robots : int
     steps : dict of str -> tuple of int
         For each kind laid out at regular steps (``"x"``, ``"u"``, ``"r"``), the steps it has.
-    spec : Spec or None
-        The spec the graph was compiled from (None for a hand-built graph).
     horizon : int
         N, the window length in steps.
     t0 : float
@@ -111,13 +108,15 @@ class Layout:
         The clamped inputs (robots, N, m) when the graph has no u variables.
     window : Window or None
         The arguments :func:`compile_spec` was called with (None for a hand-built graph and for a
-        graph a study changed, e.g. :meth:`Graph.linearised`): what an independent compiler needs to
-        build the same window from ``spec``.
+        graph a study changed, e.g. :meth:`Graph.linearised`): what an independent compiler needs,
+        with the spec the caller holds, to build the same window.
+
+    The layout never points back at the spec: the backends see the graph alone, and a caller that
+    needs the spec (the independent GTSAM compiler, :func:`retarget`) passes it.
     """
 
     robots: int
     steps: dict
-    spec: Spec | None = None
     horizon: int = 0
     t0: float = 0.0
     mode: str = ""
@@ -150,7 +149,7 @@ class Graph:
     init : ndarray, shape (total_dim,)
         Initial values (the linearisation point of nonlinear factors at iteration 0).
     layout : Layout or None
-        What the variables are (robots, steps per kind, the spec); read off the variables when None.
+        What the variables are (robots, steps per kind, the window); read off the variables when None.
     """
 
     robot: list = field(default_factory=list)
@@ -164,11 +163,6 @@ class Graph:
     _offsets: np.ndarray | None = field(default=None, repr=False)
     _init: np.ndarray | None = field(default=None, repr=False)
     _arrays: tuple | None = field(default=None, repr=False)
-
-    @property
-    def spec(self) -> Spec | None:
-        """The spec the graph was compiled from, if any."""
-        return self.layout.spec if self.layout is not None else None
 
     def get_layout(self) -> Layout:
         """The graph's layout (computed from the variables for a hand-built graph)."""

@@ -8,6 +8,7 @@ import numpy as np
 
 from unigbp_bench import factors as fac
 from unigbp_bench.graph.ir import Graph
+from unigbp_bench.spec import Spec
 
 
 class Covariances:
@@ -82,6 +83,9 @@ class Solution:
     comms : dict or None
         Distributed GBP (``api.solve(..., distributed=True)``): the message and byte counters per robot
         (:meth:`~unigbp_bench.solvers.distributed.DistributedGBP.report`); None for a central solve.
+    spec : Spec or None
+        The spec of the problem when :func:`unigbp_bench.api.solve` was given one (a spec, a spec file,
+        or ``spec=`` beside a graph), for summaries and figures; None otherwise. No backend reads it.
     """
 
     graph: Graph
@@ -96,6 +100,7 @@ class Solution:
     residual: float = float("nan")
     phases: dict = field(default_factory=dict)
     comms: dict | None = None
+    spec: Spec | None = None
 
     def value(self, robot: int, kind: str, step: int) -> np.ndarray:
         """The mean of variable (robot, kind, step), shape (dim,); ``kind`` is "x", "u", "r" or "y"."""

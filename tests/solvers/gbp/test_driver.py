@@ -28,7 +28,7 @@ def test_random_linear_specs_match_gtsam(robots, mode, seed, schedule):
                        full_weights=bool(seed))
     g = ub.compile_spec(spec)
     assert g.is_tree()
-    ref = solve_gtsam(g)
+    ref = solve_gtsam(g, spec=spec)
     sol = solve_gbp(g, schedule=schedule, tol=1e-12, max_iters=500)
     assert sol.converged
     assert max_dev(sol.values, ref.values) < 1e-8
@@ -38,8 +38,9 @@ def test_random_linear_specs_match_gtsam(robots, mode, seed, schedule):
     assert max_dev(np.linalg.solve(H, rhs), ref.values) < 1e-8
 
 def test_exp1_gbp_matches_gtsam_means_and_covariances():
-    g = ub.compile_spec(ub.load_spec("exp1"))
-    ref = solve_gtsam(g)
+    spec = ub.load_spec("exp1")
+    g = ub.compile_spec(spec)
+    ref = solve_gtsam(g, spec=spec)
     for schedule in ("sweep", "flood"):
         sol = solve_gbp(g, schedule=schedule)
         assert sol.converged
@@ -49,8 +50,9 @@ def test_exp1_gbp_matches_gtsam_means_and_covariances():
 @pytest.mark.parametrize("name", ["exp2", "exp3"])
 def test_linear_part_of_collision_specs_matches_gtsam(name):
     """The shipped planning specs without their hinges are trees: exact means and covariances."""
-    g = ub.compile_spec(ub.load_spec(name), collisions=False)
-    ref = solve_gtsam(g)
+    spec = ub.load_spec(name)
+    g = ub.compile_spec(spec, collisions=False)
+    ref = solve_gtsam(g, spec=spec)
     sol = solve_gbp(g, schedule="sweep")
     assert max_dev(sol.values, ref.values) < 1e-8
     assert cov_dev(sol, ref) < 1e-8
@@ -60,14 +62,14 @@ def test_linear_part_of_collision_specs_matches_gtsam(name):
 def test_collision_specs_reach_the_gtsam_solution(name):
     spec = ub.load_spec(name)
     g = ub.compile_spec(spec)
-    ref = solve_gtsam(g, covariances=False)
+    ref = solve_gtsam(g, spec=spec, covariances=False)
     sol = ub.solve(g, solver="gbp", covariances=False)
     assert ref.converged and sol.converged
     xr, xg = ref.stack("x"), sol.stack("x")
     assert max_dev(xg[..., :2], xr[..., :2]) < 1e-5
     assert max_dev(xg, xr) < 1e-5
     # the hinge works: the unconstrained plan collides, the solved one keeps 2 x robot radius
-    free = solve_gtsam(ub.compile_spec(spec, collisions=False), covariances=False)
+    free = solve_gtsam(ub.compile_spec(spec, collisions=False), spec=spec, covariances=False)
     assert free.min_distance() < 2 * spec.weights.robot_radius
     assert sol.min_distance() > 2 * spec.weights.robot_radius
     assert abs(sol.min_distance() - ref.min_distance()) < 1e-5
@@ -117,7 +119,7 @@ def test_divergence_is_detected_and_explained():
 def test_damping_keeps_the_fixed_point():
     spec = random_spec(np.random.default_rng(11), robots=2, mode="planning", horizon=10)
     g = ub.compile_spec(spec)
-    ref = solve_gtsam(g)
+    ref = solve_gtsam(g, spec=spec)
     sol = solve_gbp(g, schedule="flood", damping=0.6, tol=1e-12, max_iters=3000)
     assert sol.converged and sol.iterations > 20
     assert max_dev(sol.values, ref.values) < 1e-8
@@ -125,8 +127,9 @@ def test_damping_keeps_the_fixed_point():
 @pytest.mark.parametrize("name", ["exp2", "exp3"])
 @pytest.mark.parametrize("schedule", ["cluster", "robots"])
 def test_chain_schedules_reach_the_gtsam_solution_on_collision_specs(name, schedule):
-    g = ub.compile_spec(ub.load_spec(name))
-    ref = solve_gtsam(g, covariances=False)
+    spec = ub.load_spec(name)
+    g = ub.compile_spec(spec)
+    ref = solve_gtsam(g, spec=spec, covariances=False)
     sol = solve_gbp(g, schedule=schedule, covariances=False)
     assert sol.converged and sol.residual < 1e-8
     assert max_dev(sol.stack("x")[..., :2], ref.stack("x")[..., :2]) < 1e-5
@@ -139,7 +142,7 @@ def test_hinges_inactive_at_the_answer_cost_one_exact_pass():
     at the answer; the cluster pass solves that linear model exactly, and the driver says so after it."""
     spec = ub.load_spec("exp3", overrides=["time.horizon=20"])
     g = ub.compile_spec(spec)
-    free = solve_gtsam(ub.compile_spec(spec, collisions=False), covariances=False)
+    free = solve_gtsam(ub.compile_spec(spec, collisions=False), spec=spec, covariances=False)
     sol = solve_gbp(g, schedule="cluster", covariances=False)
     assert sol.converged and sol.iterations == 1 and sol.residual < 1e-8
     assert max_dev(sol.values, free.values) < 1e-9
@@ -196,7 +199,7 @@ def test_stiff_exp1_spec_file_solves_with_both_solvers(tmp_path):
     spec = ub.load_spec(path)
     assert spec.weights.sigma_dynamics == 1e-6
     g = ub.compile_spec(spec)
-    gbp, gt = ub.solve(g, solver="gbp", covariances=False), ub.solve(g, solver="gtsam", covariances=False)
+    gbp, gt = ub.solve(g, solver="gbp", covariances=False), ub.solve(g, solver="gtsam", spec=spec, covariances=False)
     assert gbp.converged and gt.converged
     u_gbp, u_gt = gbp.stack("u"), gt.stack("u")
     assert max_dev(u_gbp, u_gt) < 1e-6 * np.max(np.abs(u_gt))
@@ -211,8 +214,9 @@ class _StaleDynamics(FloodSchedule):
             super().update(eb, settings)
 
 def test_a_wrong_fixed_point_is_reported_unconverged_with_its_residual():
-    g = ub.compile_spec(random_spec(np.random.default_rng(5), robots=1, mode="tracking", horizon=8))
-    ref = solve_gtsam(g, covariances=False)
+    spec = random_spec(np.random.default_rng(5), robots=1, mode="tracking", horizon=8)
+    g = ub.compile_spec(spec)
+    ref = solve_gtsam(g, spec=spec, covariances=False)
     broken = GBP(g)
     broken.schedules["flood"] = _StaleDynamics(broken.reduced, broken.state)
     sol = broken.solve(schedule="flood", tol=1e-12, max_iters=200, covariances=False)
@@ -229,7 +233,7 @@ def test_full_relinearisation_steps_every_few_iterations_converge(schedule, reli
     verdict it reaches GTSAM's answer, the robots kept apart."""
     spec = ub.load_spec("exp3")
     g = ub.compile_spec(spec)
-    ref = solve_gtsam(g, covariances=False)
+    ref = solve_gtsam(g, spec=spec, covariances=False)
     sol = solve_gbp(g, schedule=schedule, relin_step=1.0, relinearise_every=relinearise_every, covariances=False)
     assert sol.converged and sol.residual < 1e-8
     assert max_dev(sol.stack("x")[..., :2], ref.stack("x")[..., :2]) < 1e-5

@@ -144,7 +144,7 @@ def test_flooding_is_exact_after_diameter_iterations_on_a_chain(mode, extra):
     N = 25
     spec = random_spec(np.random.default_rng(7), robots=1, mode=mode, horizon=N)
     g = ub.compile_spec(spec)
-    ref = solve_gtsam(g)
+    ref = solve_gtsam(g, spec=spec)
     errors = []
     sol = solve_gbp(g, schedule="flood", max_iters=N + extra, tol=1e-300,
                     callback=lambda it, mu: errors.append(max_dev(mu, ref.values)))
@@ -158,7 +158,7 @@ def test_flooding_is_exact_after_diameter_iterations_on_a_chain(mode, extra):
 def test_sweep_is_exact_after_one_forward_backward_pass(mode):
     spec = random_spec(np.random.default_rng(3), robots=3, mode=mode, horizon=40)
     g = ub.compile_spec(spec)
-    ref = solve_gtsam(g)
+    ref = solve_gtsam(g, spec=spec)
     sol = solve_gbp(g, schedule="sweep", max_iters=1, tol=1e-300)
     assert sol.iterations == 1
     assert max_dev(sol.values, ref.values) < 1e-9
@@ -169,7 +169,7 @@ def test_sweep_is_exact_after_one_forward_backward_pass(mode):
 def test_one_exact_pass_on_trees(schedule):
     spec = random_spec(np.random.default_rng(9), robots=3, mode="planning", horizon=30)
     g = ub.compile_spec(spec, collisions=False)
-    ref = solve_gtsam(g)
+    ref = solve_gtsam(g, spec=spec)
     sol = solve_gbp(g, schedule=schedule)
     assert sol.iterations == 1 and sol.converged
     assert max_dev(sol.values, ref.values) < 1e-9
@@ -181,7 +181,7 @@ def test_cluster_covariances_are_exact_on_a_loopy_graph():
     (the per-robot schedule, loopy BP, gets exact means but not exact variances on the same graph)."""
     spec = ub.load_spec("exp3")
     g0 = ub.compile_spec(spec)
-    g = g0.linearised(solve_gtsam(g0, covariances=False).values)  # the hinge frozen: linear and loopy
+    g = g0.linearised(solve_gtsam(g0, spec=spec, covariances=False).values)  # the hinge frozen: linear and loopy
     assert not g.is_tree()
     ref = solve_gtsam(g)
     cl = solve_gbp(g, schedule="cluster")

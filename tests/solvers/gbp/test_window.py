@@ -41,5 +41,5 @@ def test_advance_in_place_equals_a_new_warm_started_engine(schedule):
     a, b = moved.solve(covariances=False), fresh.solve(covariances=False)
     assert a.converged and b.converged and a.iterations == b.iterations
     np.testing.assert_allclose(a.values, b.values, atol=1e-12)
-    ref = solve_gtsam(g2, covariances=False)
+    ref = solve_gtsam(g2, spec=ub.load_spec("exp3"), covariances=False)
     np.testing.assert_allclose(a.values, ref.values, atol=1e-6)

@@ -33,6 +33,35 @@ ZOOM_M = 0.10  # m: the distance figure's zoom shows r* - ZOOM_M .. r* + ZOOM_M 
 SHOWN_SEED = 0  # the seed whose runs a study's figures draw (the tables give the mean over every seed)
 
 
+def arrays_digest(arrays: dict) -> str:
+    """A content hash of named arrays (names, shapes, dtypes and bytes), for :func:`figures_up_to_date`."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for k in sorted(arrays):
+        a = np.ascontiguousarray(arrays[k])
+        h.update(f"{k}:{a.dtype.str}:{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def figures_up_to_date(paths, key_file: Path, key: str) -> bool:
+    """Whether every figure in ``paths`` exists and was drawn from inputs with this ``key`` (a
+    :func:`unigbp_bench.cache.cache_key`, which also hashes the package source): then a rerun need not
+    draw them again."""
+    try:
+        return all(Path(p).is_file() for p in paths) and Path(key_file).read_text().strip() == key
+    except OSError:
+        return False
+
+
+def record_figures(key_file: Path, key: str) -> None:
+    """Remember the key the figures were drawn from (see :func:`figures_up_to_date`)."""
+    from unigbp_bench.io import atomic_write_text
+
+    atomic_write_text(Path(key_file), key + "\n")
+
+
 def _plt():
     import matplotlib
 
@@ -253,13 +282,31 @@ def _distance_figure(plt, spec, arrays, controllers, col, lw, pos):
 
 def study_figures(spec, arrays: dict, folder: Path, controllers) -> list[Path]:
     """Write the study's figures into ``folder``; return their paths."""
+    from unigbp_bench.cache import cache_key
+
+    folder = Path(folder)
+    key = cache_key("study-figures", {"spec": spec.fingerprint(), "controllers": list(controllers),
+                                      "arrays": arrays_digest(arrays)})
+    stems = figure_stems(spec, arrays, controllers)
+    paths = [folder / f"{stem}.png" for stem in stems]
+    key_file = folder / ".cache" / "figures.key"
+    if figures_up_to_date(paths, key_file, key):
+        return paths
     out = []
     with figure_style() as plt:
         figs = build_figures(spec, arrays, list(controllers))
     for stem, fig in figs.items():
-        out.append(atomic_savefig(fig, Path(folder) / f"{stem}.png", dpi=DPI, bbox_inches="tight"))
+        out.append(atomic_savefig(fig, folder / f"{stem}.png", dpi=DPI, bbox_inches="tight"))
         plt.close(fig)
+    record_figures(key_file, key)
     return out
+
+
+def figure_stems(spec, arrays: dict, controllers) -> list[str]:
+    """The file stems :func:`build_figures` draws for these inputs, in its order."""
+    R, n = arrays["ref"].shape[0], arrays["ref"].shape[2]
+    return ["trajectories", "inputs", "error"] + (["distance"] if R > 1 else []) + \
+        (["closest_approach"] if R > 1 and n >= 2 and "gbp" in controllers else [])
 
 
 def closest_approach(x: np.ndarray) -> tuple[int, float]:

@@ -49,6 +49,7 @@ def test_figures_are_consistent_and_warning_free(name):
         for fig in figs.values():
             fig.canvas.draw()
     assert set(figs) == {"trajectories", "inputs", "error", "distance", "closest_approach"}
+    assert list(figs) == figures.figure_stems(spec, arrays, CONTROLLERS)
     seen = {}
     for stem, fig in figs.items():
         assert has_legend(fig), stem
@@ -93,6 +94,23 @@ def test_figures_are_consistent_and_warning_free(name):
     assert widths == sorted(widths, reverse=True) and len(set(widths)) == len(widths)
     for fig in figs.values():
         matplotlib.pyplot.close(fig)
+
+
+def test_a_rerun_with_the_same_arrays_draws_nothing(tmp_path, monkeypatch):
+    spec = load_spec("exp3")
+    arrays = fake_arrays(spec, K=30)
+    first = figures.study_figures(spec, arrays, tmp_path, CONTROLLERS[:2])
+    stamp = {p: p.stat().st_mtime_ns for p in first}
+
+    def no_drawing(*args, **kwargs):
+        raise AssertionError("drew again")
+
+    monkeypatch.setattr(figures, "build_figures", no_drawing)
+    assert figures.study_figures(spec, arrays, tmp_path, CONTROLLERS[:2]) == first
+    assert {p: p.stat().st_mtime_ns for p in first} == stamp
+    arrays["gbp_x_true"] = arrays["gbp_x_true"] + 1e-9  # another run: drawn again
+    with pytest.raises(AssertionError, match="drew again"):
+        figures.study_figures(spec, arrays, tmp_path, CONTROLLERS[:2])
 
 
 def test_map_limits_pad_a_thin_scene_about_its_centre():

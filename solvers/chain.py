@@ -28,7 +28,7 @@ not in square-root form). This is the square-root information smoother, written 
 
 The kernel is batched over chains (C, T + 1, n); the loop over chains and steps is compiled: it is
 the engine's hot path, and as NumPy it would be a few dozen small calls per step (the timings are in
-the README, "The GBP engine").
+docs/results.md, "Speed").
 """
 
 from __future__ import annotations

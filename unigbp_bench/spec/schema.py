@@ -1,6 +1,6 @@
 """The TOML schema: a parsed document -> a validated :class:`~unigbp_bench.spec.model.Spec`, one parser per section.
 
-The keys are the user interface described in docs/model.md#8-the-spec-file and the README. Every key is
+The keys are the user interface described in docs/model.md#8-the-spec-file and docs/guide.md. Every key is
 checked; an unknown key, a wrong type or shape, a non-finite number, a non-positive step, sigma or
 radius, a weight that is not symmetric positive definite, a horizon below 1, or a robot without
 what its mode needs, is refused with a :class:`~unigbp_bench.spec.errors.SpecError` whose message is

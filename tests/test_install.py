@@ -74,3 +74,13 @@ def test_main_job_writes_the_report(tmp_path):
     assert cli.main(["report", "--out", str(tmp_path)]) == 0
     assert time.perf_counter() - t0 < 15
     assert list(csv.DictReader((tmp_path / "solve.csv").open())) == rows
+
+
+def test_provenance_names_the_commit_of_the_checkout_it_was_built_from():
+    """Editable or not (CI installs a wheel built from its clone), the tables name the commit."""
+    from unigbp_bench import tables
+
+    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True)
+    if head.returncode != 0:
+        pytest.skip("the tests do not run from a git checkout")
+    assert tables.provenance()["git commit"].startswith(head.stdout.strip())

@@ -151,7 +151,8 @@ def latex(rows: list[dict], digits: int = 4, thresholds: dict | None = None, pro
 
 
 def provenance() -> dict:
-    """Where a table comes from: package version, git commit (when run from a checkout), the versions
+    """Where a table comes from: package version, git commit (of the checkout it runs from, else the one
+    it was installed from), the versions
     of numpy, scipy, gtsam, control and filterpy, Python, the machine and the date (UTC)."""
     import datetime
     import os
@@ -173,6 +174,10 @@ def provenance() -> dict:
             out["git commit"] = commit.stdout.strip() + (" (with local changes)" if dirty.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError):
         pass
+    if "git commit" not in out:  # an installed copy: the commit it was built from (setup.py writes it)
+        built = Path(__file__).resolve().parent / "BUILD_COMMIT"
+        if built.is_file():
+            out["git commit"] = built.read_text().strip() + ", at install"
     for pkg in ("numpy", "scipy", "gtsam", "control", "filterpy"):
         try:
             out[pkg] = metadata.version(pkg)

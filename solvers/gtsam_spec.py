@@ -119,6 +119,30 @@ def plan_seed(spec: Spec, robot: int, t0: float, start: np.ndarray, horizon: int
     return out
 
 
+def hinge_radius(spec: Spec) -> float:
+    """d_s (m) of docs/model.md section 3: r* (``weights.safety_radius``), or 2.2 robot radii when
+    ``planner.hinge_distance = "robot_radius"``."""
+    w = spec.weights
+    return float(w.safety_radius if spec.planner.hinge_distance == "safety_radius" else 2.2 * w.robot_radius)
+
+
+def horizon_goal(spec: Spec, starts: np.ndarray, horizon: int) -> np.ndarray:
+    """h of docs/model.md section 3, (R, 4): each robot's position after moving from its start straight to
+    its goal (``goal``, else the end of its line reference) at ``planner.max_speed`` for the window's
+    horizon * dt seconds, stopping there; its velocity along the same direction at min(max_speed, the
+    remaining distance / 1 s)."""
+    out = np.zeros((len(spec.robots), 4))
+    vmax = spec.planner.max_speed
+    for i, rob in enumerate(spec.robots):
+        goal = np.asarray(rob.goal if rob.goal is not None else rob.reference.end, dtype=np.float64)
+        p0 = np.asarray(starts[i][:2], dtype=np.float64)
+        dist = float(np.hypot(*(goal - p0)))
+        e = (goal - p0) / dist if dist > 0 else np.zeros(2)
+        out[i, :2] = p0 + min(dist, vmax * horizon * spec.dt) * e
+        out[i, 2:] = min(vmax, float(np.hypot(*(goal - out[i, :2])))) * e
+    return out
+
+
 def hinge(p_i: np.ndarray, p_j: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     """The collision hinge of docs/model.md (paper eq. 24) for P pairs at once.
 
@@ -289,6 +313,9 @@ class _Frame:
     dims: dict
     zero: gtsam.Values
     fixed_precision: float = 0.0  # the largest precision entry of the factors that do not move
+    steps: list = field(default_factory=list)  # the steps of X[i][c], c = 0..M
+    column: dict = field(default_factory=dict)  # step -> c
+    cv: bool = False  # constant-velocity dynamics (no inputs)
 
 
 def _frame(spec: Spec, N: int, *, has_u: bool, objective: bool, mask, hard_dynamics: bool) -> _Frame:
@@ -302,11 +329,20 @@ def _frame(spec: Spec, N: int, *, has_u: bool, objective: bool, mask, hard_dynam
         dims[k] = dim
         return k
 
-    X = [[var(i, "x", k, n, i * (N + 1) + k) for k in range(N + 1)] for i in range(R)]
+    plan = spec.planner
+    steps = [int(k) for k in plan.variable_steps(N)]  # the state variables' steps (time.gaps)
+    cv = plan.dynamics == "constant_velocity"
+    if cv and not has_u:
+        raise ValueError("constant-velocity dynamics have no inputs to clamp (known_inputs)")
+    has_u = has_u and not cv
+    X = [[var(i, "x", k, n, i * (N + 1) + k) for k in steps] for i in range(R)]
     U = [[var(i, "u", k, m, i * N + k) for k in range(N)] for i in range(R)] if has_u else None
-    Rk = [[var(i, "r", k, n, i * (N + 1) + k) for k in range(N + 1)] for i in range(R)] if planning and objective \
-        else None
+    Rk = [[var(i, "r", k, n, i * (N + 1) + k) for k in steps] for i in range(R)] \
+        if planning and objective and not plan.horizon_prior else None
     m_y = np.asarray(spec.sensor).shape[0]
+    column = {k: c for c, k in enumerate(steps)}
+    if mask is not None and any(int(k) not in column for i in range(R) for k in np.flatnonzero(mask[i])):
+        raise ValueError("a measurement at a step without a state variable (time.gaps)")
     Y = {} if mask is None else {(i, int(k)): var(i, "y", int(k), m_y, i * (N + 1) + int(k))
                                  for i in range(R) for k in np.flatnonzero(mask[i])}
     zero = gtsam.Values()
@@ -314,7 +350,8 @@ def _frame(spec: Spec, N: int, *, has_u: bool, objective: bool, mask, hard_dynam
         zero.insert(k, np.zeros(d))
     A_d = np.eye(n) + spec.dt * np.asarray(spec.A, dtype=np.float64)  # forward Euler, docs/model.md section 1
     B_d = spec.dt * np.asarray(spec.B, dtype=np.float64)
-    return _Frame(spec, N, n, m, planning, has_u, objective, hard_dynamics, A_d, B_d, X, U, Rk, Y, keys, dims, zero)
+    return _Frame(spec, N, n, m, planning, has_u, objective, hard_dynamics, A_d, B_d, X, U, Rk, Y, keys, dims, zero,
+                  steps=steps, column=column, cv=cv)
 
 
 def _dynamics_model(f: _Frame):
@@ -337,6 +374,21 @@ def _fixed_factors(f: _Frame, fg: gtsam.NonlinearFactorGraph, hard: list) -> lis
     if not f.hard_dynamics:
         precisions.append(w.sigma_dynamics ** -2)
     negA, negB = np.ascontiguousarray(-f.A_d), np.ascontiguousarray(-f.B_d)
+    if f.cv:  # white-noise acceleration between consecutive state variables, dt their gap
+        sigma, q = f.spec.planner.sigma_acceleration, n // 2
+        for c in range(len(f.steps) - 1):
+            dt = (f.steps[c + 1] - f.steps[c]) * f.spec.dt
+            trans = np.eye(n)
+            trans[:q, q:] = dt * np.eye(q)
+            cov = sigma ** 2 * np.kron(np.array([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]]), np.eye(q))
+            # a JacobianFactor takes a diagonal noise model: whiten by GTSAM's square-root information R
+            # of the covariance model (R^T R = cov^-1), then unit noise
+            Rw = np.asarray(gtsam.noiseModel.Gaussian.Covariance(cov).R(), dtype=np.float64)
+            precisions.append(float(np.max(np.linalg.solve(cov, np.eye(n)))))
+            unit = gtsam.noiseModel.Unit.Create(n)
+            for i in range(R):
+                linear(f.X[i][c], np.ascontiguousarray(-Rw @ trans), f.X[i][c + 1], np.ascontiguousarray(Rw),
+                       np.zeros(n), unit)
     if f.has_u:
         for i in range(R):
             for k in range(N):
@@ -352,10 +404,10 @@ def _fixed_factors(f: _Frame, fg: gtsam.NonlinearFactorGraph, hard: list) -> lis
             for i in range(R):
                 for k in range(N):
                     fg.add(gtsam.PriorFactorVector(f.U[i][k], np.zeros(m), effort))
-        if f.planning:
+        if f.Rk is not None:
             for i in range(R):
-                for k in range(N + 1):
-                    fg.add(gtsam.BetweenFactorVector(f.Rk[i][k], f.X[i][k], np.zeros(n), track[k == N]))
+                for c, k in enumerate(f.steps):
+                    fg.add(gtsam.BetweenFactorVector(f.Rk[i][c], f.X[i][c], np.zeros(n), track[k == N]))
     if f.Y:
         C = np.ascontiguousarray(f.spec.sensor, dtype=np.float64)
         m_y = C.shape[0]
@@ -364,7 +416,7 @@ def _fixed_factors(f: _Frame, fg: gtsam.NonlinearFactorGraph, hard: list) -> lis
         precisions += [float(np.max(np.linalg.solve(cov, np.eye(m_y)))), w.sigma_measurement ** -2]
         negC, eye_y = np.ascontiguousarray(-C), np.eye(m_y)
         for (i, k), y in f.Y.items():
-            linear(y, eye_y, f.X[i][k], negC, np.zeros(m_y), meas)
+            linear(y, eye_y, f.X[i][f.column[k]], negC, np.zeros(m_y), meas)
     return precisions
 
 
@@ -375,9 +427,13 @@ def _window_factors(f: _Frame, fg: gtsam.NonlinearFactorGraph, hard: list, *, t0
     their precisions and the targets (R, N+1, n) (the initial values of x and r)."""
     spec, w, R, N, n = f.spec, f.spec.weights, len(f.X), f.N, f.n
     precisions = []
-    refs = np.array([plan_seed(spec, i, t0, starts[i], N) if f.planning else
-                     np.asarray(spec.robots[i].reference(t0 + spec.dt * np.arange(N + 1)), dtype=np.float64)
-                     for i in range(R)])
+    if spec.planner.horizon_prior:
+        h = horizon_goal(spec, starts, N)
+        refs = starts[:, None] + (h - starts)[:, None] * (np.asarray(f.steps) / N)[None, :, None]
+    else:
+        refs = np.array([plan_seed(spec, i, t0, starts[i], N) if f.planning else
+                         np.asarray(spec.robots[i].reference(t0 + spec.dt * np.arange(N + 1)), dtype=np.float64)
+                         for i in range(R)])[:, f.steps]
     # start prior
     if start_cov is None:
         model = gtsam.noiseModel.Isotropic.Sigma(n, w.sigma_start)
@@ -388,7 +444,7 @@ def _window_factors(f: _Frame, fg: gtsam.NonlinearFactorGraph, hard: list, *, t0
             model = gtsam.noiseModel.Gaussian.Covariance(np.ascontiguousarray(0.5 * (cov + cov.T)))
             precisions.append(float(np.max(np.linalg.solve(cov, np.eye(n)))))
         fg.add(gtsam.PriorFactorVector(f.X[i][0], starts[i], model))
-    if not f.has_u:  # dynamics_known_input: x_{k+1} = A_d x_k + B_d u_k, u_k given
+    if not f.has_u and not f.cv:  # dynamics_known_input: x_{k+1} = A_d x_k + B_d u_k, u_k given
         dyn, negA, eye_n = _dynamics_model(f), np.ascontiguousarray(-f.A_d), np.eye(n)
         known = np.asarray(known_inputs, dtype=np.float64).reshape(R, N, f.m)
         for i in range(R):
@@ -397,19 +453,24 @@ def _window_factors(f: _Frame, fg: gtsam.NonlinearFactorGraph, hard: list, *, t0
                     hard.append(fg.size())
                 fg.add(gtsam.LinearContainerFactor(gtsam.JacobianFactor(
                     f.X[i][k], negA, f.X[i][k + 1], eye_n, f.B_d @ known[i, k], dyn), f.zero))
-    if f.objective:
+    if f.objective and spec.planner.horizon_prior:
+        model = gtsam.noiseModel.Isotropic.Sigma(n, spec.planner.sigma_horizon)
+        precisions.append(spec.planner.sigma_horizon ** -2)
+        for i in range(R):
+            fg.add(gtsam.PriorFactorVector(f.X[i][-1], h[i], model))
+    elif f.objective:
         if f.planning:
             mid = gtsam.noiseModel.Isotropic.Sigma(n, w.sigma_reference)
             ends = gtsam.noiseModel.Isotropic.Sigma(n, w.sigma_reference_ends)
             precisions += [w.sigma_reference ** -2, w.sigma_reference_ends ** -2]
             for i in range(R):
-                for k in range(N + 1):
-                    fg.add(gtsam.PriorFactorVector(f.Rk[i][k], refs[i, k], ends if k in (0, N) else mid))
+                for c, k in enumerate(f.steps):
+                    fg.add(gtsam.PriorFactorVector(f.Rk[i][c], refs[i, c], ends if k in (0, N) else mid))
         else:
             track = [_information(W) for W in (w.Q, w.S)]
             for i in range(R):
-                for k in range(N + 1):
-                    fg.add(gtsam.PriorFactorVector(f.X[i][k], refs[i, k], track[k == N]))
+                for c, k in enumerate(f.steps):
+                    fg.add(gtsam.PriorFactorVector(f.X[i][c], refs[i, c], track[k == N]))
     if f.Y:
         z = np.asarray(measurements["z"], dtype=np.float64)
         sensor = gtsam.noiseModel.Gaussian.Covariance(
@@ -428,16 +489,18 @@ def _window_args(spec: Spec, N: int, starts, measurements):
 
 
 def _hinge_pairs(f: _Frame, collide: bool, collision_pairs) -> np.ndarray:
-    R, N = len(f.X), f.N
+    R = len(f.X)
     if not (collide and R > 1):
         return np.zeros((0, 2), dtype=np.uint64)
     if collision_pairs is None:
-        pairs = np.array([(i, j, k) for i in range(R) for j in range(i + 1, R) for k in range(1, N + 1)],
+        pairs = np.array([(i, j, k) for i in range(R) for j in range(i + 1, R) for k in f.steps[1:]],
                          dtype=np.int64).reshape(-1, 3)
-    else:
-        pairs = np.asarray(collision_pairs, dtype=np.int64).reshape(-1, 3)
+    else:  # a pair at a step without a state variable (time.gaps) is left out
+        pairs = np.array([p for p in np.asarray(collision_pairs, dtype=np.int64).reshape(-1, 3)
+                          if int(p[2]) in f.column], dtype=np.int64).reshape(-1, 3)
     Xa = np.array(f.X, dtype=np.uint64)
-    return np.stack([Xa[pairs[:, 0], pairs[:, 2]], Xa[pairs[:, 1], pairs[:, 2]]], axis=1)
+    c = np.array([f.column[int(k)] for k in pairs[:, 2]], dtype=np.int64)
+    return np.stack([Xa[pairs[:, 0], c], Xa[pairs[:, 1], c]], axis=1)
 
 
 def _initial_flat(f: _Frame, order: np.ndarray, offsets: np.ndarray, refs: np.ndarray, measurements) -> np.ndarray:
@@ -481,7 +544,7 @@ def compile_window(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | N
     order = np.array(sorted(f.dims), dtype=np.uint64)
     dims = np.array([f.dims[int(k)] for k in order], dtype=np.int64)
     sg = SpecFactorGraph(graph=fg, hard=hard, initial=None, keys=f.keys, order=order, dims=dims,
-                         hinge_keys=hinge_keys, radius=float(spec.weights.safety_radius),
+                         hinge_keys=hinge_keys, radius=hinge_radius(spec),
                          sigma_collision=float(spec.weights.sigma_collision), n=f.n,
                          max_precision=max(precisions + more, default=0.0), window_factors=fg.size() - n_fixed)
     sg.initial = sg.values(_initial_flat(f, _init_index(f, order, sg.offsets), refs, measurements))

@@ -23,7 +23,18 @@ Batch conventions: ``xs[j]`` is (F, d_j), the values of slot j for the F factors
 | plan_tracking       | x_k, r_k           | x_k - r_k                      | Q (k < N), S (k = N)   |
 | sensor_prior        | y_k                | y_k - z_k                      | measurement_cov^-1     |
 | measurement         | y_k, x_k           | y_k - C x_k                    | sigma_measurement^-2 I |
-| collision           | x_i,k, x_j,k       | max(0, 1 - |p_i - p_j| / r*)   | sigma_collision^-2     |
+| collision           | x_i,k, x_j,k       | max(0, 1 - |p_i - p_j| / d_s)  | sigma_collision^-2     |
+| constant_velocity   | x_s, x_s'          | x_s' - F(dt) x_s               | Q(dt)^-1, see below    |
+| horizon_prior       | x_N                | x_N - h                        | sigma_horizon^-2 I     |
+
+d_s is r* (``weights.safety_radius``) in the paper's formulation and 2.2 r (``weights.robot_radius``) in
+gbpplanner's (``planner.hinge_distance``). The last two rows are gbpplanner's formulation
+(``model.formulation = "gbpplanner"``): state variables at steps s with gaps dt = (s' - s) * time.dt, no
+inputs, white-noise-acceleration dynamics F(dt) = [[I, dt I], [0, I]] with the precision
+Q(dt)^-1 = sigma_d^-2 [[12/dt^3 I, -6/dt^2 I], [-6/dt^2 I, 4/dt I]] (Q(dt) = sigma_d^2 [[dt^3/3 I, dt^2/2 I],
+[dt^2/2 I, dt I]] is the covariance that acceleration noise of density sigma_d^2 accumulates over dt), and
+the horizon prior h: where the robot would be at the end of the window going straight to its goal at
+``planner.max_speed`` (docs/model.md#3-factors).
 """
 
 from __future__ import annotations
@@ -186,10 +197,65 @@ def measurement(n: int, C: np.ndarray | None = None) -> LinearTemplate:
 
 
 @dataclass(frozen=True, eq=False)
+class ConstantVelocity(Template):
+    """White-noise-acceleration dynamics x_s' - F(dt) x_s on (x_s, x_s'), x = [p, v] with p, v in R^q.
+
+    ``params["dt"]`` (F,) is each factor's gap (s), ``params["b"]`` (F, 2q) its target (zeros): one batch
+    holds every gap of a window. F(dt) = [[I, dt I], [0, I]]; the precision is :func:`cv_precision`.
+    """
+
+    q: int = 2
+    name: str = field(default="constant_velocity", init=False)
+    linear: bool = field(default=True, init=False)
+
+    @property
+    def kinds(self):
+        return ("x", "x")
+
+    @property
+    def dims(self):
+        return (2 * self.q, 2 * self.q)
+
+    @property
+    def dim(self):
+        return 2 * self.q
+
+    def transition(self, dt: np.ndarray) -> np.ndarray:
+        """F(dt) for each gap, (F, 2q, 2q)."""
+        dt = np.asarray(dt, dtype=np.float64)
+        out = np.broadcast_to(np.eye(2 * self.q), (dt.size, 2 * self.q, 2 * self.q)).copy()
+        out[:, :self.q, self.q:] = dt[:, None, None] * np.eye(self.q)
+        return out
+
+    def residual(self, xs, params):
+        Fm = self.transition(params["dt"])
+        return xs[1] - np.einsum("fij,fj->fi", Fm, xs[0]) - np.asarray(params["b"], dtype=np.float64)
+
+    def jacobians(self, xs, params):
+        Fm = self.transition(params["dt"])
+        return [-Fm, np.broadcast_to(np.eye(2 * self.q), Fm.shape)]
+
+
+def cv_precision(dt, sigma: float, q: int = 2) -> np.ndarray:
+    """Precision of :class:`ConstantVelocity` per gap, (F, 2q, 2q): sigma^-2 [[12/dt^3, -6/dt^2],
+    [-6/dt^2, 4/dt]] (x) I_q, the inverse of the covariance sigma^2 [[dt^3/3, dt^2/2], [dt^2/2, dt]] (x) I_q
+    that white acceleration noise of density sigma^2 builds up over dt seconds."""
+    dt = np.atleast_1d(np.asarray(dt, dtype=np.float64))
+    blocks = np.stack([np.stack([12 / dt ** 3, -6 / dt ** 2], -1), np.stack([-6 / dt ** 2, 4 / dt], -1)], -2)
+    return sigma ** -2 * np.einsum("fab,ij->faibj", blocks, np.eye(q)).reshape(dt.size, 2 * q, 2 * q)
+
+
+def horizon_prior(n: int) -> LinearTemplate:
+    """gbpplanner's horizon prior x_N - h on the window's last state, b = h, precision sigma_horizon^-2 I."""
+    return _unary("horizon_prior", "x", n)
+
+
+@dataclass(frozen=True, eq=False)
 class Collision(Template):
     """Inter-robot collision hinge on (x_i,k, x_j,k), paper eq. (24).
 
-    With p the position (the first two state components) and d = |p_i - p_j|:
+    With p the position (the first two state components), d = |p_i - p_j| and r* = ``radius`` (the hinge
+    distance d_s: the spec's :meth:`~unigbp_bench.spec.Spec.hinge_distance`):
 
         h = max(0, 1 - d / r*)
         dh/dp_i = -(p_i - p_j) / (r* d),   dh/dp_j = +(p_i - p_j) / (r* d)   (d < r*)

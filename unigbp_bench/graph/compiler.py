@@ -9,7 +9,7 @@ import numpy as np
 
 from unigbp_bench import factors as fac
 from unigbp_bench.graph.ir import Graph, Layout, Window, copy_array, copy_measurements
-from unigbp_bench.graph.seeds import window_targets
+from unigbp_bench.graph.seeds import window_seeds
 from unigbp_bench.spec import Spec
 
 
@@ -52,10 +52,12 @@ def retarget(graph: Graph, spec: Spec, *, t0: float, starts, start_cov=None, mea
         raise ValueError("retarget needs a window compiled by compile_spec from this spec")
     N, R, n = lay.horizon, spec.n_robots, spec.n
     starts = np.array(starts, dtype=np.float64)
-    refs = window_targets(spec, t0, starts, N)
+    refs, h = window_seeds(spec, t0, starts, N)
     by = {b.name: b for b in graph.batches}
     by["start"].W = np.broadcast_to(_start_precision(spec, start_cov), by["start"].W.shape)
     by["start"].params["b"] = starts
+    if "horizon_prior" in by:
+        by["horizon_prior"].params["b"] = h
     for name in ("tracking", "reference_prior"):
         if name in by:
             by[name].params["b"] = refs.reshape(-1, n)
@@ -63,6 +65,7 @@ def retarget(graph: Graph, spec: Spec, *, t0: float, starts, start_cov=None, mea
         known = np.asarray(known_inputs, dtype=np.float64).reshape(R, N, spec.m)
         by["dynamics_known_input"].params["b"] = (known @ spec.B_d.T).reshape(-1, n)
     robot, step = graph.arrays[:2]
+    col = _columns(lay.steps["x"], N)
     init = np.array(graph.init)
     o = graph.offsets
     for k in ("x", "r"):
@@ -77,7 +80,7 @@ def retarget(graph: Graph, spec: Spec, *, t0: float, starts, start_cov=None, mea
         mask = np.zeros((R, N + 1), bool) if measurements is None else np.asarray(measurements["mask"], bool)
         has_node = np.zeros((R, N + 1), bool)
         has_node[robot[yv], step[yv]] = True
-        if np.any(mask & ~has_node):
+        if np.any(mask & ~has_node) or np.any(mask[:, col < 0]):
             raise ValueError("retarget: a measurement at a step without a sensor node; compile the window again")
         on = mask[robot[yv], step[yv]]
         silenced = not bool(np.all(on))
@@ -94,6 +97,13 @@ def retarget(graph: Graph, spec: Spec, *, t0: float, starts, start_cov=None, mea
     known = lay.known_inputs if known_inputs is None else copy_array(known_inputs)
     graph.layout = dataclasses.replace(lay, t0=float(t0), window=window, known_inputs=known)
     return graph
+
+
+def _columns(steps, horizon: int) -> np.ndarray:
+    """(horizon+1,) int: the column of each step among the state variables' ``steps``, -1 for a step without one."""
+    col = np.full(horizon + 1, -1, dtype=np.int64)
+    col[np.asarray(steps, dtype=np.int64)] = np.arange(len(steps))
+    return col
 
 
 def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | None = None,
@@ -131,7 +141,10 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
     -------
     Graph
         Variables x (n,) at k = 0..N, u (m,) at k = 0..N-1 (unless ``known_inputs``), r (n,) at
-        k = 0..N (planning mode), y (n,) where measured, for every robot; factor batches as listed in
+        k = 0..N (planning mode), y (n,) where measured, for every robot; in a window with gaps
+        (``spec.planner.variable_steps``) the x (and r) variables only at those steps, and measurements
+        and collision pairs only there (a collision pair at a step without a state variable is left out);
+        with constant-velocity dynamics no u; with the horizon prior no r and no tracking; factor batches as listed in
         docs/model.md, section 3. ``graph.layout`` keeps N, t0, the steps of each kind and the
         arguments of this call (``layout.window``, a :class:`Window`), never the spec itself.
 
@@ -144,7 +157,10 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
     """
     N = spec.horizon if horizon is None else int(horizon)
     n, m, R = spec.n, spec.m, spec.n_robots
-    w = spec.weights
+    w, plan = spec.weights, spec.planner
+    cv = plan.dynamics == "constant_velocity"
+    if cv and known_inputs is not None:
+        raise ValueError("constant-velocity dynamics have no inputs to clamp (known_inputs)")
     A_d, B_d = spec.A_d, spec.B_d
     planning = spec.mode == "planning"
     collide = spec.collisions if collisions is None else collisions
@@ -155,32 +171,40 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
                     start_cov=copy_array(start_cov),
                     collision_pairs=None if collision_pairs is None else np.array(collision_pairs, dtype=np.int64))
     g = Graph()
-    ks = np.arange(N + 1)
+    ks = plan.variable_steps(N)
+    col = _columns(ks, N)
+    with_u = known_inputs is None and not cv
+    with_r = planning and objective and not plan.horizon_prior
     steps = {"x": list(ks)}
-    if known_inputs is None:
+    if with_u:
         steps["u"] = list(ks[:-1])
-    if planning and objective:
+    if with_r:
         steps["r"] = list(ks)
     g.layout = Layout(robots=R, steps={k: tuple(int(s) for s in v) for k, v in steps.items()}, horizon=N,
                       t0=t0, mode=spec.mode, known_inputs=known_inputs, window=window)
 
-    refs = window_targets(spec, t0, starts, N)  # (R, N+1, n)
+    refs, h = window_seeds(spec, t0, starts, N)  # (R, M+1, n) at the steps ks; (R, n) or None
     for i in range(R):
-        for k in ks:
-            g.add_variable(i, "x", int(k), n, init=refs[i, k])
-        if known_inputs is None:
+        for c, k in enumerate(ks):
+            g.add_variable(i, "x", int(k), n, init=refs[i, c])
+        if with_u:
             for k in ks[:-1]:
                 g.add_variable(i, "u", int(k), m)
-        if planning and objective:
-            for k in ks:
-                g.add_variable(i, "r", int(k), n, init=refs[i, k])
+        if with_r:
+            for c, k in enumerate(ks):
+                g.add_variable(i, "r", int(k), n, init=refs[i, c])
     X = np.array([[g.id(i, "x", int(k)) for k in ks] for i in range(R)])  # (R, N+1)
 
     eye = np.eye(n)
     g.add_batch(fac.start(n), X[:, 0], _start_precision(spec, start_cov), b=starts)
 
     W_dyn = w.sigma_dynamics ** -2 * eye
-    if known_inputs is None:
+    if cv:
+        dts = np.tile(np.diff(ks) * spec.dt, R)
+        ids = np.stack([X[:, :-1], X[:, 1:]], axis=-1).reshape(-1, 2)
+        g.add_batch(fac.ConstantVelocity(n // 2), ids, fac.cv_precision(dts, plan.sigma_acceleration, n // 2),
+                    dt=dts, b=np.zeros((len(ids), n)))
+    elif known_inputs is None:
         U = np.array([[g.id(i, "u", int(k)) for k in ks[:-1]] for i in range(R)])
         ids = np.stack([X[:, :-1], U, X[:, 1:]], axis=-1).reshape(-1, 3)
         g.add_batch(fac.dynamics(A_d, B_d), ids, W_dyn, b=np.zeros((len(ids), n)))
@@ -191,11 +215,13 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
         ids = np.stack([X[:, :-1], X[:, 1:]], axis=-1).reshape(-1, 2)
         g.add_batch(fac.dynamics_known_input(A_d), ids, W_dyn, b=(known @ B_d.T).reshape(-1, n))
 
-    W_track = np.broadcast_to(w.Q, (R, N + 1, n, n)).copy()
+    W_track = np.broadcast_to(w.Q, (R, len(ks), n, n)).copy()
     W_track[:, -1] = w.S
-    if planning and objective:
+    if objective and plan.horizon_prior:
+        g.add_batch(fac.horizon_prior(n), X[:, -1], plan.sigma_horizon ** -2 * eye, b=h)
+    elif planning and objective:
         Rv = np.array([[g.id(i, "r", int(k)) for k in ks] for i in range(R)])
-        sig = np.full(N + 1, w.sigma_reference)
+        sig = np.full(len(ks), w.sigma_reference)
         sig[0] = sig[-1] = w.sigma_reference_ends
         W_ref = np.tile((sig ** -2)[:, None, None] * eye, (R, 1, 1))
         g.add_batch(fac.reference_prior(n), Rv.reshape(-1), W_ref, b=refs.reshape(-1, n))
@@ -209,11 +235,13 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
         C, m_y = spec.sensor, spec.m_y
         z = np.asarray(measurements["z"], dtype=np.float64)
         mask = np.asarray(measurements["mask"], dtype=bool)
+        if np.any(mask[:, col < 0]):
+            raise ValueError("a measurement at a step without a state variable (time.gaps)")
         Y, Xm, Z = [], [], []
         for i in range(R):
             for k in np.flatnonzero(mask[i]):
                 Y.append(g.add_variable(i, "y", int(k), m_y, init=z[i, k]))
-                Xm.append(X[i, k])
+                Xm.append(X[i, col[k]])
                 Z.append(z[i, k])
         if Y:
             g.add_batch(fac.sensor_prior(m_y), Y, sensor_precision(spec), b=np.array(Z))
@@ -226,7 +254,8 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
             ids = np.stack([X[i][:, 1:], X[j][:, 1:]], axis=-1).reshape(-1, 2)
         else:
             P = np.asarray(collision_pairs, dtype=np.int64).reshape(-1, 3)
-            ids = np.stack([X[P[:, 0], P[:, 2]], X[P[:, 1], P[:, 2]]], axis=-1)
+            P = P[col[P[:, 2]] >= 0]
+            ids = np.stack([X[P[:, 0], col[P[:, 2]]], X[P[:, 1], col[P[:, 2]]]], axis=-1)
         W_col = np.full((len(ids), 1, 1), w.sigma_collision ** -2)
-        g.add_batch(fac.Collision(n, w.safety_radius), ids, W_col)
+        g.add_batch(fac.Collision(n, spec.hinge_distance()), ids, W_col)
     return g

@@ -71,3 +71,42 @@ def window_targets(spec: Spec, t0: float, starts: np.ndarray, horizon: int) -> n
         return np.array([seed_trajectory(spec, i, t0, starts[i], horizon) for i in range(spec.n_robots)])
     times = t0 + spec.dt * np.arange(horizon + 1)
     return np.array([r.reference(times) for r in spec.robots])
+
+
+def goal_of(spec: Spec, robot: int) -> np.ndarray:
+    """Where robot ``robot`` should end, (2,): its goal, else the end of its line reference."""
+    rob = spec.robots[robot]
+    return np.asarray(rob.goal if rob.goal is not None else rob.reference.end, dtype=np.float64)
+
+
+def horizon_targets(spec: Spec, starts: np.ndarray, horizon: int) -> np.ndarray:
+    """The horizon prior's targets h (R, n) of a window of ``horizon`` steps (docs/model.md#3-factors).
+
+    From each start position p_0 straight towards the goal g: p_h = p_0 + min(|g - p_0|, v_max T) e, with
+    T = horizon * dt and e the unit vector to the goal, and the velocity e * min(v_max, |g - p_h| / 1 s)
+    (v_max = ``planner.max_speed``; the speed falls off within v_max * 1 s of the goal, as gbpplanner's).
+    """
+    starts = np.asarray(starts, dtype=np.float64)
+    g = np.array([goal_of(spec, i) for i in range(spec.n_robots)])
+    vmax, T = spec.planner.max_speed, horizon * spec.dt
+    to_goal = g - starts[:, :2]
+    dist = np.linalg.norm(to_goal, axis=1)
+    e = to_goal / np.where(dist > 0, dist, 1.0)[:, None]
+    p_h = starts[:, :2] + np.minimum(dist, vmax * T)[:, None] * e
+    speed = np.minimum(vmax, np.linalg.norm(g - p_h, axis=1))
+    return np.hstack([p_h, speed[:, None] * e])
+
+
+def window_seeds(spec: Spec, t0: float, starts: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """The targets and initial values of a window's state variables at their steps
+    (``spec.planner.variable_steps``), (R, M+1, n), and the horizon targets (R, n) (None without a horizon
+    prior). With the horizon prior the states start on the straight line from the start to h, at the
+    fraction s / N of the way (gbpplanner's initialisation); otherwise at :func:`window_targets`."""
+    steps = spec.planner.variable_steps(horizon)
+    if not spec.planner.horizon_prior:
+        return window_targets(spec, t0, starts, horizon)[:, steps], None
+    starts = np.asarray(starts, dtype=np.float64)
+    h = horizon_targets(spec, starts, horizon)
+    frac = (steps / horizon)[None, :, None]
+    return starts[:, None] + (h - starts)[:, None] * frac, h
+

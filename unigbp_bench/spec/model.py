@@ -17,6 +17,10 @@ from unigbp_bench.settings import CommsSettings, GBPSettings
 from unigbp_bench.spec.reference import Reference
 
 MODES = ("tracking", "planning")
+FORMULATIONS = ("paper", "gbpplanner")
+DYNAMICS = ("input", "constant_velocity")
+HINGE_DISTANCES = ("safety_radius", "robot_radius")
+HINGE_PER_RADIUS = 2.2  # d_s = 2.2 r: twice the robot radius plus a 0.2 r margin (gbpplanner's rule)
 MODEL_TYPES = ("double_integrator", "linear")
 SENSORS = ("position",)
 MIN_SIGMA = 1e-6  # precision <= 1e12: beyond it float64 message passing loses the weak directions
@@ -93,6 +97,51 @@ class Noise:
         return self.process_cov if self.process_cov is not None else np.diag(self.process_std ** 2)
 
 
+def option(meaning: str, default, shown=None):
+    """A spec field with a default value (``shown``: how the docs write the default, when not the value)."""
+    return field(default=default, metadata={"help": meaning, "default": default if shown is None else shown})
+
+
+@dataclass(frozen=True)
+class Planner:
+    """How a planning window is formulated (docs/model.md#3-factors, #8-the-spec-file).
+
+    ``Planner()`` is the paper's formulation: a variable at every step, input dynamics, reference
+    tracking, the hinge at r*. ``model.formulation = "gbpplanner"`` sets the defaults of the other keys to
+    gbpplanner's (growing gaps, constant-velocity dynamics, a goal-directed horizon prior, d_s = 2.2 r);
+    each stays overridable. ``gaps`` is None for a variable at every step.
+    """
+
+    formulation: str = option("which formulation sets the defaults of the keys below: paper or gbpplanner",
+                           "paper")
+    gaps: tuple[int, ...] | None = option("time.gaps: steps between consecutive state variables (sum = "
+                                       "horizon); gbpplanner: growing 1, 1, 1, 2, 2, 2, 3, ...", None, "1 each")
+    dynamics: str = option("input (x_{k+1} = A_d x_k + B_d u_k) or constant_velocity (white-noise "
+                        "acceleration, no inputs)", "input")
+    horizon_prior: bool = option("priors only on the current and the horizon state, the horizon moving to the "
+                              "goal at max_speed (no reference tracking)", False)
+    max_speed: float = option("speed (m/s) of the horizon state towards the goal", 2.0)
+    sigma_horizon: float = option("standard deviation of the horizon prior", 1e-3)
+    sigma_acceleration: float = option("sigma_d of the constant-velocity dynamics (m s^-1.5)", 0.1)
+    hinge_distance: str = option("d_s of the collision hinge: safety_radius (r*) or robot_radius (2.2 r)",
+                              "safety_radius")
+
+    def variable_steps(self, horizon: int) -> np.ndarray:
+        """The steps of the state variables of a window of ``horizon`` steps, (M+1,) int from 0 to horizon.
+
+        Every step without ``gaps``; otherwise the running sum of ``gaps``, cut at ``horizon`` (the last
+        variable at ``horizon``) or, for a longer window, continued with the last gap.
+        """
+        if self.gaps is None:
+            return np.arange(horizon + 1)
+        gaps = list(self.gaps)
+        total = sum(gaps)
+        if total < horizon:
+            gaps += [gaps[-1]] * (-(-(horizon - total) // gaps[-1]))
+        s = np.concatenate([[0], np.cumsum(gaps)])
+        return np.append(s[s < horizon], horizon).astype(np.int64)
+
+
 #: The GBP settings a spec's ``[solver]`` table fixes (CLI options and keywords override them).
 SolverSettings = GBPSettings
 
@@ -119,6 +168,7 @@ class Spec:
     source: str = "<spec>"
     C: np.ndarray | None = None  # (m_y, n) measurement matrix; None: the identity (every state measured)
     measurement_period: int = 1  # closed loop and T1: a measurement every k steps, none in between
+    planner: Planner = field(default_factory=Planner)  # the window's formulation (the paper's by default)
 
     @property
     def sensor(self) -> np.ndarray:
@@ -145,7 +195,10 @@ class Spec:
                 return [plain(x) for x in v]
             return v
 
-        return hashlib.sha256(json.dumps(plain(self), sort_keys=True).encode()).hexdigest()
+        doc = plain(self)
+        if self.planner == Planner():  # the paper's formulation hashes as before the planner keys existed
+            del doc["planner"]
+        return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
     @property
     def n(self) -> int:
@@ -160,6 +213,11 @@ class Spec:
     @property
     def n_robots(self) -> int:
         return len(self.robots)
+
+    def hinge_distance(self) -> float:
+        """d_s (m) of the collision hinge: r* or 2.2 robot radii (``planner.hinge_distance``)."""
+        w = self.weights
+        return w.safety_radius if self.planner.hinge_distance == "safety_radius" else HINGE_PER_RADIUS * w.robot_radius
 
     @property
     def A_d(self) -> np.ndarray:

@@ -24,8 +24,11 @@ import numpy as np
 from unigbp_bench.io import printable
 from unigbp_bench.settings import CommsSettings, GBPSettings
 from unigbp_bench.spec.checker import Checker, fmt_values, kind_of
-from unigbp_bench.spec.library import DEFAULTS, default_robot_radius, double_integrator
+from unigbp_bench.spec.library import DEFAULTS, GBPPLANNER, default_robot_radius, double_integrator, growing_gaps
 from unigbp_bench.spec.model import (
+    DYNAMICS,
+    FORMULATIONS,
+    HINGE_DISTANCES,
     MAX_HORIZON,
     MAX_PRECISION,
     MIN_SIGMA,
@@ -33,6 +36,7 @@ from unigbp_bench.spec.model import (
     MODES,
     SENSORS,
     Noise,
+    Planner,
     Robot,
     Spec,
     Weights,
@@ -42,9 +46,10 @@ from unigbp_bench.spec.reference import REFERENCE_TYPES, Reference
 
 MAX_NESTING = 10  # tables / arrays inside each other (a spec needs 5: robots[i].reference.center)
 
-_TOP = {"name", "mode", "collisions", "time", "model", "weights", "noise", "solver", "robots", "comms"}
-_TIME = {"dt", "horizon", "duration", "measurement_period"}
-_MODEL = {"type", "A", "B", "C", "sensor"}
+_TOP = {"name", "mode", "collisions", "time", "model", "weights", "noise", "solver", "robots", "comms", "planner"}
+_TIME = {"dt", "horizon", "duration", "measurement_period", "gaps"}
+_MODEL = {"type", "A", "B", "C", "sensor", "formulation"}
+_PLANNER = {f.name for f in dataclasses.fields(Planner)} - {"formulation", "gaps"}
 _WEIGHTS = {f.name for f in dataclasses.fields(Weights)}
 _NOISE = {f.name for f in dataclasses.fields(Noise)}
 _ROBOT = {"start", "reference", "goal"}
@@ -112,10 +117,12 @@ def parse_spec(doc: dict, source: str = "<spec>") -> Spec:
     solver = _settings(c, doc, "solver", GBPSettings)
     robots = _robots(c, doc, n, mode)
     collisions = _collisions(c, doc, mode, len(robots), n)
+    planner = _planner(c, doc, time, horizon, mode, robots, "type" not in doc.get("model", {}) or
+                       doc["model"]["type"] == "double_integrator")
     return Spec(name=name, mode=mode, dt=dt, horizon=horizon, duration=duration, A=frozen(A),
                 B=frozen(B), weights=weights, noise=noise, robots=robots, collisions=collisions,
                 solver=solver, source=source, C=None if C is None else frozen(C), measurement_period=period,
-                comms=_settings(c, doc, "comms", CommsSettings))
+                comms=_settings(c, doc, "comms", CommsSettings), planner=planner)
 
 
 def _name(c: Checker, doc: dict, source: str) -> str:
@@ -131,10 +138,60 @@ def _name(c: Checker, doc: dict, source: str) -> str:
 def _time(c: Checker, time: dict) -> tuple[float, int, float]:
     """The ``[time]`` table's step dt (s), horizon N (steps) and closed-loop duration (s)."""
     dt = c.number(time, "time.dt", positive=True)
-    horizon = c.integer(time, "time.horizon", minimum=1)
+    gaps = _gaps(c, time)
+    horizon = c.integer(time, "time.horizon", minimum=1, default=None if gaps is None else sum(gaps))
+    if gaps is not None and sum(gaps) != horizon:
+        c.fail("time.gaps", f"the gaps add up to {sum(gaps)} steps, time.horizon is {horizon}")
     if horizon > MAX_HORIZON:
         c.fail("time.horizon", f"must be <= {MAX_HORIZON}, got {horizon}")
     return dt, horizon, c.number(time, "time.duration", default=horizon * dt, positive=True)
+
+
+def _gaps(c: Checker, time: dict) -> tuple[int, ...] | None:
+    """``time.gaps``: a non-empty list of positive integers (steps), or None when not given."""
+    if "gaps" not in time:
+        return None
+    v = time["gaps"]
+    if not isinstance(v, list) or not v or any(isinstance(g, bool) or not isinstance(g, int) or g < 1 for g in v):
+        c.fail("time.gaps", f"expected a list of integers >= 1 (steps between state variables), got {kind_of(v)}")
+    return tuple(v)
+
+
+def _planner(c: Checker, doc: dict, time: dict, horizon: int, mode: str, robots, double_integrator: bool) -> Planner:
+    """The window's formulation: ``model.formulation``, ``time.gaps`` and the ``[planner]`` table, the
+    defaults from the formulation (the paper's: :class:`Planner`; gbpplanner's: ``GBPPLANNER``)."""
+    form = c.choice(doc.get("model", {}), "model.formulation", FORMULATIONS, default="paper")
+    tbl = c.table(doc, "planner", _PLANNER)
+    base = {f.name: f.default for f in dataclasses.fields(Planner)}
+    if form == "gbpplanner":
+        base.update(GBPPLANNER, gaps=growing_gaps(horizon))
+    gaps = _gaps(c, time) if "gaps" in time else base["gaps"]
+    p = Planner(formulation=form, gaps=gaps,
+                dynamics=c.choice(tbl, "planner.dynamics", DYNAMICS, default=base["dynamics"]),
+                horizon_prior=c.boolean(tbl, "planner.horizon_prior", base["horizon_prior"]),
+                max_speed=c.number(tbl, "planner.max_speed", default=base["max_speed"], positive=True),
+                sigma_horizon=c.number(tbl, "planner.sigma_horizon", default=base["sigma_horizon"], positive=True),
+                sigma_acceleration=c.number(tbl, "planner.sigma_acceleration", default=base["sigma_acceleration"],
+                                            positive=True),
+                hinge_distance=c.choice(tbl, "planner.hinge_distance", HINGE_DISTANCES,
+                                        default=base["hinge_distance"]))
+    for k in ("sigma_horizon", "sigma_acceleration"):
+        if getattr(p, k) < MIN_SIGMA:
+            c.fail(f"planner.{k}", f"must be >= {MIN_SIGMA:g}, got {getattr(p, k):g}")
+    if p.gaps is not None and any(g != 1 for g in p.gaps) and p.dynamics != "constant_velocity":
+        c.fail("time.gaps", "gaps other than 1 need planner.dynamics = \"constant_velocity\" (input dynamics "
+               "hold u_k for one step)")
+    if p.dynamics == "constant_velocity" and not double_integrator:
+        c.fail("planner.dynamics", "\"constant_velocity\" is the double integrator's [px, py, vx, vy] without "
+               "inputs: it needs model.type = \"double_integrator\"")
+    if p.horizon_prior:
+        if mode != "planning":
+            c.fail("planner.horizon_prior", "needs mode = \"planning\"")
+        for i, r in enumerate(robots):
+            if r.goal is None and (r.reference is None or r.reference.type != "line"):
+                c.fail(f"robots[{i}].goal", "missing: planner.horizon_prior needs a goal (or a line reference, "
+                       "whose end is the goal)")
+    return p
 
 
 def _model(c: Checker, model: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:

@@ -106,6 +106,15 @@ SWAP = parse_spec({"name": "swap", "mode": "planning", "collisions": True, "time
                               {"start": [1.5, -0.05, 0.0, 0.0], "goal": [-1.5, -0.05]}]}, "swap")
 
 
+#: gbpplanner's formulation (docs/model.md section 3): the same head-on swap over a 10 s window of 40 steps of
+#: 0.25 s on 15 state variables, constant-velocity dynamics, the horizon prior, the hinge at 2.2 r
+GBP_SWAP = parse_spec({"name": "gbpplanner-swap", "mode": "planning", "collisions": True,
+                       "time": {"dt": 0.25, "horizon": 40}, "model": {"formulation": "gbpplanner"},
+                       "weights": {"Q": [10.0, 10.0, 1.0, 1.0], "R": [1.0, 1.0]},
+                       "robots": [{"start": [-1.5, 0.05, 0.0, 0.0], "goal": [1.5, 0.05]},
+                                  {"start": [1.5, -0.05, 0.0, 0.0], "goal": [-1.5, -0.05]}]}, "gbpplanner-swap")
+
+
 class Cases:
     """The specs every claim runs on: the shipped ones and ``seeds`` random ones per mode."""
 
@@ -116,7 +125,8 @@ class Cases:
             self.shipped = {k: _with(v, horizon=horizon) for k, v in self.shipped.items()}
         # graphs with active collision hinges at their MAP (T0's frozen-hinge graphs): the shipped
         # planning specs and a head-on swap of two robots that meet within any window of 20 steps
-        self.colliding = {"exp2": self.shipped["exp2"], "exp3": self.shipped["exp3"], "swap": SWAP}
+        self.colliding = {"exp2": self.shipped["exp2"], "exp3": self.shipped["exp3"], "swap": SWAP,
+                          "gbpplanner-swap": GBP_SWAP}
         rng = np.random.default_rng(20240601)
         self.random = {}
         for s in range(seeds):
@@ -134,6 +144,7 @@ class Cases:
         """Every spec, collision factors off: trees."""
         out = {k: _with(v, collisions=False) for k, v in self.shipped.items()}
         out.update({k: _with(v, collisions=False) for k, v in self.random.items()})
+        out["gbpplanner-swap"] = _with(GBP_SWAP, collisions=False)
         return out
 
 

@@ -54,8 +54,8 @@ Optimisation:
   the default of :func:`solve_spec_gtsam`) builds and linearises the factors that do not move once
   (:func:`compile_window` builds them first, then the window's own), eliminates the inputs once, and
   per window adds only the start and reference priors and eliminates every variable no hinge touches;
-  each Gauss-Newton iteration then eliminates only the states with the active hinges (sequential, a
-  fixed time-major order) and back-substitutes. The same linear system as a fresh compile (tested),
+  each Gauss-Newton iteration then eliminates only the states with the active hinges (multifrontal,
+  GTSAM's COLAMD ordering) and back-substitutes. The same linear system as a fresh compile (tested),
   the same loop. Measured on exp2's modular closed loop (N = 50, 200 steps): 5.1 ms of compilation and
   23 ms of iterations (7.6 of them at ~3 ms) per control step before, 0.1 ms and 8.4-9.4 ms after.
   GN converges linearly where hinges are active (their curvature is not in its model): most of the
@@ -614,6 +614,7 @@ class _Energy:
     def __init__(self, sg: SpecFactorGraph, *graphs: gtsam.GaussianFactorGraph, rows=(), csr: bool = True):
         self.parts = [*rows, *(_sparse_rows(sg, g, csr) for g in graphs)]
         self.ii, self.jj = sg.state_index(sg.hinge_keys[:, 0]), sg.state_index(sg.hinge_keys[:, 1])
+        self.keys_i, self.keys_j = sg.hinge_keys[:, 0], sg.hinge_keys[:, 1]
         self.radius, self.w = sg.radius, sg.sigma_collision ** -2
 
     def hinges(self, x):
@@ -632,22 +633,23 @@ class _Energy:
 
 def _hinge_rows(sg: SpecFactorGraph, energy: _Energy, x: np.ndarray) -> list:
     """The active hinges linearised at x as JacobianFactors on absolute values:
-    h(x) ~ h(x0) + J (x - x0), i.e. rows J x = J x0 - h(x0)."""
+    h(x) ~ h(x0) + J (x - x0), i.e. rows J x = J x0 - h(x0).
+
+    Every hinge is evaluated at once (:func:`hinge`) and every active one's Jacobian, right-hand side and
+    keys are formed in one NumPy pass; what is left per active hinge is GTSAM's constructor (inactive
+    hinges, most of a window's, cost nothing)."""
     h, g = energy.hinges(x)
     active = np.flatnonzero(h > 0.0)
     if not active.size:
         return []
     pi = x[energy.ii[active, None] + np.arange(2)]
     pj = x[energy.jj[active, None] + np.arange(2)]
-    rhs = np.einsum("pd,pd->p", g[active], pi - pj) - h[active]
+    rhs = (np.einsum("pd,pd->p", g[active], pi - pj) - h[active])[:, None]
+    J = np.zeros((active.size, 1, sg.n))
+    J[:, 0, :2] = g[active]
     model = gtsam.noiseModel.Isotropic.Sigma(1, sg.sigma_collision)
-    out = []
-    Ji = np.zeros((1, sg.n))
-    for p, a in enumerate(active):
-        Ji[0, :2] = g[a]
-        out.append(gtsam.JacobianFactor(int(sg.hinge_keys[a, 0]), Ji.copy(), int(sg.hinge_keys[a, 1]), -Ji,
-                                        rhs[p:p + 1], model))
-    return out
+    ki, kj = energy.keys_i[active].tolist(), energy.keys_j[active].tolist()
+    return [gtsam.JacobianFactor(a, Ja, b, -Ja, r, model) for a, Ja, b, r in zip(ki, J, kj, rhs, strict=True)]
 
 
 def _with(gfg: gtsam.GaussianFactorGraph, extra: list) -> gtsam.GaussianFactorGraph:
@@ -679,9 +681,10 @@ def _gauss_newton(sg: SpecFactorGraph, lin: gtsam.GaussianFactorGraph, energy: _
     iteration solves ``lin`` (the linear factors, linear about 0) with the active hinges linearised at x
     (GTSAM's elimination), then halves the step until the energy does not grow.
 
-    ``reduced`` = (Bayes nets, remaining graph, its ordering): ``lin`` with every variable that no hinge
-    touches already eliminated (``eliminatePartialSequential``); each iteration then eliminates only
-    the remaining graph (the states the hinges touch) with the hinge rows, in that order, and
+    ``reduced`` = (Bayes nets, remaining graph): ``lin`` with every variable that no hinge touches
+    already eliminated (``eliminatePartialSequential``); each iteration then eliminates only the
+    remaining graph (the states the hinges touch) with the hinge rows (multifrontal, GTSAM's COLAMD
+    ordering: a time-major sequential order fills in every step's states of all robots) and
     back-substitutes the Bayes nets (last eliminated first): the same solution of the same system
     (eliminated in another order), for a fraction of the work."""
     def linear_at(x):
@@ -690,8 +693,8 @@ def _gauss_newton(sg: SpecFactorGraph, lin: gtsam.GaussianFactorGraph, energy: _
     def solve(x):
         if reduced is None:
             return sg.flat(optimize_linear(linear_at(x), qr))
-        bayes_nets, rest, ordering = reduced
-        vv = optimize_linear(_with(rest, _hinge_rows(sg, energy, x)), qr, ordering)
+        bayes_nets, rest = reduced
+        vv = optimize_linear(_with(rest, _hinge_rows(sg, energy, x)), qr)
         for bn in bayes_nets:
             vv = bn.optimize(vv)
         return sg.flat(vv)
@@ -806,7 +809,6 @@ class WindowCache:
         # the reduction: every variable no hinge touches eliminated before the iterations. The inputs
         # (only in dynamics and effort, which do not move) once here; the rest once per window
         touched = set(int(k) for k in np.unique(sg.hinge_keys))
-        self.states = _ordering(k for step in zip(*f.X, strict=True) for k in step if int(k) in touched)
         inputs = [int(k) for row in (f.U or []) for k in row]
         skip = touched | set(inputs)
         self.inner = _ordering(k for k in sg.key_list if k not in skip)
@@ -866,7 +868,7 @@ class WindowCache:
                 nets.insert(0, bn)
         except RuntimeError:
             return None
-        return nets, graph, self.states
+        return nets, graph
 
     def positions(self, graph: Graph) -> np.ndarray:
         """:func:`_ir_positions` of ``graph`` (kept for the graph it was last asked for)."""

@@ -23,8 +23,16 @@ Factors (keys ``gtsam.symbol(kind, index)``, kind ``x``, ``u``, ``r``, ``y``):
 * plan_tracking: ``BetweenFactorVector(r_k, x_k, 0)`` (error x_k - r_k), ``Gaussian.Information(Q or S)``;
 * sensor_prior: ``PriorFactorVector(y_k, z_k)``, ``Gaussian.Covariance(measurement_cov)``;
 * measurement: ``JacobianFactor(y_k: I, x_k: -C; b = 0)``, ``Isotropic.Sigma(m_y, sigma_measurement)``;
-* collision: the hinge of eq. (24), :func:`hinge` (NumPy, every pair at once) and :func:`hinge_factor`
-  (a ``CustomFactor``).
+* collision: the hinge of eq. (24) at d_s (:func:`hinge_radius`: r*, or 2.2 robot radii), :func:`hinge`
+  (NumPy, every pair at once) and :func:`hinge_factor` (a ``CustomFactor``, only for ``method="lm"``);
+* constant_velocity (gbpplanner's formulation): ``JacobianFactor(x_s: -F(dt), x_s': I; b = 0)`` for each gap
+  dt between consecutive state variables, F(dt) = [[I, dt I], [0, I]], with the noise of
+  ``Gaussian.Covariance(sigma_d^2 [[dt^3/3 I, dt^2/2 I], [dt^2/2 I, dt I]])`` (the covariance, not the
+  IR's closed-form precision), whitened by that model's R (a JacobianFactor takes diagonal noise);
+* horizon_prior: ``PriorFactorVector(x_N, h, Isotropic.Sigma(n, sigma_horizon))``, h from
+  :func:`horizon_goal`; with it no plan variables and no tracking.
+
+The state variables sit at ``spec.planner.variable_steps(N)`` (every step unless ``time.gaps``).
 
 A_d = I + dt A and B_d = dt B are formed here from the spec's continuous-time A and B (forward Euler,
 docs/model.md section 1). The planning seed is written here from docs/model.md section 3 (:func:`plan_seed`).

@@ -107,10 +107,11 @@ SWAP = parse_spec({"name": "swap", "mode": "planning", "collisions": True, "time
 
 
 #: gbpplanner's formulation (docs/model.md section 3): the same head-on swap over a 10 s window of 40 steps of
-#: 0.25 s on 15 state variables, constant-velocity dynamics, the horizon prior, the hinge at 2.2 r
+#: 0.25 s on 15 state variables, constant-velocity dynamics, the horizon prior, the hinge at 2.2 r (robots
+#: of 0.5 m: d_s = 1.1 m, apart from r* = 1.32 m)
 GBP_SWAP = parse_spec({"name": "gbpplanner-swap", "mode": "planning", "collisions": True,
                        "time": {"dt": 0.25, "horizon": 40}, "model": {"formulation": "gbpplanner"},
-                       "weights": {"Q": [10.0, 10.0, 1.0, 1.0], "R": [1.0, 1.0]},
+                       "weights": {"Q": [10.0, 10.0, 1.0, 1.0], "R": [1.0, 1.0], "robot_radius": 0.5},
                        "robots": [{"start": [-1.5, 0.05, 0.0, 0.0], "goal": [1.5, 0.05]},
                                   {"start": [1.5, -0.05, 0.0, 0.0], "goal": [-1.5, -0.05]}]}, "gbpplanner-swap")
 

@@ -295,6 +295,26 @@ def _swap_case():
     return verify.SWAP, {}
 
 
+def _gbpplanner_case():
+    return dataclasses.replace(verify.GBP_SWAP, collisions=False), {}
+
+
+def _gbpplanner_hinge_case():
+    """The gbpplanner swap (robot radius 0.5 m: d_s = 2.2 r = 1.1 m, not r* = 1.32 m)."""
+    return verify.GBP_SWAP, {}
+
+
+class _SlowClock(fac.ConstantVelocity):
+    """Constant-velocity dynamics whose transition uses 1.01 dt: inconsistent on purpose."""
+
+    def transition(self, dt):
+        return super().transition(1.01 * np.asarray(dt))
+
+
+def _horizon_shifted(spec, starts, horizon):
+    return _ORIGINAL_HORIZON(spec, starts, horizon) + np.array([0.01, 0.0, 0.0, 0.0])
+
+
 def _seed_shifted(spec, robot, t0=0.0, start=None, horizon=None):
     return _ORIGINAL_SEED(spec, robot, t0, start, horizon) + np.array([0.01, 0.0, 0.0, 0.0])
 
@@ -307,6 +327,8 @@ class _HalfJacobian(fac.Collision):
 
 
 _ORIGINAL_SEED = ir.seed_trajectory
+_ORIGINAL_HORIZON = ir.seeds.horizon_targets
+_ORIGINAL_CV = fac.cv_precision
 _ORIG = {name: getattr(fac, name) for name in ("dynamics", "dynamics_known_input", "measurement", "Collision")}
 
 #: mutant -> (what is patched, the replacement, the case that uses it)
@@ -326,6 +348,13 @@ MUTANTS = {
     "collision radius 1.1 r*": (fac, "Collision", lambda n, radius: _ORIG["Collision"](n, 1.1 * radius), _swap_case),
     "collision Jacobian x 0.5": (fac, "Collision", _HalfJacobian, _swap_case),
     "compile step: seed + 1 cm in x": (ir.seeds, "seed_trajectory", _seed_shifted, _planning_case),
+    "constant_velocity precision 4/dt -> 4.4/dt": (fac, "cv_precision", lambda dt, s, q=2: _ORIGINAL_CV(dt, s, q) * (
+        1 + 0.1 * np.kron([[0, 0], [0, 1]], np.eye(2))), _gbpplanner_case),
+    "constant_velocity F with 1.01 dt": (fac, "ConstantVelocity", _SlowClock, _gbpplanner_case),
+    "horizon_prior J = 1.01 I": (fac, "horizon_prior", _unary_scaled("horizon_prior", "x"), _gbpplanner_case),
+    "compile step: horizon target + 1 cm in x": (ir.seeds, "horizon_targets", _horizon_shifted, _gbpplanner_case),
+    "hinge distance r* instead of 2.2 r": (ub.spec.Spec, "hinge_distance", lambda self: self.weights.safety_radius,
+                                           _gbpplanner_hinge_case),
 }
 
 

@@ -105,3 +105,30 @@ def test_gbp_and_gtsam_reach_one_minimum_with_hinges():
     sol = ub.solve(g, spec=spec)
     assert ref.converged and sol.converged
     assert np.max(np.abs(sol.values - ref.values)) < 1e-4
+
+
+def test_retarget_moves_a_gbpplanner_window_as_a_fresh_compile_does():
+    from unigbp_bench.graph import retarget
+
+    spec = parse_spec(doc(horizon=40))
+    g = compile_spec(spec)
+    starts = np.array([r.start for r in spec.robots]) + np.array([0.5, -0.2, 0.3, 0.1])
+    retarget(g, spec, t0=0.25, starts=starts)
+    fresh = compile_spec(spec, t0=0.25, starts=starts)
+    np.testing.assert_array_equal(g.init, fresh.init)
+    for a, b in zip(g.batches, fresh.batches, strict=True):
+        assert a.name == b.name
+        np.testing.assert_array_equal(a.W, b.W)
+        for k in b.params:
+            np.testing.assert_array_equal(a.params[k], b.params[k])
+
+
+def test_collision_pairs_off_the_variable_steps_are_left_out_by_both_backends():
+    spec = parse_spec(doc(robots=2, horizon=12))
+    steps = spec.planner.variable_steps(12)  # 0, 1, 2, 3, 5, 7, 9, 12
+    pairs = np.array([(0, 1, k) for k in range(1, 13)])
+    g = compile_spec(spec, collision_pairs=pairs)
+    col = next(b for b in g.batches if b.name == "collision")
+    assert len(col) == len(steps) - 1
+    ref = solve_window(g, spec=spec, covariances=False)  # the independent compiler: same factor count
+    assert ref.values.shape == g.init.shape

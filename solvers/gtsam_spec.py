@@ -23,8 +23,16 @@ Factors (keys ``gtsam.symbol(kind, index)``, kind ``x``, ``u``, ``r``, ``y``):
 * plan_tracking: ``BetweenFactorVector(r_k, x_k, 0)`` (error x_k - r_k), ``Gaussian.Information(Q or S)``;
 * sensor_prior: ``PriorFactorVector(y_k, z_k)``, ``Gaussian.Covariance(measurement_cov)``;
 * measurement: ``JacobianFactor(y_k: I, x_k: -C; b = 0)``, ``Isotropic.Sigma(m_y, sigma_measurement)``;
-* collision: the hinge of eq. (24), :func:`hinge` (NumPy, every pair at once) and :func:`hinge_factor`
-  (a ``CustomFactor``).
+* collision: the hinge of eq. (24) at d_s (:func:`hinge_radius`: r*, or 2.2 robot radii), :func:`hinge`
+  (NumPy, every pair at once) and :func:`hinge_factor` (a ``CustomFactor``, only for ``method="lm"``);
+* constant_velocity (gbpplanner's formulation): ``JacobianFactor(x_s: -F(dt), x_s': I; b = 0)`` for each gap
+  dt between consecutive state variables, F(dt) = [[I, dt I], [0, I]], with the noise of
+  ``Gaussian.Covariance(sigma_d^2 [[dt^3/3 I, dt^2/2 I], [dt^2/2 I, dt I]])`` (the covariance, not the
+  IR's closed-form precision), whitened by that model's R (a JacobianFactor takes diagonal noise);
+* horizon_prior: ``PriorFactorVector(x_N, h, Isotropic.Sigma(n, sigma_horizon))``, h from
+  :func:`horizon_goal`; with it no plan variables and no tracking.
+
+The state variables sit at ``spec.planner.variable_steps(N)`` (every step unless ``time.gaps``).
 
 A_d = I + dt A and B_d = dt B are formed here from the spec's continuous-time A and B (forward Euler,
 docs/model.md section 1). The planning seed is written here from docs/model.md section 3 (:func:`plan_seed`).
@@ -54,8 +62,8 @@ Optimisation:
   the default of :func:`solve_spec_gtsam`) builds and linearises the factors that do not move once
   (:func:`compile_window` builds them first, then the window's own), eliminates the inputs once, and
   per window adds only the start and reference priors and eliminates every variable no hinge touches;
-  each Gauss-Newton iteration then eliminates only the states with the active hinges (sequential, a
-  fixed time-major order) and back-substitutes. The same linear system as a fresh compile (tested),
+  each Gauss-Newton iteration then eliminates only the states with the active hinges (multifrontal,
+  GTSAM's COLAMD ordering) and back-substitutes. The same linear system as a fresh compile (tested),
   the same loop. Measured on exp2's modular closed loop (N = 50, 200 steps): 5.1 ms of compilation and
   23 ms of iterations (7.6 of them at ~3 ms) per control step before, 0.1 ms and 8.4-9.4 ms after.
   GN converges linearly where hinges are active (their curvature is not in its model): most of the
@@ -116,6 +124,30 @@ def plan_seed(spec: Spec, robot: int, t0: float, start: np.ndarray, horizon: int
     out = np.zeros((horizon + 1, 4))
     out[:, :2] = (1.0 - s) * p0 + s * goal
     out[:-1, 2:] = (goal - p0) / (horizon * spec.dt)
+    return out
+
+
+def hinge_radius(spec: Spec) -> float:
+    """d_s (m) of docs/model.md section 3: r* (``weights.safety_radius``), or 2.2 robot radii when
+    ``planner.hinge_distance = "robot_radius"``."""
+    w = spec.weights
+    return float(w.safety_radius if spec.planner.hinge_distance == "safety_radius" else 2.2 * w.robot_radius)
+
+
+def horizon_goal(spec: Spec, starts: np.ndarray, horizon: int) -> np.ndarray:
+    """h of docs/model.md section 3, (R, 4): each robot's position after moving from its start straight to
+    its goal (``goal``, else the end of its line reference) at ``planner.max_speed`` for the window's
+    horizon * dt seconds, stopping there; its velocity along the same direction at min(max_speed, the
+    remaining distance / 1 s)."""
+    out = np.zeros((len(spec.robots), 4))
+    vmax = spec.planner.max_speed
+    for i, rob in enumerate(spec.robots):
+        goal = np.asarray(rob.goal if rob.goal is not None else rob.reference.end, dtype=np.float64)
+        p0 = np.asarray(starts[i][:2], dtype=np.float64)
+        dist = float(np.hypot(*(goal - p0)))
+        e = (goal - p0) / dist if dist > 0 else np.zeros(2)
+        out[i, :2] = p0 + min(dist, vmax * horizon * spec.dt) * e
+        out[i, 2:] = min(vmax, float(np.hypot(*(goal - out[i, :2])))) * e
     return out
 
 
@@ -289,6 +321,9 @@ class _Frame:
     dims: dict
     zero: gtsam.Values
     fixed_precision: float = 0.0  # the largest precision entry of the factors that do not move
+    steps: list = field(default_factory=list)  # the steps of X[i][c], c = 0..M
+    column: dict = field(default_factory=dict)  # step -> c
+    cv: bool = False  # constant-velocity dynamics (no inputs)
 
 
 def _frame(spec: Spec, N: int, *, has_u: bool, objective: bool, mask, hard_dynamics: bool) -> _Frame:
@@ -302,11 +337,20 @@ def _frame(spec: Spec, N: int, *, has_u: bool, objective: bool, mask, hard_dynam
         dims[k] = dim
         return k
 
-    X = [[var(i, "x", k, n, i * (N + 1) + k) for k in range(N + 1)] for i in range(R)]
+    plan = spec.planner
+    steps = [int(k) for k in plan.variable_steps(N)]  # the state variables' steps (time.gaps)
+    cv = plan.dynamics == "constant_velocity"
+    if cv and not has_u:
+        raise ValueError("constant-velocity dynamics have no inputs to clamp (known_inputs)")
+    has_u = has_u and not cv
+    X = [[var(i, "x", k, n, i * (N + 1) + k) for k in steps] for i in range(R)]
     U = [[var(i, "u", k, m, i * N + k) for k in range(N)] for i in range(R)] if has_u else None
-    Rk = [[var(i, "r", k, n, i * (N + 1) + k) for k in range(N + 1)] for i in range(R)] if planning and objective \
-        else None
+    Rk = [[var(i, "r", k, n, i * (N + 1) + k) for k in steps] for i in range(R)] \
+        if planning and objective and not plan.horizon_prior else None
     m_y = np.asarray(spec.sensor).shape[0]
+    column = {k: c for c, k in enumerate(steps)}
+    if mask is not None and any(int(k) not in column for i in range(R) for k in np.flatnonzero(mask[i])):
+        raise ValueError("a measurement at a step without a state variable (time.gaps)")
     Y = {} if mask is None else {(i, int(k)): var(i, "y", int(k), m_y, i * (N + 1) + int(k))
                                  for i in range(R) for k in np.flatnonzero(mask[i])}
     zero = gtsam.Values()
@@ -314,7 +358,8 @@ def _frame(spec: Spec, N: int, *, has_u: bool, objective: bool, mask, hard_dynam
         zero.insert(k, np.zeros(d))
     A_d = np.eye(n) + spec.dt * np.asarray(spec.A, dtype=np.float64)  # forward Euler, docs/model.md section 1
     B_d = spec.dt * np.asarray(spec.B, dtype=np.float64)
-    return _Frame(spec, N, n, m, planning, has_u, objective, hard_dynamics, A_d, B_d, X, U, Rk, Y, keys, dims, zero)
+    return _Frame(spec, N, n, m, planning, has_u, objective, hard_dynamics, A_d, B_d, X, U, Rk, Y, keys, dims, zero,
+                  steps=steps, column=column, cv=cv)
 
 
 def _dynamics_model(f: _Frame):
@@ -337,6 +382,21 @@ def _fixed_factors(f: _Frame, fg: gtsam.NonlinearFactorGraph, hard: list) -> lis
     if not f.hard_dynamics:
         precisions.append(w.sigma_dynamics ** -2)
     negA, negB = np.ascontiguousarray(-f.A_d), np.ascontiguousarray(-f.B_d)
+    if f.cv:  # white-noise acceleration between consecutive state variables, dt their gap
+        sigma, q = f.spec.planner.sigma_acceleration, n // 2
+        for c in range(len(f.steps) - 1):
+            dt = (f.steps[c + 1] - f.steps[c]) * f.spec.dt
+            trans = np.eye(n)
+            trans[:q, q:] = dt * np.eye(q)
+            cov = sigma ** 2 * np.kron(np.array([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]]), np.eye(q))
+            # a JacobianFactor takes a diagonal noise model: whiten by GTSAM's square-root information R
+            # of the covariance model (R^T R = cov^-1), then unit noise
+            Rw = np.asarray(gtsam.noiseModel.Gaussian.Covariance(cov).R(), dtype=np.float64)
+            precisions.append(float(np.max(np.linalg.solve(cov, np.eye(n)))))
+            unit = gtsam.noiseModel.Unit.Create(n)
+            for i in range(R):
+                linear(f.X[i][c], np.ascontiguousarray(-Rw @ trans), f.X[i][c + 1], np.ascontiguousarray(Rw),
+                       np.zeros(n), unit)
     if f.has_u:
         for i in range(R):
             for k in range(N):
@@ -352,10 +412,10 @@ def _fixed_factors(f: _Frame, fg: gtsam.NonlinearFactorGraph, hard: list) -> lis
             for i in range(R):
                 for k in range(N):
                     fg.add(gtsam.PriorFactorVector(f.U[i][k], np.zeros(m), effort))
-        if f.planning:
+        if f.Rk is not None:
             for i in range(R):
-                for k in range(N + 1):
-                    fg.add(gtsam.BetweenFactorVector(f.Rk[i][k], f.X[i][k], np.zeros(n), track[k == N]))
+                for c, k in enumerate(f.steps):
+                    fg.add(gtsam.BetweenFactorVector(f.Rk[i][c], f.X[i][c], np.zeros(n), track[k == N]))
     if f.Y:
         C = np.ascontiguousarray(f.spec.sensor, dtype=np.float64)
         m_y = C.shape[0]
@@ -364,7 +424,7 @@ def _fixed_factors(f: _Frame, fg: gtsam.NonlinearFactorGraph, hard: list) -> lis
         precisions += [float(np.max(np.linalg.solve(cov, np.eye(m_y)))), w.sigma_measurement ** -2]
         negC, eye_y = np.ascontiguousarray(-C), np.eye(m_y)
         for (i, k), y in f.Y.items():
-            linear(y, eye_y, f.X[i][k], negC, np.zeros(m_y), meas)
+            linear(y, eye_y, f.X[i][f.column[k]], negC, np.zeros(m_y), meas)
     return precisions
 
 
@@ -375,9 +435,13 @@ def _window_factors(f: _Frame, fg: gtsam.NonlinearFactorGraph, hard: list, *, t0
     their precisions and the targets (R, N+1, n) (the initial values of x and r)."""
     spec, w, R, N, n = f.spec, f.spec.weights, len(f.X), f.N, f.n
     precisions = []
-    refs = np.array([plan_seed(spec, i, t0, starts[i], N) if f.planning else
-                     np.asarray(spec.robots[i].reference(t0 + spec.dt * np.arange(N + 1)), dtype=np.float64)
-                     for i in range(R)])
+    if spec.planner.horizon_prior:
+        h = horizon_goal(spec, starts, N)
+        refs = starts[:, None] + (h - starts)[:, None] * (np.asarray(f.steps) / N)[None, :, None]
+    else:
+        refs = np.array([plan_seed(spec, i, t0, starts[i], N) if f.planning else
+                         np.asarray(spec.robots[i].reference(t0 + spec.dt * np.arange(N + 1)), dtype=np.float64)
+                         for i in range(R)])[:, f.steps]
     # start prior
     if start_cov is None:
         model = gtsam.noiseModel.Isotropic.Sigma(n, w.sigma_start)
@@ -388,7 +452,7 @@ def _window_factors(f: _Frame, fg: gtsam.NonlinearFactorGraph, hard: list, *, t0
             model = gtsam.noiseModel.Gaussian.Covariance(np.ascontiguousarray(0.5 * (cov + cov.T)))
             precisions.append(float(np.max(np.linalg.solve(cov, np.eye(n)))))
         fg.add(gtsam.PriorFactorVector(f.X[i][0], starts[i], model))
-    if not f.has_u:  # dynamics_known_input: x_{k+1} = A_d x_k + B_d u_k, u_k given
+    if not f.has_u and not f.cv:  # dynamics_known_input: x_{k+1} = A_d x_k + B_d u_k, u_k given
         dyn, negA, eye_n = _dynamics_model(f), np.ascontiguousarray(-f.A_d), np.eye(n)
         known = np.asarray(known_inputs, dtype=np.float64).reshape(R, N, f.m)
         for i in range(R):
@@ -397,19 +461,24 @@ def _window_factors(f: _Frame, fg: gtsam.NonlinearFactorGraph, hard: list, *, t0
                     hard.append(fg.size())
                 fg.add(gtsam.LinearContainerFactor(gtsam.JacobianFactor(
                     f.X[i][k], negA, f.X[i][k + 1], eye_n, f.B_d @ known[i, k], dyn), f.zero))
-    if f.objective:
+    if f.objective and spec.planner.horizon_prior:
+        model = gtsam.noiseModel.Isotropic.Sigma(n, spec.planner.sigma_horizon)
+        precisions.append(spec.planner.sigma_horizon ** -2)
+        for i in range(R):
+            fg.add(gtsam.PriorFactorVector(f.X[i][-1], h[i], model))
+    elif f.objective:
         if f.planning:
             mid = gtsam.noiseModel.Isotropic.Sigma(n, w.sigma_reference)
             ends = gtsam.noiseModel.Isotropic.Sigma(n, w.sigma_reference_ends)
             precisions += [w.sigma_reference ** -2, w.sigma_reference_ends ** -2]
             for i in range(R):
-                for k in range(N + 1):
-                    fg.add(gtsam.PriorFactorVector(f.Rk[i][k], refs[i, k], ends if k in (0, N) else mid))
+                for c, k in enumerate(f.steps):
+                    fg.add(gtsam.PriorFactorVector(f.Rk[i][c], refs[i, c], ends if k in (0, N) else mid))
         else:
             track = [_information(W) for W in (w.Q, w.S)]
             for i in range(R):
-                for k in range(N + 1):
-                    fg.add(gtsam.PriorFactorVector(f.X[i][k], refs[i, k], track[k == N]))
+                for c, k in enumerate(f.steps):
+                    fg.add(gtsam.PriorFactorVector(f.X[i][c], refs[i, c], track[k == N]))
     if f.Y:
         z = np.asarray(measurements["z"], dtype=np.float64)
         sensor = gtsam.noiseModel.Gaussian.Covariance(
@@ -428,16 +497,18 @@ def _window_args(spec: Spec, N: int, starts, measurements):
 
 
 def _hinge_pairs(f: _Frame, collide: bool, collision_pairs) -> np.ndarray:
-    R, N = len(f.X), f.N
+    R = len(f.X)
     if not (collide and R > 1):
         return np.zeros((0, 2), dtype=np.uint64)
     if collision_pairs is None:
-        pairs = np.array([(i, j, k) for i in range(R) for j in range(i + 1, R) for k in range(1, N + 1)],
+        pairs = np.array([(i, j, k) for i in range(R) for j in range(i + 1, R) for k in f.steps[1:]],
                          dtype=np.int64).reshape(-1, 3)
-    else:
-        pairs = np.asarray(collision_pairs, dtype=np.int64).reshape(-1, 3)
+    else:  # a pair at a step without a state variable (time.gaps) is left out
+        pairs = np.array([p for p in np.asarray(collision_pairs, dtype=np.int64).reshape(-1, 3)
+                          if int(p[2]) in f.column], dtype=np.int64).reshape(-1, 3)
     Xa = np.array(f.X, dtype=np.uint64)
-    return np.stack([Xa[pairs[:, 0], pairs[:, 2]], Xa[pairs[:, 1], pairs[:, 2]]], axis=1)
+    c = np.array([f.column[int(k)] for k in pairs[:, 2]], dtype=np.int64)
+    return np.stack([Xa[pairs[:, 0], c], Xa[pairs[:, 1], c]], axis=1)
 
 
 def _initial_flat(f: _Frame, order: np.ndarray, offsets: np.ndarray, refs: np.ndarray, measurements) -> np.ndarray:
@@ -481,7 +552,7 @@ def compile_window(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | N
     order = np.array(sorted(f.dims), dtype=np.uint64)
     dims = np.array([f.dims[int(k)] for k in order], dtype=np.int64)
     sg = SpecFactorGraph(graph=fg, hard=hard, initial=None, keys=f.keys, order=order, dims=dims,
-                         hinge_keys=hinge_keys, radius=float(spec.weights.safety_radius),
+                         hinge_keys=hinge_keys, radius=hinge_radius(spec),
                          sigma_collision=float(spec.weights.sigma_collision), n=f.n,
                          max_precision=max(precisions + more, default=0.0), window_factors=fg.size() - n_fixed)
     sg.initial = sg.values(_initial_flat(f, _init_index(f, order, sg.offsets), refs, measurements))
@@ -551,6 +622,7 @@ class _Energy:
     def __init__(self, sg: SpecFactorGraph, *graphs: gtsam.GaussianFactorGraph, rows=(), csr: bool = True):
         self.parts = [*rows, *(_sparse_rows(sg, g, csr) for g in graphs)]
         self.ii, self.jj = sg.state_index(sg.hinge_keys[:, 0]), sg.state_index(sg.hinge_keys[:, 1])
+        self.keys_i, self.keys_j = sg.hinge_keys[:, 0], sg.hinge_keys[:, 1]
         self.radius, self.w = sg.radius, sg.sigma_collision ** -2
 
     def hinges(self, x):
@@ -569,22 +641,23 @@ class _Energy:
 
 def _hinge_rows(sg: SpecFactorGraph, energy: _Energy, x: np.ndarray) -> list:
     """The active hinges linearised at x as JacobianFactors on absolute values:
-    h(x) ~ h(x0) + J (x - x0), i.e. rows J x = J x0 - h(x0)."""
+    h(x) ~ h(x0) + J (x - x0), i.e. rows J x = J x0 - h(x0).
+
+    Every hinge is evaluated at once (:func:`hinge`) and every active one's Jacobian, right-hand side and
+    keys are formed in one NumPy pass; what is left per active hinge is GTSAM's constructor (inactive
+    hinges, most of a window's, cost nothing)."""
     h, g = energy.hinges(x)
     active = np.flatnonzero(h > 0.0)
     if not active.size:
         return []
     pi = x[energy.ii[active, None] + np.arange(2)]
     pj = x[energy.jj[active, None] + np.arange(2)]
-    rhs = np.einsum("pd,pd->p", g[active], pi - pj) - h[active]
+    rhs = (np.einsum("pd,pd->p", g[active], pi - pj) - h[active])[:, None]
+    J = np.zeros((active.size, 1, sg.n))
+    J[:, 0, :2] = g[active]
     model = gtsam.noiseModel.Isotropic.Sigma(1, sg.sigma_collision)
-    out = []
-    Ji = np.zeros((1, sg.n))
-    for p, a in enumerate(active):
-        Ji[0, :2] = g[a]
-        out.append(gtsam.JacobianFactor(int(sg.hinge_keys[a, 0]), Ji.copy(), int(sg.hinge_keys[a, 1]), -Ji,
-                                        rhs[p:p + 1], model))
-    return out
+    ki, kj = energy.keys_i[active].tolist(), energy.keys_j[active].tolist()
+    return [gtsam.JacobianFactor(a, Ja, b, -Ja, r, model) for a, Ja, b, r in zip(ki, J, kj, rhs, strict=True)]
 
 
 def _with(gfg: gtsam.GaussianFactorGraph, extra: list) -> gtsam.GaussianFactorGraph:
@@ -616,9 +689,10 @@ def _gauss_newton(sg: SpecFactorGraph, lin: gtsam.GaussianFactorGraph, energy: _
     iteration solves ``lin`` (the linear factors, linear about 0) with the active hinges linearised at x
     (GTSAM's elimination), then halves the step until the energy does not grow.
 
-    ``reduced`` = (Bayes nets, remaining graph, its ordering): ``lin`` with every variable that no hinge
-    touches already eliminated (``eliminatePartialSequential``); each iteration then eliminates only
-    the remaining graph (the states the hinges touch) with the hinge rows, in that order, and
+    ``reduced`` = (Bayes nets, remaining graph): ``lin`` with every variable that no hinge touches
+    already eliminated (``eliminatePartialSequential``); each iteration then eliminates only the
+    remaining graph (the states the hinges touch) with the hinge rows (multifrontal, GTSAM's COLAMD
+    ordering: a time-major sequential order fills in every step's states of all robots) and
     back-substitutes the Bayes nets (last eliminated first): the same solution of the same system
     (eliminated in another order), for a fraction of the work."""
     def linear_at(x):
@@ -627,8 +701,8 @@ def _gauss_newton(sg: SpecFactorGraph, lin: gtsam.GaussianFactorGraph, energy: _
     def solve(x):
         if reduced is None:
             return sg.flat(optimize_linear(linear_at(x), qr))
-        bayes_nets, rest, ordering = reduced
-        vv = optimize_linear(_with(rest, _hinge_rows(sg, energy, x)), qr, ordering)
+        bayes_nets, rest = reduced
+        vv = optimize_linear(_with(rest, _hinge_rows(sg, energy, x)), qr)
         for bn in bayes_nets:
             vv = bn.optimize(vv)
         return sg.flat(vv)
@@ -743,7 +817,6 @@ class WindowCache:
         # the reduction: every variable no hinge touches eliminated before the iterations. The inputs
         # (only in dynamics and effort, which do not move) once here; the rest once per window
         touched = set(int(k) for k in np.unique(sg.hinge_keys))
-        self.states = _ordering(k for step in zip(*f.X, strict=True) for k in step if int(k) in touched)
         inputs = [int(k) for row in (f.U or []) for k in row]
         skip = touched | set(inputs)
         self.inner = _ordering(k for k in sg.key_list if k not in skip)
@@ -803,7 +876,7 @@ class WindowCache:
                 nets.insert(0, bn)
         except RuntimeError:
             return None
-        return nets, graph, self.states
+        return nets, graph
 
     def positions(self, graph: Graph) -> np.ndarray:
         """:func:`_ir_positions` of ``graph`` (kept for the graph it was last asked for)."""

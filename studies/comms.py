@@ -61,25 +61,36 @@ BASE_ROBOTS = 8
 ERROR_ITERS = 150  # outer steps of the first-window error curves
 
 
-def circle_swap_doc(robots: int, spacing: float = SPACING, min_circle: float = MIN_CIRCLE, speed: float = SPEED,
-                    dt: float = DT, window: int = WINDOW) -> dict:
-    """The scenario as a spec document (planning mode, collisions on): see the module docstring.
+def circle_doc(robots: int, rho: float, speed: float, dt: float = DT, window: int = WINDOW,
+               start_speed: float = 0.0, robot_radius: float | None = None, name: str | None = None) -> dict:
+    """R robots on a circle swapping to the antipodal points, as a spec document (planning mode, collisions on).
 
-    Robot i starts at rho (cos a_i, sin a_i), a_i = 2 pi i / R, at rest; its reference is the line to
-    the antipodal point over 2 rho / speed seconds; the run lasts that long plus ``SETTLE`` s. rho = max(min_circle,
-    R spacing / (2 pi)).
+    Robot i starts at rho (cos a_i, sin a_i) (m), a_i = 2 pi i / R, moving towards the centre at
+    ``start_speed`` (m/s); its reference is the line to the antipodal point over 2 rho / ``speed`` seconds;
+    the run lasts that long plus ``SETTLE`` s. ``robot_radius`` (m), when given, sets
+    ``weights.robot_radius`` and the hinge's r* = 2.2 x robot radius (gbpplanner's d_s); else the defaults.
     """
-    rho = max(min_circle, robots * spacing / (2 * math.pi))
     travel = 2 * rho / speed
-    doc = {"name": f"circle-swap-{robots}", "mode": "planning", "collisions": True,
+    doc = {"name": name or f"circle-{robots}", "mode": "planning", "collisions": True,
            "time": {"dt": dt, "horizon": window, "duration": round(travel + SETTLE, 9)},
            "weights": {"Q": [10.0, 10.0, 1.0, 1.0], "R": [1.0, 1.0]}, "robots": []}
+    if robot_radius is not None:
+        doc["weights"].update(robot_radius=robot_radius, safety_radius=2.2 * robot_radius)
     for i in range(robots):
         a = 2 * math.pi * i / robots
         p = [rho * math.cos(a), rho * math.sin(a)]
-        doc["robots"].append({"start": [*p, 0.0, 0.0], "reference": {
+        v = [0.0 - start_speed * math.cos(a), 0.0 - start_speed * math.sin(a)]
+        doc["robots"].append({"start": [*p, *v], "reference": {
             "type": "line", "from": p, "to": [-p[0], -p[1]], "duration": travel}})
     return doc
+
+
+def circle_swap_doc(robots: int, spacing: float = SPACING, min_circle: float = MIN_CIRCLE, speed: float = SPEED,
+                    dt: float = DT, window: int = WINDOW) -> dict:
+    """The scenario as a spec document (see the module docstring): :func:`circle_doc` at rest, on the
+    circle of radius rho = max(min_circle, R spacing / (2 pi)) (m)."""
+    rho = max(min_circle, robots * spacing / (2 * math.pi))
+    return circle_doc(robots, rho, speed, dt=dt, window=window, name=f"circle-swap-{robots}")
 
 
 def circle_swap_spec(robots: int, **kwargs) -> Spec:

@@ -114,10 +114,18 @@ def _cmd_init(args) -> int:
     from unigbp_bench.starter import starter_spec
 
     path = Path(args.file)
+    if args.scenario is not None and args.robots < 2:
+        raise UsageError(f"error: --robots {args.robots}: a scenario needs at least 2 robots")
     if path.exists() and not args.force:
         raise UsageError(f"error: {path} exists already; choose another FILE or add --force to overwrite it")
     if path.is_dir():
         raise UsageError(f"error: {path} is a folder; give a file name such as {path / 'my.toml'}")
+    if args.scenario is not None:
+        from unigbp_bench.studies.team import scenario_toml
+
+        atomic_write_text(path, scenario_toml(args.scenario, args.robots))
+        print(f"wrote {path} ({args.scenario}, {args.robots} robots); next: unigbp-bench solve {path}")
+        return 0
     atomic_write_text(path, starter_spec(args.mode, name=path.stem or None, file=path.name))
     print(f"wrote {path} ({args.mode} mode, commented); next: unigbp-bench solve {path} --plot "
           f"{path.with_suffix('.png')}")
@@ -156,8 +164,14 @@ def _cmd_study(args) -> int:
 
         return run_comms(ensure_writable(args.out), seeds=args.seeds or DEFAULT_SEEDS["comms"], spec=args.spec,
                          max_robots=args.max_robots)
-    if "comms" in args.name:
-        raise UsageError("error: study comms runs on its own (its own sweeps); give it alone")
+    if args.name == ["team"]:
+        from unigbp_bench.studies.team import run_team
+
+        return run_team(ensure_writable(args.out), seeds=args.seeds or DEFAULT_SEEDS["comms"],
+                        max_robots=args.max_robots, scenario=args.scenario, duration=args.duration,
+                        **_executor_options(args, None))
+    if "comms" in args.name or "team" in args.name:
+        raise UsageError("error: study comms and study team run on their own (their own sweeps); give one alone")
     # a shipped study runs the shipped spec of its own name (studies.experiments.STUDIES, tested), whatever the
     # working folder holds; every spec, --set and --duration is checked before any study runs
     names = [n for name in args.name for n in (list(study_names()) if name == "all" else [name])]

@@ -134,6 +134,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="tracking: two robots following a circle and a line; planning: two robots swapping "
                    "sides around each other, with collision factors (default: %(default)s)")
     i.add_argument("--force", action="store_true", help="overwrite FILE if it exists (default: refuse)")
+    i.add_argument("--scenario", choices=("circle", "circle-swap"),
+                   help="write a generated team scenario instead of the starter: circle, gbpplanner's (R robots "
+                   "on a 50 m circle swapping to the antipodal points at 10 m/s, robot radius 1 m); circle-swap, "
+                   "study comms' (2 m spacing, 2 m/s); planning mode, collision hinges (default: the starter)")
+    i.add_argument("--robots", type=_positive_int, default=8, metavar="R",
+                   help="--scenario: the team size, at least 2 (default: %(default)s)")
 
     sub.add_parser("specs", help="list the shipped specs")
 
@@ -156,7 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("name", nargs="+", metavar="STUDY",
                     help="exp1 (circles, tracking), exp2 (circles, planning), exp3 (crossing lines), all, "
                     "or a spec file (several allowed); comms: distributed GBP on a circle swap as the network "
-                    "degrades (gamma, radius, team size)")
+                    "degrades (gamma, radius, team size); team: distributed GBP, centralised GBP and the exact MAP "
+                    "(GTSAM) of the same windows at team sizes 8, 16, ... up to --max-robots")
     st.add_argument("--seeds", type=_seeds, metavar="K",
                     help=f"noise seeds, 1 to {MAX_SEEDS}, so that mean ± std means something "
                     f"(default: {DEFAULT_SEEDS['study']}; study comms: {DEFAULT_SEEDS['comms']})")
@@ -168,8 +175,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="comms: sweep gamma and radius on this spec (default: the circle swap, gamma, radius and "
                     "team size)")
     st.add_argument("--max-robots", type=_positive_int, default=32, metavar="R",
-                    help="comms: the largest team of the team-size sweep, 4, 8, ... doubling up to R "
+                    help="comms, team: the largest team of the team-size sweep, (comms 4, team 8), ... doubling up "
+                    "to R "
                     "(default: %(default)s)")
+    st.add_argument("--scenario", choices=("circle", "circle-swap"), default="circle-swap",
+                    help="team: the scenario (see `unigbp-bench init --help`) (default: %(default)s)")
     st.add_argument("--carry", choices=("past", "belief"), default="past",
                     help="what the receding GBP controller carries into the next window: past, the message from "
                     "the past (the filtered estimate); belief, the window's belief of the next state, an "

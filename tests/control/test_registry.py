@@ -7,6 +7,7 @@ import pytest
 
 from unigbp_bench.control import (
     CONTROLLERS,
+    EXACT,
     MODULAR,
     REGISTRY,
     LoopSettings,
@@ -30,12 +31,13 @@ RANGE = CommsSettings(radius=10.0)
 #: the full-horizon window's belief of x_k holds the future control costs too)
 CASES = [("gbp", LoopSettings(window=8), "x_filt"), ("gbp", LoopSettings(window=8, policy="full"), None),
          ("gbp", LoopSettings(window=8, iters=3, comms=RANGE), "x_filt"), ("lqr", LoopSettings(window=8), "x_est"),
-         ("dlqr", LoopSettings(window=8), "x_est"), (MODULAR, LoopSettings(window=8), "x_est")]
-IDS = ["gbp-receding", "gbp-full", "gbp-distributed", "lqr", "dlqr", "modular"]
+         ("dlqr", LoopSettings(window=8), "x_est"), (MODULAR, LoopSettings(window=8), "x_est"),
+         (EXACT, LoopSettings(window=8, comms=RANGE), "x_filt")]
+IDS = ["gbp-receding", "gbp-full", "gbp-distributed", "lqr", "dlqr", "modular", "exact"]
 
 
 def test_every_registered_controller_is_in_the_contract():
-    assert set(REGISTRY) == {name for name, _, _ in CASES} == {*CONTROLLERS, MODULAR}
+    assert set(REGISTRY) == {name for name, _, _ in CASES} == {*CONTROLLERS, MODULAR, EXACT}
 
 
 @pytest.fixture(scope="module")
@@ -67,8 +69,8 @@ def test_contract(spec, name, settings, kalman):
     if kalman is not None:
         kf = kalman_replay(spec, run.u, run.z)
         np.testing.assert_allclose(getattr(run, kalman), kf, rtol=0, atol=1e-10)
-    assert (run.gbp_iterations >= K) == (name in ("gbp", MODULAR))
-    assert (run.comms is not None) == (settings.comms is not None)
+    assert (run.gbp_iterations >= K) == (name in ("gbp", MODULAR, EXACT))  # GBP or Gauss-Newton iterations
+    assert (run.comms is not None) == (name == "gbp" and settings.comms is not None)
 
 
 def test_gbp_is_chosen_by_the_settings():

@@ -24,6 +24,14 @@ RECORDED = ("messages_external", "bytes_external", "messages_external_received",
             "neighbours", "blackout")
 
 
+def neighbour_window(spec: Spec, settings: LoopSettings, positions: np.ndarray) -> np.ndarray | None:
+    """The collision rows (i, j, k) of a distributed window: every step k = 1..N of the pairs within
+    ``settings.comms.radius`` of each other at ``positions`` (R, 2) (m); None without collisions."""
+    if not spec.collisions or spec.n_robots < 2:
+        return None
+    return neighbour_pairs(positions, settings.comms.radius, settings.window)
+
+
 class DistributedRecedingGBP(RecedingGBP):
     """The distributed receding-window GBP controller (see the module docstring).
 
@@ -41,10 +49,9 @@ class DistributedRecedingGBP(RecedingGBP):
     def next_window(self, obs: Observation, window: dict) -> tuple[Graph, DistributedGBP]:
         """Step ``obs.k``'s window with collision factors between the robots within ``comms.radius``
         of each other now (every step of the window), warm-started from the previous one."""
-        spec, s, N = self.spec, self.settings, self.settings.window
-        pairs = (neighbour_pairs(obs.positions, s.comms.radius, N) if spec.collisions and spec.n_robots > 1
-                 else None)
-        g = compile_spec(spec, horizon=N, collision_pairs=pairs, **window)
+        spec, s = self.spec, self.settings
+        pairs = neighbour_window(spec, s, obs.positions)
+        g = compile_spec(spec, horizon=s.window, collision_pairs=pairs, **window)
         engine = DistributedGBP(g, s.gbp_settings(spec), comms=s.comms, positions=obs.positions, step=obs.k)
         if self.engine is not None:
             engine.warm_start(self.engine, shift=1)

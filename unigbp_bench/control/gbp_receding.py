@@ -78,28 +78,39 @@ class RecedingGBP:
     def solved(self, obs: Observation) -> None:
         """Called after each step's iterations (a subclass reads the engine's counters here)."""
 
+    def run_window(self) -> int:
+        """Solve the current window (one half step's GBP iterations); returns the iterations run."""
+        return iterate(self.engine, self.settings)
+
+    def means(self, ids) -> np.ndarray:
+        """The current window's means (len(ids), d) of variables ``ids`` (one dimension d)."""
+        return belief_means(self.engine, ids)
+
+    def covariance(self, ids) -> np.ndarray:
+        """The current window's marginal covariances of variables ``ids`` (the ``carry="belief"`` ablation)."""
+        return self.engine.covariance(ids)
+
     def _solve_step(self, obs: Observation) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
         """Iterate step k's window; sets the estimate and x_filt[:, k]; returns the input u_k (R, m)
         (zeros at k = K) and the message from the past (mean (R, n), covariance (R, n, n))."""
         k, R = obs.k, self.spec.n_robots
         self.graph, self.engine = self.next_window(obs, self.window(obs))
-        self.iterations += iterate(self.engine, self.settings)
+        self.iterations += self.run_window()
         self.solved(obs)
         g = self.graph
-        self.estimate = belief_means(self.engine, [g.id(i, "x", 0) for i in range(R)])
-        u = (np.zeros((R, self.spec.m)) if k == self.K
-             else belief_means(self.engine, [g.id(i, "u", 0) for i in range(R)]))
+        self.estimate = self.means([g.id(i, "x", 0) for i in range(R)])
+        u = np.zeros((R, self.spec.m)) if k == self.K else self.means([g.id(i, "u", 0) for i in range(R)])
         self.x_filt[:, k], _, x_pred, cov_pred = self.past(self.starts, self.covs, obs.z, obs.has_z, u)
         return u, (x_pred, cov_pred)
 
     def act(self, obs: Observation) -> np.ndarray:
         u, (x_pred, cov_pred) = self._solve_step(obs)
         X1 = [self.graph.id(i, "x", 1) for i in range(self.spec.n_robots)]
-        self.planned = belief_means(self.engine, X1)
+        self.planned = self.means(X1)
         if self.settings.carry == "past":
             self.starts, self.covs = x_pred, cov_pred
         else:  # the ablation: the window belief, control costs included
-            self.starts, self.covs = self.planned.copy(), self.engine.covariance(X1)
+            self.starts, self.covs = self.planned.copy(), self.covariance(X1)
         return u
 
     def finish(self, obs: Observation) -> None:

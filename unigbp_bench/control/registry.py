@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from unigbp_bench.control.exact_receding import EXACT, ExactRecedingMAP
 from unigbp_bench.control.gbp_distributed import DistributedRecedingGBP
 from unigbp_bench.control.gbp_full import FullHorizonGBP
 from unigbp_bench.control.gbp_receding import RecedingGBP
@@ -35,6 +36,7 @@ REGISTRY: dict[str, Callable[[LoopSettings], Controller]] = {
     "lqr": lambda settings: KalmanLQR(),
     "dlqr": lambda settings: KalmanDLQR(),
     MODULAR: lambda settings: ModularStack(),
+    EXACT: lambda settings: ExactRecedingMAP(),
 }
 
 

@@ -1,0 +1,362 @@
+"""Team-scale planning: scenarios by name, and ``unigbp-bench study team`` (the circle swap from 8 to 128 robots).
+
+**Scenarios** (:data:`SCENARIOS`, generated specs, :func:`scenario_spec`; ``unigbp-bench init --scenario``):
+
+* ``circle``: gbpplanner's circle (Patwardhan et al., RA-L 2023): R robots on a circle of radius
+  ``circle_radius`` (m, default 50: their 100 m circle), antipodal goals, moving towards the centre at
+  ``start_speed`` (m/s, default 0: at rest), the reference line at ``speed`` (m/s, default 10, their
+  Table 2 speed), robot radius ``robot_radius`` (m, default 1) and the hinge's r* = 2.2 x robot radius;
+* ``circle-swap``: the comms study's circle swap (:func:`~unigbp_bench.studies.comms.circle_swap_doc`:
+  fixed 2 m spacing along the circle, 2 m/s, the default radii).
+
+Each is written in a **formulation** (:data:`FORMULATIONS`): ``paper``, this toolkit's (line references at
+constant speed through the window, the spec's Q, R, the hinge at r*). Another formulation is refused
+with the names that exist.
+
+**The study.** Team sizes 8, 16, ... doubling up to ``max_robots``, ``seeds`` seeds, on one scenario,
+gamma = ``GAMMA`` and communication radius ``RADIUS`` (m); controllers per team size:
+
+* ``distributed``: distributed GBP (:class:`~unigbp_bench.control.gbp_distributed.DistributedRecedingGBP`),
+  ``ITERS`` outer steps per half control step (a fixed per-step budget);
+* ``centralised``: centralised GBP on the window with every pair's hinge, the same budget
+  (:class:`~unigbp_bench.control.gbp_receding.RecedingGBP`), up to ``centralised_max_robots``;
+* ``exact``: the exact MAP of the distributed controller's windows (GTSAM,
+  :class:`~unigbp_bench.control.exact_receding.ExactRecedingMAP` with the same comms radius), up to
+  ``exact_max_robots``. Against ``distributed``, what differs is the inference only.
+
+Metrics per run (:func:`~unigbp_bench.studies.comms.run_metrics`): gbpplanner's makespan (s), distance
+travelled (m, mean per robot), log dimensionless jerk (over the run) and collisions (pairs ever closer
+than 2 x robot radius); ours: min distance (m), time inside r* (s), external bytes per robot per control
+step, wall time per control step (s). Outputs in ``DIR/team/``: ``team.csv`` (one row per run),
+``team.md`` (means over seeds, the claims, gbpplanner's published numbers beside ours),
+``team_vs_size.png``. Runs are cached (``DIR/team/.cache``): an interrupted study resumes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+
+from unigbp_bench import tables
+from unigbp_bench.cache import cached
+from unigbp_bench.control import EXACT, LoopSettings, run_controller
+from unigbp_bench.io import atomic_savefig, atomic_write_text
+from unigbp_bench.spec import Spec, parse_spec
+from unigbp_bench.studies.comms import DT, SETTLE, WINDOW, circle_doc, circle_swap_doc, run_metrics
+
+SCENARIOS = ("circle", "circle-swap")
+FORMULATIONS = ("paper",)
+CIRCLE = {"circle_radius": 50.0, "speed": 10.0, "start_speed": 0.0, "robot_radius": 1.0}  # gbpplanner's circle
+CONTROLLERS = ("distributed", "centralised", "exact")
+ITERS = 10  # GBP outer steps / iterations per half control step
+RADIUS = 20.0  # m: communication radius (gbpplanner's smallest of Table 1)
+GAMMA = 0.0
+SIZES = (8, 16, 32, 64, 128)
+SAFETY_COLLISIONS = 0  # the claim: no pair closer than 2 x robot radius, in every run
+MAKESPAN_RATIO = 1.25  # the claim: distributed GBP's makespan within this factor of the exact MAP's
+SLOPE = 1.15  # the claim: log-log slope of time per step against team size
+SOURCE = "Patwardhan, Murai, Davison, RA-L 2023 (gbpplanner)"
+#: gbpplanner's published numbers (the source above); an independent reproduction could not reach them
+#: with the released code.
+PUBLISHED = {
+    "table1": {"what": "Table 1: 30 robots, 100 m circle, comms radius 20-80 m", "robots": 30, "scenario": "circle",
+               "makespan": (12.0, 14.8), "path_length": (104.0, 104.0), "log_dimensionless_jerk": (-9.0, -8.4)},
+    "table2": {"what": "Table 2: 21 robots, 10 m/s, failure rate gamma 0..0.9", "robots": 21, "scenario": "circle",
+               "collisions": "0 up to gamma 0.8, 1.6 at gamma 0.9"},
+}
+
+
+def scenario_doc(name: str, robots: int, formulation: str = "paper", **params) -> dict:
+    """Scenario ``name`` with ``robots`` robots in ``formulation``, as a spec document (see the module docstring).
+
+    ``params``: ``circle``: ``circle_radius``, ``speed``, ``start_speed``, ``robot_radius`` (m, m/s), ``dt``
+    (s), ``window`` (steps); ``circle-swap``: the keywords of :func:`circle_swap_doc`.
+
+    Raises
+    ------
+    ValueError
+        For an unknown scenario or formulation, fewer than 2 robots, or an unknown parameter.
+    """
+    if name not in SCENARIOS:
+        raise ValueError(f"unknown scenario {name!r}; one of {SCENARIOS}")
+    if formulation not in FORMULATIONS:
+        raise ValueError(f"unknown formulation {formulation!r}; one of {FORMULATIONS}")
+    if robots < 2:
+        raise ValueError(f"a {name} needs at least 2 robots, got {robots}")
+    if name == "circle-swap":
+        return circle_swap_doc(robots, **params)
+    unknown = set(params) - {*CIRCLE, "dt", "window"}
+    if unknown:
+        raise ValueError(f"unknown circle parameter(s) {sorted(unknown)}; one of {sorted({*CIRCLE, 'dt', 'window'})}")
+    p = {**CIRCLE, **params}
+    return circle_doc(robots, p["circle_radius"], p["speed"], dt=p.get("dt", DT), window=p.get("window", WINDOW),
+                      start_speed=p["start_speed"], robot_radius=p["robot_radius"], name=f"circle-{robots}")
+
+
+def scenario_spec(name: str, robots: int, formulation: str = "paper", **params) -> Spec:
+    """:func:`scenario_doc` validated into a :class:`Spec`."""
+    return parse_spec(scenario_doc(name, robots, formulation, **params), source=f"{name}-{robots}")
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (int, float)):
+        return repr(float(v)) if isinstance(v, float) else str(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(f"no TOML form for {type(v).__name__}")
+
+
+def doc_toml(doc: dict, header: str = "") -> str:
+    """A spec document (top-level keys, tables, ``robots`` as an array of tables) as TOML text."""
+    lines = [f"# {h}" for h in header.splitlines()]
+    lines += [f"{k} = {_toml_value(v)}" for k, v in doc.items() if not isinstance(v, (dict, list))]
+    for k, v in doc.items():
+        if isinstance(v, dict):
+            lines += ["", f"[{k}]", *(f"{a} = {_toml_value(b)}" for a, b in v.items())]
+    for r in doc.get("robots", []):
+        lines += ["", "[[robots]]", *(f"{a} = {_toml_value(b)}" for a, b in r.items())]
+    return "\n".join(lines) + "\n"
+
+
+def scenario_toml(name: str, robots: int, formulation: str = "paper", **params) -> str:
+    """Scenario ``name`` as a commented TOML spec file that :func:`unigbp_bench.spec.load_spec` reads back."""
+    what = {"circle": "gbpplanner's circle (Patwardhan et al. 2023): antipodal goals, reference lines through "
+                      "the centre",
+            "circle-swap": "the comms study's circle swap: 2 m spacing along the circle, antipodal goals"}[name]
+    header = (f"Written by `unigbp-bench init --scenario {name} --robots {robots}` ({formulation} formulation).\n"
+              f"{what}; every key: docs/model.md, section 8. The run lasts the travel time plus {SETTLE:g} s.")
+    return doc_toml(scenario_doc(name, robots, formulation, **params), header)
+
+
+def loop_settings(controller: str, spec: Spec, gamma: float = GAMMA, radius: float = RADIUS, seed: int = 0,
+                  iters: int = ITERS) -> tuple[str, LoopSettings]:
+    """The registered controller name and loop settings of study controller ``controller``."""
+    comms = dataclasses.replace(spec.comms, failure_rate=gamma, radius=radius, seed=seed)
+    window = min(WINDOW, spec.horizon)
+    if controller == "distributed":
+        return "gbp", LoopSettings(window=window, iters=iters, comms=comms)
+    if controller == "centralised":
+        return "gbp", LoopSettings(window=window, iters=iters)
+    if controller == "exact":
+        return EXACT, LoopSettings(window=window, comms=comms)
+    raise ValueError(f"unknown controller {controller!r}; one of {CONTROLLERS}")
+
+
+def team_run(spec: Spec, controller: str, seed: int, gamma: float, radius: float, iters: int,
+             cache: Path | None = None) -> dict:
+    """One closed-loop run's metrics (see the module docstring), cached under ``cache`` when given."""
+    name, s = loop_settings(controller, spec, gamma, radius, seed, iters)
+
+    def compute() -> dict:
+        run = run_controller(spec, name, s, seed)
+        row = run_metrics(run.x_true, spec)
+        row["bytes_external_per_robot_step"] = (float(run.comms["bytes_external"].mean()) if run.comms is not None
+                                                else math.nan)
+        row["seconds_per_step"] = run.seconds_per_step
+        row["iterations_per_step"] = run.gbp_iterations / max(run.u.shape[1], 1)
+        return row
+
+    if cache is None:
+        return compute()
+    inputs = {"spec": spec.fingerprint(), "settings": dataclasses.asdict(s), "controller": name, "seed": seed}
+    return cached(cache, f"team-{controller}-{spec.n_robots}-seed{seed}", inputs, compute)
+
+
+METRICS = ("makespan", "path_length", "log_dimensionless_jerk", "collisions", "min_distance", "time_inside_r_star",
+           "bytes_external_per_robot_step", "seconds_per_step", "iterations_per_step")
+HEADERS = {"makespan": "makespan (s)", "path_length": "distance (m)", "log_dimensionless_jerk": "LDJ",
+           "collisions": "collisions (pairs)", "min_distance": "min dist (m)", "time_inside_r_star": "inside r* (s)",
+           "bytes_external_per_robot_step": "ext. bytes/robot/step", "seconds_per_step": "wall s/step",
+           "iterations_per_step": "iters/step"}
+
+
+def sizes_up_to(max_robots: int) -> list[int]:
+    """8, 16, ... doubling up to ``max_robots`` (at least one size: ``max_robots`` below 8 gives it alone)."""
+    out = [n for n in SIZES if n <= max_robots]
+    return out or [max_robots]
+
+
+def run_team(out: Path, seeds: int = 3, max_robots: int = 32, sizes=None, scenario: str = "circle-swap",
+             formulation: str = "paper", controllers=CONTROLLERS, gamma: float = GAMMA, radius: float = RADIUS,
+             iters: int = ITERS, exact_max_robots: int = 32, centralised_max_robots: int = 16, duration=None,
+             executor: str = "local", jobs: int | None = None, scheduler: str | None = None,
+             progress: bool = True) -> int:
+    """Run the study (see the module docstring); write ``out/team/``. Returns 0, 1 when a claim fails.
+
+    ``sizes`` (default :func:`sizes_up_to` ``max_robots``) are the team sizes; ``duration`` (s) cuts every
+    run short (default: the scenario's). The runs go through :func:`unigbp_bench.executor.run_tasks`.
+    """
+    from unigbp_bench.executor import run_tasks
+
+    folder = Path(out) / "team"
+    cache = folder / ".cache"
+    sizes = list(sizes) if sizes is not None else sizes_up_to(max_robots)
+    limit = {"exact": exact_max_robots, "centralised": centralised_max_robots}
+    specs = {}
+    for n in sizes:
+        sp = scenario_spec(scenario, n, formulation)
+        specs[n] = sp if duration is None else dataclasses.replace(sp, duration=duration)
+    keys = [(n, c, seed) for n in sizes for c in controllers if n <= limit.get(c, n) for seed in range(seeds)]
+    tasks = [(specs[n], c, seed, gamma, radius, iters, cache) for n, c, seed in keys]
+    outcomes = run_tasks(team_run, tasks, executor=executor, jobs=jobs if jobs is not None else 1,
+                         scheduler=scheduler, desc="team", progress=progress)
+    rows, failed = [], []
+    for (n, c, seed), o in zip(keys, outcomes, strict=True):
+        if o.ok:
+            rows.append({"scenario": scenario, "formulation": formulation, "robots": n, "controller": c,
+                         "seed": seed, "gamma": gamma, "radius": radius, **o.value})
+        else:
+            failed.append(f"{c} R={n} seed {seed}: {o.error}")
+    summary = summarise(rows)
+    claims = check_claims(rows, summary, specs[sizes[0]].dt)
+    atomic_write_text(folder / "team.csv", tables.csv_text(rows))
+    fig = _figure(summary, folder, seeds)
+    md = _markdown(scenario, formulation, specs, summary, claims, seeds, gamma, radius, iters, fig, failed)
+    atomic_write_text(folder / "team.md", md)
+    for c in claims:
+        print(f"team: {c['claim']}: compared {c['compared']}; largest {c['largest']}, tolerance {c['tolerance']}: "
+              f"{'n/a (nothing ran to compare)' if c['holds'] is None else 'holds' if c['holds'] else 'DOES NOT HOLD'}")
+    for f in failed:
+        print(f"team: failed: {f}")
+    print(f"team: wrote {folder}/team.md")
+    return 0 if all(c["holds"] for c in claims if c["holds"] is not None) and not failed else 1
+
+
+def summarise(rows: list[dict]) -> list[dict]:
+    """Means over seeds per (robots, controller); makespan over the runs that reached every goal;
+    ``collisions_worst``: the worst seed's collisions."""
+    keys = list(dict.fromkeys((r["robots"], r["controller"]) for r in rows))
+    out = []
+    for k in keys:
+        sel = [r for r in rows if (r["robots"], r["controller"]) == k]
+        row = {"robots": k[0], "controller": k[1], "runs": len(sel)}
+        for m in METRICS:
+            vals = np.array([r[m] for r in sel], dtype=float)
+            fin = vals[np.isfinite(vals)]
+            row[m] = float(fin.mean()) if fin.size else math.nan
+        row["collisions_worst"] = max(r["collisions"] for r in sel)
+        row["reached"] = int(sum(np.isfinite(r["makespan"]) for r in sel))
+        out.append(row)
+    return out
+
+
+def slope(sizes, seconds) -> float:
+    """The least-squares slope of log(seconds) against log(sizes) (NaN for fewer than two sizes)."""
+    x, y = np.log(np.asarray(sizes, float)), np.log(np.asarray(seconds, float))
+    if x.size < 2:
+        return math.nan
+    return float(np.polyfit(x, y, 1)[0])
+
+
+def check_claims(rows: list[dict], summary: list[dict], dt: float) -> list[dict]:
+    """The issue's claims on what ran: each ``claim``, ``compared``, ``largest``, ``tolerance``, ``holds``
+    (None: nothing to compare)."""
+    out = []
+    dist = [r for r in rows if r["controller"] == "distributed"]
+    worst = max((r["collisions"] for r in dist), default=None)
+    out.append({"claim": "distributed GBP: pairs closer than 2 x robot radius, every run",
+                "compared": f"{len(dist)} runs", "largest": worst, "tolerance": SAFETY_COLLISIONS,
+                "holds": None if worst is None else worst <= SAFETY_COLLISIONS})
+    by = {(r["robots"], r["controller"]): r for r in summary}
+    ratios = [(n, by[(n, "distributed")]["makespan"] / by[(n, "exact")]["makespan"])
+              for n, c in by if c == "exact" and (n, "distributed") in by]
+    finite = [(n, q) for n, q in ratios if np.isfinite(q)]
+    largest = max(finite, key=lambda t: t[1]) if finite else None
+    unreached = [n for n, q in ratios if not np.isfinite(q)]
+    out.append({"claim": "makespan of distributed GBP / exact MAP (means over seeds)",
+                "compared": f"team sizes {[n for n, _ in ratios]}" + (f" (no makespan at {unreached})" if unreached
+                                                                      else ""),
+                "largest": None if largest is None else f"{largest[1]:.3f} at R = {largest[0]}",
+                "tolerance": MAKESPAN_RATIO,
+                "holds": None if not ratios else (not unreached and largest[1] <= MAKESPAN_RATIO)})
+    d = sorted((r["robots"], r["seconds_per_step"]) for r in summary if r["controller"] == "distributed")
+    k = slope([n for n, _ in d], [s for _, s in d])
+    out.append({"claim": "log-log slope of distributed GBP's wall time per step against team size",
+                "compared": f"team sizes {[n for n, _ in d]}", "largest": f"{k:.3f}", "tolerance": SLOPE,
+                "holds": None if not np.isfinite(k) else k <= SLOPE})
+    at64 = [s for n, s in d if n == 64]
+    out.append({"claim": "distributed GBP's wall time per step at 64 robots (s)", "compared": "R = 64",
+                "largest": f"{at64[0]:.3f}" if at64 else None, "tolerance": dt,
+                "holds": None if not at64 else at64[0] <= dt})
+    return out
+
+
+def published_rows(scenario: str, summary: list[dict]) -> list[dict]:
+    """gbpplanner's Table 1 numbers beside ours where the configuration matches (the same scenario and team)."""
+    t = PUBLISHED["table1"]
+    out = []
+    for m in ("makespan", "path_length", "log_dimensionless_jerk"):
+        lo, hi = t[m]
+        ours = [r for r in summary if r["robots"] == t["robots"] and scenario == t["scenario"]
+                and r["controller"] == "distributed"]
+        v = ours[0][m] if ours else math.nan
+        dev = 0.0 if lo <= v <= hi else (min(abs(v - lo), abs(v - hi)) if np.isfinite(v) else math.nan)
+        out.append({"metric": HEADERS[m], "published (Table 1)": f"{lo:g}" if lo == hi else f"{lo:g} to {hi:g}",
+                    "ours (distributed, same configuration)": v if ours else "not run",
+                    "outside their range by": dev if ours else "-"})
+    return out
+
+
+def _markdown(scenario, formulation, specs, summary, claims, seeds, gamma, radius, iters, fig, failed) -> str:
+    sp = next(iter(specs.values()))
+    rows = [{"robots": r["robots"], "controller": r["controller"], "runs": r["runs"], "reached goals": r["reached"],
+             **{HEADERS[m]: r[m] for m in METRICS}, "collisions, worst seed": r["collisions_worst"]} for r in summary]
+    md = ["# Team-scale planning: distributed GBP, centralised GBP and the exact MAP", "",
+          f"Scenario `{scenario}` ({formulation} formulation), team sizes {sorted(specs)}, dt = {sp.dt:g} s, "
+          f"receding window N = {min(WINDOW, sp.horizon)}, r* = {sp.weights.safety_radius:g} m, collision = closer "
+          f"than {2 * sp.weights.robot_radius:g} m. Distributed GBP: comms radius {radius:g} m, gamma {gamma:g}, "
+          f"{iters} outer steps per half control step; centralised GBP: every pair's hinge, {iters} iterations; "
+          f"exact: GTSAM's MAP of the distributed controller's windows. Means over {seeds} seed(s) (seeds 0.."
+          f"{seeds - 1}: sensor noise and network faults); makespan over the runs that reached every goal "
+          "(within 0.5 m). LDJ: -ln(T^3 / v_peak^2 * integral |d^2 v/dt^2|^2 dt) per robot over the run, mean "
+          "(higher is smoother). Wall time per control step on the machine that ran it.", "",
+          tables.markdown(rows), "", "## Claims", "",
+          tables.markdown([{"claim": c["claim"], "compared": c["compared"], "largest": c["largest"],
+                                  "tolerance": c["tolerance"],
+                                  "holds": "n/a" if c["holds"] is None else ("yes" if c["holds"] else "**no**")}
+                                 for c in claims]), "",
+          f"## gbpplanner's published numbers ({SOURCE})", "",
+          "Not confirmed: an independent reproduction could not reach these numbers with the released code. "
+          "Theirs is gbpplanner's formulation (10 s horizon, goal-directed horizon prior, constant-velocity "
+          f"dynamics); ours here is the `{formulation}` formulation.", "",
+          tables.markdown(published_rows(scenario, summary)), "",
+          f"{PUBLISHED['table2']['what']}: collisions {PUBLISHED['table2']['collisions']} (not run here).", ""]
+    if failed:
+        md += ["## Failed runs", "", *[f"- {f}" for f in failed], ""]
+    md += [f"![{fig.name}]({fig.name})", ""]
+    return "\n".join(md)
+
+
+def _figure(summary: list[dict], folder: Path, seeds: int) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    panels = (("seconds_per_step", "wall time per control step (s)", True),
+              ("min_distance", "closest approach (m)", False), ("makespan", "makespan (s)", False))
+    for ax, (m, label, log) in zip(axes, panels, strict=True):
+        for c in CONTROLLERS:
+            pts = sorted((r["robots"], r[m]) for r in summary if r["controller"] == c)
+            if pts:
+                ax.plot(*zip(*pts, strict=True), "o-", label=c)
+        ax.set_xscale("log", base=2)
+        if log:
+            ax.set_yscale("log")
+        ax.set_xlabel("team size (robots)")
+        ax.set_ylabel(label)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"team study: means over {seeds} seed(s)", fontsize=10)
+    path = atomic_savefig(fig, folder / "team_vs_size.png", dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return path

@@ -1,0 +1,68 @@
+"""Scenarios by name (generated specs, written and read back) and the team study's pieces."""
+
+import math
+
+import numpy as np
+import pytest
+
+from unigbp_bench.cli import main
+from unigbp_bench.spec import load_spec
+from unigbp_bench.studies.comms import circle_swap_spec
+from unigbp_bench.studies.team import check_claims, scenario_spec, scenario_toml, slope
+
+
+def test_the_circle_written_as_toml_reads_back_as_the_generated_spec(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text(scenario_toml("circle", 6))
+    spec = load_spec(f)
+    assert spec.fingerprint() == scenario_spec("circle", 6).fingerprint()
+    starts = np.array([r.start for r in spec.robots])
+    # gbpplanner's circle: radius 50 m, at rest, antipodal goals, r* = 2.2 x robot radius 1 m
+    assert np.allclose(np.linalg.norm(starts[:, :2], axis=1), 50.0) and np.all(starts[:, 2:] == 0)
+    assert np.allclose([r.reference.end for r in spec.robots], -starts[:, :2])
+    assert spec.weights.robot_radius == 1.0 and math.isclose(spec.weights.safety_radius, 2.2)
+    a = np.arctan2(starts[:, 1], starts[:, 0]) % (2 * np.pi)
+    assert np.allclose(np.sort(a), 2 * np.pi * np.arange(6) / 6)
+    assert math.isclose(spec.duration, 100.0 / 10.0 + 4.0)
+
+
+def test_a_start_speed_points_at_the_centre():
+    spec = scenario_spec("circle", 4, start_speed=3.0)
+    for r in spec.robots:
+        assert np.allclose(r.start[2:], -3.0 * r.start[:2] / np.linalg.norm(r.start[:2]))
+
+
+def test_the_circle_swap_by_name_is_the_comms_studys():
+    assert scenario_spec("circle-swap", 8).fingerprint() == circle_swap_spec(8).fingerprint()
+
+
+@pytest.mark.parametrize("args, text", [(("circle", 8, "gbpplanner"), "formulation"), (("ring", 8), "scenario"),
+                                        (("circle", 1), "at least 2")])
+def test_bad_scenarios_are_refused(args, text):
+    with pytest.raises(ValueError, match=text):
+        scenario_spec(*args)
+
+
+def test_init_scenario_writes_a_spec_the_loader_reads(tmp_path, capsys):
+    f = tmp_path / "c32.toml"
+    assert main(["init", "--scenario", "circle", "--robots", "32", str(f)]) == 0
+    assert load_spec(f).n_robots == 32
+    assert main(["init", "--scenario", "circle", "--robots", "1", str(tmp_path / "x.toml")]) == 2
+    assert "at least 2 robots" in capsys.readouterr().err
+
+
+def test_slope_is_the_power_law_exponent():
+    n = np.array([8, 16, 32, 64, 128])
+    assert math.isclose(slope(n, 0.003 * n ** 1.5), 1.5, rel_tol=1e-12)
+
+
+def test_claims_read_the_worst_run_and_the_largest_ratio():
+    rows = [{"controller": "distributed", "collisions": c} for c in (0, 2, 0)]
+    summary = [{"robots": 8, "controller": "distributed", "makespan": 13.0, "seconds_per_step": 0.1},
+               {"robots": 8, "controller": "exact", "makespan": 10.0, "seconds_per_step": 0.5},
+               {"robots": 64, "controller": "distributed", "makespan": 20.0, "seconds_per_step": 0.8}]
+    safety, makespan, k, at64 = check_claims(rows, summary, dt=0.2)
+    assert safety["largest"] == 2 and safety["holds"] is False
+    assert makespan["largest"] == "1.300 at R = 8" and makespan["holds"] is False
+    assert math.isclose(float(k["largest"]), math.log(8) / math.log(8), rel_tol=1e-3) and k["holds"] is True
+    assert at64["largest"] == "0.800" and at64["holds"] is False

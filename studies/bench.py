@@ -231,6 +231,57 @@ def closed_loop_planning_case(name: str, steps: int | None = None) -> dict:
             "targets": "per control step: GBP <= 2 Gauss-Newton iterations on average; both well inside 0.1 s"}
 
 
+def team_window(robots: int = 64, fraction: float = 0.25):
+    """The team study's distributed window of the ``robots``-robot circle swap after ``fraction`` of the
+    travel time: every robot on its reference line at that time (a ``1 - 2 fraction`` of the circle's
+    radius from the centre), at the reference's velocity, the collision factors between the robots
+    within the study's comms radius.
+    Returns (spec, graph, positions (R, 2))."""
+    from unigbp_bench.control import LoopSettings
+    from unigbp_bench.control.gbp_distributed import neighbour_window
+    from unigbp_bench.studies import team
+
+    spec = team.scenario_spec("circle-swap", robots)
+    travel = spec.robots[0].reference.duration
+    t0 = round(fraction * travel / spec.dt) * spec.dt
+    starts = np.array([[*r.reference(t0)[0, :2], *r.reference(t0)[0, 2:4]] for r in spec.robots])
+    _, s = team.loop_settings("distributed", spec)
+    pairs = neighbour_window(spec, LoopSettings(window=s.window, comms=s.comms), starts[:, :2])
+    return spec, compile_spec(spec, t0=t0, starts=starts, horizon=s.window, collision_pairs=pairs), starts[:, :2]
+
+
+def team_case(repeats: int, robots: int = 64) -> dict:
+    """One control step of the team study's distributed GBP (its engine built on the window and
+    ``team.ITERS`` outer steps, as each step of the controller) against GTSAM's exact MAP of the same
+    window (compile + Gauss-Newton to convergence), timed in the same rounds (:func:`team_window`)."""
+    from unigbp_bench.solvers.distributed import DistributedGBP
+    from unigbp_bench.studies import team
+
+    spec, g, pos = team_window(robots)
+    _, s = team.loop_settings("distributed", spec)
+
+    def gbp():
+        engine = DistributedGBP(g, s.gbp_settings(spec), comms=s.comms, positions=pos)
+        return engine.solve(max_iters=s.iters, tol=0.0, covariances=False, raise_on_divergence=False)
+
+    timed = _paired_medians({"gbp": gbp, "gtsam": lambda: solve_gtsam(g, spec, covariances=False)}, repeats)
+    (t_gbp, sols), (t_gt, refs) = timed["gbp"], timed["gtsam"]
+    hinges = sum(len(b) for b in g.batches if b.name == "collision")
+    return {"id": f"team-{robots}", "factors": g.n_factors, "variables": g.n_variables, "gbp_seconds": t_gbp,
+            "gtsam_seconds": t_gt, "ratio": t_gbp / t_gt, "iterations": s.iters,
+            "max_abs_deviation": _dev(sols[-1].values, refs[-1].values), "best_schedule": "robots (distributed)",
+            "collision_factors": hinges, "gtsam_iterations": refs[-1].iterations,
+            "gbp_min_distance": api_min_distance(sols[-1]), "gtsam_min_distance": api_min_distance(refs[-1]),
+            "targets": f"one control step, GBP ({s.iters} outer steps) / GTSAM (exact MAP) <= 0.1"}
+
+
+def api_min_distance(sol) -> float:
+    """The closest approach (m) of any two robots' planned positions over the window."""
+    x = sol.stack("x")[:, :, :2]
+    i, j = np.triu_indices(x.shape[0], 1)
+    return float(np.linalg.norm(x[i] - x[j], axis=-1).min())
+
+
 def scale_spec(R: int, seed: int = 0, N: int = 50):
     """R robots, random starts and goals in a square whose area grows with R (constant density)."""
     rng = np.random.default_rng(seed)
@@ -336,7 +387,8 @@ def run_bench(out: Path, quick: bool = False) -> int:
              ("closed-loop-exp1", closed_loop_case),
              ("closed-loop-exp2", lambda: closed_loop_planning_case("exp2")),
              ("closed-loop-exp3", lambda: closed_loop_planning_case("exp3")),
-             ("scale", lambda: scale_case((2, 8, 32) if quick else (2, 8, 32, 128), repeats))]
+             ("scale", lambda: scale_case((2, 8, 32) if quick else (2, 8, 32, 128), repeats)),
+             ("team-64", lambda: team_case(1))]  # GTSAM on thousands of hinges: one round after the warm-up
     if quick:
         steps = [s for s in steps if s[0] in ("linear-200", "scale")]
     cases = []

@@ -151,12 +151,27 @@ def loop_settings(controller: str, spec: Spec, gamma: float = GAMMA, radius: flo
     raise ValueError(f"unknown controller {controller!r}; one of {CONTROLLERS}")
 
 
+_WARM: set = set()  # the controllers this process has run once (their kernels compiled or loaded)
+
+
+def warm_up(controller: str, spec: Spec, settings: LoopSettings) -> None:
+    """Run ``controller`` once for one control step on the spec's first two robots, so that a timed
+    run does not count the one-off compilation (or cache load) of the engine's kernels."""
+    if controller in _WARM:
+        return
+    small = dataclasses.replace(spec, robots=spec.robots[:2], duration=2 * spec.dt)
+    run_controller(small, controller, settings, 0)
+    _WARM.add(controller)
+
+
 def team_run(spec: Spec, controller: str, seed: int, gamma: float, radius: float, iters: int,
              cache: Path | None = None) -> dict:
-    """One closed-loop run's metrics (see the module docstring), cached under ``cache`` when given."""
+    """One closed-loop run's metrics (see the module docstring), cached under ``cache`` when given. Its
+    wall time per control step leaves out the kernels' first compilation (:func:`warm_up`)."""
     name, s = loop_settings(controller, spec, gamma, radius, seed, iters)
 
     def compute() -> dict:
+        warm_up(name, spec, s)
         run = run_controller(spec, name, s, seed)
         row = run_metrics(run.x_true, spec)
         row["bytes_external_per_robot_step"] = (float(run.comms["bytes_external"].mean()) if run.comms is not None

@@ -58,3 +58,25 @@ def test_closed_loop_planning_case_times_both_controllers_in_one_run():
         assert 0 < c[f"{who}_seconds_per_step"] < c[f"{who}_wall_seconds"]
         assert c[f"{who}_iterations_per_step"] >= 1  # converged each step: at least one pass
     assert c["gbp_seconds"] == c["gbp_seconds_per_step"] and c["iterations"] == c["gbp_iterations_per_step"]
+
+
+def test_the_team_window_is_the_circle_swap_a_quarter_way():
+    """Every robot on its line a quarter of the travel in (to the control step), moving at the reference
+    speed towards the centre; collision factors for exactly the pairs within the comms radius (brute
+    force), every step."""
+    import numpy as np
+
+    from unigbp_bench.studies import team
+    from unigbp_bench.studies.bench import team_window
+    from unigbp_bench.studies.comms import SPEED, circle_swap_spec
+
+    spec, g, pos = team_window(8)
+    rho = np.linalg.norm(circle_swap_spec(8).robots[0].start[:2])
+    t0 = round(0.25 * (2 * rho / SPEED) / spec.dt) * spec.dt
+    assert np.allclose(np.linalg.norm(pos, axis=1), rho - SPEED * t0)
+    x0 = np.array([g.init[g.offsets[g.id(i, "x", 0)]:g.offsets[g.id(i, "x", 0)] + 4] for i in range(8)])
+    assert np.allclose(x0[:, :2], pos) and np.allclose(x0[:, 2:], -SPEED * pos / np.linalg.norm(pos, axis=1)[:, None])
+    i, j = np.triu_indices(8, 1)
+    near = int(np.sum(np.linalg.norm(pos[i] - pos[j], axis=1) <= team.RADIUS))
+    col = [b for b in g.batches if b.name == "collision"][0]
+    assert len(col) == near * spec.horizon and spec.horizon == 10

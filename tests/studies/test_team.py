@@ -66,3 +66,16 @@ def test_claims_read_the_worst_run_and_the_largest_ratio():
     assert makespan["largest"] == "1.300 at R = 8" and makespan["holds"] is False
     assert math.isclose(float(k["largest"]), math.log(8) / math.log(8), rel_tol=1e-3) and k["holds"] is True
     assert at64["largest"] == "0.800" and at64["holds"] is False
+
+
+@pytest.mark.slow
+def test_study_team_writes_its_table_and_claims(tmp_path, capsys):
+    """Two robots too far apart to meet: no collisions; every controller ran, every claim printed."""
+    assert main(["study", "team", "--max-robots", "4", "--seeds", "1", "--duration", "0.4", "--out",
+                 str(tmp_path)]) in (0, 1)
+    out = capsys.readouterr().out
+    assert out.count("team: ") >= 5 and "tolerance 0: holds" in out
+    rows = (tmp_path / "team" / "team.csv").read_text().splitlines()
+    assert len(rows) == 1 + 3  # a header, one run per controller
+    md = (tmp_path / "team" / "team.md").read_text()
+    assert "Patwardhan" in md and "could not reach" in md and (tmp_path / "team" / "team_vs_size.png").exists()

@@ -301,6 +301,28 @@ class DistributedGBP(GBP):
         super().warm_start(prev, shift)
         self.network.hold_current(self.cross)
 
+    def shift(self, graph: Graph, step: int, positions=None, steps: int = 1) -> None:
+        """Move the window ``steps`` steps forward in place, for control step ``step``, with the same
+        neighbours: ``graph`` is the graph this engine was built on, its numbers already rewritten
+        (:func:`unigbp_bench.graph.retarget`); the network's transport is drawn anew for ``step`` (its
+        blackouts and drops; a message still in flight is lost); messages, means and linearisation points
+        move ``steps`` steps earlier (:meth:`GBP.advance`), and each owner's copies follow them.
+
+        Raises
+        ------
+        ValueError
+            When ``graph`` has other factors than this engine's (neighbours changed: build a new engine).
+        """
+        if len(graph.batches) != len(self.graph.batches) or any(
+                a is not b for a, b in zip(graph.batches, self.graph.batches, strict=True)):
+            raise ValueError("the window's factors changed (other neighbours): build a new engine")
+        self.graph.set_init(np.array(graph.init))
+        if positions is not None:
+            self.positions = np.asarray(positions, dtype=np.float64)
+        self.transport = self.network.transport = Transport(self.comms, self.n_robots, step)
+        self.advance(steps)
+        self.network.hold_current(self.cross)
+
     def report(self) -> dict:
         """The transport's counters (see :meth:`~unigbp_bench.solvers.transport.Transport.report`) with
         ``neighbours`` (R,), the number of each robot's neighbours."""

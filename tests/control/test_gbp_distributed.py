@@ -31,3 +31,13 @@ def test_the_run_records_each_steps_counters():
         assert np.all((c["messages_external"] > 0) == bool(neighbours))
         assert np.all((c["messages_external_received"] > 0) == bool(neighbours))
         assert np.all(c["messages_internal"] > 0)
+
+
+def test_shifted_in_place_it_is_the_centralised_robots_schedule():
+    """Unlimited radius, an ideal network: the neighbours never change, so the window shifts in place
+    every step, and the distributed messages are the centralised robots schedule's, step for step."""
+    spec = dataclasses.replace(load_spec("exp3"), duration=1.0)
+    dist = run_controller(spec, "gbp", LoopSettings(window=8, iters=3, schedule="robots",
+                                                    comms=CommsSettings(radius=float("inf"))), seed=0)
+    cent = run_controller(spec, "gbp", LoopSettings(window=8, iters=3, schedule="robots"), seed=0)
+    assert np.abs(dist.u - cent.u).max() < 1e-9 and np.abs(dist.plan - cent.plan).max() < 1e-9

@@ -2,10 +2,12 @@
 
 Each control step the neighbours are found from the robots' true positions (k-d tree,
 ``comms.radius``) and the window has collision factors between neighbours only: they appear and
-disappear as robots come in and out of range. So each step's window is compiled anew, as a new
-:class:`~unigbp_bench.solvers.distributed.DistributedGBP` (its blackouts drawn for that step), and
-warm-started from the previous window shifted by one step; a message still in flight
-(``comms.delay``) when the window moves is lost. Estimation, carry and the action are the centralised
+disappear as robots come in and out of range. With the same neighbours as the step before, the window
+shifts in place (retargeted, its messages, means and linearisation points moved one step, its network
+drawn anew for this step: :meth:`~unigbp_bench.solvers.distributed.DistributedGBP.shift`); when they
+changed, the window is compiled anew, as a new :class:`~unigbp_bench.solvers.distributed.DistributedGBP`
+(its blackouts drawn for that step), and warm-started from the previous window shifted by one step. A
+message still in flight (``comms.delay``) when the window moves is lost. Estimation, carry and the action are the centralised
 controller's (:class:`~unigbp_bench.control.gbp_receding.RecedingGBP`).
 """
 
@@ -15,7 +17,7 @@ import numpy as np
 
 from unigbp_bench.control.gbp_receding import RecedingGBP
 from unigbp_bench.control.loop import LoopSettings, Observation
-from unigbp_bench.graph import Graph, compile_spec
+from unigbp_bench.graph import Graph, compile_spec, retarget
 from unigbp_bench.solvers.distributed import DistributedGBP, neighbour_pairs
 from unigbp_bench.spec import Spec
 
@@ -32,6 +34,10 @@ def neighbour_window(spec: Spec, settings: LoopSettings, positions: np.ndarray) 
     return neighbour_pairs(positions, settings.comms.radius, settings.window)
 
 
+def _same(a: np.ndarray | None, b: np.ndarray | None) -> bool:
+    return (a is None and b is None) or (a is not None and b is not None and np.array_equal(a, b))
+
+
 class DistributedRecedingGBP(RecedingGBP):
     """The distributed receding-window GBP controller (see the module docstring).
 
@@ -44,13 +50,21 @@ class DistributedRecedingGBP(RecedingGBP):
         if settings.comms is None or settings.policy != "receding":
             raise ValueError("the distributed GBP controller runs the receding policy with comms settings")
         super().reset(spec, settings)
+        self.pairs = None
         self.counts = {key: [] for key in RECORDED}
 
     def next_window(self, obs: Observation, window: dict) -> tuple[Graph, DistributedGBP]:
         """Step ``obs.k``'s window with collision factors between the robots within ``comms.radius``
-        of each other now (every step of the window), warm-started from the previous one."""
+        of each other now (every step of the window): with the same neighbours as the previous step, the
+        previous window shifted in place (:meth:`DistributedGBP.shift`); else compiled anew and
+        warm-started from the previous one."""
         spec, s = self.spec, self.settings
         pairs = neighbour_window(spec, s, obs.positions)
+        if self.engine is not None and _same(pairs, self.pairs):
+            retarget(self.graph, spec, **window)
+            self.engine.shift(self.graph, obs.k, obs.positions)
+            return self.graph, self.engine
+        self.pairs = pairs
         g = compile_spec(spec, horizon=s.window, collision_pairs=pairs, **window)
         engine = DistributedGBP(g, s.gbp_settings(spec), comms=s.comms, positions=obs.positions, step=obs.k)
         if self.engine is not None:

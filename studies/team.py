@@ -17,7 +17,9 @@ with the names that exist.
 gamma = ``GAMMA`` and communication radius ``RADIUS`` (m); controllers per team size:
 
 * ``distributed``: distributed GBP (:class:`~unigbp_bench.control.gbp_distributed.DistributedRecedingGBP`),
-  ``ITERS`` outer steps per half control step (a fixed per-step budget);
+  ``ITERS`` outer steps per half control step (a fixed per-step budget); ``local_relinearisation``: each
+  hinge relinearised at its variables' current means with no energy line search, gbpplanner's rule
+  (:data:`LOCAL_RELINEARISATION`; default off: the engine's backtracking on the window's energy);
 * ``centralised``: centralised GBP on the window with every pair's hinge, the same budget
   (:class:`~unigbp_bench.control.gbp_receding.RecedingGBP`), up to ``centralised_max_robots``;
 * ``exact``: the exact MAP of the distributed controller's windows (GTSAM,
@@ -55,6 +57,9 @@ ITERS = 10  # GBP outer steps / iterations per half control step
 RADIUS = 20.0  # m: communication radius (gbpplanner's smallest of Table 1)
 GAMMA = 0.0
 SIZES = (8, 16, 32, 64, 128)
+#: distributed GBP relinearises each hinge at its variables' current means, as gbpplanner does: no
+#: backtracking on the graph's energy (a sum over every robot's factors, not a local quantity)
+LOCAL_RELINEARISATION = {"line_search": False, "relin_step": 1.0}
 SAFETY_COLLISIONS = 0  # the claim: no pair closer than 2 x robot radius, in every run
 MAKESPAN_RATIO = 1.25  # the claim: distributed GBP's makespan within this factor of the exact MAP's
 SLOPE = 1.15  # the claim: log-log slope of time per step against team size
@@ -165,10 +170,12 @@ def warm_up(controller: str, spec: Spec, settings: LoopSettings) -> None:
 
 
 def team_run(spec: Spec, controller: str, seed: int, gamma: float, radius: float, iters: int,
-             cache: Path | None = None) -> dict:
+             cache: Path | None = None, local_relinearisation: bool = False) -> dict:
     """One closed-loop run's metrics (see the module docstring), cached under ``cache`` when given. Its
     wall time per control step leaves out the kernels' first compilation (:func:`warm_up`)."""
     name, s = loop_settings(controller, spec, gamma, radius, seed, iters)
+    if controller == "distributed" and local_relinearisation:
+        spec = dataclasses.replace(spec, solver=spec.solver.replace(**LOCAL_RELINEARISATION))
 
     def compute() -> dict:
         warm_up(name, spec, s)
@@ -203,6 +210,7 @@ def sizes_up_to(max_robots: int) -> list[int]:
 def run_team(out: Path, seeds: int = 3, max_robots: int = 32, sizes=None, scenario: str = "circle-swap",
              formulation: str = "paper", controllers=CONTROLLERS, gamma: float = GAMMA, radius: float = RADIUS,
              iters: int = ITERS, exact_max_robots: int = 32, centralised_max_robots: int = 16, duration=None,
+             local_relinearisation: bool = False,
              executor: str = "local", jobs: int | None = None, scheduler: str | None = None,
              progress: bool = True) -> int:
     """Run the study (see the module docstring); write ``out/team/``. Returns 0, 1 when a claim fails.
@@ -221,7 +229,7 @@ def run_team(out: Path, seeds: int = 3, max_robots: int = 32, sizes=None, scenar
         sp = scenario_spec(scenario, n, formulation)
         specs[n] = sp if duration is None else dataclasses.replace(sp, duration=duration)
     keys = [(n, c, seed) for n in sizes for c in controllers if n <= limit.get(c, n) for seed in range(seeds)]
-    tasks = [(specs[n], c, seed, gamma, radius, iters, cache) for n, c, seed in keys]
+    tasks = [(specs[n], c, seed, gamma, radius, iters, cache, local_relinearisation) for n, c, seed in keys]
     outcomes = run_tasks(team_run, tasks, executor=executor, jobs=jobs if jobs is not None else 1,
                          scheduler=scheduler, desc="team", progress=progress)
     rows, failed = [], []
@@ -235,7 +243,8 @@ def run_team(out: Path, seeds: int = 3, max_robots: int = 32, sizes=None, scenar
     claims = check_claims(rows, summary, specs[sizes[0]].dt)
     atomic_write_text(folder / "team.csv", tables.csv_text(rows))
     fig = _figure(summary, folder, seeds)
-    md = _markdown(scenario, formulation, specs, summary, claims, seeds, gamma, radius, iters, fig, failed)
+    relin = "local (no line search)" if local_relinearisation else "with the energy line search"
+    md = _markdown(scenario, formulation, specs, summary, claims, seeds, gamma, radius, iters, fig, failed, relin)
     atomic_write_text(folder / "team.md", md)
     for c in claims:
         print(f"team: {c['claim']}: compared {c['compared']}; largest {c['largest']}, tolerance {c['tolerance']}: "
@@ -321,7 +330,8 @@ def published_rows(scenario: str, summary: list[dict]) -> list[dict]:
     return out
 
 
-def _markdown(scenario, formulation, specs, summary, claims, seeds, gamma, radius, iters, fig, failed) -> str:
+def _markdown(scenario, formulation, specs, summary, claims, seeds, gamma, radius, iters, fig, failed,
+              relin: str) -> str:
     sp = next(iter(specs.values()))
     rows = [{"robots": r["robots"], "controller": r["controller"], "runs": r["runs"], "reached goals": r["reached"],
              **{HEADERS[m]: r[m] for m in METRICS}, "collisions, worst seed": r["collisions_worst"]} for r in summary]
@@ -329,7 +339,8 @@ def _markdown(scenario, formulation, specs, summary, claims, seeds, gamma, radiu
           f"Scenario `{scenario}` ({formulation} formulation), team sizes {sorted(specs)}, dt = {sp.dt:g} s, "
           f"receding window N = {min(WINDOW, sp.horizon)}, r* = {sp.weights.safety_radius:g} m, collision = closer "
           f"than {2 * sp.weights.robot_radius:g} m. Distributed GBP: comms radius {radius:g} m, gamma {gamma:g}, "
-          f"{iters} outer steps per half control step; centralised GBP: every pair's hinge, {iters} iterations; "
+          f"{iters} outer steps per half control step, relinearised {relin}; centralised GBP: every pair's "
+          f"hinge, {iters} iterations; "
           f"exact: GTSAM's MAP of the distributed controller's windows. Means over {seeds} seed(s) (seeds 0.."
           f"{seeds - 1}: sensor noise and network faults); makespan over the runs that reached every goal "
           "(within 0.5 m). LDJ: -ln(T^3 / v_peak^2 * integral |d^2 v/dt^2|^2 dt) per robot over the run, mean "

@@ -7,8 +7,8 @@ shifts in place (retargeted, its messages, means and linearisation points moved 
 drawn anew for this step: :meth:`~unigbp_bench.solvers.distributed.DistributedGBP.shift`); when they
 changed, the window is compiled anew, as a new :class:`~unigbp_bench.solvers.distributed.DistributedGBP`
 (its blackouts drawn for that step), and warm-started from the previous window shifted by one step. A
-message still in flight (``comms.delay``) when the window moves is lost. Estimation, carry and the action are the centralised
-controller's (:class:`~unigbp_bench.control.gbp_receding.RecedingGBP`).
+message still in flight (``comms.delay``) when the window moves is lost. Estimation, carry and the
+action are the centralised controller's (:class:`~unigbp_bench.control.gbp_receding.RecedingGBP`).
 """
 
 from __future__ import annotations

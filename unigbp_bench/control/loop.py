@@ -43,9 +43,10 @@ class LoopSettings:
         Run the GBP controller distributed (:class:`~unigbp_bench.solvers.distributed.DistributedGBP`)
         over this network; receding policy only. Each control step the neighbours are found from the
         robots' true positions (k-d tree, ``comms.radius``) and the window has collision factors between
-        neighbours only: they appear and disappear as robots come in and out of range. Each window is a new
-        engine (its blackouts drawn for that step); messages are carried over by the warm start, and a
-        message still in flight (``comms.delay``) when the window moves is lost. None: centralised.
+        neighbours only: they appear and disappear as robots come in and out of range. With the same
+        neighbours as the step before the window shifts in place, else it is a new engine warm-started
+        from the last; the blackouts are drawn for each step, and a message still in flight
+        (``comms.delay``) when the window moves is lost. None: centralised.
     carry : {"past", "belief"}
         What the receding policy carries into the next window's start prior: ``"past"`` (default)
         the message from the past (:class:`~unigbp_bench.control.estimators.PastMessage`, the filtered

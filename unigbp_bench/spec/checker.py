@@ -9,6 +9,9 @@ import numpy as np
 
 from unigbp_bench.spec.errors import SpecError
 
+#: The largest integer a spec key takes (int64's): beyond it, no count or seed means anything.
+MAX_INTEGER = 2 ** 63 - 1
+
 
 class Checker:
     """Reads values out of a TOML table, raising :class:`SpecError` with the dotted key."""
@@ -47,7 +50,7 @@ class Checker:
         v = doc[name]
         if isinstance(v, bool) or not isinstance(v, int | float):
             self.fail(key, f"expected a number, got {kind_of(v)}")
-        v = float(v)
+        v = self.finite(key, v)
         if not math.isfinite(v):
             self.fail(key, f"expected a finite number, got {v}")
         if positive and v <= 0:
@@ -65,6 +68,8 @@ class Checker:
         v = doc[name]
         if isinstance(v, bool) or not isinstance(v, int):
             self.fail(key, f"expected an integer, got {kind_of(v)}")
+        if abs(v) > MAX_INTEGER:
+            self.fail(key, f"must be at most {MAX_INTEGER} in magnitude, got {kind_of(v)}")
         if minimum is not None and v < minimum:
             self.fail(key, f"must be >= {minimum}, got {v}")
         return v
@@ -106,6 +111,16 @@ class Checker:
             self.fail(key, f"expected true or false, got {kind_of(v)}")
         return v
 
+    def finite(self, key: str, v: int | float) -> float:
+        """``v`` as a finite float64; an integer beyond float64's range or a NaN/inf is refused."""
+        try:
+            x = float(v)
+        except OverflowError:
+            self.fail(key, f"expected a finite number, got {kind_of(v)}, beyond float64's range (about 1.8e308)")
+        if not math.isfinite(x):
+            self.fail(key, f"expected a finite number, got {x}")
+        return x
+
     def in_range(self, key: str, v, bounds) -> None:
         """Refuse ``v`` outside ``bounds`` (a :class:`unigbp_bench.settings.Range`), with its rule."""
         rule = bounds.broken(v)
@@ -122,8 +137,7 @@ class Checker:
         for i, x in enumerate(v):
             if isinstance(x, bool) or not isinstance(x, int | float):
                 self.fail(f"{key}[{i}]", f"expected a number, got {kind_of(x)}")
-            if not math.isfinite(x):
-                self.fail(f"{key}[{i}]", f"expected a finite number, got {x}")
+            x = self.finite(f"{key}[{i}]", x)
             out[i] = x
         return out
 
@@ -166,6 +180,9 @@ def kind_of(v) -> str:
     """How an error message names a TOML value: ``the number 3``, ``a list of 2``, ``a table``, ..."""
     if isinstance(v, bool):
         return "a boolean"
+    if isinstance(v, int) and abs(v) >= 10 ** 20:
+        digits = len(str(abs(v)))  # at most the 4300 digits a TOML reader converts
+        return f"an integer of {digits} digits"
     if isinstance(v, int | float):
         return f"the number {v}"
     if isinstance(v, str):

@@ -15,7 +15,8 @@ from pathlib import Path
 from unigbp_bench.io import printable
 from unigbp_bench.spec.errors import SpecError
 from unigbp_bench.spec.model import Spec
-from unigbp_bench.spec.overrides import apply_overrides
+from unigbp_bench.spec.checker import MAX_INTEGER
+from unigbp_bench.spec.overrides import OVERRIDE_SOURCE, apply_overrides, key_text, parse_override
 from unigbp_bench.spec.schema import MAX_NESTING, parse_spec
 
 MAX_SPEC_BYTES = 1 << 20  # a spec file is read only up to 1 MiB (the shipped ones are < 2 KiB)
@@ -121,7 +122,8 @@ def read_spec_file(path: Path, shown: str | None = None) -> str:
     if size > MAX_SPEC_BYTES:
         raise SpecError(shown, "", f"larger than {MAX_SPEC_BYTES // 1024} KiB, the most a spec file may be")
     try:
-        return b"".join(chunks).decode("utf-8")
+        # utf-8-sig: a byte-order mark some editors write at the start is not part of the TOML
+        return b"".join(chunks).decode("utf-8-sig")
     except UnicodeDecodeError as e:
         raise SpecError(shown, "", f"not UTF-8 text (byte {e.start})") from None
 
@@ -164,7 +166,7 @@ def load_spec(path: str | Path, overrides=()) -> Spec:
     ('tracking', 2, 200, 0.1)
     """
     p = find_spec(path)
-    shown = printable(p.name)
+    shown = printable(p.name or str(path))
     text = read_spec_file(p, shown)
     try:
         doc = tomllib.loads(text)
@@ -172,5 +174,61 @@ def load_spec(path: str | Path, overrides=()) -> Spec:
         raise SpecError(shown, "", f"not valid TOML: {e}") from None
     except RecursionError:
         raise SpecError(shown, "", f"tables and arrays nested too deep (at most {MAX_NESTING})") from None
-    return parse_spec(apply_overrides(doc, overrides), source=shown)
+    except ValueError:  # an integer of more digits than Python converts (sys.get_int_max_str_digits)
+        raise SpecError(shown, "", f"an integer with too many digits (TOML integers are 64-bit, at most "
+                        f"{MAX_INTEGER})") from None
+    check_integers(doc, shown)
+    overrides = tuple(overrides or ())
+    if not overrides:
+        return parse_spec(doc, source=shown)
+    changed = apply_overrides(doc, overrides)
+    check_integers(changed, OVERRIDE_SOURCE)
+    try:
+        return parse_spec(changed, source=shown)
+    except SpecError as e:
+        raise _blame(e, doc, overrides, shown) from None
 
+
+def _blame(err: SpecError, doc: dict, overrides: tuple[str, ...], shown: str) -> SpecError:
+    """The error of a spec with ``--set`` overrides, named after what caused it.
+
+    A key an override set (or a key inside it) is the override's fault: ``--set KEY=VALUE: KEY: ...``.
+    Otherwise, if the file alone is valid, the overrides broke a rule between keys (``file (with --set
+    ...)``); if not, the file's own error stands.
+    """
+    keys = [parse_override(t)[0] for t in overrides]
+    for text, path in zip(reversed(overrides), reversed(keys), strict=True):
+        if key_covers(key_text(path), err.key):
+            return SpecError(f"{OVERRIDE_SOURCE} {text}", err.key, err.message)
+    try:
+        parse_spec(doc, source=shown)
+    except SpecError:
+        return err
+    return SpecError(f"{shown} (with {' '.join(OVERRIDE_SOURCE + ' ' + t for t in overrides)})", err.key,
+                     err.message)
+
+
+def key_covers(outer: str, key: str) -> bool:
+    """Whether dotted key ``key`` is ``outer`` or inside it (``time`` covers ``time.horizon``)."""
+    return key == outer or (key.startswith(outer) and key[len(outer)] in ".[")
+
+
+def check_integers(doc, source: str, where: str = "") -> None:
+    """Refuse an integer beyond 64 bits anywhere in a TOML document (TOML integers are 64-bit).
+
+    Raises
+    ------
+    SpecError
+        Naming the dotted key of the first such integer.
+    """
+    stack = [(where, doc)]
+    while stack:  # iterative: a document nested as deep as the TOML reader allows is walked too
+        where, node = stack.pop()
+        items = node.items() if isinstance(node, dict) else enumerate(node) if isinstance(node, list) else ()
+        for k, v in items:
+            key = f"{where}[{k}]" if isinstance(k, int) else (f"{where}.{k}" if where else str(k))
+            if isinstance(v, int) and not isinstance(v, bool) and abs(v) > MAX_INTEGER:
+                raise SpecError(source, key, f"an integer of {len(str(abs(v)))} digits, beyond the 64 bits of a "
+                                f"TOML integer (at most {MAX_INTEGER})")
+            if isinstance(v, dict | list):
+                stack.append((key, v))

@@ -6,9 +6,29 @@ import copy
 import re
 import tomllib
 
+from unigbp_bench.spec.checker import kind_of
 from unigbp_bench.spec.errors import SpecError
+from unigbp_bench.spec.schema import MAX_NESTING
 
 OVERRIDE_SOURCE = "--set"
+MAX_OVERRIDE_CHARS = 100_000  # one --set text; a spec file is at most 1 MiB
+
+
+def nesting(text: str) -> int:
+    """The deepest count of ``[``/``{`` open at once in ``text``, outside quoted strings."""
+    depth = deepest = 0
+    quote = None
+    for ch in text:
+        if quote:
+            quote = None if ch == quote else quote
+        elif ch in "\"'":
+            quote = ch
+        elif ch in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in "]}":
+            depth -= 1
+    return deepest
 
 
 def parse_override(text: str) -> tuple[list[str | int], object]:
@@ -23,8 +43,13 @@ def parse_override(text: str) -> tuple[list[str | int], object]:
     SpecError
         One line naming the override, when it is not ``KEY=VALUE`` or the key is malformed.
     """
+    if any(ch in text for ch in "\n\r\x0b\x0c\x1c\x1d\x1e\x85\u2028\u2029"):
+        # one override sets one key: a line break would smuggle in further TOML statements
+        raise SpecError(OVERRIDE_SOURCE, "", f"one KEY=VALUE per --set, on one line; got a line break in {text!r}")
     key, sep, raw = text.partition("=")
     key, raw = key.strip(), raw.strip()
+    if len(text) > MAX_OVERRIDE_CHARS:
+        raise SpecError(OVERRIDE_SOURCE, key[:40], f"longer than {MAX_OVERRIDE_CHARS} characters")
     if not sep or not key or not raw:
         raise SpecError(OVERRIDE_SOURCE, key or text, f"expected KEY=VALUE, got {text!r}")
     path: list[str | int] = []
@@ -35,16 +60,22 @@ def parse_override(text: str) -> tuple[list[str | int], object]:
                             "robots[0].start)")
         path.append(m.group(1))
         path += [int(i) for i in re.findall(r"\[(\d+)\]", m.group(2))]
+    if nesting(raw) > MAX_NESTING:
+        raise SpecError(OVERRIDE_SOURCE, key, f"arrays and tables nested too deep (at most {MAX_NESTING})")
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
+    except RecursionError:
+        raise SpecError(OVERRIDE_SOURCE, key, f"arrays and tables nested too deep (at most {MAX_NESTING})") from None
+    except ValueError as e:  # an integer of more digits than Python converts (TOMLDecodeError is a ValueError)
+        if not isinstance(e, tomllib.TOMLDecodeError):
+            raise SpecError(OVERRIDE_SOURCE, key, "a number with too many digits") from None
         if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_\-]*", raw):
             raise SpecError(OVERRIDE_SOURCE, key, f"not a TOML value: {raw!r}") from None
         value = raw
     return path, value
 
 
-def _key_text(path) -> str:
+def key_text(path) -> str:
     """``["robots", 0, "start"]`` -> ``"robots[0].start"``."""
     return "".join(f"[{p}]" if isinstance(p, int) else ("." if i else "") + p for i, p in enumerate(path))
 
@@ -67,18 +98,22 @@ def apply_overrides(doc: dict, overrides=()) -> dict:
         node = doc
         for i, step in enumerate(path):
             last = i == len(path) - 1
-            where = _key_text(path[: i + 1])
+            where = key_text(path[: i + 1])
             if isinstance(step, int):
                 if not isinstance(node, list) or not -len(node) <= step < len(node):
-                    size = len(node) if isinstance(node, list) else 0
-                    raise SpecError(OVERRIDE_SOURCE, where, f"no such element (the spec has {size})")
+                    parent = key_text(path[:i])
+                    if not isinstance(node, list):
+                        raise SpecError(OVERRIDE_SOURCE, where, f"{parent} is not an array of tables "
+                                        f"(it is {kind_of(node)}); an index [i] needs one, e.g. robots[0].start")
+                    raise SpecError(OVERRIDE_SOURCE, where, f"no such element: {parent} has {len(node)} "
+                                    f"(indices 0 to {len(node) - 1})" if node else f"no such element: {parent} is empty")
                 if last:
                     node[step] = value
                 else:
                     node = node[step]
                 continue
             if not isinstance(node, dict):
-                raise SpecError(OVERRIDE_SOURCE, where, f"{_key_text(path[:i])} is not a table")
+                raise SpecError(OVERRIDE_SOURCE, where, f"{key_text(path[:i])} is not a table")
             if last:
                 node[step] = value
             else:

@@ -31,7 +31,8 @@ import numpy as np
 from unigbp_bench import tables
 from unigbp_bench.cache import MISSING, cache_key, load, write_entry
 from unigbp_bench.executor import run_tasks
-from unigbp_bench.io import atomic_savefig, atomic_write_text
+from unigbp_bench.io import atomic_savefig, atomic_write_text, printable
+from unigbp_bench.limits import LimitError, check_solve, check_study, check_sweep_size, default_budget
 from unigbp_bench.spec import Spec, SpecError, load_spec, parse_override
 
 WHAT = ("solve", "study")
@@ -49,6 +50,7 @@ class Task:
     spec: Spec
     key: str
     entry: Path
+    settings: object = None  # --what study: the closed-loop LoopSettings, the same as `study` on this spec
 
     def producer(self, what: str, spec_arg) -> dict:
         """What an entry says produced it."""
@@ -116,17 +118,25 @@ def parse_grid(texts) -> list[tuple[str, list[str]]]:
     return grid
 
 
-def _study_config(spec_arg: str) -> dict | None:
+def study_settings(spec_arg: str, overrides=()):
+    """The closed-loop settings ``study`` runs ``spec_arg`` with (with these overrides): a shipped study's
+    own, else those of a spec file (receding window N = min(time.horizon, 50))."""
+    from unigbp_bench.studies.experiments import study_config
+
+    return study_config(spec_arg, overrides)[1]["settings"]
+
+
+def _shipped_study(spec_arg: str) -> bool:
     from unigbp_bench.studies.experiments import STUDIES
 
-    return STUDIES.get(Path(str(spec_arg)).name.removesuffix(".toml"))
+    return str(spec_arg) in STUDIES
 
 
-def _settings(spec_arg: str):
-    from unigbp_bench.control import LoopSettings
-
-    cfg = _study_config(spec_arg)
-    return cfg["settings"] if cfg else LoopSettings()
+def _grid_error(e: SpecError, sets) -> SpecError:
+    """A spec error of a grid point: blamed on ``--grid`` when no ``--set`` of the user gave the key."""
+    if e.source.startswith("--set ") and e.source[len("--set "):] not in tuple(sets):
+        return SpecError(f"--grid {e.source[len('--set '):]}", e.key, e.message)
+    return e
 
 
 def plan(spec_arg: str, grid, seeds: int, what: str, sets=(), out: Path = Path(".")) -> list[Task]:
@@ -147,11 +157,24 @@ def plan(spec_arg: str, grid, seeds: int, what: str, sets=(), out: Path = Path("
         for k in keys:
             if overlap(set_key, k):
                 raise SpecError("--set", set_key, f"overlaps --grid {k}: the grid would override it")
-    settings = dataclasses.asdict(_settings(spec_arg)) if what == "study" else None
+        if what == "study" and _shipped_study(spec_arg) and overlap(set_key, "time.horizon"):
+            raise SpecError("--set", set_key, f"study {spec_arg} runs its own receding window, whatever "
+                            "time.horizon says; to vary the window, sweep a spec file (./my.toml)")
+    if what == "study" and _shipped_study(spec_arg):
+        for k in keys:
+            if overlap(k, "time.horizon"):
+                raise SpecError("--grid", k, f"study {spec_arg} runs its own receding window "
+                                f"(N = {study_settings(spec_arg).window}), whatever time.horizon says: every point "
+                                "would run the same; to vary the window, sweep a spec file (./my.toml)")
     tasks, seen = [], {}
     for values in itertools.product(*(v for _, v in grid)):
         overrides = tuple(sets) + tuple(f"{k}={v}" for k, v in zip(keys, values, strict=True))
-        spec = load_spec(spec_arg, overrides)
+        try:
+            spec = load_spec(spec_arg, overrides)
+        except SpecError as e:
+            raise _grid_error(e, sets) from None
+        loop = study_settings(spec_arg, overrides) if what == "study" else None
+        settings = dataclasses.asdict(loop) if loop is not None else None
         point = ", ".join(f"{k}={v}" for k, v in zip(keys, values, strict=True))
         if spec.fingerprint() in seen:
             raise SpecError("--grid", keys[0], f"the points {seen[spec.fingerprint()]} and {point} give the same "
@@ -160,7 +183,7 @@ def plan(spec_arg: str, grid, seeds: int, what: str, sets=(), out: Path = Path("
         for seed in range(seeds):
             key = cache_key(f"sweep-{what}", {"spec": spec.fingerprint(), "seed": seed, "settings": settings})
             tasks.append(Task(tuple(zip(keys, values, strict=True)), seed, overrides, spec, key,
-                              Path(out) / "tasks" / f"{key}.json"))
+                              Path(out) / "tasks" / f"{key}.json", loop))
     return tasks
 
 
@@ -227,7 +250,9 @@ def run_sweep(spec_arg: str, grid_texts, out: Path, seeds: int = 1, what: str = 
         0 when every task finished, 1 when some failed after their retries (they are in the table).
     """
     grid = parse_grid(grid_texts)
+    check_sweep_size(math.prod(len(v) for _, v in grid), seeds)
     tasks = plan(spec_arg, grid, seeds, what, sets, out)
+    check_tasks(tasks, what, jobs)
     results: dict[int, dict] = {}
     for i, t in enumerate(tasks):
         value = load(t.entry, t.key)
@@ -238,8 +263,7 @@ def run_sweep(spec_arg: str, grid_texts, out: Path, seeds: int = 1, what: str = 
           f"{len(results)} finished before, running {len(todo)} ({executor})")
     errors: dict[int, str] = {}
     if todo:
-        settings = _settings(spec_arg)
-        outcomes = run_tasks(run_task, [(tasks[i].spec, tasks[i].seed, what, settings, str(tasks[i].entry),
+        outcomes = run_tasks(run_task, [(tasks[i].spec, tasks[i].seed, what, tasks[i].settings, str(tasks[i].entry),
                                          tasks[i].key, tasks[i].producer(what, spec_arg)) for i in todo],
                              executor=executor, jobs=jobs, scheduler=scheduler, retries=retries, desc="sweep",
                              progress=progress)
@@ -254,9 +278,39 @@ def run_sweep(spec_arg: str, grid_texts, out: Path, seeds: int = 1, what: str = 
     write_outputs(rows, tasks, errors, grid, Path(out), spec_arg, what)
     print(tables.markdown(_display(rows)))
     for i, e in errors.items():
-        print(f"failed: {_label(tasks[i])}: {e}")
-    print(f"wrote {Path(out) / 'sweep.md'}, sweep.csv, sweep.tex and {len(grid)} figure(s)")
+        print(printable(f"failed: {_label(tasks[i])}: {e}"))
+    print(printable(f"wrote {Path(out) / 'sweep.md'}, sweep.csv, sweep.tex and {len(grid)} figure(s)"))
     return 1 if errors else 0
+
+
+def check_tasks(tasks: list[Task], what: str, jobs: int | None) -> None:
+    """:mod:`unigbp_bench.limits` on every distinct spec of the sweep, before the first task starts: the
+    memory budget is shared by the workers that solve at once.
+
+    Raises
+    ------
+    LimitError
+        The first spec that would not fit (one line, the loader's source and the limit).
+    """
+    from unigbp_bench.executor import default_jobs
+
+    workers = max(1, min(default_jobs() if jobs is None else jobs, len(tasks)))
+    budget = default_budget() // workers
+    checked = set()
+    for t in tasks:
+        if t.spec.fingerprint() in checked:
+            continue
+        checked.add(t.spec.fingerprint())
+        try:
+            if what == "solve":  # report.compare: GTSAM with marginals, then GBP
+                check_solve(t.spec, "gtsam", covariances=True, budget=budget)
+                check_solve(t.spec, "gbp", covariances=True, budget=budget)
+            else:
+                check_study(t.spec, t.settings, jobs=workers, budget=budget * workers)
+        except LimitError as e:
+            point = ", ".join(f"{k}={v}" for k, v in t.point)
+            shared = f", the memory shared by {workers} workers at once" if workers > 1 else ""
+            raise LimitError(f"{e} (--grid point {point}{shared})") from None
 
 
 def _label(t: Task) -> str:

@@ -26,10 +26,13 @@ def study_names() -> tuple[str, ...]:
 
 def _executor_options(args, default_jobs: int | None) -> dict:
     from unigbp_bench.executor import check
+    from unigbp_bench.limits import check_jobs
 
     if args.scheduler and args.executor != "dask":
         raise UsageError("error: --scheduler needs --executor dask")
     check(args.executor)  # before any work
+    if args.jobs is not None:
+        check_jobs(args.jobs, args.executor, args.scheduler)
     return {"executor": args.executor, "jobs": args.jobs if args.jobs is not None else default_jobs,
             "scheduler": args.scheduler}
 
@@ -69,6 +72,8 @@ def _cmd_solve(args) -> int:
         return 1
     print(api.summary(sol))
     print(printable(f"  spec file       {path.resolve()}"))
+    for text in args.overrides or ():
+        print(printable(f"  --set           {text}"))
     if args.out:
         written = api.write_npz(sol, args.out)
         print(printable(f"  wrote           {written}") + ("" if sol.converged else "  (converged = False)"))
@@ -119,8 +124,8 @@ def _cmd_init(args) -> int:
     if path.is_dir():
         raise UsageError(f"error: {path} is a folder; give a file name such as {path / 'my.toml'}")
     atomic_write_text(path, starter_spec(args.mode, name=path.stem or None, file=path.name))
-    print(f"wrote {path} ({args.mode} mode, commented); next: unigbp-bench solve {path} --plot "
-          f"{path.with_suffix('.png')}")
+    print(printable(f"wrote {path} ({args.mode} mode, commented); next: unigbp-bench solve {path} --plot "
+                    f"{path.with_suffix('.png')}"))
     return 0
 
 
@@ -148,27 +153,41 @@ def _cmd_verify(args) -> int:
 
 
 def _cmd_study(args) -> int:
-    from unigbp_bench.limits import check_duration
-    from unigbp_bench.spec import find_spec, load_spec
+    from unigbp_bench.limits import check_duration, check_study
+    from unigbp_bench.spec import find_spec
 
     if args.name == ["comms"]:
+        from unigbp_bench.limits import check_comms_robots
         from unigbp_bench.studies.comms import run_comms
 
+        ignored = [flag for flag, given in (("--set", args.overrides), ("--duration", args.duration is not None),
+                                            ("--carry", args.carry != "past")) if given]
+        if ignored:
+            raise UsageError(f"error: study comms takes no {', '.join(ignored)} (it builds its own specs; give a "
+                             "spec file with --spec instead)")
+        check_comms_robots(args.max_robots)
         return run_comms(ensure_writable(args.out), seeds=args.seeds or DEFAULT_SEEDS["comms"], spec=args.spec,
                          max_robots=args.max_robots)
     if "comms" in args.name:
         raise UsageError("error: study comms runs on its own (its own sweeps); give it alone")
     # a shipped study runs the shipped spec of its own name (studies.experiments.STUDIES, tested), whatever the
     # working folder holds; every spec, --set and --duration is checked before any study runs
+    from unigbp_bench.studies.experiments import run_studies, study_config
+
     names = [n for name in args.name for n in (list(study_names()) if name == "all" else [name])]
     options = _executor_options(args, None)
+    folders: dict[str, str] = {}
     for n in names:
         path = find_spec(n)
-        spec = load_spec(path, args.overrides or ())
+        folder, cfg, spec = study_config(n, args.overrides or ())
+        if folder in folders:
+            raise UsageError(printable(f"error: study {folders[folder]} and {n} would both write {args.out}/{folder}/ "
+                                       "(one folder per spec file stem); rename one or run them with different --out"))
+        folders[folder] = n
         if args.duration is not None:
             check_duration(spec, args.duration)
+        check_study(spec, cfg["settings"], jobs=options["jobs"])
         print(printable(f"{n}: spec file {path}"))
-    from unigbp_bench.studies.experiments import run_studies
 
     return run_studies(names, ensure_writable(args.out), seeds=args.seeds or DEFAULT_SEEDS["study"],
                        duration=args.duration, overrides=args.overrides or (), carry=args.carry, **options)
@@ -200,11 +219,16 @@ def main(argv=None) -> int:
     Every failure a user can cause ends here as one line on stderr, with terminal control characters
     escaped, and no traceback.
     """
-    from unigbp_bench.executor import ExecutorError
+    from unigbp_bench.executor import ExecutorError, interrupted
     from unigbp_bench.io import OutputError
     from unigbp_bench.limits import LimitError
     from unigbp_bench.spec import SpecError
 
+    for stream in (sys.stdout, sys.stderr):  # an ascii or latin-1 stdout gets \u00b1 for a character it lacks
+        try:
+            stream.reconfigure(errors="backslashreplace")
+        except (AttributeError, ValueError):  # not a text stream of the io module (a test's capture)
+            pass
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -233,6 +257,11 @@ def main(argv=None) -> int:
         print("error: out of memory (the estimate of `solve --max-memory` was too low for this machine, or another "
               "process took the memory); nothing half-written was left", file=sys.stderr)
         return 1
+    except Exception as e:  # a Ctrl-C inside a compiled kernel (SystemError caused by it); anything else: a bug
+        if not interrupted(e):
+            raise
+        print("interrupted: finished outputs are kept, nothing half-written was left", file=sys.stderr)
+        return 130
     except KeyboardInterrupt:
         print("interrupted: finished outputs are kept, nothing half-written was left", file=sys.stderr)
         return 130

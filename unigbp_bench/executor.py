@@ -56,6 +56,19 @@ def default_jobs() -> int:
         return os.cpu_count() or 1
 
 
+def interrupted(e: BaseException) -> bool:
+    """Whether ``e`` is, or was caused by, a Ctrl-C: a compiled (numba) kernel interrupted by SIGINT
+    surfaces as ``SystemError: CPUDispatcher(...) returned a result with an exception set`` whose cause
+    is the KeyboardInterrupt."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return False
+
+
 def _describe(e: BaseException) -> str:
     text = f"{type(e).__name__}: {e}"
     return text.replace("\r", "\\r").replace("\n", " ")
@@ -136,6 +149,8 @@ def _run_inline(fn, tasks, retries, bar, weight, inline_progress) -> list[Outcom
                 out.append(Outcome(i, value=value, attempts=attempt))
                 break
             except Exception as e:  # a task's failure is a result, reported in the table
+                if interrupted(e):  # Ctrl-C inside a compiled kernel: stop, do not retry
+                    raise KeyboardInterrupt from None
                 if attempt == retries + 1:
                     out.append(Outcome(i, error=_describe(e), attempts=attempt))
         if not (inline_progress and out[-1].ok):
@@ -149,8 +164,9 @@ def _run_pool(fn, tasks, jobs, retries, bar, weight) -> list[Outcome]:
 
     results: dict[int, Outcome] = {}
     attempts = dict.fromkeys(range(len(tasks)), 0)
-    with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)),
-                             mp_context=multiprocessing.get_context("spawn")) as pool:
+    pool = ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_worker_start, initargs=(os.getpid(),))
+    try:
         def submit(i):
             attempts[i] += 1
             return pool.submit(fn, *tasks[i])
@@ -162,6 +178,8 @@ def _run_pool(fn, tasks, jobs, retries, bar, weight) -> list[Outcome]:
                 for fut in done:
                     i = pending.pop(fut)
                     e = fut.exception()
+                    if e is not None and interrupted(e):
+                        raise KeyboardInterrupt
                     if e is None:
                         results[i] = Outcome(i, value=fut.result(), attempts=attempts[i])
                     elif attempts[i] <= retries and not _pool_broken(e):
@@ -171,9 +189,39 @@ def _run_pool(fn, tasks, jobs, retries, bar, weight) -> list[Outcome]:
                         results[i] = Outcome(i, error=_describe(e), attempts=attempts[i])
                     bar.update(weight)
         except BaseException:  # Ctrl-C: do not wait for the queue (finished tasks wrote their results)
-            pool.shutdown(wait=False, cancel_futures=True)
+            _stop(pool)
             raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
     return [results[i] for i in range(len(tasks))]
+
+
+def _stop(pool) -> None:
+    """Stop a process pool now: cancel what is queued and end the workers (the running tasks too),
+    so that nothing is computed or written after a Ctrl-C."""
+    workers = list((getattr(pool, "_processes", None) or {}).values())  # the stdlib keeps no public list
+    pool.shutdown(wait=False, cancel_futures=True)
+    for w in workers:
+        if w.is_alive():
+            w.terminate()
+    for w in workers:
+        w.join(timeout=5)
+
+
+def _worker_start(parent: int) -> None:
+    """A pool worker's initializer: it dies with its parent (Linux: ``PR_SET_PDEATHSIG``), so a
+    parent killed by SIGKILL leaves no worker behind, still computing and writing entries."""
+    import signal
+
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() != parent:  # the parent died before the call above
+        os._exit(1)
 
 
 def _pool_broken(e: BaseException) -> bool:

@@ -10,7 +10,16 @@ paragraph lists the same values):
   frame per variable on a chain, and crashes the process (SIGSEGV) past the stack; such graphs are
   refused up front (:func:`gtsam_marginal_limit`) with what to do instead;
 * ``--seeds`` at most :data:`MAX_SEEDS`, a closed-loop ``--duration`` of 1 to :data:`MAX_STUDY_STEPS`
-  control steps.
+  control steps;
+* ``comms.internal_iters`` and ``comms.external_iters`` at most :data:`MAX_INNER_ITERS` each (every outer
+  step repeats them);
+* dynamics whose discrete matrix grows a state by more than :data:`MAX_GROWTH` over the window;
+* ``--jobs`` at most :data:`MAX_JOBS_PER_CORE` workers per core (a local pool or a local Dask cluster
+  starts them all), :data:`MAX_JOBS` with a remote scheduler;
+* a sweep of at most :data:`MAX_SWEEP_TASKS` tasks; ``study comms --max-robots`` at most
+  :data:`MAX_COMMS_ROBOTS`;
+* ``sweep`` and ``study`` check every spec they will run with :func:`check_solve` (``study``: its
+  receding window) before the first task starts, with the budget shared by the workers.
 """
 
 from __future__ import annotations
@@ -37,6 +46,14 @@ BYTES_PER_VARIABLE = 600
 #: Variables one gtsam.Marginals recursion may hold per 8 MiB of stack: its recursion depth grows with the
 #: chain's length, and this is half the length at which a 1-robot chain overflows an 8 MiB stack.
 GTSAM_MARGINAL_VARIABLES_PER_8MIB = 80_000
+
+MAX_INNER_ITERS = 1000  # comms.internal_iters / external_iters: chain passes or exchanges per outer step
+MAX_GROWTH_DECADES = 100  # log10 of MAX_GROWTH
+MAX_GROWTH = 10.0 ** MAX_GROWTH_DECADES  # the most ||A_d||_2^N may be: beyond it a window's numbers are not float64's
+MAX_JOBS_PER_CORE = 4  # --jobs on this machine: each worker is a process of a few hundred MB
+MAX_JOBS = 4096  # --jobs with a remote Dask scheduler
+MAX_SWEEP_TASKS = 100_000  # grid points x seeds of one sweep
+MAX_COMMS_ROBOTS = 1024  # the largest team of `study comms`
 
 
 class LimitError(ValueError):
@@ -127,7 +144,8 @@ def gtsam_marginal_limit() -> int | None:
     return int(GTSAM_MARGINAL_VARIABLES_PER_8MIB * soft / (8 * 1024 ** 2))
 
 
-def check_solve(spec: Spec, solver: str = "gbp", covariances: bool = True, budget: int | None = None) -> Estimate:
+def check_solve(spec: Spec, solver: str = "gbp", covariances: bool = True, budget: int | None = None,
+                horizon: int | None = None) -> Estimate:
     """Refuse a solve that cannot finish, before the graph is built.
 
     Parameters
@@ -138,6 +156,8 @@ def check_solve(spec: Spec, solver: str = "gbp", covariances: bool = True, budge
         Whether marginal covariances will be computed (GTSAM: ``gtsam.Marginals``).
     budget : int, optional
         Memory budget (B); default :func:`default_budget`.
+    horizon : int, optional
+        The window's N (default: the spec's ``time.horizon``; a study's receding window is shorter).
 
     Returns
     -------
@@ -146,10 +166,16 @@ def check_solve(spec: Spec, solver: str = "gbp", covariances: bool = True, budge
     Raises
     ------
     LimitError
-        "needs about X GiB" over the budget, or a GTSAM marginal computation that would overflow the
-        stack (one line each, saying what to do).
+        "needs about X GiB" over the budget, a GTSAM marginal computation that would overflow the
+        stack, ``comms`` iterations over :data:`MAX_INNER_ITERS`, or dynamics growing past
+        :data:`MAX_GROWTH` over the window (one line each, saying what to do).
     """
-    est = estimate(spec, solver)
+    for key in ("internal_iters", "external_iters"):
+        if getattr(spec.comms, key) > MAX_INNER_ITERS:
+            raise LimitError(f"error: {spec.source}: comms.{key}: at most {MAX_INNER_ITERS} per outer step, got "
+                             f"{getattr(spec.comms, key)} (each outer step repeats them)")
+    N = spec.horizon if horizon is None else int(horizon)
+    est = estimate(spec, solver, horizon=N)
     budget = default_budget() if budget is None else int(budget)
     if est.bytes > budget:
         raise LimitError(
@@ -162,6 +188,7 @@ def check_solve(spec: Spec, solver: str = "gbp", covariances: bool = True, budge
             f"error: {spec.source}: {est.variables} variables is more than the {limit} whose covariances "
             "gtsam.Marginals computes within this process's stack (it recurses once per variable); "
             "use --no-covariances, --solver gbp, or a larger `ulimit -s`")
+    check_growth(spec, N)
     return est
 
 
@@ -188,3 +215,85 @@ def check_duration(spec: Spec, duration: float) -> int:
         raise LimitError(f"error: --duration: {duration:g} s is less than one control step of {spec.dt:g} s "
                          f"({spec.name}); give at least {spec.dt:g}")
     return int(round(steps))
+
+
+def check_growth(spec: Spec, horizon: int) -> float:
+    """Refuse dynamics whose discrete matrix A_d = I + dt A grows a state past :data:`MAX_GROWTH` in a window.
+
+    The growth is that of the eigenvalues, rho(A_d)^N (rho: the spectral radius): a double integrator
+    (rho = 1) grows only polynomially and is never refused.
+
+    Parameters
+    ----------
+    spec : Spec
+    horizon : int
+        N, the window's steps.
+
+    Returns
+    -------
+    float
+        log10 of rho(A_d)^N.
+    """
+    import numpy as np
+
+    with np.errstate(all="ignore"):
+        finite = bool(np.all(np.isfinite(spec.A_d)))
+        rho = float(np.max(np.abs(np.linalg.eigvals(spec.A_d)))) if finite else float("inf")
+    decades = horizon * float(np.log10(max(rho, 1.0))) if np.isfinite(rho) else float("inf")
+    if not decades <= MAX_GROWTH_DECADES:
+        raise LimitError(f"error: {spec.source}: model.A: I + dt A has an eigenvalue of magnitude {rho:.3g}, so a "
+                         f"state grows by 10^{decades:.3g} over the {horizon}-step window, beyond the "
+                         f"10^{MAX_GROWTH_DECADES} that float64 solves meaningfully; check model.A and time.dt")
+    return decades
+
+
+def check_jobs(jobs: int, executor: str = "local", scheduler: str | None = None) -> int:
+    """Refuse ``--jobs`` above :data:`MAX_JOBS_PER_CORE` per core of this machine (a local pool or a local
+    Dask cluster starts that many processes), or above :data:`MAX_JOBS` with a remote scheduler."""
+    from unigbp_bench.executor import default_jobs
+
+    if executor == "dask" and scheduler:
+        most, where = MAX_JOBS, "with a remote scheduler"
+    else:
+        most, where = MAX_JOBS_PER_CORE * default_jobs(), f"({MAX_JOBS_PER_CORE} per core of this machine's " \
+            f"{default_jobs()}; each worker is a process)"
+    if jobs > most:
+        raise LimitError(f"error: --jobs: at most {most} {where}, got {jobs}")
+    return jobs
+
+
+def check_sweep_size(points: int, seeds: int) -> int:
+    """Refuse a sweep of more than :data:`MAX_SWEEP_TASKS` tasks (grid points x seeds) before it is planned."""
+    if points * seeds > MAX_SWEEP_TASKS:
+        raise LimitError(f"error: --grid: {points} grid points x {seeds} seeds = {points * seeds} tasks, more than "
+                         f"the {MAX_SWEEP_TASKS} a sweep runs; sweep fewer values")
+    return points * seeds
+
+
+def check_comms_robots(max_robots: int) -> int:
+    """Refuse ``study comms --max-robots`` above :data:`MAX_COMMS_ROBOTS`."""
+    if max_robots > MAX_COMMS_ROBOTS:
+        raise LimitError(f"error: --max-robots: at most {MAX_COMMS_ROBOTS}, got {max_robots}")
+    return max_robots
+
+
+def check_study(spec: Spec, settings, jobs: int | None = None, budget: int | None = None) -> Estimate:
+    """:func:`check_solve` of a closed-loop study's window, with the budget shared by ``jobs`` workers.
+
+    Parameters
+    ----------
+    spec : Spec
+    settings : LoopSettings
+        Its ``policy`` (``"receding"``: a window of ``window`` steps; ``"full"``: the whole run).
+    jobs : int, optional
+        Worker processes that each solve such a window at once (default: every core).
+    budget : int, optional
+        Memory budget of the machine (B); default :func:`default_budget`.
+    """
+    from unigbp_bench.executor import default_jobs
+
+    steps = int(round(spec.duration / spec.dt))
+    window = settings.window if settings.policy == "receding" else steps
+    budget = default_budget() if budget is None else int(budget)
+    workers = max(1, default_jobs() if jobs is None else jobs)
+    return check_solve(spec, "gbp", covariances=False, budget=budget // workers, horizon=window)

@@ -13,9 +13,9 @@ import tomllib
 from pathlib import Path
 
 from unigbp_bench.io import printable
+from unigbp_bench.spec.checker import MAX_INTEGER
 from unigbp_bench.spec.errors import SpecError
 from unigbp_bench.spec.model import Spec
-from unigbp_bench.spec.checker import MAX_INTEGER
 from unigbp_bench.spec.overrides import OVERRIDE_SOURCE, apply_overrides, key_text, parse_override
 from unigbp_bench.spec.schema import MAX_NESTING, parse_spec
 
@@ -166,7 +166,7 @@ def load_spec(path: str | Path, overrides=()) -> Spec:
     ('tracking', 2, 200, 0.1)
     """
     p = find_spec(path)
-    shown = printable(p.name or str(path))
+    shown = printable(p.name or str(p.resolve()))  # `./` has no name: its folder's path
     text = read_spec_file(p, shown)
     try:
         doc = tomllib.loads(text)

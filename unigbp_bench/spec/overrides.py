@@ -105,8 +105,8 @@ def apply_overrides(doc: dict, overrides=()) -> dict:
                     if not isinstance(node, list):
                         raise SpecError(OVERRIDE_SOURCE, where, f"{parent} is not an array of tables "
                                         f"(it is {kind_of(node)}); an index [i] needs one, e.g. robots[0].start")
-                    raise SpecError(OVERRIDE_SOURCE, where, f"no such element: {parent} has {len(node)} "
-                                    f"(indices 0 to {len(node) - 1})" if node else f"no such element: {parent} is empty")
+                    has = f"has {len(node)} (indices 0 to {len(node) - 1})" if node else "is empty"
+                    raise SpecError(OVERRIDE_SOURCE, where, f"no such element: {parent} {has}")
                 if last:
                     node[step] = value
                 else:

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from unigbp_bench.io import atomic_write_bytes
+from unigbp_bench.io import InputError, atomic_write_bytes, read_regular
 
 FORMAT = "unigbp_bench-cache/1"
 
@@ -47,6 +47,9 @@ PACKAGES = ("unigbp_bench", "unigbp_bench.solvers", "unigbp_bench.baselines", "u
 
 #: The dependencies whose versions are part of every key (their numbers are what we compare against).
 DEPENDENCIES = ("numpy", "scipy", "gtsam", "control", "filterpy")
+
+#: The largest entry read (a study's runs with their arrays stay far below): a larger file is not an entry.
+MAX_ENTRY_BYTES = 1 << 30
 
 _ENTRY_KEYS = {"format", "key", "producer", "sha256", "value"}
 
@@ -214,9 +217,14 @@ def read_entry(path, key: str):
     FileNotFoundError
         No entry.
     CorruptEntry
-        The file is truncated, not JSON, of another format, under another key, or was edited (checksum).
+        The file is not a regular file (a FIFO, a folder: never opened for a blocking read), larger than
+        :data:`MAX_ENTRY_BYTES`, truncated, not JSON, of another format, under another key, or was edited
+        (checksum).
     """
-    raw = Path(path).read_bytes()
+    try:
+        raw = read_regular(path, MAX_ENTRY_BYTES)
+    except InputError as e:
+        raise CorruptEntry(str(e)) from None
     try:
         doc = json.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:

@@ -45,6 +45,56 @@ def printable(text: str) -> str:
     return "".join(out)
 
 
+class InputError(OSError):
+    """A file cannot be read as input (``str``: the reason). ``kind``: ``"folder"``, ``"special"`` (a
+    device, FIFO or socket) or ``"large"`` (over the cap)."""
+
+    def __init__(self, message: str, kind: str):
+        super().__init__(message)
+        self.kind = kind
+
+
+def read_regular(path, limit: int) -> bytes:
+    """The bytes of a regular file, read without blocking and never more than ``limit`` bytes.
+
+    A folder, a device (``/dev/zero``), a FIFO or a socket is refused before it is opened for reading,
+    and the open is non-blocking, so a FIFO that appears in between cannot hang the reader either.
+
+    Raises
+    ------
+    FileNotFoundError
+        No such file.
+    InputError
+        Not a regular file (the message says what it is), or larger than ``limit``.
+    OSError
+        Any other refusal of the system (permissions, I/O error).
+    """
+    st = os.stat(path)
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(f"is {_kind(st.st_mode)}, not a regular file", _input_kind(st.st_mode))
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOCTTY", 0))
+    try:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):  # replaced between the stat and the open
+            raise InputError(f"is {_kind(mode)}, not a regular file", _input_kind(mode))
+        chunks, size = [], 0
+        while size <= limit:
+            chunk = os.read(fd, limit + 1 - size)
+            if not chunk:
+                break
+            chunks.append(chunk)
+            size += len(chunk)
+    finally:
+        os.close(fd)
+    if size > limit:
+        raise InputError(f"larger than {limit} bytes, the most read", "large")
+    return b"".join(chunks)
+
+
+def _input_kind(mode: int) -> str:
+    return "folder" if stat.S_ISDIR(mode) else "special"
+
+
 def _umask() -> int:
     """The process umask (read without changing it where /proc allows, else by setting it back)."""
     try:

@@ -8,11 +8,10 @@ from __future__ import annotations
 
 import importlib.util
 import os
-import stat
 import tomllib
 from pathlib import Path
 
-from unigbp_bench.io import printable
+from unigbp_bench.io import InputError, printable, read_regular
 from unigbp_bench.spec.checker import MAX_INTEGER
 from unigbp_bench.spec.errors import SpecError
 from unigbp_bench.spec.model import Spec
@@ -95,35 +94,23 @@ def read_spec_file(path: Path, shown: str | None = None) -> str:
     """
     shown = path.name if shown is None else shown
     try:
-        st = os.stat(path)
-        if stat.S_ISDIR(st.st_mode):
-            raise SpecError(shown, "", "is a folder, not a spec file")
-        if not stat.S_ISREG(st.st_mode):
-            raise SpecError(shown, "", "is not a regular file (a device, FIFO or socket); a spec is read "
-                            "only from a regular file")
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOCTTY", 0))
-        try:
-            if not stat.S_ISREG(os.fstat(fd).st_mode):
-                raise SpecError(shown, "", "is not a regular file; a spec is read only from a regular file")
-            chunks, size = [], 0
-            while size <= MAX_SPEC_BYTES:
-                chunk = os.read(fd, MAX_SPEC_BYTES + 1 - size)
-                if not chunk:
-                    break
-                chunks.append(chunk)
-                size += len(chunk)
-        finally:
-            os.close(fd)
+        data = read_regular(path, MAX_SPEC_BYTES)
     except FileNotFoundError:
         raise SpecError(shown, "", "no such file (and no shipped spec of that name; "
                         "`unigbp-bench specs` lists them)") from None
+    except InputError as e:
+        if e.kind == "folder":
+            raise SpecError(shown, "", "is a folder, not a spec file") from None
+        if e.kind == "large":
+            raise SpecError(shown, "", f"larger than {MAX_SPEC_BYTES // 1024} KiB, the most a spec file may be") \
+                from None
+        raise SpecError(shown, "", f"{e}; a spec is read only from a regular file") \
+            from None
     except OSError as e:
         raise SpecError(shown, "", f"cannot read: {e.strerror}") from None
-    if size > MAX_SPEC_BYTES:
-        raise SpecError(shown, "", f"larger than {MAX_SPEC_BYTES // 1024} KiB, the most a spec file may be")
     try:
         # utf-8-sig: a byte-order mark some editors write at the start is not part of the TOML
-        return b"".join(chunks).decode("utf-8-sig")
+        return data.decode("utf-8-sig")
     except UnicodeDecodeError as e:
         raise SpecError(shown, "", f"not UTF-8 text (byte {e.start})") from None
 

@@ -313,6 +313,7 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
         mean_std_rows(rows, METRICS, spec),
         provenance={"study": f"{name} ({spec.name}), mean ± std over {seeds} seed(s)", **tables.provenance()}))
     summary = {"study": name, "spec": spec.name, "seeds": seeds, "steps": K, "settings": s.__dict__,
+               "overrides": list(overrides),
                "optuna": tuned, "optuna_available": tuning.available(),
                "noisy_gap_gbp_vs_lqr": float(np.abs(first["gbp"].u - first["lqr"].u).max())}
     if name == "exp1":
@@ -426,7 +427,8 @@ def _metrics_md(name, cfg, spec, rows, team, summary, figs) -> str:
             why = "" if spec.collisions else " (this spec has no collision factors: nothing tells them apart)"
             md += [f"**The GBP robots collide in this run{why}.**", ""]
     md += [f"![{f.stem}]({f.name})" for f in figs]
-    md += ["", tables.provenance_markdown()]
+    sets = {"--set": " ".join(summary["overrides"])} if summary["overrides"] else {}
+    md += ["", tables.provenance_markdown({**tables.provenance(), **sets})]
     return "\n".join(md) + "\n"
 
 

@@ -31,7 +31,7 @@ import numpy as np
 from unigbp_bench import tables
 from unigbp_bench.cache import MISSING, cache_key, load, write_entry
 from unigbp_bench.executor import run_tasks
-from unigbp_bench.io import atomic_savefig, atomic_write_text, printable
+from unigbp_bench.io import atomic_savefig, atomic_write_text, ensure_writable, printable
 from unigbp_bench.limits import LimitError, check_solve, check_study, check_sweep_size, default_budget
 from unigbp_bench.spec import Spec, SpecError, load_spec, parse_override
 
@@ -253,6 +253,7 @@ def run_sweep(spec_arg: str, grid_texts, out: Path, seeds: int = 1, what: str = 
     check_sweep_size(math.prod(len(v) for _, v in grid), seeds)
     tasks = plan(spec_arg, grid, seeds, what, sets, out)
     check_tasks(tasks, what, jobs)
+    ensure_writable(Path(out) / "tasks")  # a read-only tasks/ is found now, not after the work
     results: dict[int, dict] = {}
     for i, t in enumerate(tasks):
         value = load(t.entry, t.key)

@@ -322,3 +322,9 @@ def test_sigkill_of_a_pool_sweep_leaves_no_worker(tmp_path):
     os.kill(p.pid, signal.SIGKILL)
     p.wait()
     assert not _gone(p.pid), "workers outlived their parent"
+
+
+def test_a_plot_fifo_is_refused_before_the_solve(capsys, tmp_path):
+    fifo = tmp_path / "p.png"
+    os.mkfifo(fifo)
+    refused(capsys, ["solve", "exp1", "--plot", str(fifo)], "is a FIFO")

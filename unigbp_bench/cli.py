@@ -109,6 +109,9 @@ def _check_plot_path(path: str) -> None:
     if Path(path).suffix.lower() not in (".png", ".pdf", ".svg"):
         raise UsageError(f"error: --plot {path}: expected a .png, .pdf or .svg file name "
                          "(see `unigbp-bench solve --help`)")
+    from unigbp_bench.io import check_output_file
+
+    check_output_file(path)  # a FIFO, device or folder of that name: refused before the solve
     ensure_writable(Path(path).parent)
 
 

@@ -27,6 +27,8 @@ from typing import Any
 
 from tqdm import tqdm
 
+from unigbp_bench.io import printable
+
 EXECUTORS = ("local", "dask")
 
 
@@ -127,7 +129,7 @@ def run_tasks(fn: Callable, tasks: Sequence[tuple], *, executor: str = "local", 
     jobs = default_jobs() if jobs is None else jobs
     own = bar is None
     if own:
-        bar = tqdm(total=len(tasks) * weight, desc=desc, unit="task" if weight == 1 else "step",
+        bar = tqdm(total=len(tasks) * weight, desc=printable(desc), unit="task" if weight == 1 else "step",
                    disable=not progress, mininterval=0.5)
     try:
         if executor == "dask":

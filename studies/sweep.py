@@ -157,9 +157,6 @@ def plan(spec_arg: str, grid, seeds: int, what: str, sets=(), out: Path = Path("
         for k in keys:
             if overlap(set_key, k):
                 raise SpecError("--set", set_key, f"overlaps --grid {k}: the grid would override it")
-        if what == "study" and _shipped_study(spec_arg) and overlap(set_key, "time.horizon"):
-            raise SpecError("--set", set_key, f"study {spec_arg} runs its own receding window, whatever "
-                            "time.horizon says; to vary the window, sweep a spec file (./my.toml)")
     if what == "study" and _shipped_study(spec_arg):
         for k in keys:
             if overlap(k, "time.horizon"):

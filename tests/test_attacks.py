@@ -328,3 +328,16 @@ def test_a_plot_fifo_is_refused_before_the_solve(capsys, tmp_path):
     fifo = tmp_path / "p.png"
     os.mkfifo(fifo)
     refused(capsys, ["solve", "exp1", "--plot", str(fifo)], "is a FIFO")
+
+
+def test_every_spec_error_in_one_run(capsys, tmp_path, exp1_file):
+    text = exp1_file.read_text().replace("horizon = ", "horizn = ", 1).replace("R = [", "Rr = [", 1)
+    bad = tmp_path / "typo.toml"
+    bad.write_text(text + "\n[noise]\nmeasurement_std = -1.0\n" if "[noise]" not in text else
+                   text.replace("[noise]", "[noise]\nmeasurement_std = -1.0", 1))
+    err = refused(capsys, ["solve", str(bad)], "typo.toml: time.horizn: unknown key", "weights.Rr: unknown key",
+                  "noise.measurement_std")
+    assert err.count("typo.toml") == 1  # the file named once, each key after it
+    # a --set of its own is blamed on itself beside the file's
+    refused(capsys, ["solve", "exp1", "--set", "time.horizn=3", "--set", "weights.Q=3"],
+                  "--set time.horizn=3: time.horizn", "--set weights.Q=3: weights.Q")

@@ -143,7 +143,9 @@ def load_spec(path: str | Path, overrides=()) -> Spec:
     SpecError
         When the file is missing, not a regular file, too large, nested too deep, is not TOML, or
         breaks a rule (one-line message naming the file and the key, e.g.
-        ``error: exp1.toml: weights.Q: expected 4 values, got 3``).
+        ``error: exp1.toml: weights.Q: expected 4 values, got 3``; every error of the spec on that
+        line, up to :data:`MAX_ERRORS`, see :func:`further_errors`; an error a ``--set`` caused names
+        that ``--set``).
 
     Examples
     --------
@@ -166,14 +168,85 @@ def load_spec(path: str | Path, overrides=()) -> Spec:
                         f"{MAX_INTEGER})") from None
     check_integers(doc, shown)
     overrides = tuple(overrides or ())
-    if not overrides:
-        return parse_spec(doc, source=shown)
-    changed = apply_overrides(doc, overrides)
-    check_integers(changed, OVERRIDE_SOURCE)
+    changed = apply_overrides(doc, overrides) if overrides else doc
+    if overrides:
+        check_integers(changed, OVERRIDE_SOURCE)
     try:
         return parse_spec(changed, source=shown)
-    except SpecError as e:
-        raise _blame(e, doc, overrides, shown) from None
+    except SpecError as first:
+        errors = [first, *further_errors(changed, first, shown)]
+    if overrides:
+        errors = [_blame(e, doc, overrides, shown) for e in errors]
+    return _raise_all(errors)
+
+
+#: The most errors one message names (each found by parsing the spec again without the key at fault).
+MAX_ERRORS = 10
+
+
+def further_errors(doc: dict, first: SpecError, source: str) -> list[SpecError]:
+    """The spec errors after ``first``: the key at fault is removed (an unknown key with a close match is
+    read as that match, ``horizn`` as ``horizon``, when the table lacks it) and the document parsed again,
+    up to :data:`MAX_ERRORS` in all. An error of a removed key (``missing key``), or of the document as a
+    whole, ends the search: it would be a consequence of the removal, not the user's."""
+    import copy
+    import re
+
+    work, removed, out, err = copy.deepcopy(doc), [], [], first
+    while len(out) < MAX_ERRORS - 1:
+        hint = re.search(r"unknown key \(did you mean '([A-Za-z0-9_]+)'\?\)", err.message)
+        table_key = _remove(work, err.key, hint.group(1) if hint else None)
+        if table_key is None:
+            break
+        removed.append(table_key)
+        try:
+            parse_spec(work, source=source)
+            break
+        except SpecError as e:
+            if not e.key or any(key_covers(r, e.key) or key_covers(e.key, r) for r in removed):
+                break
+            out.append(e)
+            err = e
+    return out
+
+
+def _remove(doc: dict, key: str, rename: str | None = None) -> str | None:
+    """Delete the table entry a dotted key names (an element ``[i]`` or a sub-key deletes the entry that holds
+    it), or move it to ``rename`` in its table when that name is free; returns the entry's key, or None
+    when ``key`` names no table entry."""
+    try:
+        path, _ = parse_override(f"{key}=0") if key else (None, None)
+    except SpecError:
+        return None
+    if not path:
+        return None
+    node, last = doc, None
+    for i, step in enumerate(path):
+        if isinstance(step, int):
+            if not isinstance(node, list) or not 0 <= step < len(node):
+                break
+        elif not isinstance(node, dict) or step not in node:
+            break
+        else:
+            last = (node, step, i)
+        node = node[step]
+    if last is None:
+        return None
+    table, name, i = last
+    value = table.pop(name)
+    if rename is not None and rename not in table:
+        table[rename] = value
+    return key_text(path[: i + 1])
+
+
+def _raise_all(errors: list[SpecError]):
+    """Raise the first error, the others after it on the same line (their source only where it differs)."""
+    first = errors[0]
+    rest = [(f"{e.source}: " if e.source != first.source else "") + (f"{e.key}: " if e.key else "") + e.message
+            for e in errors[1:]]
+    if not rest:
+        raise first
+    raise SpecError(first.source, first.key, "; ".join([first.message, *rest]))
 
 
 def _blame(err: SpecError, doc: dict, overrides: tuple[str, ...], shown: str) -> SpecError:

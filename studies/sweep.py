@@ -34,6 +34,8 @@ from unigbp_bench.executor import run_tasks
 from unigbp_bench.io import atomic_savefig, atomic_write_text, ensure_writable, printable
 from unigbp_bench.limits import LimitError, check_solve, check_study, check_sweep_size, default_budget
 from unigbp_bench.spec import Spec, SpecError, load_spec, parse_override
+from unigbp_bench.spec.files import key_covers
+from unigbp_bench.spec.overrides import scan
 
 WHAT = ("solve", "study")
 STUDY_CONTROLLERS = ("gbp", "lqr", "dlqr")
@@ -59,17 +61,9 @@ class Task:
 
 def split_values(text: str) -> list[str]:
     """``"1e-3,[0,1],'a,b'"`` -> ``["1e-3", "[0,1]", "'a,b'"]``: commas outside brackets and quotes."""
-    out, depth, quote, cur = [], 0, None, []
-    for ch in text:
-        if quote:
-            quote = None if ch == quote else quote
-        elif ch in "\"'":
-            quote = ch
-        elif ch in "[{":
-            depth += 1
-        elif ch in "]}":
-            depth -= 1
-        elif ch == "," and depth == 0:
+    out, cur = [], []
+    for ch, depth, quoted in scan(text):
+        if ch == "," and depth == 0 and not quoted:
             out.append("".join(cur).strip())
             cur = []
             continue
@@ -81,7 +75,7 @@ def split_values(text: str) -> list[str]:
 def overlap(a: str, b: str) -> bool:
     """Whether spec keys ``a`` and ``b`` set the same value: equal, or one a table above the other
     (``time`` and ``time.horizon``; ``robots`` and ``robots[0].start``)."""
-    return a == b or any(x.startswith(y) and x[len(y)] in ".[" for x, y in ((a, b), (b, a)) if len(x) > len(y))
+    return key_covers(a, b) or key_covers(b, a)
 
 
 def parse_grid(texts) -> list[tuple[str, list[str]]]:

@@ -14,21 +14,27 @@ OVERRIDE_SOURCE = "--set"
 MAX_OVERRIDE_CHARS = 100_000  # one --set text; a spec file is at most 1 MiB
 
 
-def nesting(text: str) -> int:
-    """The deepest count of ``[``/``{`` open at once in ``text``, outside quoted strings."""
-    depth = deepest = 0
-    quote = None
+def scan(text: str):
+    """Each character of a TOML value text with the brackets open around it: yields ``(ch, depth, quoted)``,
+    ``depth`` the ``[``/``{`` open after ``ch`` (outside quoted strings), ``quoted`` whether ``ch`` is in
+    a string or is one of its quotes."""
+    depth, quote = 0, None
     for ch in text:
         if quote:
             quote = None if ch == quote else quote
-        elif ch in "\"'":
+            yield ch, depth, True
+            continue
+        if ch in "\"'":
             quote = ch
-        elif ch in "[{":
-            depth += 1
-            deepest = max(deepest, depth)
-        elif ch in "]}":
-            depth -= 1
-    return deepest
+            yield ch, depth, True
+            continue
+        depth += (ch in "[{") - (ch in "]}")
+        yield ch, depth, False
+
+
+def nesting(text: str) -> int:
+    """The deepest count of ``[``/``{`` open at once in ``text``, outside quoted strings."""
+    return max((d for _, d, _ in scan(text)), default=0)
 
 
 def parse_override(text: str) -> tuple[list[str | int], object]:

@@ -91,8 +91,10 @@ def test_sweep_what_study_runs_the_settings_of_study(tmp_path, exp1_file):
 
 def test_sweep_refuses_a_horizon_solve_refuses_before_starting(capsys, tmp_path):
     t = time.perf_counter()
-    refused(capsys, ["sweep", "exp1", "--grid", "time.horizon=1000000", "--out", str(tmp_path / "sw")],
-            "GiB", "--grid point time.horizon=1000000")
+    # the memory estimate or GTSAM's marginal limit (which one first depends on the memory free now)
+    err = refused(capsys, ["sweep", "exp1", "--grid", "time.horizon=1000000", "--out", str(tmp_path / "sw")],
+                  "4000002 variables", "--grid point time.horizon=1000000")
+    assert "GiB" in err or "gtsam.Marginals" in err
     assert time.perf_counter() - t < 10
     assert not (tmp_path / "sw" / "tasks").exists()
 

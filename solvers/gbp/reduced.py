@@ -60,6 +60,7 @@ class ReducedGraph:
         self.unary_lam = np.zeros((V, Dv, Dv))
         self.fold_unary()  # unary linear factors: a constant prior per variable (set_prior may replace it)
         self.row_listeners = []  # chain systems holding copies of the chain batches' rows (see set_rows)
+        self.last_rows = None  # (padded point, its nonlinear rows): see rows_at
         x0 = graph.init
         multi = [bi for bi, b in enumerate(graph.batches) if not (b.template.arity == 1 and b.template.linear)]
         uses = np.bincount(np.concatenate([graph.batches[bi].var_ids.ravel() for bi in multi] or [[]]).astype(np.int64),
@@ -191,6 +192,7 @@ class ReducedGraph:
         factors' rows rebuilt, the nonlinear ones relinearised at ``lin_point`` (padded)."""
         self.check_precisions()
         self.fold_unary()
+        self.last_rows = None  # the factors' numbers changed: rows kept for a point are stale
         g, x0 = self.graph, self.graph.init
         for ab in self.absorbed:
             ab.A, ab.c = whitened_rows(g, g.batches[ab.index], x0)
@@ -204,21 +206,28 @@ class ReducedGraph:
 
     def relinearise_at(self, point: np.ndarray):
         """The nonlinear factors' rows linearised at padded values ``point`` (V, Dv)."""
-        flat = self.flat(point)
-        for eb in self.batches:
-            if not eb.linear:
-                self.set_rows(eb, *whitened_rows(self.graph, self.graph.batches[eb.index], flat))
+        for eb, (A, c) in zip(self.nonlinear_batches(), self.rows_at(point), strict=True):
+            self.set_rows(eb, A, c)
 
     def same_rows_at(self, point: np.ndarray) -> bool:
         """Whether the nonlinear factors linearised at padded values ``point`` give exactly the rows they
         have now (a hinge inactive at both points: zero rows), i.e. the same linear model."""
+        return all(np.array_equal(A, eb.A) and np.array_equal(c, eb.c)
+                   for eb, (A, c) in zip(self.nonlinear_batches(), self.rows_at(point), strict=True))
+
+    def nonlinear_batches(self) -> list:
+        return [eb for eb in self.batches if not eb.linear]
+
+    def rows_at(self, point: np.ndarray) -> list:
+        """The nonlinear batches' whitened rows ``[(A, c), ...]`` at padded values ``point``; the last
+        point's are kept, so that the verdict's check and the next relinearisation at the same point
+        (Gauss-Newton's full step) evaluate them once."""
+        if self.last_rows is not None and np.array_equal(self.last_rows[0], point):
+            return self.last_rows[1]
         flat = self.flat(point)
-        for eb in self.batches:
-            if not eb.linear:
-                A, c = whitened_rows(self.graph, self.graph.batches[eb.index], flat)
-                if not (np.array_equal(A, eb.A) and np.array_equal(c, eb.c)):
-                    return False
-        return True
+        rows = [whitened_rows(self.graph, self.graph.batches[eb.index], flat) for eb in self.nonlinear_batches()]
+        self.last_rows = (point.copy(), rows)
+        return rows
 
     # --- values ---------------------------------------------------------------------------------
     def padded(self, flat: np.ndarray) -> np.ndarray:

@@ -154,10 +154,12 @@ def test_the_parser_loads_no_study_code():
     """``--help`` stays fast: building the parser imports neither the studies nor the solvers."""
     import subprocess
     import sys
+    import tempfile
 
     code = ("import sys; from unigbp_bench import cli; cli.build_parser(); "
             "print(sorted(m for m in sys.modules if m.startswith(('unigbp_bench.studies', 'unigbp_bench.solvers'))))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=tempfile.gettempdir()).stdout  # the installed package, not the source
     assert out.strip() == "[]"
 
 

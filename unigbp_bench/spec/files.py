@@ -24,6 +24,9 @@ MAX_SPEC_BYTES = 1 << 20  # a spec file is read only up to 1 MiB (the shipped on
 def _shipped_dir() -> Path:
     """The folder of the shipped specs, ``<unigbp_bench.studies>/specs``, found without importing the studies."""
     found = importlib.util.find_spec("unigbp_bench.studies")
+    if found is None or not found.submodule_search_locations:
+        # imported from a source checkout's root (the working folder first on sys.path): the source layout
+        return Path(__file__).resolve().parents[2] / "studies" / "specs"
     return Path(next(iter(found.submodule_search_locations))).resolve() / "specs"
 
 

@@ -863,9 +863,8 @@ def write_outputs(claims: list[Claim], out: Path) -> None:
           "`report` claims are measured series.", "", tables.markdown(rows, digits=3), ""]
     for key, text in WALKTHROUGH.items():
         md += [text, ""]
-        for c in claims:
+        for c, row in zip(claims, rows, strict=True):
             if c.id.startswith(key):
-                row = claim_rows([c])[0]
                 tol = "" if c.tolerance is None else f" (tolerance {c.tolerance:g})"
                 what = row["what the figure is"]
                 md.append(f"- `{c.id}`: {c.statement}. {what[:1].upper() + what[1:]}: "

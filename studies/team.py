@@ -363,26 +363,26 @@ def _markdown(scenario, formulation, specs, summary, claims, seeds, gamma, radiu
 
 
 def _figure(summary: list[dict], folder: Path, seeds: int) -> Path:
-    import matplotlib
+    from unigbp_bench.studies.figures import DPI, figure_style, layer_widths
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
-    panels = (("seconds_per_step", "wall time per control step (s)", True),
-              ("min_distance", "closest approach (m)", False), ("makespan", "makespan (s)", False))
-    for ax, (m, label, log) in zip(axes, panels, strict=True):
-        for c in CONTROLLERS:
-            pts = sorted((r["robots"], r[m]) for r in summary if r["controller"] == c)
-            if pts:
-                ax.plot(*zip(*pts, strict=True), "o-", label=c)
-        ax.set_xscale("log", base=2)
-        if log:
-            ax.set_yscale("log")
-        ax.set_xlabel("team size (robots)")
-        ax.set_ylabel(label)
-    axes[0].legend(fontsize=8)
-    fig.suptitle(f"team study: means over {seeds} seed(s)", fontsize=10)
-    path = atomic_savefig(fig, folder / "team_vs_size.png", dpi=100, bbox_inches="tight")
+    widths = layer_widths(CONTROLLERS)  # coinciding controllers (centralised = distributed) stay visible
+    with figure_style() as plt:
+        fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+        panels = (("seconds_per_step", "wall time per control step (s)", True),
+                  ("min_distance", "closest approach (m)", False), ("makespan", "makespan (s)", False))
+        for ax, (m, label, log) in zip(axes, panels, strict=True):
+            for c in CONTROLLERS:
+                pts = sorted((r["robots"], r[m]) for r in summary if r["controller"] == c)
+                if pts:
+                    ax.plot(*zip(*pts, strict=True), "o-", lw=widths[c], label=c)
+            ax.set_xscale("log", base=2)
+            if log:
+                ax.set_yscale("log")
+            ax.set_xlabel("team size (robots)")
+            ax.set_ylabel(label)
+        axes[-1].legend(loc="upper left", bbox_to_anchor=(1.02, 1.0))
+        fig.suptitle(f"team study: means over {seeds} seed(s)")
+        fig.tight_layout()
+    path = atomic_savefig(fig, folder / "team_vs_size.png", dpi=DPI, bbox_inches="tight")
     plt.close(fig)
     return path

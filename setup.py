@@ -21,6 +21,8 @@ def _git(*args: str) -> str | None:
 class BuildWithCommit(build_py):
     def run(self):
         super().run()
+        if self.editable_mode:  # an editable install reads the checkout itself (provenance asks git)
+            return
         commit = _git("rev-parse", "--short=12", "HEAD")
         if commit:  # not a git checkout (an sdist): no file, and provenance says nothing of a commit
             dirty = _git("status", "--porcelain", "--untracked-files=no")

@@ -103,6 +103,31 @@ def test_collision_jacobian_both_sides_of_r_star(F, side, rng):
         assert np.all(Ja[0][:, 0, 2:] == 0), "the hinge never depends on velocities"
 
 
+@pytest.mark.parametrize("side", ["inside", "outside"])
+def test_collision_curvature_is_the_residuals_hessian(side, rng):
+    """The rank-one terms s v v^T against central differences of the analytic Jacobian (inside r*),
+    and no curvature outside it."""
+    r_star, n, F = 1.32, 4, 6
+    t = fac.Collision(n, r_star)
+    lo, hi = (0.1, 0.95) if side == "inside" else (1.05, 3.0)
+    xs = _pair(rng, F, rng.uniform(lo, hi, F) * r_star)
+    s, v = t.curvature(xs)
+    assert s.shape == (F, 1) and v.shape == (F, 1, 2 * n)
+    hess = s[:, 0, None, None] * v[:, 0, :, None] * v[:, 0, None, :]
+    z, eps = np.concatenate(xs, axis=1), 1e-6
+    fd = np.zeros((F, 2 * n, 2 * n))
+    for k in range(2 * n):
+        dz = np.zeros(2 * n)
+        dz[k] = eps
+        grad = [np.concatenate(t.jacobians([w[:, :n], w[:, n:]]), axis=2)[:, 0] for w in (z + dz, z - dz)]
+        fd[:, :, k] = (grad[0] - grad[1]) / (2 * eps)
+    np.testing.assert_allclose(hess, fd, atol=1e-6)
+    if side == "outside":
+        assert np.all(s == 0)
+    else:
+        assert np.all(s < 0), "the hinge's curvature is negative along the tangent"
+
+
 def test_collision_at_zero_distance_uses_the_fallback_direction():
     t = fac.Collision(4, 1.32)
     x = np.array([[1.0, 2.0, 0.3, -0.1]])

@@ -91,7 +91,7 @@ def solve(problem, solver: str = "gbp", *, spec: Spec | None = None, covariances
         With ``distributed``: the network (default the spec's ``[comms]`` table, else no faults).
     **options
         Fields of :class:`~unigbp_bench.settings.GBPSettings` (``schedule``, ``max_iters``, ``tol``,
-        ``damping``, ``relinearise_every``, ``relin_step``, ``line_search``, ``residual_tol``) or of
+        ``damping``, ``relinearise_every``, ``relin_step``, ``newton``, ``line_search``, ``residual_tol``) or of
         :class:`~unigbp_bench.settings.GTSAMSettings` (``method``, ``max_iters``, ``tol``,
         ``hard_dynamics``); None leaves a field as it is. Caller options win over the spec's.
 

@@ -79,6 +79,16 @@ class Template:
         """d rho / d v_j for every slot j, each of shape (F, d, d_j)."""
         raise NotImplementedError
 
+    def curvature(self, xs: list[np.ndarray], params: dict):
+        """The residual's second derivatives as rank-one terms, or None where it has none to give.
+
+        Returns ``(s, v)``, ``s`` (F, d) and ``v`` (F, d, D) with D the slots' dimensions side by side:
+        the Hessian of component a of factor f's residual is ``s[f, a] v[f, a] v[f, a]^T``. The
+        energy 0.5 rho^T W rho then has the exact Hessian J^T W J + sum_a (W rho)_a s_a v_a v_a^T;
+        Gauss-Newton keeps the first term, a Newton step both (the ``cluster`` schedule).
+        """
+        return None
+
 
 @dataclass(frozen=True, eq=False)
 class LinearTemplate(Template):
@@ -261,7 +271,10 @@ class Collision(Template):
         dh/dp_i = -(p_i - p_j) / (r* d),   dh/dp_j = +(p_i - p_j) / (r* d)   (d < r*)
         dh/dp_i = dh/dp_j = 0                                                (d >= r*)
 
-    and zero on every other component. At d = 0 the direction p_i - p_j is undefined; the
+    and zero on every other component. For d < r* the Hessian is rank one, along the tangent t (the
+    unit vector e = (p_i - p_j) / d turned by 90 degrees): d^2 h = -(1 / (r* d)) v v^T with
+    v = (t on p_i, -t on p_j) (:meth:`curvature`; h's curvature is d's, (I - e e^T) / d, negated).
+    At d = 0 the direction p_i - p_j is undefined; the
     fallback is the unit vector ``fallback`` (default +x), i.e. the gradient's limit as robot i
     approaches robot j from that side: robot i is pushed along +fallback, robot j along -fallback.
     ``d_eps`` (m) is the distance below which the fallback is used.
@@ -306,6 +319,18 @@ class Collision(Template):
         Ji = np.zeros((F, 1, self.n))
         Ji[:, 0, :2] = g
         return [Ji, -Ji]
+
+    def curvature(self, xs, params=None):
+        diff, d = self._geometry(xs)
+        F, n = d.shape[0], self.n
+        active = (d < self.radius) & (d >= self.d_eps)  # no curvature where the direction is undefined
+        safe = np.where(active, d, 1.0)
+        e = diff / safe[:, None]
+        v = np.zeros((F, 1, 2 * n))
+        v[:, 0, 0], v[:, 0, 1] = -e[:, 1], e[:, 0]
+        v[:, 0, n:n + 2] = -v[:, 0, :2]
+        s = np.where(active, -1.0 / (self.radius * safe), 0.0)[:, None]
+        return s, v
 
 
 def min_pair_distance(positions: np.ndarray) -> tuple[float, np.ndarray]:

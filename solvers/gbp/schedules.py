@@ -9,8 +9,12 @@
   factors and the messages it receives: the schedule a distributed team runs.
 * :class:`ClusterSchedule` (``cluster``): the robots' states of one step stacked into one chain node
   (a junction tree of the time chain), cross factors of one step inside a node: one exact pass solves
-  the linearised graph. Nonlinear factors by Gauss-Newton (relinearisation steps of 1 with the
-  driver's backtracking). Costs (R n)^3 per step: for small teams.
+  the linearised graph. Nonlinear factors by Newton steps (relinearisation steps of 1 with the
+  driver's backtracking): the pass gives the Gauss-Newton step, and the factors' own curvature
+  (:meth:`~unigbp_bench.factors.Template.curvature`, the hinge's: negative, rank one, along the
+  tangent) is added by the Woodbury identity, with one more pass per curvature term (batched), where
+  the Hessian stays positive definite (else the Gauss-Newton step is kept; see
+  :meth:`ClusterSchedule.newton_step`). Costs (R n)^3 per step: for small teams.
 * :class:`FloodSchedule` (``flood``): every factor-to-variable message from the previous beliefs, all
   at once, in canonical form (the textbook schedule and the paper's). With information-form Schur
   complements:
@@ -32,7 +36,7 @@ import numpy as np
 
 from unigbp_bench.graph import Covariances
 from unigbp_bench.settings import GBPSettings
-from unigbp_bench.solvers.chain import upper_inverse
+from unigbp_bench.solvers.chain import chain_pass, upper_inverse
 from unigbp_bench.solvers.gbp.batches import AbsorbedFactor, MessageBatch
 from unigbp_bench.solvers.gbp.beliefs import MessageState
 from unigbp_bench.solvers.gbp.chains import ChainSystem
@@ -291,6 +295,11 @@ class ChainSchedule(BeliefSchedule):
         return st.means.copy(), st.informed.copy(), np.zeros(self.reduced.graph.n_variables, dtype=bool)
 
 
+#: The most curvature terms (active hinges) a Newton step of the ``cluster`` schedule takes on; it costs
+#: one more chain pass per term, and with more the Gauss-Newton step is kept.
+NEWTON_TERMS = 64
+
+
 class ClusterSchedule(BeliefSchedule):
     """The robots of one step as one chain node, exact on the time chain (see the module docstring).
 
@@ -340,14 +349,85 @@ class ClusterSchedule(BeliefSchedule):
                     rj = sub[:, j, None] * nv + np.arange(nv)
                     np.add.at(ulam, (0, k[:, None, None], ri[:, :, None], rj[:, None, :]),
                               L[:, i * nv:(i + 1) * nv, j * nv:(j + 1) * nv])
-        ch.run(ulam, ueta, self.state)  # nothing in an iteration reads the per-robot marginals: finish()
         st = self.state
+        x = st.lin_point.copy()
+        ch.run(ulam, ueta, st)  # nothing in an iteration reads the per-robot marginals: finish()
+        if settings.newton and r.nonlinear and np.all(st.informed[ch.vids.reshape(-1)]):
+            self.newton_step(ulam, x)
         return st.means.copy(), st.informed.copy(), np.zeros(r.graph.n_variables, dtype=bool)
 
-    def finish(self) -> None:
-        """Each robot's marginal belief (canonical form) from the last stacked pass's node covariances."""
+    def curvature_terms(self, x: np.ndarray):
+        """The nonlinear cross factors' curvature at padded values ``x`` as rank-one terms of the
+        energy's Hessian, c_j w_j w_j^T with w_j inside one node: (node (m,), w (m, n), c (m,))."""
+        r, ch = self.reduced, self.chains
+        nv, n = ch.nv, ch.n
+        nodes, vecs, coefs = [], [], []
+        for eb, (k, sub) in zip(self.cross, ch.cross_placements, strict=True):
+            b = r.graph.batches[eb.index]
+            if eb.linear:
+                continue
+            xf = eb.slot_values(x)
+            offs = np.concatenate([[0], np.cumsum(eb.dims)])
+            xs = [xf[:, offs[p]:offs[p + 1]] for p in range(len(eb.dims))]
+            terms = b.template.curvature(xs, b.params)
+            if terms is None:
+                continue
+            sc, v = terms
+            c = np.einsum("fab,fb->fa", b.W, b.template.residual(xs, b.params)) * sc  # (F, d)
+            f, a = np.nonzero(c)
+            w = np.zeros((f.size, n))
+            for i in range(2):
+                cols = sub[f, i, None] * nv + np.arange(eb.dims[i])
+                np.add.at(w, (np.arange(f.size)[:, None], cols), v[f, a, offs[i]:offs[i + 1]])
+            nodes.append(k[f])
+            vecs.append(w)
+            coefs.append(c[f, a])
+        if not nodes:
+            return np.zeros(0, dtype=np.int64), np.zeros((0, n)), np.zeros(0)
+        return np.concatenate(nodes), np.concatenate(vecs), np.concatenate(coefs)
+
+    def newton_step(self, ulam: np.ndarray, x: np.ndarray) -> bool:
+        """Turn the pass's Gauss-Newton step from ``x`` (the linearisation point) into a Newton step.
+
+        The pass solved G delta_gn = -grad E(x), G the Gauss-Newton Hessian (the linearised graph's
+        precision). The exact Hessian is H = G + W C W^T, C = diag(c_j), W's columns w_j (one node
+        each, :meth:`curvature_terms`), and by the Woodbury identity
+
+            delta = H^-1 G delta_gn = delta_gn - Z S^-1 W^T delta_gn,  Z = G^-1 W,  S = C^-1 + W^T Z,
+
+        Z by one more pass per term (the same unaries and pairwise rows, right-hand sides w_j, all in
+        one batched call). H is positive definite exactly when S has as many negative eigenvalues as
+        C (Haynsworth's inertia additivity); otherwise, or with more than ``NEWTON_TERMS`` terms, the
+        Gauss-Newton step stays. The means of ``state`` become x + delta; returns whether they did.
+        """
         ch, st = self.chains, self.state
-        mean = ch.out[0]
+        node, w, c = self.curvature_terms(x)
+        m = c.size
+        if m == 0 or m > NEWTON_TERMS:
+            return False
+        C, T1, q = ch.vids.shape
+        nv, n = ch.nv, ch.n
+        rhs = np.zeros((m, T1, n))
+        rhs[np.arange(m), node] = w
+        rows = np.array(np.broadcast_to(ch.rows, (m, *ch.rows.shape[1:])))
+        rows[..., -1] = 0.0
+        Z = chain_pass(np.ascontiguousarray(np.broadcast_to(ulam, (m, *ulam.shape[1:]))), rhs, rows)[0]
+        WZ = np.einsum("an,ban->ab", w, Z[:, node])
+        S = np.diag(1.0 / c) + 0.5 * (WZ + WZ.T)
+        if np.count_nonzero(np.linalg.eigvalsh(S) < 0.0) != np.count_nonzero(c < 0.0):
+            return False
+        ids = ch.vids.reshape(-1)
+        x_node = x[ids, :nv].reshape(T1, n)
+        step = st.means[ids, :nv].reshape(T1, n) - x_node
+        y = np.linalg.solve(S, np.einsum("an,an->a", w, step[node]))
+        st.means[ids, :nv] = (x_node + step - np.einsum("a,atn->tn", y, Z)).reshape(-1, nv)
+        return True
+
+    def finish(self) -> None:
+        """Each robot's marginal belief (canonical form) from the last stacked pass's node covariances,
+        about the current means (a Newton step's, where one was taken)."""
+        ch, st = self.chains, self.state
+        mean = st.means[ch.vids.reshape(-1), :ch.nv]
         q, nv = ch.vids.shape[2], ch.nv
         ids = ch.vids.reshape(-1)
         cov = ch.node_covariance()  # (C, T1, n, n)

@@ -253,3 +253,55 @@ def test_flood_on_a_tree_does_not_call_roundoff_divergence():
         sol = solve_gbp(g, schedule="flood", tol=1e-13, max_iters=500, damping=damping)
         assert sol.converged
         assert max_dev(sol.values, np.linalg.solve(H, rhs)) < 1e-10
+
+
+SWAP = {"name": "swap", "mode": "planning", "collisions": True, "time": {"dt": 0.1, "horizon": 8},
+        "weights": {"Q": [10.0, 10.0, 1.0, 1.0], "R": [1.0, 1.0], "safety_radius": 0.5},
+        "robots": [{"start": [-0.3, 0.02, 1.0, 0.0], "goal": [1.5, 0.02]},
+                   {"start": [0.3, -0.02, -1.0, 0.0], "goal": [-1.5, -0.02]}]}
+
+
+def energy_hessian(g, values, eps=1e-6):
+    """The energy's exact Hessian at ``values``: central differences of its analytic gradient
+    (``linearised_system``'s right-hand side is minus the gradient)."""
+    H = np.zeros((values.size, values.size))
+    for k in range(values.size):
+        dv = np.zeros(values.size)
+        dv[k] = eps
+        H[:, k] = (g.linearised_system(values - dv)[1] - g.linearised_system(values + dv)[1]) / (2 * eps)
+    return 0.5 * (H + H.T)
+
+
+@pytest.mark.parametrize("newton", [True, False])
+def test_a_cluster_step_is_the_dense_newton_or_gauss_newton_step(newton):
+    """Near a swap's answer (hinges active, the Hessian positive definite), one cluster iteration from
+    a linearisation point moves every variable by the dense Newton step (the energy's Hessian by
+    differences of its gradient), or with ``newton=False`` by the Gauss-Newton step."""
+    spec = ub.parse_spec(SWAP, "swap")
+    g = ub.compile_spec(spec)
+    answer = solve_gbp(g, schedule="cluster", covariances=False)
+    assert answer.converged and answer.min_distance() < spec.weights.safety_radius  # hinges active
+    x0 = answer.values + 0.01 * np.random.default_rng(0).normal(size=answer.values.size)
+    G, rhs = g.linearised_system(x0)
+    H = energy_hessian(g, x0)
+    assert np.linalg.eigvalsh(H).min() > 0 and np.abs(H - G).max() > 1.0  # curvature G lacks
+    reference = np.linalg.solve(H if newton else G, rhs)
+    eng = GBP(g, schedule="cluster", newton=newton)
+    eng.relinearise_at(eng.reduced.padded(x0))
+    eng.iterate_cluster()
+    eng.reduced.recover_leaf_means(eng.means)
+    step = eng.reduced.flat(eng.means) - x0
+    # the differenced Hessian is good to ~1e-9 here; the two steps differ by 4e-2
+    assert max_dev(np.linalg.solve(H, rhs), np.linalg.solve(G, rhs)) > 1e-2
+    assert max_dev(step, reference) < 1e-7
+
+
+def test_cluster_newton_reaches_the_same_minimum_in_fewer_iterations():
+    spec = ub.parse_spec(SWAP, "swap")
+    g = ub.compile_spec(spec)
+    newton = solve_gbp(g, schedule="cluster", covariances=False)
+    gauss_newton = solve_gbp(g, schedule="cluster", newton=False, covariances=False)
+    assert newton.converged and gauss_newton.converged
+    assert max_dev(newton.values, gauss_newton.values) < 1e-7
+    assert max_dev(newton.values, solve_gtsam(g, spec=spec, covariances=False).values) < 1e-7
+    assert newton.iterations < gauss_newton.iterations

@@ -409,9 +409,9 @@ class ClusterSchedule(BeliefSchedule):
         nv, n = ch.nv, ch.n
         rhs = np.zeros((m, T1, n))
         rhs[np.arange(m), node] = w
-        rows = np.array(np.broadcast_to(ch.rows, (m, *ch.rows.shape[1:])))
+        rows = np.repeat(ch.rows, m, axis=0)  # writable C arrays: the kernel's one compiled signature
         rows[..., -1] = 0.0
-        Z = chain_pass(np.ascontiguousarray(np.broadcast_to(ulam, (m, *ulam.shape[1:]))), rhs, rows)[0]
+        Z = chain_pass(np.repeat(ulam, m, axis=0), rhs, rows)[0]
         WZ = np.einsum("an,ban->ab", w, Z[:, node])
         S = np.diag(1.0 / c) + 0.5 * (WZ + WZ.T)
         if np.count_nonzero(np.linalg.eigvalsh(S) < 0.0) != np.count_nonzero(c < 0.0):

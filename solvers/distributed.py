@@ -94,8 +94,7 @@ def neighbour_pairs(positions: np.ndarray, radius: float, horizon: int) -> np.nd
 def within_range(graph: Graph, neighbours: np.ndarray) -> Graph:
     """The graph without the factors whose robots are not all neighbours of each other."""
     rob = np.asarray(graph.robot, dtype=np.int64)
-    out = Graph(robot=list(graph.robot), kind=list(graph.kind), step=list(graph.step), dim=list(graph.dim),
-                init_parts=list(graph.init_parts), layout=graph.layout, _index=dict(graph._index))
+    out = graph.copy(batches=False)
     for b in graph.batches:
         r = rob[b.var_ids]  # (F, k)
         keep = np.ones(len(b), dtype=bool)

@@ -174,7 +174,7 @@ def test_verify_claims_keep_integer_horizons_on_reread(tmp_path, monkeypatch):
         return [verify.Claim("T2-dlqr-limit", "K_0(N) -> K_dlqr", "report", 0.01, None, 3,
                              {"max_abs_gain_difference_by_N": {5: 0.1, 20: 0.01, 80: 1e-4}})]
 
-    monkeypatch.setattr(verify, "run_claims", fake_claims)
+    monkeypatch.setattr(verify.run, "run_claims", fake_claims)
     first = verify.cached_claims(tmp_path, seeds=1, progress=False)
     second = verify.cached_claims(tmp_path, seeds=1, progress=False)
     assert made == [1], "the second call reads the cache"

@@ -143,10 +143,10 @@ def test_verify_series_keeps_every_point_inside(monkeypatch, tmp_path):
     claims = [verify.Claim("T2-dlqr-limit", "", "report", 1.87, None, 7, {"max_abs_gain_difference_by_N": series}),
               verify.Claim("T4-joint-gap", "", "report", 0.3, None, 3, {"gap_by_measurement_precision": gaps})]
     captured = []
-    monkeypatch.setattr(verify, "atomic_savefig", lambda fig, path, **kw: captured.append(fig) or path)
+    monkeypatch.setattr(verify.outputs, "atomic_savefig", lambda fig, path, **kw: captured.append(fig) or path)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        verify._series_figure(claims, tmp_path / "s.png")
+        verify.outputs._series_figure(claims, tmp_path / "s.png")
     ax = captured[0].axes[0]
     (ln,) = [ln for ln in ax.get_lines()]
     xd, yd = ln.get_data()

@@ -7,8 +7,8 @@ __all__ = ["GBP", "GBPDivergence", "solve_gbp", "solve_gtsam", "solve_gtsam_ir",
 
 
 def solve_gtsam(*args, **kwargs):
-    """See :func:`unigbp_bench.solvers.gtsam_backend.solve_gtsam` (imports GTSAM on first use)."""
-    from unigbp_bench.solvers.gtsam_backend import solve_gtsam as _solve
+    """See :func:`unigbp_bench.solvers.gtsam_spec.solve_gtsam` (imports GTSAM on first use)."""
+    from unigbp_bench.solvers.gtsam_spec import solve_gtsam as _solve
 
     return _solve(*args, **kwargs)
 

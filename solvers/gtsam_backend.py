@@ -1,10 +1,11 @@
-"""GTSAM: the reference every GBP answer meets, in two compilations.
+"""GTSAM on the graph IR (solver ``"gtsam-ir"``), and the GTSAM helpers both compilations share.
 
-``solve_gtsam`` (solver ``"gtsam"``) solves a graph compiled by ``compile_spec`` with the *independent*
-compilation of :mod:`unigbp_bench.solvers.gtsam_spec` (the spec straight into GTSAM's own factors, no
-code shared with the IR or its templates), given the spec it was compiled from (the graph does not
-point back at it); a graph without a spec window (hand-built, or changed by a study:
-``Graph.linearised``) falls back to the IR path below, and its ``Solution.solver`` says ``"gtsam-ir"``.
+The reference, solver ``"gtsam"``, is the *independent* compilation of :mod:`unigbp_bench.solvers.gtsam_spec`
+(the spec straight into GTSAM's own factors, no code shared with the IR or its templates);
+:func:`unigbp_bench.solvers.gtsam_spec.solve_gtsam` takes it for a graph compiled by ``compile_spec``, given
+the spec it was compiled from (the graph does not point back at it), and this module's path for a graph
+without a spec window (hand-built, or changed by a study: ``Graph.linearised``), whose ``Solution.solver``
+then says ``"gtsam-ir"``.
 
 ``solve_gtsam_ir`` (solver ``"gtsam-ir"``) is the IR path, a fast linear-algebra cross-check of the
 GBP engine on the *same* graph (it reproduces a bug of a template, so it is not the reference):
@@ -28,6 +29,10 @@ GTSAM keys are the IR variable ids. ``gtsam.Marginals`` (Cholesky) gives the cov
 precision exceeds ``QR_ABOVE`` or Cholesky refuses, the graph linearised at the solution is eliminated
 into a Bayes tree by QR and each marginal is read from its square-root factor R (cov = R^-1 R^-T),
 :func:`qr_marginals`.
+
+The helpers the independent compilation uses too: :data:`QR_ABOVE`, :class:`SolverError` and
+:func:`refusal`, :func:`optimize_linear`, :func:`backtrack` (Gauss-Newton's step rule),
+:func:`marginal_covariances` and :func:`initial_values`.
 """
 
 from __future__ import annotations
@@ -40,7 +45,6 @@ import scipy.linalg
 
 from unigbp_bench.graph import Covariances, Graph, Solution, whitened_rows
 from unigbp_bench.settings import GTSAMSettings
-from unigbp_bench.spec import Spec
 
 #: Graphs with a factor precision above this are eliminated by QR (GTSAM's ``EliminateQR``): its
 #: default Cholesky squares the condition number and refuses (or loses) the soft directions next to
@@ -50,6 +54,8 @@ QR_ABOVE = 1e8
 
 class SolverError(RuntimeError):
     """GTSAM refused the problem (e.g. an indeterminate or too ill-conditioned system); one line."""
+
+
 HARD_TEMPLATES = ("dynamics", "dynamics_known_input")
 
 
@@ -143,8 +149,6 @@ def optimize_linear(gfg, qr: bool = False, ordering=None):
         raise refusal("solve the linear system", e) from None
 
 
-
-
 def backtrack(trial_at, energy, e0: float, full: bool = False):
     """Gauss-Newton's backtracking rule: halve alpha from 1 until ``energy(trial_at(alpha)) <= e0``, or
     alpha < 1e-3 (then that smallest step is taken), or at once when ``full``. Returns
@@ -206,30 +210,6 @@ def _marginals(gfg, solution, n_variables: int, qr: bool) -> Covariances:
 
 def _flat(graph: Graph, get) -> np.ndarray:
     return np.concatenate([np.asarray(get(v), dtype=np.float64).ravel() for v in range(graph.n_variables)])
-
-
-def solve_gtsam(graph: Graph, settings: GTSAMSettings | None = None, *, spec: Spec | None = None,
-                covariances: bool = True, initial=None, **overrides) -> Solution:
-    """The GTSAM reference: the independent compilation of ``spec`` and the graph's window
-    (:func:`unigbp_bench.solvers.gtsam_spec.solve_window`, ``Solution.solver == "gtsam"``) when
-    ``graph`` came from ``compile_spec(spec, ...)``; else (a hand-built or frozen graph)
-    :func:`solve_gtsam_ir`, ``Solution.solver == "gtsam-ir"``. Same parameters as :func:`solve_gtsam_ir`.
-
-    Raises
-    ------
-    ValueError
-        For a compiled graph without its ``spec``: the independent compilation needs it, and the IR
-        path is not independent, so it is not taken in its place (ask :func:`solve_gtsam_ir` for that).
-    """
-    from unigbp_bench.solvers import gtsam_spec
-
-    if gtsam_spec.has_window(graph):
-        if spec is None:
-            raise ValueError("this graph was compiled from a spec: pass spec= (the spec it was compiled from) for "
-                             "the independent GTSAM compilation, or solve its IR with solve_gtsam_ir (gtsam-ir)")
-        return gtsam_spec.solve_window(graph, settings, spec=spec, covariances=covariances, initial=initial,
-                                       **overrides)
-    return solve_gtsam_ir(graph, settings, covariances=covariances, initial=initial, **overrides)
 
 
 def initial_values(graph: Graph, initial) -> np.ndarray:

@@ -167,7 +167,7 @@ def window_error(spec: Spec, comms: CommsSettings, iters: int = ERROR_ITERS) -> 
 def local_minima(spec: Spec, comms: CommsSettings) -> dict:
     """The nonlinear first window solved to convergence by distributed GBP (ideal network) and by GTSAM:
     their energies, iterations and the largest difference of their values."""
-    from unigbp_bench.solvers.gtsam_backend import solve_gtsam
+    from unigbp_bench.solvers.gtsam_spec import solve_gtsam
 
     engine = DistributedGBP(first_window(spec, comms.radius), spec.solver, comms=comms)
     sol = engine.solve(covariances=False)

@@ -142,7 +142,8 @@ def _solve(graph: Graph, spec: Spec | None, solver: str, covariances: bool, sett
         base = settings or (spec.solver if spec is not None else GBPSettings())
         return solve_gbp(graph, base.replace(**options), covariances=covariances)
     if solver in ("gtsam", "gtsam-ir"):
-        from unigbp_bench.solvers.gtsam_backend import solve_gtsam, solve_gtsam_ir
+        from unigbp_bench.solvers.gtsam_backend import solve_gtsam_ir
+        from unigbp_bench.solvers.gtsam_spec import solve_gtsam
 
         gtsam_settings = (settings or GTSAMSettings()).replace(**options)
         if solver == "gtsam":

@@ -300,9 +300,11 @@ def _gone(pid, seconds=15.0):
 @pytest.mark.parametrize("jobs", ["1", "2"])
 def test_ctrl_c_during_a_sweep_stops_cleanly(tmp_path, jobs):
     out = tmp_path / "sw"
-    p = _start(["sweep", "exp1", "--grid", "time.horizon=15000,15001,15002", "--jobs", jobs, "--out", str(out)],
-               tmp_path)
-    time.sleep(12)  # compiled and solving
+    grid = "time.horizon=" + ",".join(str(15000 + i) for i in range(8))
+    p = _start(["sweep", "exp1", "--grid", grid, "--jobs", jobs, "--out", str(out)], tmp_path)
+    end = time.time() + 120
+    while not list((out / "tasks").glob("*.json")) and time.time() < end and p.poll() is None:
+        time.sleep(0.2)  # compiled and solving: the first result is in, at least six tasks are left
     os.killpg(p.pid, signal.SIGINT)
     _, err = p.communicate(timeout=60)
     assert p.returncode == 130, err

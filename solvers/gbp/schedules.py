@@ -297,7 +297,7 @@ class ChainSchedule(BeliefSchedule):
 
 #: The most curvature terms (active hinges) a Newton step of the ``cluster`` schedule takes on; it costs
 #: one more chain pass per term, and with more the Gauss-Newton step is kept.
-NEWTON_TERMS = 64
+NEWTON_TERMS = 8
 
 
 class ClusterSchedule(BeliefSchedule):

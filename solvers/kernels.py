@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 
+import numpy as np
 from numba.core.registry import CPUDispatcher
 
 from unigbp_bench.solvers import chain, linalg
@@ -46,3 +48,29 @@ def announce_compile(stream=None) -> bool:
     print(f"compiling the GBP engine's kernels (numba, {len(missing)} functions): once per installation, "
           "about 20 s; later runs load them", file=stream, flush=True)
     return True
+
+
+def compile_kernels() -> float:
+    """Compile the kernels that have no on-disk cache yet, once, in this process: a tiny two-robot
+    window with collision hinges solved by each schedule (sweep, cluster with Newton steps, flood),
+    and the scatter-adds of the distributed schedule's later exchange rounds.
+    Worker processes started afterwards load the kernels instead of each compiling them at the same
+    time. Returns the seconds it took (0 when every kernel was cached)."""
+    if not uncompiled():
+        return 0.0
+    from unigbp_bench.graph import compile_spec
+    from unigbp_bench.solvers.gbp import GBP
+    from unigbp_bench.spec import parse_spec
+
+    t0 = time.perf_counter()
+    announce_compile()
+    spec = parse_spec({"name": "kernels", "mode": "planning", "collisions": True, "time": {"dt": 0.1, "horizon": 4},
+                       "weights": {"Q": [1.0, 1.0, 1.0, 1.0], "R": [1.0, 1.0], "safety_radius": 0.5},
+                       "robots": [{"start": [-0.1, 0.0, 1.0, 0.0], "goal": [1.0, 0.0]},
+                                  {"start": [0.1, 0.0, -1.0, 0.0], "goal": [-1.0, 0.0]}]}, "kernels")
+    graph = compile_spec(spec)
+    for schedule, damping in (("sweep", 0.0), ("cluster", 0.0), ("flood", 0.5)):
+        GBP(graph, schedule=schedule, damping=damping, max_iters=20).solve(raise_on_divergence=False)
+    for shape in ((2, 2), (2, 2, 2)):
+        linalg.add_at(np.zeros(shape), np.array([0, 0]), np.ones(shape))
+    return time.perf_counter() - t0

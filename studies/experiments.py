@@ -39,6 +39,7 @@ from unigbp_bench.control import (
 )
 from unigbp_bench.executor import Outcome, run_tasks
 from unigbp_bench.io import atomic_savez, atomic_write_text, printable
+from unigbp_bench.solvers.kernels import compile_kernels
 from unigbp_bench.spec import Spec, load_spec
 from unigbp_bench.studies import tuning
 
@@ -282,7 +283,7 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
     missing = [i for i, r in enumerate(stored) if r is None]
     with tqdm(total=len(missing) * K, desc=name, unit="step", disable=not progress, mininterval=1.0) as bar:
         ran = run_tasks(cached_run, [tasks[i] for i in missing], executor=executor, jobs=jobs, scheduler=scheduler,
-                        retries=0, bar=bar, weight=K, inline_progress=True) if missing else []
+                        retries=0, bar=bar, weight=K, inline_progress=True, setup=compile_kernels) if missing else []
     outcomes = [Outcome(i, value=r) for i, r in enumerate(stored)]
     for i, o in zip(missing, ran, strict=True):
         outcomes[i] = o

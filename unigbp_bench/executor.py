@@ -96,7 +96,8 @@ def check(executor: str) -> None:
 
 def run_tasks(fn: Callable, tasks: Sequence[tuple], *, executor: str = "local", jobs: int | None = None,
               scheduler: str | None = None, retries: int = 1, desc: str = "tasks", progress: bool = True,
-              bar: tqdm | None = None, weight: int = 1, inline_progress: bool = False) -> list[Outcome]:
+              bar: tqdm | None = None, weight: int = 1, inline_progress: bool = False,
+              setup: Callable[[], object] | None = None) -> list[Outcome]:
     """Run ``fn(*args)`` for each ``args`` in ``tasks``; see the module docstring.
 
     Parameters
@@ -119,6 +120,9 @@ def run_tasks(fn: Callable, tasks: Sequence[tuple], *, executor: str = "local", 
     inline_progress : bool
         In-process only: call ``fn(*args, progress=bar)`` so ``fn`` advances ``bar`` itself (finer
         than one step per task).
+    setup : callable, optional
+        Called once in this process before worker processes start (not when the tasks run in this
+        process): e.g. compiling the kernels every worker would otherwise compile at the same time.
 
     Returns
     -------
@@ -132,10 +136,12 @@ def run_tasks(fn: Callable, tasks: Sequence[tuple], *, executor: str = "local", 
         bar = tqdm(total=len(tasks) * weight, desc=printable(desc), unit="task" if weight == 1 else "step",
                    disable=not progress, mininterval=0.5)
     try:
+        if executor == "local" and (jobs <= 1 or len(tasks) <= 1):
+            return _run_inline(fn, tasks, retries, bar, weight, inline_progress)
+        if setup is not None:
+            setup()
         if executor == "dask":
             return _run_dask(fn, tasks, jobs, scheduler, retries, bar, weight)
-        if jobs <= 1 or len(tasks) <= 1:
-            return _run_inline(fn, tasks, retries, bar, weight, inline_progress)
         return _run_pool(fn, tasks, jobs, retries, bar, weight)
     finally:
         if own:

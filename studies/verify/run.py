@@ -9,6 +9,7 @@ import dataclasses
 from pathlib import Path
 
 from unigbp_bench import tables
+from unigbp_bench.solvers.kernels import compile_kernels
 from unigbp_bench.spec import load_spec
 from unigbp_bench.studies.verify.backends import t0_claims
 from unigbp_bench.studies.verify.claims import Cases, Claim
@@ -37,7 +38,7 @@ def run_claims(seeds: int = 2, progress: bool = True, executor: str = "local", j
 
     cases = Cases(seeds)
     outcomes = run_tasks(_stage_claims, [(i, cases) for i in range(len(STAGES))], executor=executor, jobs=jobs,
-                         scheduler=scheduler, retries=0, desc="verify", progress=progress)
+                         scheduler=scheduler, retries=0, desc="verify", progress=progress, setup=compile_kernels)
     claims = []
     for (label, _stage), o in zip(STAGES, outcomes, strict=True):
         if not o.ok:

@@ -1,6 +1,11 @@
 """The compiled kernels' cache check and the first-use notice."""
 
 import io
+import os
+import subprocess
+import sys
+
+import pytest
 
 import unigbp_bench as ub
 from unigbp_bench.solvers import kernels, solve_gbp
@@ -31,3 +36,19 @@ def test_the_notice_is_said_once_and_only_to_a_terminal(monkeypatch):
     monkeypatch.setattr(kernels, "_announced", False)
     monkeypatch.setattr(kernels, "uncompiled", lambda: [])
     assert not kernels.announce_compile(_Terminal())  # everything cached: nothing to say
+
+
+@pytest.mark.slow
+def test_compile_kernels_fills_an_empty_cache_once(tmp_path):
+    """In a fresh interpreter with an empty kernel cache (NUMBA_CACHE_DIR): every kernel uncompiled, then
+    all compiled by the one warm-up, then nothing left to do."""
+    code = ("from unigbp_bench.solvers import kernels; before = kernels.uncompiled(); "
+            "seconds = kernels.compile_kernels(); after = kernels.uncompiled(); "
+            "print(len(before), seconds > 0, after, kernels.compile_kernels())")
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr
+    n_before, did, rest = out.stdout.strip().split(" ", 2)
+    assert int(n_before) >= 15 and did == "True"
+    assert rest == "[] 0.0"

@@ -33,6 +33,7 @@ def test_hard_dynamics_are_satisfied_exactly():
     assert np.max(np.abs(soft[1:] - soft[:-1] @ spec.A_d.T - sol.stack("u")[0] @ spec.B_d.T)) > 1e-8
 
 
+@pytest.mark.slow
 def test_collision_graph_matches_dense_gauss_newton_and_lm(dense_gauss_newton):
     doc_spec = ub.parse_spec({
         "mode": "planning", "collisions": True, "time": {"dt": 0.1, "horizon": 30},
@@ -71,6 +72,7 @@ def test_qr_marginals_match_the_dense_inverse():
         np.testing.assert_allclose(covs[v], cov[o[v]:o[v + 1], o[v]:o[v + 1]], atol=1e-12, rtol=1e-8)
 
 
+@pytest.mark.slow
 def test_stiff_spring_mass_gets_covariances_equal_to_gbp():
     """sigma_dynamics = 1e-5 over 1000 steps: GTSAM's Cholesky marginals refuse (indeterminate); the QR
     route gives the chain kernel's exact covariances to 1e-8 relative."""

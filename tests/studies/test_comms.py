@@ -81,6 +81,7 @@ def test_distributed_closed_loop_without_range_has_no_collision_factors():
     assert not dist.comms["messages_external"].any() and not dist.comms["neighbours"].any()
 
 
+@pytest.mark.slow
 def test_the_study_writes_its_table_and_figures(tmp_path):
     assert study.run_comms(tmp_path, seeds=1, sizes=[4], gammas=(0.0, 0.5), radii=(math.inf,), base_robots=4,
                            progress=False) == 0

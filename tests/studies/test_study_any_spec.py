@@ -51,6 +51,7 @@ def test_every_controller_is_scored_against_the_reference_it_followed(tmp_path, 
     assert np.all(end < 0.25 * travel), end
 
 
+@pytest.mark.slow
 def test_study_on_a_spec_path_writes_the_stem_folder(tmp_path):
     path = goal_spec(tmp_path, duration=1.0)
     out = tmp_path / "out"
@@ -99,6 +100,7 @@ def test_arrival_time_and_path_length_by_hand():
     assert np.isnan(planning_metrics(x, x, moving, dt)["arrival_time"])
 
 
+@pytest.mark.slow
 def test_study_on_a_scalar_system_with_sparse_measurements(tmp_path):
     doc = {"name": "scalar", "mode": "tracking", "time": {"dt": 0.1, "horizon": 10, "duration": 1.0,
                                                           "measurement_period": 2},

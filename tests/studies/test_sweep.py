@@ -105,6 +105,7 @@ def scheduler():
         yield cluster.scheduler_address
 
 
+@pytest.mark.slow
 def test_local_pool_and_dask_cluster_give_identical_tables(tmp_path, scheduler):
     args = ["sweep", "exp1", *GRID, *TINY, "--seeds", "2", "--jobs", "2"]
     assert cli.main([*args, "--out", str(tmp_path / "pool")]) == 0
@@ -115,6 +116,7 @@ def test_local_pool_and_dask_cluster_give_identical_tables(tmp_path, scheduler):
         sorted(p.name for p in (tmp_path / "dask" / "tasks").iterdir()), "the same content-hashed tasks"
 
 
+@pytest.mark.slow
 def test_rerun_finishes_only_the_missing_tasks(tmp_path, monkeypatch):
     calls = []
     real = sweep.solve_metrics
@@ -136,6 +138,7 @@ def test_rerun_finishes_only_the_missing_tasks(tmp_path, monkeypatch):
     assert len(calls) == 8
 
 
+@pytest.mark.slow
 def test_a_task_that_raises_is_retried_then_reported(tmp_path, monkeypatch, capsys):
     attempts = []
     real = sweep.solve_metrics
@@ -169,6 +172,7 @@ def test_process_pool_retries_and_reports(flaky):
     assert _attempts(log) == [0, 1, 1, 2]
 
 
+@pytest.mark.slow
 def test_dask_retries_and_reports(flaky):
     pytest.importorskip("dask.distributed")
     mod, log = flaky
@@ -200,6 +204,7 @@ def test_a_bad_grid_value_runs_nothing(tmp_path, capsys):
     assert "did you mean 'sigma_dynamics'" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_study_sweep_columns_per_controller(tmp_path):
     from unigbp_bench.control import n_steps, references, run_controller
     from unigbp_bench.studies.experiments import STUDIES, metrics

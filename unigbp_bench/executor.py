@@ -8,7 +8,9 @@ Executors:
 
 * ``"local"`` with ``jobs=1``: in this process, one task after the other (no pickling);
 * ``"local"`` with ``jobs > 1``: a pool of ``jobs`` worker processes (``spawn``: no state leaks
-  from the parent, the same on Linux and macOS);
+  from the parent, the same on Linux and macOS), kept for the next ``run_tasks`` of this process
+  (a report's stages share two workers instead of starting two each: a start imports the package
+  and loads the compiled kernels) and ended at exit, on an interrupt or when a worker died;
 * ``"dask"``: a ``dask.distributed`` ``LocalCluster`` of ``jobs`` single-threaded worker processes,
   or, with ``scheduler="tcp://host:8786"``, an existing cluster (dask-jobqueue on SLURM/PBS, or
   ``dask scheduler`` / ``dask worker`` started by hand). Needs the optional extra ``[cluster]``.
@@ -166,14 +168,46 @@ def _run_inline(fn, tasks, retries, bar, weight, inline_progress) -> list[Outcom
     return out
 
 
-def _run_pool(fn, tasks, jobs, retries, bar, weight) -> list[Outcome]:
+_POOL: dict = {}  # the kept pool of this process: {"pool": ProcessPoolExecutor, "key": (jobs, import path)}
+
+
+def _pool(jobs: int):
+    """The kept process pool of ``jobs`` workers: a new one when there is none, when it has another
+    size, when the import path changed since its workers started (``sys.path``, ``PYTHONPATH``: they
+    import the tasks' modules from it) or when a worker died; workers start when tasks need them."""
+    import atexit
     import multiprocessing
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    import sys
+    from concurrent.futures import ProcessPoolExecutor
+
+    key = (jobs, tuple(sys.path), os.environ.get("PYTHONPATH"))
+    kept = _POOL.get("pool")
+    if kept is not None and (_POOL["key"] != key or getattr(kept, "_broken", False)):
+        _drop_pool()
+        kept = None
+    if kept is None:
+        if not _POOL.get("atexit"):
+            atexit.register(_drop_pool)
+            _POOL["atexit"] = True
+        kept = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_worker_start, initargs=(os.getpid(),))
+        _POOL.update(pool=kept, key=key)
+    return kept
+
+
+def _drop_pool() -> None:
+    """End the kept pool's workers (at exit, or before a pool of another size)."""
+    pool = _POOL.pop("pool", None)
+    if pool is not None:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _run_pool(fn, tasks, jobs, retries, bar, weight) -> list[Outcome]:
+    from concurrent.futures import FIRST_COMPLETED, wait
 
     results: dict[int, Outcome] = {}
     attempts = dict.fromkeys(range(len(tasks)), 0)
-    pool = ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_worker_start, initargs=(os.getpid(),))
+    pool = _pool(jobs)
     try:
         def submit(i):
             attempts[i] += 1
@@ -197,10 +231,14 @@ def _run_pool(fn, tasks, jobs, retries, bar, weight) -> list[Outcome]:
                         results[i] = Outcome(i, error=_describe(e), attempts=attempts[i])
                     bar.update(weight)
         except BaseException:  # Ctrl-C: do not wait for the queue (finished tasks wrote their results)
+            _POOL.pop("pool", None)
             _stop(pool)
             raise
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+        if getattr(pool, "_broken", False):  # a worker died: the next run starts a new pool
+            if _POOL.get("pool") is pool:
+                _POOL.pop("pool")
+            pool.shutdown(wait=True, cancel_futures=True)
     return [results[i] for i in range(len(tasks))]
 
 

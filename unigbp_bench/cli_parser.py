@@ -24,7 +24,8 @@ examples:
   unigbp-bench report --out results                   the main job: solve, verify and every study
   unigbp-bench sweep exp1 --grid weights.sigma_dynamics=1e-3,1e-2 --seeds 3 --out sw   a parameter sweep
 
-A spec is a TOML file (docs/model.md, section 8 lists every key) or the name of a shipped one.
+A spec is a TOML file or the name of a shipped one; `unigbp-bench init my.toml` writes a starter spec
+with every key explained (the full list: docs/model.md, section 8, in the source repository).
 """
 
 class UsageError(Exception):
@@ -144,7 +145,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("specs", help="list the shipped specs")
 
     v = sub.add_parser("verify", help="check Theorem 1 claim by claim (T0-T5)",
-                       description="Check each claim of docs/model.md section 5 (T0-T5) on the shipped specs and on "
+                       description="Check each claim of Theorem 1 (T0-T5: docs/model.md section 5 in the source repository) on the "
+                       "shipped specs and on "
                        "K random specs per mode, with GBP and GTSAM against the LQR and Kalman/RTS baselines. "
                        "Prints a table; writes DIR/verify.json and DIR/verify.md (a walkthrough with figures). "
                        "Exit code 0 when every claim is ok, 1 otherwise.")

@@ -146,7 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     v = sub.add_parser("verify", help="check Theorem 1 claim by claim (T0-T5)",
                        description="Check each claim of Theorem 1 (T0-T5: docs/model.md section 5 in the source "
-                       "repository) on the shipped specs and on K random specs per mode, with GBP and GTSAM against the LQR and Kalman/RTS baselines. "
+                       "repository) on the shipped specs and on K random specs per mode, with GBP and GTSAM "
+                       "against the LQR and Kalman/RTS baselines. "
                        "Prints a table; writes DIR/verify.json and DIR/verify.md (a walkthrough with figures). "
                        "Exit code 0 when every claim is ok, 1 otherwise.")
     v.add_argument("--out", metavar="DIR", default="results", help="output folder (default: %(default)s)")

@@ -248,6 +248,33 @@ def study_config(name_or_path, overrides=()) -> tuple[str, dict, Spec]:
     return (f"{stem}-file" if stem in STUDIES else stem), cfg, spec
 
 
+def _background(fn, threaded: bool):
+    """``fn`` started in a thread of this process when ``threaded``; returns a function that waits for its
+    value (and raises what it raised). Not threaded: ``fn`` runs when the value is asked for."""
+    if not threaded:
+        return fn
+    import threading
+
+    box = {}
+
+    def target():
+        try:
+            box["value"] = fn()
+        except BaseException as e:  # handed to the caller of result()
+            box["error"] = e
+
+    thread = threading.Thread(target=target, daemon=True)  # an interrupted run does not wait for it
+    thread.start()
+
+    def result():
+        thread.join()
+        if "error" in box:
+            raise box["error"]
+        return box["value"]
+
+    return result
+
+
 def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, duration: float | None = None,
               overrides=(), executor: str = "local", jobs: int = 1, scheduler: str | None = None,
               carry: str = "past") -> dict:
@@ -281,6 +308,11 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
     # the finished runs are read here; only the missing ones go to the executor (no pool for a rerun)
     stored = [stored_run(*t) for t in tasks]
     missing = [i for i, r in enumerate(stored) if r is None]
+    # exp1's noise-free T2 check runs in a thread of this process while the runs go to the executor (with
+    # worker processes this process only waits for them; in this process it runs after them)
+    equivalence = _background(lambda: cached(cache, "equivalence", _study_inputs(spec, s),
+                                             lambda: equivalence_check(spec, s.window)),
+                              threaded=jobs != 1 or executor != "local") if name == "exp1" else None
     with tqdm(total=len(missing) * K, desc=name, unit="step", disable=not progress, mininterval=1.0) as bar:
         ran = run_tasks(cached_run, [tasks[i] for i in missing], executor=executor, jobs=jobs, scheduler=scheduler,
                         retries=0, bar=bar, weight=K, inline_progress=True, setup=compile_kernels) if missing else []
@@ -317,9 +349,8 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
                "overrides": list(overrides),
                "optuna": tuned, "optuna_available": tuning.available(),
                "noisy_gap_gbp_vs_lqr": float(np.abs(first["gbp"].u - first["lqr"].u).max())}
-    if name == "exp1":
-        summary["equivalence_noise_free"] = cached(cache, "equivalence", _study_inputs(spec, s),
-                                                   lambda: equivalence_check(spec, s.window))
+    if equivalence is not None:
+        summary["equivalence_noise_free"] = equivalence()
         atomic_write_text(folder / "equivalence.json", json.dumps(summary["equivalence_noise_free"], indent=2))
     gbp_team = next(r for r in team if r["controller"] == "gbp")
     summary["gbp_min_distance"] = gbp_team["min_distance_worst"]  # the worst seed's closest approach

@@ -91,13 +91,17 @@ def test_study_carry_belief_is_the_labelled_ablation(tmp_path):
 
 
 @pytest.mark.slow
-def test_study_in_parallel_writes_the_serial_tables(tmp_path):
+@pytest.mark.parametrize("name, rows", [("exp3", 8), ("exp1", 8)])
+def test_study_in_parallel_writes_the_serial_tables(tmp_path, name, rows):
     """Every (seed, controller) run is seeded: a pool of 2 workers gives the serial run's metrics, every
-    digit, but for the wall times."""
-    tables = {}
+    digit, but for the wall times; exp1's noise-free T2 check (in a thread beside the pool) too."""
+    tables, equivalence = {}, {}
     for jobs in ("1", "2"):
         out = tmp_path / jobs
-        assert cli.main(["study", "exp3", "--seeds", "2", "--duration", "1", "--jobs", jobs, "--out", str(out)]) == 0
+        assert cli.main(["study", name, "--seeds", "2", "--duration", "1", "--jobs", jobs, "--out", str(out)]) == 0
         tables[jobs] = [{k: v for k, v in r.items() if not k.startswith("seconds_per_step")}
-                        for r in csv.DictReader((out / "exp3" / "metrics.csv").open())]
-    assert tables["1"] == tables["2"] and len(tables["1"]) == 8
+                        for r in csv.DictReader((out / name / "metrics.csv").open())]
+        eq = out / name / "equivalence.json"
+        equivalence[jobs] = eq.read_text() if eq.exists() else None
+    assert tables["1"] == tables["2"] and len(tables["1"]) == rows
+    assert equivalence["1"] == equivalence["2"] and (equivalence["1"] is not None) == (name == "exp1")

@@ -299,6 +299,55 @@ def triangularise_batch(M, n_elim):
 
 
 @njit(cache=True)
+def factor_solve(cond, last, rhs):
+    """Solve G z = w for many right-hand sides with the square-root factor of one chain's last pass.
+
+    The forward pass's conditionals and the last node's belief are the block upper-bidiagonal R of
+    G = R^T R (the linearised chain's precision): row block k is [R_kk R_k,k+1] for k < T, the last
+    [R_TT]. Forward substitution R^T y = w, then back substitution R z = y: exact for any w, where a
+    pass with w as the nodes' information vectors keeps only its part inside each node's own
+    precision. Every pivot must carry information (``informed``).
+
+    Parameters
+    ----------
+    cond : ndarray, shape (T, n, 2 n + 1)
+        The chain's conditionals [R_kk R_k,k+1 | d] (``chain_pass``'s ``cond[c]``).
+    last : ndarray, shape (n, n + 1)
+        The last node's square-root belief [R_TT | d] (``chain_pass``'s ``bel[c, T]``).
+    rhs : ndarray, shape (m, T + 1, n)
+        The right-hand sides w_j.
+
+    Returns
+    -------
+    ndarray, shape (m, T + 1, n)
+    """
+    m, T1, n = rhs.shape
+    T = T1 - 1
+    y = np.zeros((m, T1, n))
+    z = np.zeros((m, T1, n))
+    for j in range(m):
+        for k in range(T1):  # R_kk^T y_k = w_k - R_{k-1,k}^T y_{k-1} (lower triangular)
+            for i in range(n):
+                acc = rhs[j, k, i]
+                if k > 0:
+                    for r in range(n):
+                        acc -= cond[k - 1, r, n + i] * y[j, k - 1, r]
+                for r in range(i):
+                    acc -= (cond[k, r, i] if k < T else last[r, i]) * y[j, k, r]
+                y[j, k, i] = acc / (cond[k, i, i] if k < T else last[i, i])
+        for k in range(T, -1, -1):  # R_kk z_k = y_k - R_k,k+1 z_{k+1} (upper triangular)
+            for i in range(n - 1, -1, -1):
+                acc = y[j, k, i]
+                if k < T:
+                    for c in range(n):
+                        acc -= cond[k, i, n + c] * z[j, k + 1, c]
+                for c in range(i + 1, n):
+                    acc -= (cond[k, i, c] if k < T else last[i, c]) * z[j, k, c]
+                z[j, k, i] = acc / (cond[k, i, i] if k < T else last[i, i])
+    return z
+
+
+@njit(cache=True)
 def canonical_at(sq, ids, lam, eta):
     """Write the canonical forms of square-root pairs [R | d] (F, n, n + 1), Lambda = R^T R and
     eta = R^T d, into the top-left blocks of ``lam[ids[f]]`` (V, D, D) and ``eta[ids[f]]`` (V, D)."""

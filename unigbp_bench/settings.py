@@ -113,8 +113,9 @@ class GBPSettings(_Settings):
         always takes whole (Gauss-)Newton steps, 1, with backtracking).
     newton : bool
         ``cluster``: Newton steps, the Gauss-Newton step corrected by the nonlinear factors' own
-        curvature (the hinge's, along the tangent) wherever the Hessian stays positive definite
-        (else the Gauss-Newton step); the same minimum, in fewer iterations where hinges are active.
+        curvature (the hinge's, along the tangent) wherever the Hessian stays positive definite and at
+        most 8 hinges are active (else the Gauss-Newton step); the same minimum, in fewer iterations
+        where hinges are active.
     line_search : bool
         Backtracking: halve the step to a new linearisation point (up to 10 times) until the
         graph's energy does not grow; if none passes, take the smallest (Gauss-Newton's rule).

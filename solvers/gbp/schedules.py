@@ -12,7 +12,7 @@
   the linearised graph. Nonlinear factors by Newton steps (relinearisation steps of 1 with the
   driver's backtracking): the pass gives the Gauss-Newton step, and the factors' own curvature
   (:meth:`~unigbp_bench.factors.Template.curvature`, the hinge's: negative, rank one, along the
-  tangent) is added by the Woodbury identity, with one more pass per curvature term (batched), where
+  tangent) is added by the Woodbury identity, with the pass's own square-root factor, where
   the Hessian stays positive definite (else the Gauss-Newton step is kept; see
   :meth:`ClusterSchedule.newton_step`). Costs (R n)^3 per step: for small teams.
 * :class:`FloodSchedule` (``flood``): every factor-to-variable message from the previous beliefs, all
@@ -36,7 +36,7 @@ import numpy as np
 
 from unigbp_bench.graph import Covariances
 from unigbp_bench.settings import GBPSettings
-from unigbp_bench.solvers.chain import chain_pass, upper_inverse
+from unigbp_bench.solvers.chain import factor_solve, upper_inverse
 from unigbp_bench.solvers.gbp.batches import AbsorbedFactor, MessageBatch
 from unigbp_bench.solvers.gbp.beliefs import MessageState
 from unigbp_bench.solvers.gbp.chains import ChainSystem
@@ -295,9 +295,12 @@ class ChainSchedule(BeliefSchedule):
         return st.means.copy(), st.informed.copy(), np.zeros(self.reduced.graph.n_variables, dtype=bool)
 
 
-#: The most curvature terms (active hinges) a Newton step of the ``cluster`` schedule takes on; it costs
-#: one more chain pass per term, and with more the Gauss-Newton step is kept.
+#: The most curvature terms (active hinges) a Newton step of the ``cluster`` schedule takes on (each
+#: costs one more substitution along the chain); with more the Gauss-Newton step is kept.
 NEWTON_TERMS = 8
+#: A Newton step needs the capacitance matrix S of the Woodbury identity (``newton_step``) no more
+#: singular than this (smallest over largest absolute eigenvalue); else the Gauss-Newton step is kept.
+SINGULAR = 1e-12
 
 
 class ClusterSchedule(BeliefSchedule):
@@ -353,7 +356,7 @@ class ClusterSchedule(BeliefSchedule):
         x = st.lin_point.copy()
         ch.run(ulam, ueta, st)  # nothing in an iteration reads the per-robot marginals: finish()
         if settings.newton and r.nonlinear and np.all(st.informed[ch.vids.reshape(-1)]):
-            self.newton_step(ulam, x)
+            self.newton_step(x)
         return st.means.copy(), st.informed.copy(), np.zeros(r.graph.n_variables, dtype=bool)
 
     def curvature_terms(self, x: np.ndarray):
@@ -386,7 +389,7 @@ class ClusterSchedule(BeliefSchedule):
             return np.zeros(0, dtype=np.int64), np.zeros((0, n)), np.zeros(0)
         return np.concatenate(nodes), np.concatenate(vecs), np.concatenate(coefs)
 
-    def newton_step(self, ulam: np.ndarray, x: np.ndarray) -> bool:
+    def newton_step(self, x: np.ndarray) -> bool:
         """Turn the pass's Gauss-Newton step from ``x`` (the linearisation point) into a Newton step.
 
         The pass solved G delta_gn = -grad E(x), G the Gauss-Newton Hessian (the linearised graph's
@@ -395,10 +398,11 @@ class ClusterSchedule(BeliefSchedule):
 
             delta = H^-1 G delta_gn = delta_gn - Z S^-1 W^T delta_gn,  Z = G^-1 W,  S = C^-1 + W^T Z,
 
-        Z by one more pass per term (the same unaries and pairwise rows, right-hand sides w_j, all in
-        one batched call). H is positive definite exactly when S has as many negative eigenvalues as
-        C (Haynsworth's inertia additivity); otherwise, or with more than ``NEWTON_TERMS`` terms, the
-        Gauss-Newton step stays. The means of ``state`` become x + delta; returns whether they did.
+        Z by substitution with the pass's own square-root factor of G (:func:`~..chain.factor_solve`,
+        all terms at once). H is positive definite exactly when S has as many negative eigenvalues as
+        C (Haynsworth's inertia additivity); otherwise, when S is singular to ``SINGULAR`` relative, or
+        with more than ``NEWTON_TERMS`` terms, the Gauss-Newton step stays. The means of ``state``
+        become x + delta; returns whether they did.
         """
         ch, st = self.chains, self.state
         node, w, c = self.curvature_terms(x)
@@ -409,13 +413,14 @@ class ClusterSchedule(BeliefSchedule):
         nv, n = ch.nv, ch.n
         rhs = np.zeros((m, T1, n))
         rhs[np.arange(m), node] = w
-        rows = np.repeat(ch.rows, m, axis=0)  # writable C arrays: the kernel's one compiled signature
-        rows[..., -1] = 0.0
-        Z = chain_pass(np.repeat(ulam, m, axis=0), rhs, rows)[0]
+        _, bel, cond, _ = ch.out
+        Z = factor_solve(cond[0], bel[0, T1 - 1], rhs)
         WZ = np.einsum("an,ban->ab", w, Z[:, node])
         S = np.diag(1.0 / c) + 0.5 * (WZ + WZ.T)
-        if np.count_nonzero(np.linalg.eigvalsh(S) < 0.0) != np.count_nonzero(c < 0.0):
-            return False
+        eig = np.linalg.eigvalsh(S)
+        if (np.count_nonzero(eig < 0.0) != np.count_nonzero(c < 0.0)
+                or np.abs(eig).min() <= SINGULAR * np.abs(eig).max()):
+            return False  # H indefinite, or so near singular that the step would be meaningless
         ids = ch.vids.reshape(-1)
         x_node = x[ids, :nv].reshape(T1, n)
         step = st.means[ids, :nv].reshape(T1, n) - x_node

@@ -2,6 +2,8 @@
 the chain schedule over a transport), on tiny hand-made graphs against a dense solve; then what is
 particular to each schedule."""
 
+import copy
+
 import numpy as np
 import pytest
 
@@ -272,32 +274,63 @@ def energy_hessian(g, values, eps=1e-6):
     return 0.5 * (H + H.T)
 
 
-@pytest.mark.parametrize("newton", [True, False])
-def test_a_cluster_step_is_the_dense_newton_or_gauss_newton_step(newton):
-    """Near a swap's answer (hinges active, the Hessian positive definite), one cluster iteration from
-    a linearisation point moves every variable by the dense Newton step (the energy's Hessian by
-    differences of its gradient), or with ``newton=False`` by the Gauss-Newton step."""
-    spec = ub.parse_spec(SWAP, "swap")
+def swap_spec(formulation="paper", horizon=8, radius=0.5, robots=2):
+    doc = copy.deepcopy(SWAP)
+    doc["model"] = {"formulation": formulation}
+    doc["time"]["horizon"] = horizon
+    doc["weights"]["safety_radius"] = radius
+    if robots == 3:
+        doc["robots"].append({"start": [0.0, 0.3, 0.0, -1.0], "goal": [0.0, -1.5]})
+    return ub.parse_spec(doc, "swap")
+
+
+#: (case, spec keywords, the step a Newton iteration must take): one active hinge; gbpplanner's
+#: formulation (its intermediate states carry no prior of their own: a node's precision is singular on
+#: its own); four hinges over four steps; an indefinite Hessian; more hinges than NEWTON_TERMS.
+NEWTON_CASES = [pytest.param("one hinge", {}, "newton", id="one hinge"),
+                pytest.param("gbpplanner", {"formulation": "gbpplanner"}, "newton", id="gbpplanner"),
+                pytest.param("four hinges", {"horizon": 16, "radius": 1.0}, "newton", id="four hinges",
+                             marks=pytest.mark.slow),
+                pytest.param("indefinite", {"radius": 0.8}, "gauss-newton", id="indefinite"),
+                pytest.param("over the cap", {"robots": 3, "horizon": 12, "radius": 1.0}, "gauss-newton",
+                             id="over the cap", marks=pytest.mark.slow)]
+
+
+@pytest.mark.parametrize("case, keywords, expected", NEWTON_CASES)
+def test_a_cluster_step_is_the_dense_newton_or_gauss_newton_step(case, keywords, expected):
+    """Near a swap's answer (hinges active), one cluster iteration from a linearisation point moves every
+    variable by the dense Newton step (the energy's Hessian by differences of its gradient) where that
+    Hessian is positive definite and the hinges are at most NEWTON_TERMS, else by the Gauss-Newton step;
+    with ``newton=False`` always by the Gauss-Newton step."""
+    from unigbp_bench.solvers.gbp.schedules import NEWTON_TERMS
+
+    spec = swap_spec(**keywords)
     g = ub.compile_spec(spec)
     answer = solve_gbp(g, schedule="cluster", covariances=False)
     assert answer.converged and answer.min_distance() < spec.weights.safety_radius  # hinges active
     x0 = answer.values + 0.01 * np.random.default_rng(0).normal(size=answer.values.size)
     G, rhs = g.linearised_system(x0)
     H = energy_hessian(g, x0)
-    assert np.linalg.eigvalsh(H).min() > 0 and np.abs(H - G).max() > 1.0  # curvature G lacks
-    reference = np.linalg.solve(H if newton else G, rhs)
-    eng = GBP(g, schedule="cluster", newton=newton)
-    eng.relinearise_at(eng.reduced.padded(x0))
-    eng.iterate_cluster()
-    eng.reduced.recover_leaf_means(eng.means)
-    step = eng.reduced.flat(eng.means) - x0
-    # the differenced Hessian is good to ~1e-9 here; the two steps differ by 4e-2
-    assert max_dev(np.linalg.solve(H, rhs), np.linalg.solve(G, rhs)) > 1e-2
-    assert max_dev(step, reference) < 1e-7
+    newton, gauss_newton = np.linalg.solve(H, rhs), np.linalg.solve(G, rhs)
+    assert max_dev(newton, gauss_newton) > 1e-3  # the curvature G lacks matters here
+    eng = GBP(g, schedule="cluster")
+    terms = eng.schedule("cluster").curvature_terms(eng.reduced.padded(x0))[2].size
+    definite = np.linalg.eigvalsh(H).min() > 0
+    assert (definite and terms <= NEWTON_TERMS) == (expected == "newton"), (case, definite, terms)
+    for on in (True, False):
+        eng = GBP(g, schedule="cluster", newton=on)
+        eng.relinearise_at(eng.reduced.padded(x0))
+        eng.iterate_cluster()
+        eng.reduced.recover_leaf_means(eng.means)
+        step = eng.reduced.flat(eng.means) - x0
+        reference = newton if on and expected == "newton" else gauss_newton
+        # the differenced Hessian is good to ~1e-9 here; the two steps differ by more than 1e-3
+        assert max_dev(step, reference) < 1e-7 * max(1.0, np.abs(reference).max()), (case, on)
 
 
-def test_cluster_newton_reaches_the_same_minimum_in_fewer_iterations():
-    spec = ub.parse_spec(SWAP, "swap")
+@pytest.mark.parametrize("formulation", ["paper", "gbpplanner"])
+def test_cluster_newton_reaches_the_same_minimum_in_fewer_iterations(formulation):
+    spec = swap_spec(formulation)
     g = ub.compile_spec(spec)
     newton = solve_gbp(g, schedule="cluster", covariances=False)
     gauss_newton = solve_gbp(g, schedule="cluster", newton=False, covariances=False)

@@ -2,6 +2,11 @@
 (the pool's retries and interrupts are tested with the sweep, tests/studies/test_sweep.py)."""
 
 import os
+import signal
+import threading
+import time
+
+import pytest
 
 from unigbp_bench.executor import run_tasks
 
@@ -21,3 +26,23 @@ def test_the_pool_is_kept_for_the_next_run_and_renewed_when_the_import_path_chan
     monkeypatch.syspath_prepend(str(tmp_path))
     third = {o.value for o in run_tasks(os.getpid, [()] * 4, jobs=2, progress=False)}
     assert not third & first  # new workers, which import from the new path
+
+
+@pytest.mark.slow
+def test_a_worker_killed_while_idle_or_a_pool_from_another_thread_does_not_break_the_next_run(monkeypatch,
+                                                                                                tmp_path):
+    pids = {o.value for o in run_tasks(os.getpid, [()] * 4, jobs=2, progress=False)}
+    for pid in pids:
+        os.kill(pid, signal.SIGKILL)
+    time.sleep(0.5)
+    after = run_tasks(os.getpid, [()] * 4, jobs=2, progress=False)
+    assert all(o.ok for o in after) and not {o.value for o in after} & pids
+    monkeypatch.chdir(tmp_path)  # another working folder: new workers, which resolve paths from it
+    moved = {o.value for o in run_tasks(os.getpid, [()] * 4, jobs=2, progress=False)}
+    assert not moved & {o.value for o in after}
+    out = []
+    for _ in range(2):  # a thread's pool is not kept: its workers die with the thread
+        t = threading.Thread(target=lambda: out.append(run_tasks(abs, [(-1,), (-2,)], jobs=2, progress=False)))
+        t.start()
+        t.join()
+    assert [[o.value for o in r] for r in out] == [[1, 2], [1, 2]]

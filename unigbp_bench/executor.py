@@ -123,8 +123,9 @@ def run_tasks(fn: Callable, tasks: Sequence[tuple], *, executor: str = "local", 
         In-process only: call ``fn(*args, progress=bar)`` so ``fn`` advances ``bar`` itself (finer
         than one step per task).
     setup : callable, optional
-        Called once in this process before worker processes start (not when the tasks run in this
-        process): e.g. compiling the kernels every worker would otherwise compile at the same time.
+        Called once in this process before worker processes on this machine start (not when the tasks
+        run in this process, nor for a remote Dask scheduler): e.g. compiling the kernels every worker
+        would otherwise compile at the same time.
 
     Returns
     -------
@@ -140,7 +141,7 @@ def run_tasks(fn: Callable, tasks: Sequence[tuple], *, executor: str = "local", 
     try:
         if executor == "local" and (jobs <= 1 or len(tasks) <= 1):
             return _run_inline(fn, tasks, retries, bar, weight, inline_progress)
-        if setup is not None:
+        if setup is not None and (executor == "local" or scheduler is None):  # workers on this machine
             setup()
         if executor == "dask":
             return _run_dask(fn, tasks, jobs, scheduler, retries, bar, weight)
@@ -173,26 +174,41 @@ _POOL: dict = {}  # the kept pool of this process: {"pool": ProcessPoolExecutor,
 
 def _pool(jobs: int):
     """The kept process pool of ``jobs`` workers: a new one when there is none, when it has another
-    size, when the import path changed since its workers started (``sys.path``, ``PYTHONPATH``: they
-    import the tasks' modules from it) or when a worker died; workers start when tasks need them."""
+    size, when the import path, working folder or environment changed since its workers started (they
+    import the tasks' modules and resolve relative paths with them) or when a worker died; workers
+    start when tasks need them. Called from another thread than the main one: a pool not kept."""
     import atexit
-    import multiprocessing
     import sys
-    from concurrent.futures import ProcessPoolExecutor
+    import threading
 
-    key = (jobs, tuple(sys.path), os.environ.get("PYTHONPATH"))
+    key = (jobs, tuple(sys.path), os.getcwd(), hash(frozenset(os.environ.items())))
+    if threading.current_thread() is not threading.main_thread():
+        # a worker dies with the thread that started it (PR_SET_PDEATHSIG): keep only the main thread's
+        return _new_pool(jobs)
     kept = _POOL.get("pool")
-    if kept is not None and (_POOL["key"] != key or getattr(kept, "_broken", False)):
+    if kept is not None and (_POOL["key"] != key or getattr(kept, "_broken", False) or not all(
+            w.is_alive() for w in (getattr(kept, "_processes", None) or {}).values())):
         _drop_pool()
         kept = None
     if kept is None:
         if not _POOL.get("atexit"):
             atexit.register(_drop_pool)
             _POOL["atexit"] = True
-        kept = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_worker_start, initargs=(os.getpid(),))
+        kept = _new_pool(jobs)
         _POOL.update(pool=kept, key=key)
     return kept
+
+
+def _new_pool(jobs: int):
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_worker_start, initargs=(os.getpid(),))
+
+
+if hasattr(os, "register_at_fork"):  # a forked child has none of the parent's pool threads
+    os.register_at_fork(after_in_child=_POOL.clear)
 
 
 def _drop_pool() -> None:
@@ -235,9 +251,9 @@ def _run_pool(fn, tasks, jobs, retries, bar, weight) -> list[Outcome]:
             _stop(pool)
             raise
     finally:
-        if getattr(pool, "_broken", False):  # a worker died: the next run starts a new pool
-            if _POOL.get("pool") is pool:
-                _POOL.pop("pool")
+        if getattr(pool, "_broken", False) and _POOL.get("pool") is pool:  # a worker died: a new pool next time
+            _POOL.pop("pool")
+        if _POOL.get("pool") is not pool:  # not kept (broken, or started from another thread)
             pool.shutdown(wait=True, cancel_futures=True)
     return [results[i] for i in range(len(tasks))]
 

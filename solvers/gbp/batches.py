@@ -91,6 +91,9 @@ class MessageBatch:
             L, e = self.joint()
             F, k = self.ids.shape
             D = k * Dv
+            if self.real.size == D:  # no padding: the joint itself
+                self.Lp, self.ep = L, e
+                return L, e
             shared = L.strides[0] == 0
             Lpad = np.zeros((1 if shared else F, D, D))
             Lpad[:, self.real[:, None], self.real[None, :]] = L[:1] if shared else L

@@ -40,7 +40,7 @@ MAX_STUDY_STEPS = 36_000  # closed-loop control steps (one hour at dt = 0.1 s)
 #: Peak memory per float of 8 * sum_f (D_f^2 + D_f) bytes (D_f: the factor's total variable dimension),
 #: plus a per-variable overhead of the Python graph: upper bounds of the peak (resource.ru_maxrss) over
 #: that size across small and large solves, so that the estimate errs on the side of refusing.
-BYTES_PER_FLOAT = {"gbp": 8 * 12, "gtsam": 8 * 10}
+BYTES_PER_FLOAT = {"gbp": 8 * 11, "gtsam": 8 * 10}
 BYTES_PER_VARIABLE = 600
 
 #: Variables one gtsam.Marginals recursion may hold per 8 MiB of stack: its recursion depth grows with the

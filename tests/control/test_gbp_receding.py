@@ -63,3 +63,72 @@ def test_position_only_sensing_estimates_velocity_like_the_kalman_filter():
     old = velocity_rmse(run_controller(spec, "gbp", LoopSettings(window=30, schedule="sweep", carry="belief"), seed=0))
     assert gbp < 1.2 * kf
     assert old > 5 * kf
+
+
+def gapped_swap(seconds=2.0):
+    """Two robots head-on in gbpplanner's formulation: 15 state variables over 40 steps (gaps 1..5)."""
+    from unigbp_bench.studies.verify.claims import GBP_SWAP
+
+    return dataclasses.replace(GBP_SWAP, duration=seconds)
+
+
+def test_a_gapped_window_moves_by_gbpplanners_rule():
+    """With gaps nothing shifts: after a control step the window's numbers are those of a window
+    compiled afresh at the new start (the start prior, the horizon prior's target), and the engine
+    keeps every message and mean it had; iterated, it solves that window as GTSAM does."""
+    from unigbp_bench.control.gbp_receding import RecedingGBP
+    from unigbp_bench.control.gbp_steps import receding_shift
+    from unigbp_bench.graph import compile_spec
+    from unigbp_bench.solvers.gtsam_spec import solve_window
+
+    spec = gapped_swap()
+    assert receding_shift(spec, 40) == 0 and receding_shift(load_spec("exp3"), 12) == 1
+    ctl = RecedingGBP()
+    s = LoopSettings(window=40, tol=1e-10, max_iters=3000)
+    ctl.reset(spec, s)
+    from unigbp_bench.control.loop import Observation
+
+    x0 = np.array([r.start for r in spec.robots])
+    obs = Observation(k=0, z=x0, has_z=True, positions=x0[:, :2])
+    ctl.act(obs)
+    msgs, means = ctl.engine.state.msg_eta.copy(), ctl.engine.state.means.copy()
+    x1 = x0 + np.array([[0.1, 0.0, 0.4, 0.0], [-0.1, 0.0, -0.4, 0.0]])
+    obs = Observation(k=1, z=x1, has_z=True, positions=x1[:, :2])
+    window = ctl.window(obs)
+    g, engine = ctl.next_window(obs, window)
+    assert np.array_equal(engine.state.msg_eta, msgs) and np.array_equal(engine.state.means, means)
+    fresh = compile_spec(spec, horizon=40, **window)
+    assert [b.name for b in g.batches] == [b.name for b in fresh.batches]
+    for a, b in zip(g.batches, fresh.batches, strict=True):
+        assert np.array_equal(a.var_ids, b.var_ids) and np.allclose(a.W, b.W, rtol=1e-15, atol=0)
+        for key in b.params:
+            assert np.allclose(a.params[key], b.params[key], rtol=1e-15, atol=0), (b.name, key)
+    assert np.allclose(g.init, fresh.init, rtol=1e-15, atol=0)
+    ctl.graph, ctl.engine = g, engine
+    ctl.run_window()
+    ref = solve_window(g, spec=spec, covariances=False)
+    X = g.ids("x").ravel()
+    assert np.abs(ctl.means(X) - g.gather(ref.values, X)).max() < 1e-6
+
+
+@pytest.mark.slow
+def test_gapped_closed_loop_swaps_without_collision():
+    """gbpplanner's formulation in closed loop, centralised and distributed GBP and the exact MAP: the
+    robots pass each other, never closer than 2 x robot radius, and reach their goals; converged GBP
+    applies the exact MAP's inputs."""
+    from unigbp_bench.settings import CommsSettings
+    from unigbp_bench.studies.comms import GOAL_TOL, goals, run_metrics
+
+    spec = gapped_swap(14.0)
+    s = LoopSettings(window=40, tol=1e-10, max_iters=3000)
+    runs = {"exact": run_controller(spec, "exact", s, seed=0),
+            "gbp": run_controller(spec, "gbp", s, seed=0),
+            "distributed": run_controller(spec, "gbp", dataclasses.replace(s, comms=CommsSettings(radius=10.0)),
+                                          seed=0)}
+    for run in runs.values():
+        m = run_metrics(run.x_true, spec)
+        assert m["collisions"] == 0 and m["min_distance"] > 2 * spec.weights.robot_radius
+        assert np.isfinite(m["makespan"])  # every robot within GOAL_TOL of its goal
+        assert np.all(np.linalg.norm(run.x_true[:, -1, :2] - goals(spec), axis=1) < GOAL_TOL)
+    assert np.abs(runs["gbp"].u - runs["exact"].u).max() < 1e-4
+    assert np.abs(runs["distributed"].u - runs["exact"].u).max() < 1e-4

@@ -8,7 +8,8 @@ are the distributed controller's (pairs within ``comms.radius`` now, every step 
 without, every pair (the centralised controller's window), compiled once and retargeted in place.
 Each window is solved by the independent GTSAM compilation of the spec
 (:func:`~unigbp_bench.solvers.gtsam_spec.solve_window`), Gauss-Newton from the previous window's
-solution shifted by one step. Beside GBP on the same windows, what differs is the inference only.
+solution shifted by one step (by none in a window with gaps: gbpplanner's rule, the GBP controllers'
+``shift``). Beside GBP on the same windows, what differs is the inference only.
 ``Run.gbp_iterations`` counts Gauss-Newton iterations.
 """
 
@@ -56,7 +57,7 @@ class ExactRecedingMAP(RecedingGBP):
         else:
             g = self.graph
             retarget(g, spec, **window)
-        initial = None if previous is None else shift_values(g, previous.values)
+        initial = None if previous is None else shift_values(g, previous.values, self.shift)
         return g, solve_window(g, spec=spec, covariances=False, initial=initial)
 
     def run_window(self) -> int:

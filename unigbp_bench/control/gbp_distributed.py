@@ -6,7 +6,9 @@ disappear as robots come in and out of range. With the same neighbours as the st
 shifts in place (retargeted, its messages, means and linearisation points moved one step, its network
 drawn anew for this step: :meth:`~unigbp_bench.solvers.distributed.DistributedGBP.shift`); when they
 changed, the window is compiled anew, as a new :class:`~unigbp_bench.solvers.distributed.DistributedGBP`
-(its blackouts drawn for that step), and warm-started from the previous window shifted by one step. A
+(its blackouts drawn for that step), and warm-started from the previous window shifted by one step: the
+hinges of pairs still in range keep their messages, those of new pairs start empty, those of pairs out of
+range go. A window with gaps shifts by none (gbpplanner's rule, the centralised controller's ``shift``). A
 message still in flight (``comms.delay``) when the window moves is lost. Estimation, carry and the
 action are the centralised controller's (:class:`~unigbp_bench.control.gbp_receding.RecedingGBP`).
 """
@@ -62,13 +64,13 @@ class DistributedRecedingGBP(RecedingGBP):
         pairs = neighbour_window(spec, s, obs.positions)
         if self.engine is not None and _same(pairs, self.pairs):
             retarget(self.graph, spec, **window)
-            self.engine.shift(self.graph, obs.k, obs.positions)
+            self.engine.shift(self.graph, obs.k, obs.positions, steps=self.shift)
             return self.graph, self.engine
         self.pairs = pairs
         g = compile_spec(spec, horizon=s.window, collision_pairs=pairs, **window)
         engine = DistributedGBP(g, s.gbp_settings(spec), comms=s.comms, positions=obs.positions, step=obs.k)
         if self.engine is not None:
-            engine.warm_start(self.engine, shift=1)
+            engine.warm_start(self.engine, shift=self.shift)
         return g, engine
 
     def solved(self, obs: Observation) -> None:

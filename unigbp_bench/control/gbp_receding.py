@@ -6,6 +6,14 @@ x_k) and every message, mean and linearisation point is shifted by one step (:me
 GBP iterates (``LoopSettings.iters``, or to convergence); the controller acts on the belief of x_0
 (which also holds the window's control costs: T4's pull) and applies the belief mean of u_0.
 
+A window with gaps (``time.gaps``, gbpplanner's formulation) moves by gbpplanner's rule instead
+(:func:`~unigbp_bench.control.gbp_steps.receding_shift`): its variables keep their time offsets from
+now, so nothing is shifted (``GBP.advance(0)``): the retarget replaces the current state's prior and
+moves the horizon prior's target, and every message, mean and linearisation point stays, to be
+iterated on. Without input variables (constant-velocity dynamics) the applied input is the one whose
+one-step prediction comes nearest the plan's x_1 (:func:`~unigbp_bench.control.gbp_steps.planned_input`),
+and the message from the past uses the plant's input dynamics (the paper's formulation of the same spec).
+
 The current state enters through the **message from the past**
 (:class:`~unigbp_bench.control.estimators.PastMessage`): x_k's belief from the factors before it (the
 window's start prior and the measurement of x_k) sent through the dynamics factor with u_k fixed at
@@ -21,7 +29,7 @@ from __future__ import annotations
 import numpy as np
 
 from unigbp_bench.control.estimators import PastMessage
-from unigbp_bench.control.gbp_steps import belief_means, iterate
+from unigbp_bench.control.gbp_steps import belief_means, iterate, planned_input, receding_shift, state_only
 from unigbp_bench.control.loop import LoopSettings, Observation
 from unigbp_bench.control.plant import n_steps
 from unigbp_bench.graph import Graph, compile_spec, retarget
@@ -36,6 +44,8 @@ class RecedingGBP:
     ----------
     graph, engine : Graph, GBP
         The current window and its engine (None before the first step).
+    shift : int
+        Steps the window's state moves per control step: 1, or 0 for a window with gaps.
     starts, covs : ndarray (R, n), (R, n, n)
         The next window's start prior: the message from the past (or, ``carry="belief"``, the belief of x_1).
     x_filt : ndarray (R, K+1, n)
@@ -50,7 +60,11 @@ class RecedingGBP:
         self.starts = np.array([r.start for r in spec.robots], dtype=np.float64)
         self.covs = np.broadcast_to(spec.weights.sigma_start ** 2 * np.eye(n), (R, n, n))
         self.x_filt = np.zeros((R, self.K + 1, n))
-        self.past = PastMessage(spec)
+        self.past = PastMessage(state_only(spec))
+        self.shift = receding_shift(spec, settings.window)
+        self.inputs = spec.planner.dynamics == "input"
+        if spec.planner.variable_steps(settings.window)[1] != 1:
+            raise ValueError("a receding window needs a state variable at step 1 (the first of time.gaps is 1)")
         self.graph = self.engine = None
         self.iterations = 0
 
@@ -67,12 +81,13 @@ class RecedingGBP:
 
     def next_window(self, obs: Observation, window: dict) -> tuple[Graph, GBP]:
         """The graph and engine of step ``obs.k``'s window: the previous one retargeted and advanced in
-        place (k = 0: compiled; its sensor node of x_0 exists from the start, as step 0 is measured)."""
+        place by ``shift`` steps (k = 0: compiled; its sensor node of x_0 exists from the start, as step 0
+        is measured)."""
         if self.engine is None:
             g = compile_spec(self.spec, horizon=self.settings.window, **window)
             return g, GBP(g, self.settings.gbp_settings(self.spec))
         retarget(self.graph, self.spec, **window)
-        self.engine.advance(1)
+        self.engine.advance(self.shift)
         return self.graph, self.engine
 
     def solved(self, obs: Observation) -> None:
@@ -99,7 +114,12 @@ class RecedingGBP:
         self.solved(obs)
         g = self.graph
         self.estimate = self.means([g.id(i, "x", 0) for i in range(R)])
-        u = np.zeros((R, self.spec.m)) if k == self.K else self.means([g.id(i, "u", 0) for i in range(R)])
+        if k == self.K:
+            u = np.zeros((R, self.spec.m))
+        elif self.inputs:
+            u = self.means([g.id(i, "u", 0) for i in range(R)])
+        else:
+            u = planned_input(self.spec, self.estimate, self.means([g.id(i, "x", 1) for i in range(R)]))
         self.x_filt[:, k], _, x_pred, cov_pred = self.past(self.starts, self.covs, obs.z, obs.has_z, u)
         return u, (x_pred, cov_pred)
 

@@ -41,3 +41,17 @@ def test_shifted_in_place_it_is_the_centralised_robots_schedule():
                                                     comms=CommsSettings(radius=float("inf"))), seed=0)
     cent = run_controller(spec, "gbp", LoopSettings(window=8, iters=3, schedule="robots"), seed=0)
     assert np.abs(dist.u - cent.u).max() < 1e-9 and np.abs(dist.plan - cent.plan).max() < 1e-9
+
+
+def test_gapped_windows_add_and_remove_hinges_as_neighbours_change():
+    """gbpplanner's formulation (gaps: no shift), robots coming into range mid-run: each step's window
+    has the hinges of the pairs in range now, and converged distributed GBP applies the inputs of the
+    exact MAP of the same windows (GTSAM)."""
+    from unigbp_bench.studies.verify.claims import GBP_SWAP
+
+    spec = dataclasses.replace(GBP_SWAP, duration=4.0)
+    s = LoopSettings(window=40, tol=1e-10, max_iters=3000, comms=CommsSettings(radius=2.5))
+    dist = run_controller(spec, "gbp", s, seed=0)
+    exact = run_controller(spec, "exact", s, seed=0)
+    assert set(np.unique(dist.comms["neighbours"])) == {0, 1}
+    assert np.abs(dist.u - exact.u).max() < 1e-4

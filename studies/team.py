@@ -10,7 +10,14 @@
   fixed 2 m spacing along the circle, 2 m/s, the default radii).
 
 Each is written in a **formulation** (:data:`FORMULATIONS`): ``paper``, this toolkit's (line references at
-constant speed through the window, the spec's Q, R, the hinge at r*). Another formulation is refused
+constant speed through a window of ``WINDOW`` steps, the spec's Q, R, the hinge at r*), or ``gbpplanner``
+(``model.formulation = "gbpplanner"``, :func:`gbpplanner_doc`): gbpplanner's 15 state variables over
+``GBPPLANNER_HORIZON`` = 40 steps with gaps growing from 1 to 5 steps, at the scenario's dt (0.2 s: an 8 s
+horizon, where theirs is 10 s at 0.25 s), constant-velocity dynamics, the horizon prior moving to the
+goal at ``planner.max_speed`` = the scenario's speed, no reference tracking (the line reference gives the
+goal only), the hinge at d_s = 2.2 robot radii. Its horizon target is aimed from each window's start
+(:func:`~unigbp_bench.graph.seeds.horizon_targets`), so within max_speed x horizon of the goal a robot
+closes in on it gradually; its runs last the window's horizon longer. Another formulation is refused
 with the names that exist.
 
 **The study.** Team sizes 8, 16, ... doubling up to ``max_robots``, ``seeds`` seeds, on one scenario,
@@ -47,10 +54,11 @@ from unigbp_bench.cache import cached
 from unigbp_bench.control import EXACT, LoopSettings, run_controller
 from unigbp_bench.io import atomic_savefig, atomic_write_text
 from unigbp_bench.spec import Spec, parse_spec
-from unigbp_bench.studies.comms import DT, SETTLE, WINDOW, circle_doc, circle_swap_doc, run_metrics
+from unigbp_bench.studies.comms import DT, SETTLE, SPEED, WINDOW, circle_doc, circle_swap_doc, run_metrics
 
 SCENARIOS = ("circle", "circle-swap")
-FORMULATIONS = ("paper",)
+FORMULATIONS = ("paper", "gbpplanner")
+GBPPLANNER_HORIZON = 40  # steps: gbpplanner's lookahead of 15 state variables (gaps 1, 1, 1, 2, ..., 5, 5)
 CIRCLE = {"circle_radius": 50.0, "speed": 10.0, "start_speed": 0.0, "robot_radius": 1.0}  # gbpplanner's circle
 CONTROLLERS = ("distributed", "centralised", "exact")
 ITERS = 10  # GBP outer steps / iterations per half control step
@@ -92,13 +100,27 @@ def scenario_doc(name: str, robots: int, formulation: str = "paper", **params) -
     if robots < 2:
         raise ValueError(f"a {name} needs at least 2 robots, got {robots}")
     if name == "circle-swap":
-        return circle_swap_doc(robots, **params)
-    unknown = set(params) - {*CIRCLE, "dt", "window"}
-    if unknown:
-        raise ValueError(f"unknown circle parameter(s) {sorted(unknown)}; one of {sorted({*CIRCLE, 'dt', 'window'})}")
-    p = {**CIRCLE, **params}
-    return circle_doc(robots, p["circle_radius"], p["speed"], dt=p.get("dt", DT), window=p.get("window", WINDOW),
-                      start_speed=p["start_speed"], robot_radius=p["robot_radius"], name=f"circle-{robots}")
+        doc, speed = circle_swap_doc(robots, **params), params.get("speed", SPEED)
+    else:
+        unknown = set(params) - {*CIRCLE, "dt", "window"}
+        if unknown:
+            raise ValueError(f"unknown circle parameter(s) {sorted(unknown)}; one of "
+                             f"{sorted({*CIRCLE, 'dt', 'window'})}")
+        p = {**CIRCLE, **params}
+        doc = circle_doc(robots, p["circle_radius"], p["speed"], dt=p.get("dt", DT), window=p.get("window", WINDOW),
+                         start_speed=p["start_speed"], robot_radius=p["robot_radius"], name=f"circle-{robots}")
+        speed = p["speed"]
+    return gbpplanner_doc(doc, speed) if formulation == "gbpplanner" else doc
+
+
+def gbpplanner_doc(doc: dict, max_speed: float, horizon: int = GBPPLANNER_HORIZON) -> dict:
+    """A scenario document in gbpplanner's formulation (see the module docstring): ``model.formulation =
+    "gbpplanner"`` (growing gaps, constant-velocity dynamics, the horizon prior, d_s = 2.2 robot radii),
+    ``horizon`` steps, the horizon moving at ``max_speed`` (m/s), the run ``horizon`` steps longer."""
+    time = doc["time"]
+    return {**doc, "time": {**time, "horizon": horizon,
+                            "duration": round(time["duration"] + horizon * time["dt"], 9)},
+            "model": {"formulation": "gbpplanner"}, "planner": {"max_speed": float(max_speed)}}
 
 
 def scenario_spec(name: str, robots: int, formulation: str = "paper", **params) -> Spec:
@@ -137,8 +159,9 @@ def scenario_toml(name: str, robots: int, formulation: str = "paper", **params) 
     what = {"circle": "gbpplanner's circle (Patwardhan et al. 2023): antipodal goals, reference lines through "
                       "the centre",
             "circle-swap": "the comms study's circle swap: 2 m spacing along the circle, antipodal goals"}[name]
-    header = (f"Written by `unigbp-bench init --scenario {name} --robots {robots}` ({formulation} formulation).\n"
-              f"{what}; every key: docs/model.md, section 8. The run lasts the travel time plus {SETTLE:g} s.")
+    header = (f"Written by `unigbp-bench init --scenario {name} --robots {robots} --formulation {formulation}`.\n"
+              f"{what}; every key: docs/model.md, section 8. The run lasts the travel time plus {SETTLE:g} s"
+              + (" plus the horizon." if formulation == "gbpplanner" else "."))
     return doc_toml(scenario_doc(name, robots, formulation, **params), header)
 
 
@@ -146,7 +169,7 @@ def loop_settings(controller: str, spec: Spec, gamma: float = GAMMA, radius: flo
                   iters: int = ITERS) -> tuple[str, LoopSettings]:
     """The registered controller name and loop settings of study controller ``controller``."""
     comms = dataclasses.replace(spec.comms, failure_rate=gamma, radius=radius, seed=seed)
-    window = min(WINDOW, spec.horizon)
+    window = spec.horizon
     if controller == "distributed":
         return "gbp", LoopSettings(window=window, iters=iters, comms=comms)
     if controller == "centralised":
@@ -337,7 +360,8 @@ def _markdown(scenario, formulation, specs, summary, claims, seeds, gamma, radiu
              **{HEADERS[m]: r[m] for m in METRICS}, "collisions, worst seed": r["collisions_worst"]} for r in summary]
     md = ["# Team-scale planning: distributed GBP, centralised GBP and the exact MAP", "",
           f"Scenario `{scenario}` ({formulation} formulation), team sizes {sorted(specs)}, dt = {sp.dt:g} s, "
-          f"receding window N = {min(WINDOW, sp.horizon)}, r* = {sp.weights.safety_radius:g} m, collision = closer "
+          f"receding window N = {sp.horizon} steps ({len(sp.planner.variable_steps(sp.horizon))} state variables), "
+          f"hinge distance {sp.hinge_distance():g} m, collision = closer "
           f"than {2 * sp.weights.robot_radius:g} m. Distributed GBP: comms radius {radius:g} m, gamma {gamma:g}, "
           f"{iters} outer steps per half control step, relinearised {relin}; centralised GBP: every pair's "
           f"hinge, {iters} iterations; "

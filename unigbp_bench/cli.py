@@ -131,8 +131,9 @@ def _cmd_init(args) -> int:
     if args.scenario is not None:
         from unigbp_bench.studies.team import scenario_toml
 
-        atomic_write_text(path, scenario_toml(args.scenario, args.robots))
-        print(f"wrote {path} ({args.scenario}, {args.robots} robots); next: unigbp-bench solve {path}")
+        atomic_write_text(path, scenario_toml(args.scenario, args.robots, args.formulation))
+        print(f"wrote {path} ({args.scenario}, {args.robots} robots, {args.formulation} formulation); next: "
+              f"unigbp-bench solve {path}")
         return 0
     atomic_write_text(path, starter_spec(args.mode, name=path.stem or None, file=path.name))
     print(printable(f"wrote {path} ({args.mode} mode, commented); next: unigbp-bench solve {path} --plot "
@@ -183,7 +184,8 @@ def _cmd_study(args) -> int:
         from unigbp_bench.studies.team import run_team
 
         return run_team(ensure_writable(args.out), seeds=args.seeds or DEFAULT_SEEDS["comms"],
-                        max_robots=args.max_robots, scenario=args.scenario, duration=args.duration,
+                        max_robots=args.max_robots, scenario=args.scenario, formulation=args.formulation,
+                        duration=args.duration,
                         **_executor_options(args, None))
     if "comms" in args.name or "team" in args.name:
         raise UsageError("error: study comms and study team run on their own (their own sweeps); give one alone")

@@ -140,6 +140,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "study comms' (2 m spacing, 2 m/s); planning mode, collision hinges (default: the starter)")
     i.add_argument("--robots", type=_positive_int, default=8, metavar="R",
                    help="--scenario: the team size, at least 2 (default: %(default)s)")
+    i.add_argument("--formulation", choices=("paper", "gbpplanner"), default="paper",
+                   help="--scenario: the window's formulation: paper (line references through a 10-step window) "
+                   "or gbpplanner (15 variables over 40 steps, constant velocity, horizon prior) "
+                   "(default: %(default)s)")
 
     sub.add_parser("specs", help="list the shipped specs")
 
@@ -180,6 +184,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "(default: %(default)s)")
     st.add_argument("--scenario", choices=("circle", "circle-swap"), default="circle-swap",
                     help="team: the scenario (see `unigbp-bench init --help`) (default: %(default)s)")
+    st.add_argument("--formulation", choices=("paper", "gbpplanner"), default="paper",
+                    help="team: the scenario's formulation (see `unigbp-bench init --help`) (default: %(default)s)")
     st.add_argument("--carry", choices=("past", "belief"), default="past",
                     help="what the receding GBP controller carries into the next window: past, the message from "
                     "the past (the filtered estimate); belief, the window's belief of the next state, an "

@@ -36,17 +36,38 @@ def test_the_circle_swap_by_name_is_the_comms_studys():
     assert scenario_spec("circle-swap", 8).fingerprint() == circle_swap_spec(8).fingerprint()
 
 
-@pytest.mark.parametrize("args, text", [(("circle", 8, "gbpplanner"), "formulation"), (("ring", 8), "scenario"),
+@pytest.mark.parametrize("args, text", [(("circle", 8, "gbp"), "formulation"), (("ring", 8), "scenario"),
                                         (("circle", 1), "at least 2")])
 def test_bad_scenarios_are_refused(args, text):
     with pytest.raises(ValueError, match=text):
         scenario_spec(*args)
 
 
+@pytest.mark.parametrize("name, speed", [("circle", 10.0), ("circle-swap", 2.0)])
+def test_the_gbpplanner_formulation_of_a_scenario(name, speed, tmp_path):
+    """gbpplanner's window on the same robots: 15 state variables over 40 steps (gaps growing 1..5),
+    constant velocity, the horizon prior at the scenario's speed, d_s = 2.2 robot radii; the run is the
+    horizon longer; written as TOML it reads back as the generated spec."""
+    paper, gbp = scenario_spec(name, 6), scenario_spec(name, 6, "gbpplanner")
+    f = tmp_path / "g.toml"
+    f.write_text(scenario_toml(name, 6, "gbpplanner"))
+    assert load_spec(f).fingerprint() == gbp.fingerprint() != paper.fingerprint()
+    assert gbp.horizon == 40 and gbp.dt == paper.dt == 0.2
+    assert gbp.planner.variable_steps(40).tolist() == [0, 1, 2, 3, 5, 7, 9, 12, 15, 18, 22, 26, 30, 35, 40]
+    assert gbp.planner.dynamics == "constant_velocity" and gbp.planner.horizon_prior
+    assert gbp.planner.max_speed == speed
+    assert math.isclose(gbp.hinge_distance(), 2.2 * gbp.weights.robot_radius)
+    assert math.isclose(gbp.duration, paper.duration + 40 * 0.2)
+    assert [r.start.tolist() for r in gbp.robots] == [r.start.tolist() for r in paper.robots]
+
+
 def test_init_scenario_writes_a_spec_the_loader_reads(tmp_path, capsys):
     f = tmp_path / "c32.toml"
     assert main(["init", "--scenario", "circle", "--robots", "32", str(f)]) == 0
     assert load_spec(f).n_robots == 32
+    g = tmp_path / "g8.toml"
+    assert main(["init", "--scenario", "circle-swap", "--robots", "8", "--formulation", "gbpplanner", str(g)]) == 0
+    assert load_spec(g).fingerprint() == scenario_spec("circle-swap", 8, "gbpplanner").fingerprint()
     assert main(["init", "--scenario", "circle", "--robots", "1", str(tmp_path / "x.toml")]) == 2
     assert "at least 2 robots" in capsys.readouterr().err
 
@@ -79,3 +100,15 @@ def test_study_team_writes_its_table_and_claims(tmp_path, capsys):
     assert len(rows) == 1 + 3  # a header, one run per controller
     md = (tmp_path / "team" / "team.md").read_text()
     assert "Patwardhan" in md and "could not reach" in md and (tmp_path / "team" / "team_vs_size.png").exists()
+
+
+@pytest.mark.slow
+def test_study_team_runs_the_gbpplanner_formulation(tmp_path, capsys):
+    """--formulation gbpplanner: the runs are of gbpplanner's window (15 state variables), every controller."""
+    assert main(["study", "team", "--max-robots", "4", "--seeds", "1", "--duration", "0.4", "--formulation",
+                 "gbpplanner", "--out", str(tmp_path)]) in (0, 1)
+    assert "tolerance 0: holds" in capsys.readouterr().out
+    rows = (tmp_path / "team" / "team.csv").read_text().splitlines()
+    assert len(rows) == 1 + 3 and all(",gbpplanner," in r for r in rows[1:])
+    assert "gbpplanner formulation" in (tmp_path / "team" / "team.md").read_text()
+    assert "15 state variables" in (tmp_path / "team" / "team.md").read_text()

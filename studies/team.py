@@ -17,8 +17,12 @@ horizon, where theirs is 10 s at 0.25 s), constant-velocity dynamics, the horizo
 goal at ``planner.max_speed`` = the scenario's speed, no reference tracking (the line reference gives the
 goal only), the hinge at d_s = 2.2 robot radii. Its horizon target is aimed from each window's start
 (:func:`~unigbp_bench.graph.seeds.horizon_targets`), so within max_speed x horizon of the goal a robot
-closes in on it gradually; its runs last the window's horizon longer. Another formulation is refused
+closes in on it gradually; its runs last twice the window's horizon longer. Another formulation is refused
 with the names that exist.
+
+**The failure sweep** (:func:`run_failures`, ``unigbp-bench study team --failures``): gbpplanner's Table 2,
+distributed GBP on their circle of 21 robots at 10 m/s in gbpplanner's formulation, failure rate gamma
+in :data:`FAILURE_GAMMAS`, their collisions beside ours (``DIR/team/failures.md``, ``failures.csv``).
 
 **The study.** Team sizes 8, 16, ... doubling up to ``max_robots``, ``seeds`` seeds, on one scenario,
 gamma = ``GAMMA`` and communication radius ``RADIUS`` (m); controllers per team size:
@@ -80,6 +84,9 @@ PUBLISHED = {
     "table2": {"what": "Table 2: 21 robots, 10 m/s, failure rate gamma 0..0.9", "robots": 21, "scenario": "circle",
                "collisions": "0 up to gamma 0.8, 1.6 at gamma 0.9"},
 }
+#: Table 2's failure rates, and its collisions at each (the statement above, per gamma)
+FAILURE_GAMMAS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+PUBLISHED_FAILURE_COLLISIONS = {**dict.fromkeys(FAILURE_GAMMAS[:-1], 0.0), 0.9: 1.6}
 
 
 def scenario_doc(name: str, robots: int, formulation: str = "paper", **params) -> dict:
@@ -116,10 +123,11 @@ def scenario_doc(name: str, robots: int, formulation: str = "paper", **params) -
 def gbpplanner_doc(doc: dict, max_speed: float, horizon: int = GBPPLANNER_HORIZON) -> dict:
     """A scenario document in gbpplanner's formulation (see the module docstring): ``model.formulation =
     "gbpplanner"`` (growing gaps, constant-velocity dynamics, the horizon prior, d_s = 2.2 robot radii),
-    ``horizon`` steps, the horizon moving at ``max_speed`` (m/s), the run ``horizon`` steps longer."""
+    ``horizon`` steps, the horizon moving at ``max_speed`` (m/s), the run 2 ``horizon`` steps longer (the
+    time a robot takes to close in on its goal once the horizon target sits on it)."""
     time = doc["time"]
     return {**doc, "time": {**time, "horizon": horizon,
-                            "duration": round(time["duration"] + horizon * time["dt"], 9)},
+                            "duration": round(time["duration"] + 2 * horizon * time["dt"], 9)},
             "model": {"formulation": "gbpplanner"}, "planner": {"max_speed": float(max_speed)}}
 
 
@@ -161,7 +169,7 @@ def scenario_toml(name: str, robots: int, formulation: str = "paper", **params) 
             "circle-swap": "the comms study's circle swap: 2 m spacing along the circle, antipodal goals"}[name]
     header = (f"Written by `unigbp-bench init --scenario {name} --robots {robots} --formulation {formulation}`.\n"
               f"{what}; every key: docs/model.md, section 8. The run lasts the travel time plus {SETTLE:g} s"
-              + (" plus the horizon." if formulation == "gbpplanner" else "."))
+              + (" plus twice the horizon." if formulation == "gbpplanner" else "."))
     return doc_toml(scenario_doc(name, robots, formulation, **params), header)
 
 
@@ -276,6 +284,67 @@ def run_team(out: Path, seeds: int = 3, max_robots: int = 32, sizes=None, scenar
         print(f"team: failed: {f}")
     print(f"team: wrote {folder}/team.md")
     return 0 if all(c["holds"] for c in claims if c["holds"] is not None) and not failed else 1
+
+
+def run_failures(out: Path, seeds: int = 3, gammas=FAILURE_GAMMAS, robots: int | None = None,
+                 scenario: str | None = None, formulation: str = "gbpplanner", radius: float = RADIUS,
+                 iters: int = ITERS, duration=None, executor: str = "local", jobs: int | None = None,
+                 scheduler: str | None = None, progress: bool = True) -> int:
+    """gbpplanner's Table 2 failure sweep (see the module docstring): distributed GBP, ``robots`` (default
+    Table 2's 21) on ``scenario`` (default theirs, ``circle``) at each failure rate in ``gammas``, ``seeds``
+    seeds; writes ``out/team/failures.md`` and ``failures.csv``. Returns 0, 1 when a run failed."""
+    from unigbp_bench.executor import run_tasks
+
+    t2 = PUBLISHED["table2"]
+    robots, scenario = robots or t2["robots"], scenario or t2["scenario"]
+    folder = Path(out) / "team"
+    cache = folder / ".cache"
+    spec = scenario_spec(scenario, robots, formulation)
+    spec = spec if duration is None else dataclasses.replace(spec, duration=duration)
+    keys = [(g, seed) for g in gammas for seed in range(seeds)]
+    tasks = [(spec, "distributed", seed, g, radius, iters, cache, False) for g, seed in keys]
+    outcomes = run_tasks(team_run, tasks, executor=executor, jobs=jobs if jobs is not None else 1,
+                         scheduler=scheduler, desc="team failures", progress=progress)
+    rows, failed = [], []
+    for (g, seed), o in zip(keys, outcomes, strict=True):
+        if o.ok:
+            rows.append({"scenario": scenario, "formulation": formulation, "robots": robots,
+                         "controller": "distributed", "seed": seed, "gamma": g, "radius": radius, **o.value})
+        else:
+            failed.append(f"gamma {g:g} seed {seed}: {o.error}")
+    table = []
+    for g in gammas:
+        sel = [r for r in rows if r["gamma"] == g]
+        if not sel:
+            continue
+        mean = {m: float(np.nanmean([r[m] for r in sel])) if any(np.isfinite(r[m]) for r in sel) else math.nan
+                for m in ("collisions", "min_distance", "makespan", "seconds_per_step")}
+        table.append({"gamma": g, "runs": len(sel), "collisions (mean)": mean["collisions"],
+                      "collisions (worst seed)": max(r["collisions"] for r in sel),
+                      "published collisions": PUBLISHED_FAILURE_COLLISIONS.get(g, "-"),
+                      "min dist (m)": mean["min_distance"],
+                      "reached goals": int(sum(np.isfinite(r["makespan"]) for r in sel)),
+                      "makespan (s)": mean["makespan"], "wall s/step": mean["seconds_per_step"]})
+    atomic_write_text(folder / "failures.csv", tables.csv_text(rows))
+    md = ["# gbpplanner's Table 2: distributed GBP as the network fails", "",
+          f"Scenario `{scenario}` ({formulation} formulation), {robots} robots, dt = {spec.dt:g} s, window N = "
+          f"{spec.horizon} steps ({len(spec.planner.variable_steps(spec.horizon))} state variables), hinge "
+          f"distance {spec.hinge_distance():g} m, collision = closer than {2 * spec.weights.robot_radius:g} m; "
+          f"comms radius {radius:g} m, {iters} outer steps per half control step; {seeds} seed(s) per failure "
+          f"rate gamma (each control step round(gamma R) robots, drawn at random, have every external link off: "
+          f"gbpplanner's failure model). Published: {SOURCE}, "
+          f"{t2['what']}: collisions {t2['collisions']} (not confirmed: an independent reproduction could not "
+          "reach these numbers with the released code).", "", tables.markdown(table), ""]
+    if failed:
+        md += ["## Failed runs", "", *[f"- {f}" for f in failed], ""]
+    atomic_write_text(folder / "failures.md", "\n".join(md))
+    for r in table:
+        print(f"team failures: gamma {r['gamma']:g}: collisions {r['collisions (mean)']:g} (worst "
+              f"{r['collisions (worst seed)']}), published {r['published collisions']}")
+    for f in failed:
+        print(f"team failures: failed: {f}")
+    print(f"team failures: wrote {folder}/failures.md")
+    return 1 if failed else 0
 
 
 def summarise(rows: list[dict]) -> list[dict]:

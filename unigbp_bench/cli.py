@@ -180,11 +180,17 @@ def _cmd_study(args) -> int:
         check_comms_robots(args.max_robots)
         return run_comms(ensure_writable(args.out), seeds=args.seeds or DEFAULT_SEEDS["comms"], spec=args.spec,
                          max_robots=args.max_robots)
+    if args.name == ["team"] and args.failures:
+        from unigbp_bench.studies.team import run_failures
+
+        return run_failures(ensure_writable(args.out), seeds=args.seeds or DEFAULT_SEEDS["comms"],
+                            formulation=args.formulation or "gbpplanner", duration=args.duration,
+                            **_executor_options(args, None))
     if args.name == ["team"]:
         from unigbp_bench.studies.team import run_team
 
         return run_team(ensure_writable(args.out), seeds=args.seeds or DEFAULT_SEEDS["comms"],
-                        max_robots=args.max_robots, scenario=args.scenario, formulation=args.formulation,
+                        max_robots=args.max_robots, scenario=args.scenario, formulation=args.formulation or "paper",
                         duration=args.duration,
                         **_executor_options(args, None))
     if "comms" in args.name or "team" in args.name:

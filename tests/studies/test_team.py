@@ -46,8 +46,8 @@ def test_bad_scenarios_are_refused(args, text):
 @pytest.mark.parametrize("name, speed", [("circle", 10.0), ("circle-swap", 2.0)])
 def test_the_gbpplanner_formulation_of_a_scenario(name, speed, tmp_path):
     """gbpplanner's window on the same robots: 15 state variables over 40 steps (gaps growing 1..5),
-    constant velocity, the horizon prior at the scenario's speed, d_s = 2.2 robot radii; the run is the
-    horizon longer; written as TOML it reads back as the generated spec."""
+    constant velocity, the horizon prior at the scenario's speed, d_s = 2.2 robot radii; the run is two
+    horizons longer; written as TOML it reads back as the generated spec."""
     paper, gbp = scenario_spec(name, 6), scenario_spec(name, 6, "gbpplanner")
     f = tmp_path / "g.toml"
     f.write_text(scenario_toml(name, 6, "gbpplanner"))
@@ -57,7 +57,7 @@ def test_the_gbpplanner_formulation_of_a_scenario(name, speed, tmp_path):
     assert gbp.planner.dynamics == "constant_velocity" and gbp.planner.horizon_prior
     assert gbp.planner.max_speed == speed
     assert math.isclose(gbp.hinge_distance(), 2.2 * gbp.weights.robot_radius)
-    assert math.isclose(gbp.duration, paper.duration + 40 * 0.2)
+    assert math.isclose(gbp.duration, paper.duration + 2 * 40 * 0.2)
     assert [r.start.tolist() for r in gbp.robots] == [r.start.tolist() for r in paper.robots]
 
 
@@ -112,3 +112,18 @@ def test_study_team_runs_the_gbpplanner_formulation(tmp_path, capsys):
     assert len(rows) == 1 + 3 and all(",gbpplanner," in r for r in rows[1:])
     assert "gbpplanner formulation" in (tmp_path / "team" / "team.md").read_text()
     assert "15 state variables" in (tmp_path / "team" / "team.md").read_text()
+
+
+def test_the_failure_sweep_prints_table_2_beside_ours(tmp_path, capsys):
+    """Two failure rates on a small team cut short: one row per (gamma, seed), their collisions beside ours."""
+    from unigbp_bench.studies.team import PUBLISHED_FAILURE_COLLISIONS, run_failures
+
+    assert PUBLISHED_FAILURE_COLLISIONS[0.8] == 0.0 and PUBLISHED_FAILURE_COLLISIONS[0.9] == 1.6
+    assert run_failures(tmp_path, seeds=1, gammas=(0.0, 0.9), robots=3, scenario="circle-swap", duration=0.4,
+                        progress=False) == 0
+    out = capsys.readouterr().out
+    assert "gamma 0: collisions 0 (worst 0), published 0.0" in out and "published 1.6" in out
+    rows = (tmp_path / "team" / "failures.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2
+    md = (tmp_path / "team" / "failures.md").read_text()
+    assert "Table 2" in md and "Patwardhan" in md and "gbpplanner formulation" in md

@@ -23,16 +23,11 @@ from unigbp_bench.graph import Covariances, Graph, Solution
 from unigbp_bench.settings import GBPSettings
 from unigbp_bench.solvers.gbp.beliefs import MessageState
 from unigbp_bench.solvers.gbp.chains import ChainLayout, cluster_chain, robot_chains
+from unigbp_bench.solvers.gbp.cluster import ClusterSchedule
 from unigbp_bench.solvers.gbp.divergence import GBPDivergence
 from unigbp_bench.solvers.gbp.energy import Energy
 from unigbp_bench.solvers.gbp.reduced import ReducedGraph
-from unigbp_bench.solvers.gbp.schedules import (
-    ChainSchedule,
-    ClusterSchedule,
-    CrossExchange,
-    FloodSchedule,
-    Schedule,
-)
+from unigbp_bench.solvers.gbp.schedules import ChainSchedule, CrossExchange, FloodSchedule, Schedule
 from unigbp_bench.solvers.gbp.window import factor_keys, transfer_map
 from unigbp_bench.solvers.kernels import announce_compile
 

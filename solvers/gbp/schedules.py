@@ -7,14 +7,8 @@
   :class:`CrossExchange` (in-process here; over a lossy network in :mod:`..distributed`). Exact in one
   iteration on trees; loopy BP across robots otherwise. A robot's beliefs depend only on its own
   factors and the messages it receives: the schedule a distributed team runs.
-* :class:`ClusterSchedule` (``cluster``): the robots' states of one step stacked into one chain node
-  (a junction tree of the time chain), cross factors of one step inside a node: one exact pass solves
-  the linearised graph. Nonlinear factors by Newton steps (relinearisation steps of 1 with the
-  driver's backtracking): the pass gives the Gauss-Newton step, and the factors' own curvature
-  (:meth:`~unigbp_bench.factors.Template.curvature`, the hinge's: negative, rank one, along the
-  tangent) is added by the Woodbury identity, with the pass's own square-root factor, where
-  the Hessian stays positive definite (else the Gauss-Newton step is kept; see
-  :meth:`ClusterSchedule.newton_step`). Costs (R n)^3 per step: for small teams.
+* :class:`~.cluster.ClusterSchedule` (``cluster``, in :mod:`.cluster`): the robots' states of one step
+  stacked into one chain node, exact on the time chain, nonlinear factors by Newton steps.
 * :class:`FloodSchedule` (``flood``): every factor-to-variable message from the previous beliefs, all
   at once, in canonical form (the textbook schedule and the paper's). With information-form Schur
   complements:
@@ -36,7 +30,7 @@ import numpy as np
 
 from unigbp_bench.graph import Covariances
 from unigbp_bench.settings import GBPSettings
-from unigbp_bench.solvers.chain import factor_solve, upper_inverse
+from unigbp_bench.solvers.chain import upper_inverse
 from unigbp_bench.solvers.gbp.batches import AbsorbedFactor, MessageBatch
 from unigbp_bench.solvers.gbp.beliefs import MessageState
 from unigbp_bench.solvers.gbp.chains import ChainSystem
@@ -293,160 +287,3 @@ class ChainSchedule(BeliefSchedule):
             ex.after_exchange()
         ex.end_iteration()
         return st.means.copy(), st.informed.copy(), np.zeros(self.reduced.graph.n_variables, dtype=bool)
-
-
-#: The most curvature terms (active hinges) a Newton step of the ``cluster`` schedule takes on (each
-#: costs one more substitution along the chain); with more the Gauss-Newton step is kept.
-NEWTON_TERMS = 8
-#: A Newton step needs the capacitance matrix S of the Woodbury identity (``newton_step``) no more
-#: singular than this (smallest over largest absolute eigenvalue); else the Gauss-Newton step is kept.
-SINGULAR = 1e-12
-
-
-class ClusterSchedule(BeliefSchedule):
-    """The robots of one step as one chain node, exact on the time chain (see the module docstring).
-
-    Parameters
-    ----------
-    reduced, state
-    cluster : ChainSystem
-        The stacked chain, with its cross placements.
-    """
-
-    name = "cluster"
-    suggest_cluster = False
-
-    def __init__(self, reduced: ReducedGraph, state: MessageState, cluster: ChainSystem):
-        super().__init__(reduced, state)
-        self.chains = cluster
-        self.cross = [eb for eb in reduced.batches if not eb.chain]
-
-    def exact(self) -> bool:
-        return not self.reduced.nonlinear
-
-    def solves_linearised(self) -> bool:
-        return True
-
-    def relin_fraction(self, settings: GBPSettings) -> float:
-        return 1.0
-
-    def covariances_exact(self) -> bool:
-        return True
-
-    def iterate(self, settings: GBPSettings):
-        r, ch = self.reduced, self.chains
-        C, T1, q = ch.vids.shape
-        nv, n = ch.nv, ch.n
-        ulam = np.zeros((C, T1, n, n))
-        ueta = np.zeros((C, T1, n))
-        for a in range(q):
-            ids = ch.vids[:, :, a]
-            ulam[:, :, a * nv:(a + 1) * nv, a * nv:(a + 1) * nv] = r.prior_lam[ids][..., :nv, :nv]
-            ueta[:, :, a * nv:(a + 1) * nv] = r.prior_eta[ids][..., :nv]
-        for eb, (k, sub) in zip(self.cross, ch.cross_placements, strict=True):
-            L, e = eb.joint()
-            for i in range(2):
-                ri = sub[:, i, None] * nv + np.arange(nv)
-                np.add.at(ueta, (0, k[:, None], ri), e[:, i * nv:(i + 1) * nv])
-                for j in range(2):
-                    rj = sub[:, j, None] * nv + np.arange(nv)
-                    np.add.at(ulam, (0, k[:, None, None], ri[:, :, None], rj[:, None, :]),
-                              L[:, i * nv:(i + 1) * nv, j * nv:(j + 1) * nv])
-        st = self.state
-        x = st.lin_point.copy()
-        ch.run(ulam, ueta, st)  # nothing in an iteration reads the per-robot marginals: finish()
-        if settings.newton and r.nonlinear and np.all(st.informed[ch.vids.reshape(-1)]):
-            self.newton_step(x)
-        return st.means.copy(), st.informed.copy(), np.zeros(r.graph.n_variables, dtype=bool)
-
-    def curvature_terms(self, x: np.ndarray):
-        """The nonlinear cross factors' curvature at padded values ``x`` as rank-one terms of the
-        energy's Hessian, c_j w_j w_j^T with w_j inside one node: (node (m,), w (m, n), c (m,))."""
-        r, ch = self.reduced, self.chains
-        nv, n = ch.nv, ch.n
-        nodes, vecs, coefs = [], [], []
-        for eb, (k, sub) in zip(self.cross, ch.cross_placements, strict=True):
-            b = r.graph.batches[eb.index]
-            if eb.linear:
-                continue
-            xf = eb.slot_values(x)
-            offs = np.concatenate([[0], np.cumsum(eb.dims)])
-            xs = [xf[:, offs[p]:offs[p + 1]] for p in range(len(eb.dims))]
-            terms = b.template.curvature(xs, b.params)
-            if terms is None:
-                continue
-            sc, v = terms
-            c = np.einsum("fab,fb->fa", b.W, b.template.residual(xs, b.params)) * sc  # (F, d)
-            f, a = np.nonzero(c)
-            w = np.zeros((f.size, n))
-            for i in range(2):
-                cols = sub[f, i, None] * nv + np.arange(eb.dims[i])
-                np.add.at(w, (np.arange(f.size)[:, None], cols), v[f, a, offs[i]:offs[i + 1]])
-            nodes.append(k[f])
-            vecs.append(w)
-            coefs.append(c[f, a])
-        if not nodes:
-            return np.zeros(0, dtype=np.int64), np.zeros((0, n)), np.zeros(0)
-        return np.concatenate(nodes), np.concatenate(vecs), np.concatenate(coefs)
-
-    def newton_step(self, x: np.ndarray) -> bool:
-        """Turn the pass's Gauss-Newton step from ``x`` (the linearisation point) into a Newton step.
-
-        The pass solved G delta_gn = -grad E(x), G the Gauss-Newton Hessian (the linearised graph's
-        precision). The exact Hessian is H = G + W C W^T, C = diag(c_j), W's columns w_j (one node
-        each, :meth:`curvature_terms`), and by the Woodbury identity
-
-            delta = H^-1 G delta_gn = delta_gn - Z S^-1 W^T delta_gn,  Z = G^-1 W,  S = C^-1 + W^T Z,
-
-        Z by substitution with the pass's own square-root factor of G (:func:`~..chain.factor_solve`,
-        all terms at once). H is positive definite exactly when S has as many negative eigenvalues as
-        C (Haynsworth's inertia additivity); otherwise, when S is singular to ``SINGULAR`` relative, or
-        with more than ``NEWTON_TERMS`` terms, the Gauss-Newton step stays. The means of ``state``
-        become x + delta; returns whether they did.
-        """
-        ch, st = self.chains, self.state
-        node, w, c = self.curvature_terms(x)
-        m = c.size
-        if m == 0 or m > NEWTON_TERMS:
-            return False
-        C, T1, q = ch.vids.shape
-        nv, n = ch.nv, ch.n
-        rhs = np.zeros((m, T1, n))
-        rhs[np.arange(m), node] = w
-        _, bel, cond, _ = ch.out
-        Z = factor_solve(cond[0], bel[0, T1 - 1], rhs)
-        WZ = np.einsum("an,ban->ab", w, Z[:, node])
-        S = np.diag(1.0 / c) + 0.5 * (WZ + WZ.T)
-        eig = np.linalg.eigvalsh(S)
-        if (np.count_nonzero(eig < 0.0) != np.count_nonzero(c < 0.0)
-                or np.abs(eig).min() <= SINGULAR * np.abs(eig).max()):
-            return False  # H indefinite, or so near singular that the step would be meaningless
-        ids = ch.vids.reshape(-1)
-        x_node = x[ids, :nv].reshape(T1, n)
-        step = st.means[ids, :nv].reshape(T1, n) - x_node
-        y = np.linalg.solve(S, np.einsum("an,an->a", w, step[node]))
-        st.means[ids, :nv] = (x_node + step - np.einsum("a,atn->tn", y, Z)).reshape(-1, nv)
-        return True
-
-    def finish(self) -> None:
-        """Each robot's marginal belief (canonical form) from the last stacked pass's node covariances,
-        about the current means (a Newton step's, where one was taken)."""
-        ch, st = self.chains, self.state
-        mean = st.means[ch.vids.reshape(-1), :ch.nv]
-        q, nv = ch.vids.shape[2], ch.nv
-        ids = ch.vids.reshape(-1)
-        cov = ch.node_covariance()  # (C, T1, n, n)
-        blk = np.stack([cov[:, :, a * nv:(a + 1) * nv, a * nv:(a + 1) * nv] for a in range(q)], axis=2)
-        blk = blk.reshape(-1, nv, nv)
-        lam = np.linalg.solve(blk, np.broadcast_to(np.eye(nv), blk.shape))
-        st.bel_lam[ids, :nv, :nv] = 0.5 * (lam + np.swapaxes(lam, 1, 2))
-        st.bel_eta[ids, :nv] = np.einsum("fij,fj->fi", st.bel_lam[ids, :nv, :nv], mean.reshape(-1, nv))
-
-    def covariance(self, vids) -> np.ndarray:
-        vids = np.atleast_1d(np.asarray(vids, dtype=np.int64))
-        ch = self.chains
-        cov = ch.node_covariance()
-        nv = ch.nv
-        k, a = ch.node[vids], ch.sub[vids]
-        lo = a[:, None] * nv + np.arange(nv)
-        return cov[0, k[:, None, None], lo[:, :, None], lo[:, None, :]]

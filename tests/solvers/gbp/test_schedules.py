@@ -302,7 +302,7 @@ def test_a_cluster_step_is_the_dense_newton_or_gauss_newton_step(case, keywords,
     variable by the dense Newton step (the energy's Hessian by differences of its gradient) where that
     Hessian is positive definite and the hinges are at most NEWTON_TERMS, else by the Gauss-Newton step;
     with ``newton=False`` always by the Gauss-Newton step."""
-    from unigbp_bench.solvers.gbp.schedules import NEWTON_TERMS
+    from unigbp_bench.solvers.gbp.cluster import NEWTON_TERMS
 
     spec = swap_spec(**keywords)
     g = ub.compile_spec(spec)

@@ -240,8 +240,9 @@ def team_window(robots: int = 64, fraction: float = 0.25):
     from unigbp_bench.control import LoopSettings
     from unigbp_bench.control.gbp_distributed import neighbour_window
     from unigbp_bench.studies import team
+    from unigbp_bench.studies.scenarios import scenario_spec
 
-    spec = team.scenario_spec("circle-swap", robots)
+    spec = scenario_spec("circle-swap", robots)
     travel = spec.robots[0].reference.duration
     t0 = round(fraction * travel / spec.dt) * spec.dt
     starts = np.array([[*r.reference(t0)[0, :2], *r.reference(t0)[0, 2:4]] for r in spec.robots])

@@ -195,7 +195,7 @@ def solve_metrics(spec: Spec, seed: int) -> dict:
 def study_metrics(spec: Spec, seed: int, settings) -> dict:
     """Each controller in closed loop with noise seed ``seed``: ``<controller>_<metric>`` over the robots."""
     from unigbp_bench.control import n_steps, references, run_controller
-    from unigbp_bench.studies.experiments import METRICS, metrics
+    from unigbp_bench.studies.metrics import METRICS, metrics
 
     ref = references(spec, n_steps(spec))
     out = {}

@@ -129,7 +129,7 @@ def _cmd_init(args) -> int:
     if path.is_dir():
         raise UsageError(f"error: {path} is a folder; give a file name such as {path / 'my.toml'}")
     if args.scenario is not None:
-        from unigbp_bench.studies.team import scenario_toml
+        from unigbp_bench.studies.scenarios import scenario_toml
 
         atomic_write_text(path, scenario_toml(args.scenario, args.robots, args.formulation))
         print(f"wrote {path} ({args.scenario}, {args.robots} robots, {args.formulation} formulation); next: "

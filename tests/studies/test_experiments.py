@@ -9,7 +9,7 @@ import pytest
 from unigbp_bench import cli
 from unigbp_bench.control import CARRIES, n_steps, references
 from unigbp_bench.spec import load_spec
-from unigbp_bench.studies.experiments import METRICS
+from unigbp_bench.studies.metrics import METRICS
 
 
 @pytest.fixture(scope="module")

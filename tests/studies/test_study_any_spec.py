@@ -80,7 +80,7 @@ def test_study_refuses_a_bad_spec_before_running_any(tmp_path, capsys):
 
 
 def test_arrival_time_and_path_length_by_hand():
-    from unigbp_bench.studies.experiments import ARRIVAL_TOL, planning_metrics
+    from unigbp_bench.studies.metrics import ARRIVAL_TOL, planning_metrics
 
     dt, K = 0.5, 10
     goal = np.array([3.0, 4.0])

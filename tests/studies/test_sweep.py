@@ -207,7 +207,8 @@ def test_a_bad_grid_value_runs_nothing(tmp_path, capsys):
 @pytest.mark.slow
 def test_study_sweep_columns_per_controller(tmp_path):
     from unigbp_bench.control import n_steps, references, run_controller
-    from unigbp_bench.studies.experiments import STUDIES, metrics
+    from unigbp_bench.studies.experiments import STUDIES
+    from unigbp_bench.studies.metrics import metrics
 
     out = tmp_path / "sw"
     sets = ["--set", "time.duration=0.3", "--set", "time.horizon=10"]

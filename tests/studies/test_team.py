@@ -8,7 +8,8 @@ import pytest
 from unigbp_bench.cli import main
 from unigbp_bench.spec import load_spec
 from unigbp_bench.studies.comms import circle_swap_spec
-from unigbp_bench.studies.team import check_claims, scenario_spec, scenario_toml, slope
+from unigbp_bench.studies.scenarios import scenario_spec, scenario_toml
+from unigbp_bench.studies.team import check_claims, slope
 
 
 def test_the_circle_written_as_toml_reads_back_as_the_generated_spec(tmp_path):

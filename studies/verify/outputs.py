@@ -94,7 +94,9 @@ def _error_curves(path: Path):
     plt.close(fig)
 
 
-def _series_figure(claims: list[Claim], path: Path):
+def series_figure(claims: list[Claim], path: Path):
+    """``verify_series.png``: T2's first gain against dlqr's by horizon N, and T4's first-input gap by
+    measurement precision, from the claims' details."""
     from unigbp_bench.studies.figures import DPI, figure_style
 
     c2 = next(c for c in claims if c.id == "T2-dlqr-limit")
@@ -162,7 +164,7 @@ def write_outputs(claims: list[Claim], out: Path) -> None:
     figs, key_file = [out / "verify_gbp_error.png", out / "verify_series.png"], out / ".cache" / "verify-figures.key"
     if not figures_up_to_date(figs, key_file, key):
         _error_curves(figs[0])
-        _series_figure(claims, figs[1])
+        series_figure(claims, figs[1])
         record_figures(key_file, key)
     rows = claim_rows(claims)
     md = ["# Theorem 1, claim by claim", "",

@@ -146,7 +146,7 @@ def test_verify_series_keeps_every_point_inside(monkeypatch, tmp_path):
     monkeypatch.setattr(verify.outputs, "atomic_savefig", lambda fig, path, **kw: captured.append(fig) or path)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        verify.outputs._series_figure(claims, tmp_path / "s.png")
+        verify.outputs.series_figure(claims, tmp_path / "s.png")
     ax = captured[0].axes[0]
     (ln,) = [ln for ln in ax.get_lines()]
     xd, yd = ln.get_data()

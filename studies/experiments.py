@@ -37,7 +37,7 @@ from unigbp_bench.control import (
     references,
     run_controller,
 )
-from unigbp_bench.executor import Outcome, run_tasks
+from unigbp_bench.executor import Outcome, in_process, run_tasks
 from unigbp_bench.io import atomic_savez, atomic_write_text, printable
 from unigbp_bench.solvers.kernels import compile_kernels
 from unigbp_bench.spec import Spec, load_spec
@@ -227,7 +227,7 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
     # worker processes this process only waits for them; in this process it runs after them)
     equivalence = _background(lambda: cached(cache, "equivalence", _study_inputs(spec, s),
                                              lambda: equivalence_check(spec, s.window)),
-                              threaded=jobs != 1 or executor != "local") if name == "exp1" else None
+                              threaded=not in_process(executor, jobs, len(missing))) if name == "exp1" else None
     with tqdm(total=len(missing) * K, desc=name, unit="step", disable=not progress, mininterval=1.0) as bar:
         ran = run_tasks(cached_run, [tasks[i] for i in missing], executor=executor, jobs=jobs, scheduler=scheduler,
                         retries=0, bar=bar, weight=K, inline_progress=True, setup=compile_kernels) if missing else []

@@ -133,14 +133,14 @@ def run_tasks(fn: Callable, tasks: Sequence[tuple], *, executor: str = "local", 
         One per task, in the order of ``tasks``.
     """
     check(executor)
-    jobs = default_jobs() if jobs is None else jobs
     own = bar is None
     if own:
         bar = tqdm(total=len(tasks) * weight, desc=printable(desc), unit="task" if weight == 1 else "step",
                    disable=not progress, mininterval=0.5)
     try:
-        if executor == "local" and (jobs <= 1 or len(tasks) <= 1):
+        if in_process(executor, jobs, len(tasks)):
             return _run_inline(fn, tasks, retries, bar, weight, inline_progress)
+        jobs = default_jobs() if jobs is None else jobs
         if setup is not None and (executor == "local" or scheduler is None):  # workers on this machine
             setup()
         if executor == "dask":
@@ -149,6 +149,11 @@ def run_tasks(fn: Callable, tasks: Sequence[tuple], *, executor: str = "local", 
     finally:
         if own:
             bar.close()
+
+
+def in_process(executor: str, jobs: int | None, n_tasks: int) -> bool:
+    """Whether :func:`run_tasks` with these arguments runs its ``n_tasks`` tasks in this process."""
+    return executor == "local" and ((default_jobs() if jobs is None else jobs) <= 1 or n_tasks <= 1)
 
 
 def _run_inline(fn, tasks, retries, bar, weight, inline_progress) -> list[Outcome]:
@@ -169,7 +174,9 @@ def _run_inline(fn, tasks, retries, bar, weight, inline_progress) -> list[Outcom
     return out
 
 
-_POOL: dict = {}  # the kept pool of this process: {"pool": ProcessPoolExecutor, "key": (jobs, import path)}
+#: the kept pool of this process: {"pool": ProcessPoolExecutor, "key": what its workers started with (see
+#: ``_pool``), "atexit": whether ``_drop_pool`` is registered}
+_POOL: dict = {}
 
 
 def _pool(jobs: int):
@@ -212,7 +219,7 @@ if hasattr(os, "register_at_fork"):  # a forked child has none of the parent's p
 
 
 def _drop_pool() -> None:
-    """End the kept pool's workers (at exit, or before a pool of another size)."""
+    """End the kept pool's workers (at exit, or before a new pool replaces it)."""
     pool = _POOL.pop("pool", None)
     if pool is not None:
         pool.shutdown(wait=True, cancel_futures=True)

@@ -87,8 +87,28 @@ class RecedingGBP:
             g = compile_spec(self.spec, horizon=self.settings.window, **window)
             return g, GBP(g, self.settings.gbp_settings(self.spec))
         retarget(self.graph, self.spec, **window)
+        if self.shift == 1:
+            self.extend_plan()
         self.engine.advance(self.shift)
         return self.graph, self.engine
+
+    def extend_plan(self) -> None:
+        """Seed the step a shifted window appends (its last) with the previous plan carried one step on:
+        x_N = A_d x_N + B_d u_{N-1} of the previous window, its last input held (without input
+        variables, x_N = A_d x_N), instead of at the reference. A tail seeded at the reference can sit
+        inside another robot (two robots on crossing lines meet there), and Gauss-Newton from inside
+        a hinge overshoots it and then chatters across its edge for ten or more iterations."""
+        g, spec, N = self.graph, self.spec, self.settings.window
+        init, o = np.array(g.init), g.offsets
+        X = g.ids("x", [N])[:, 0]
+        x = self.means(X) @ spec.A_d.T
+        if self.inputs:
+            U = g.ids("u", [N - 1])[:, 0]
+            u = self.means(U)
+            x += u @ spec.B_d.T
+            init[(o[U][:, None] + np.arange(spec.m)).reshape(-1)] = u.reshape(-1)
+        init[(o[X][:, None] + np.arange(spec.n)).reshape(-1)] = x.reshape(-1)
+        g.set_init(init)
 
     def solved(self, obs: Observation) -> None:
         """Called after each step's iterations (a subclass reads the engine's counters here)."""

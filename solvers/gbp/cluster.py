@@ -85,6 +85,16 @@ class ClusterSchedule(BeliefSchedule):
             self.newton_step(x)
         return st.means.copy(), st.informed.copy(), np.zeros(r.graph.n_variables, dtype=bool)
 
+    def next_step(self, grad: np.ndarray) -> float:
+        """max |G^-1 grad| by substitution with the last pass's square-root factor of G (the
+        Gauss-Newton Hessian where that pass linearised; the hinges' curvature left out): the size of
+        the step the next iteration would take from the current means, without its pass."""
+        ch = self.chains
+        T1 = ch.vids.shape[1]
+        w = grad[ch.vids.reshape(-1), :ch.nv].reshape(1, T1, ch.n)
+        _, bel, cond, _ = ch.out
+        return float(np.abs(factor_solve(cond[0], bel[0, T1 - 1], w)).max())
+
     def curvature_terms(self, x: np.ndarray):
         """The nonlinear cross factors' curvature at padded values ``x`` as rank-one terms of the
         energy's Hessian, c_j w_j w_j^T with w_j inside one node: (node (m,), w (m, n), c (m,))."""

@@ -9,7 +9,12 @@ until the true energy does not grow, else the smallest is taken.
 **The verdict.** ``converged`` needs the means to settle (change and lag below ``tol``) *and* the
 first-order optimality of the energy: its gradient relative to the size of its terms (the
 componentwise backward error of the normal equations) below ``residual_tol``. An answer the
-residual contradicts is reported unconverged, with the residual.
+residual contradicts is reported unconverged, with the residual. A schedule whose iteration is an
+exact Newton or Gauss-Newton step (``cluster``) judges the point a step reaches at once, with the line
+search moved to the end of the iteration: settled when the step an iteration from it would take,
+predicted with the last pass's factor (:meth:`~.schedules.Schedule.next_step`), is below ``tol``; so
+an already optimal warm start costs one pass and the check (Newton's stopping rule: the predicted
+step, not the step just taken).
 """
 
 from __future__ import annotations
@@ -315,8 +320,11 @@ class GBP:
         solves_linearised = sched.solves_linearised()
         history, converged, delta, it, stuck = [], False, np.inf, 0, 0
         scale = 1.0 + float(np.max(np.abs(st.means))) if st.means.size else 1.0
+        # a schedule whose iteration is an exact (Gauss-)Newton step moves the linearisation point at the
+        # end of the iteration instead of the start of the next, to judge the point it accepted at once
+        step_now = r.nonlinear and solves_linearised and s.relinearise_every == 1
         for it in range(1, s.max_iters + 1):
-            if r.nonlinear and it > 1 and (it - 1) % s.relinearise_every == 0:
+            if r.nonlinear and it > 1 and (it - 1) % s.relinearise_every == 0 and not step_now:
                 self.relinearise(relin_fraction)
             before = st.means.copy()
             mu, informed, indefinite = sched.iterate(s)
@@ -341,6 +349,15 @@ class GBP:
                 st.lin_point = mu.copy()
                 converged, delta = True, 0.0
                 break
+            if step_now and np.all(informed) and self.relinearise(relin_fraction) == 1.0:
+                # the full step was accepted: converged if its point is first-order optimal (the
+                # residual, the rows relinearised there) and the step a pass from it would take,
+                # predicted with the last pass's factor, is below tol: the pass that would confirm
+                # it is not run
+                g, size = self.gradient(st.means)
+                if Energy.optimality(g, size, r.active) <= s.residual_tol and sched.next_step(g) < s.tol:
+                    converged = True
+                    break
             # a nonlinear fixed point also needs the linearisation point to have caught up
             lag = float(np.max(np.abs(mu - st.lin_point)[r.active])) if r.nonlinear else 0.0
             if delta < s.tol and lag < s.tol and np.all(informed):

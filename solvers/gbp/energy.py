@@ -56,8 +56,11 @@ class Energy:
         """First-order optimality of padded means: max_i |g_i| / s_i over the coordinates the
         messages determine, with g and s from :meth:`gradient` (the componentwise backward error
         of the normal equations: rounding-sized at an exact answer, whatever the precisions)."""
-        active = self.reduced.active
-        g, s = self.gradient(means)
+        return self.optimality(*self.gradient(means), self.reduced.active)
+
+    @staticmethod
+    def optimality(g: np.ndarray, s: np.ndarray, active: np.ndarray) -> float:
+        """The residual of :meth:`residual` from a gradient and its size (:meth:`gradient`)."""
         ratio = np.abs(g)[active] / np.maximum(s[active], np.finfo(float).tiny)
         return float(ratio.max()) if ratio.size else 0.0
 

@@ -62,6 +62,11 @@ class Schedule(Protocol):
     def hint(self, settings: GBPSettings) -> str:
         """What to try when this schedule diverges."""
 
+    def next_step(self, grad: np.ndarray) -> float:
+        """max |G^-1 grad| (inf where it cannot tell): the step an iteration from the current means
+        would take, G the precision of the last iteration's linearised graph, ``grad`` (V, Dv) the
+        energy's gradient at the means."""
+
     def covariances_exact(self) -> bool:
         """The marginal covariances are the exact ones of the linearised graph."""
 
@@ -99,6 +104,9 @@ class BeliefSchedule:
 
     def relin_fraction(self, settings: GBPSettings) -> float:
         return settings.relin_step
+
+    def next_step(self, grad: np.ndarray) -> float:
+        return np.inf
 
     def hint(self, settings: GBPSettings) -> str:
         return ("damping 0.5 (--damping 0.5)" if settings.damping < 0.5 else "more damping (--damping 0.8)") + \

@@ -132,3 +132,28 @@ def test_gapped_closed_loop_swaps_without_collision():
         assert np.all(np.linalg.norm(run.x_true[:, -1, :2] - goals(spec), axis=1) < GOAL_TOL)
     assert np.abs(runs["gbp"].u - runs["exact"].u).max() < 1e-4
     assert np.abs(runs["distributed"].u - runs["exact"].u).max() < 1e-4
+
+
+def test_a_shifted_window_seeds_its_new_last_step_from_the_plan():
+    """The step a shifted window appends starts at the previous plan carried on by the dynamics,
+    x_N = A_d x_N + B_d u_{N-1} with u_{N-1} held, not at the reference; the rest is the shifted plan."""
+    from unigbp_bench.control.gbp_receding import RecedingGBP
+    from unigbp_bench.control.loop import Observation
+
+    spec = short("exp3", 1.0)
+    s = LoopSettings(policy="receding", window=10, schedule="cluster")
+    ctrl = RecedingGBP()
+    ctrl.reset(spec, s)
+    R, N = spec.n_robots, s.window
+    starts = np.array([r.start for r in spec.robots])
+    obs = Observation(k=0, z=starts, has_z=True, positions=starts[:, :2])
+    ctrl.act(obs)
+    g = ctrl.graph
+    x_N = ctrl.means(g.ids("x", [N])[:, 0])
+    u_last = ctrl.means(g.ids("u", [N - 1])[:, 0])
+    plan = ctrl.means(g.ids("x", [2])[:, 0])
+    g, eng = ctrl.next_window(obs, ctrl.window(dataclasses.replace(obs, k=1)))
+    seeded = eng.means[g.ids("x", [N])[:, 0], :spec.n]
+    np.testing.assert_allclose(seeded, x_N @ spec.A_d.T + u_last @ spec.B_d.T, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(eng.means[g.ids("u", [N - 1])[:, 0], :spec.m], u_last, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(eng.means[g.ids("x", [1])[:, 0], :spec.n], plan, rtol=0, atol=1e-14)

@@ -59,15 +59,19 @@ class DistributedRecedingGBP(RecedingGBP):
         """Step ``obs.k``'s window with collision factors between the robots within ``comms.radius``
         of each other now (every step of the window): with the same neighbours as the previous step, the
         previous window shifted in place (:meth:`DistributedGBP.shift`); else compiled anew and
-        warm-started from the previous one."""
+        warm-started from the previous one; either way its new last step seeded by :meth:`extend_plan`."""
         spec, s = self.spec, self.settings
         pairs = neighbour_window(spec, s, obs.positions)
         if self.engine is not None and _same(pairs, self.pairs):
             retarget(self.graph, spec, **window)
+            if self.shift == 1:
+                self.extend_plan(self.graph)
             self.engine.shift(self.graph, obs.k, obs.positions, steps=self.shift)
             return self.graph, self.engine
         self.pairs = pairs
         g = compile_spec(spec, horizon=s.window, collision_pairs=pairs, **window)
+        if self.engine is not None and self.shift == 1:
+            self.extend_plan(g)
         engine = DistributedGBP(g, s.gbp_settings(spec), comms=s.comms, positions=obs.positions, step=obs.k)
         if self.engine is not None:
             engine.warm_start(self.engine, shift=self.shift)

@@ -2,7 +2,8 @@
 
 One factor graph over the N steps from the current time. One control step k: the window's numbers are
 rewritten for step k (:func:`~unigbp_bench.graph.retarget`: start prior, targets, the measurement of
-x_k) and every message, mean and linearisation point is shifted by one step (:meth:`GBP.advance`);
+x_k) and every message, mean and linearisation point is shifted by one step (:meth:`GBP.advance`), the
+appended last step seeded with the plan carried on by the dynamics (:meth:`RecedingGBP.extend_plan`);
 GBP iterates (``LoopSettings.iters``, or to convergence); the controller acts on the belief of x_0
 (which also holds the window's control costs: T4's pull) and applies the belief mean of u_0.
 
@@ -81,34 +82,33 @@ class RecedingGBP:
 
     def next_window(self, obs: Observation, window: dict) -> tuple[Graph, GBP]:
         """The graph and engine of step ``obs.k``'s window: the previous one retargeted and advanced in
-        place by ``shift`` steps (k = 0: compiled; its sensor node of x_0 exists from the start, as step 0
-        is measured)."""
+        place by ``shift`` steps, its new last step seeded by :meth:`extend_plan` (k = 0: compiled; its
+        sensor node of x_0 exists from the start, as step 0 is measured)."""
         if self.engine is None:
             g = compile_spec(self.spec, horizon=self.settings.window, **window)
             return g, GBP(g, self.settings.gbp_settings(self.spec))
         retarget(self.graph, self.spec, **window)
         if self.shift == 1:
-            self.extend_plan()
+            self.extend_plan(self.graph)
         self.engine.advance(self.shift)
         return self.graph, self.engine
 
-    def extend_plan(self) -> None:
-        """Seed the step a shifted window appends (its last) with the previous plan carried one step on:
-        x_N = A_d x_N + B_d u_{N-1} of the previous window, its last input held (without input
-        variables, x_N = A_d x_N), instead of at the reference. A tail seeded at the reference can sit
-        inside another robot (two robots on crossing lines meet there), and Gauss-Newton from inside
-        a hinge overshoots it and then chatters across its edge for ten or more iterations."""
-        g, spec, N = self.graph, self.spec, self.settings.window
-        init, o = np.array(g.init), g.offsets
-        X = g.ids("x", [N])[:, 0]
-        x = self.means(X) @ spec.A_d.T
+    def extend_plan(self, graph: Graph) -> None:
+        """Seed the step a shifted window appends (its last) in ``graph``'s initial values with the
+        current window's plan carried one step on: x_N = A_d x_N + B_d u_{N-1}, its last input held
+        (without input variables, x_N = A_d x_N), instead of at the reference. A tail seeded at the
+        reference can sit inside another robot (two robots on crossing lines meet there), and
+        Gauss-Newton from inside a hinge overshoots it and then chatters across its edge for ten or
+        more iterations."""
+        old, spec, N = self.graph, self.spec, self.settings.window
+        x = self.means(old.ids("x", [N])[:, 0]) @ spec.A_d.T
+        init, o = np.array(graph.init), graph.offsets
         if self.inputs:
-            U = g.ids("u", [N - 1])[:, 0]
-            u = self.means(U)
+            u = self.means(old.ids("u", [N - 1])[:, 0])
             x += u @ spec.B_d.T
-            init[(o[U][:, None] + np.arange(spec.m)).reshape(-1)] = u.reshape(-1)
-        init[(o[X][:, None] + np.arange(spec.n)).reshape(-1)] = x.reshape(-1)
-        g.set_init(init)
+            init[(o[graph.ids("u", [N - 1])[:, 0]][:, None] + np.arange(spec.m)).reshape(-1)] = u.reshape(-1)
+        init[(o[graph.ids("x", [N])[:, 0]][:, None] + np.arange(spec.n)).reshape(-1)] = x.reshape(-1)
+        graph.set_init(init)
 
     def solved(self, obs: Observation) -> None:
         """Called after each step's iterations (a subclass reads the engine's counters here)."""

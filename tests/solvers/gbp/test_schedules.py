@@ -338,3 +338,38 @@ def test_cluster_newton_reaches_the_same_minimum_in_fewer_iterations(formulation
     assert max_dev(newton.values, gauss_newton.values) < 1e-7
     assert max_dev(newton.values, solve_gtsam(g, spec=spec, covariances=False).values) < 1e-7
     assert newton.iterations < gauss_newton.iterations
+
+
+def test_cluster_next_step_is_the_gauss_newton_step_of_the_last_pass():
+    """``next_step(grad)`` is max |G^-1 grad| with the last pass's factor: given the gradient at the
+    pass's own linearisation point it is the size of the Gauss-Newton step that pass took."""
+    spec = swap_spec()
+    g = ub.compile_spec(spec)
+    answer = solve_gbp(g, schedule="cluster", covariances=False)
+    x0 = answer.values + 0.01 * np.random.default_rng(1).normal(size=answer.values.size)
+    eng = GBP(g, schedule="cluster", newton=False)
+    x = eng.reduced.padded(x0)
+    eng.relinearise_at(x)
+    eng.iterate_cluster()
+    free = ~eng.reduced.is_leaf[:, None] & eng.reduced.active
+    gn = float(np.abs(eng.means - x)[free].max())
+    assert gn > 1e-4  # a real step
+    assert abs(eng.schedule("cluster").next_step(eng.gradient(x)[0]) - gn) < 1e-9 * gn
+
+
+def test_a_cluster_solve_stops_where_the_next_step_would_be_below_tol():
+    """The cluster schedule stops at the first accepted point whose residual and predicted next step are
+    below tolerance, without a confirming pass: one more iteration from its answer moves no mean by
+    tol or more, and the answer is GTSAM's."""
+    spec = swap_spec()
+    g = ub.compile_spec(spec)
+    tol = 1e-9
+    eng = GBP(g, schedule="cluster")
+    sol = eng.solve(covariances=False, tol=tol)
+    assert sol.converged and sol.residual <= eng.settings.residual_tol
+    assert sol.min_distance() < spec.weights.safety_radius  # hinges active: a nonlinear solve
+    again = eng.solve(covariances=False, tol=tol)
+    assert again.converged and again.iterations == 1
+    assert max_dev(again.values, sol.values) < tol
+    ref = solve_gtsam(g, spec=spec)
+    assert max_dev(sol.values, ref.values) < 1e-6

@@ -144,7 +144,7 @@ def test_a_shifted_window_seeds_its_new_last_step_from_the_plan():
     s = LoopSettings(policy="receding", window=10, schedule="cluster")
     ctrl = RecedingGBP()
     ctrl.reset(spec, s)
-    R, N = spec.n_robots, s.window
+    N = s.window
     starts = np.array([r.start for r in spec.robots])
     obs = Observation(k=0, z=starts, has_z=True, positions=starts[:, :2])
     ctrl.act(obs)

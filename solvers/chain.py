@@ -227,20 +227,35 @@ def chain_pass(ulam, ueta, rows):
         for k in range(T):
             # eliminating z_k leaves the conditional on top and the message into z_{k+1} below it;
             # with z_{k+1}'s unary stacked under them, the next columns give z_{k+1}'s filtered belief
-            edge[:] = 0.0
-            edge[:n, :n] = fwd[:, :n]
-            edge[:n, 2 * n] = fwd[:, n]
-            edge[n:n + p, :] = rows[ch, k]
+            # (element loops, not slice assignments: numba compiles those in a fraction of the time)
+            for i in range(2 * n + p):
+                for j in range(2 * n + 1):
+                    edge[i, j] = 0.0
+            for i in range(n):
+                for j in range(n):
+                    edge[i, j] = fwd[i, j]
+                edge[i, 2 * n] = fwd[i, n]
+            for i in range(p):
+                for j in range(2 * n + 1):
+                    edge[n + i, j] = rows[ch, k, i, j]
             _psd_sqrt(ulam[ch, k + 1], ueta[ch, k + 1], usq)
-            edge[n + p:, n:2 * n] = usq[:, :n]
-            edge[n + p:, 2 * n] = usq[:, n]
+            for i in range(n):
+                for j in range(n):
+                    edge[n + p + i, n + j] = usq[i, j]
+                edge[n + p + i, 2 * n] = usq[i, n]
             _triangularise(edge, 0, 2 * n + p, 0, 2 * n)
-            cond[ch, k] = edge[:n]
-            fwd[:, :n] = edge[n:2 * n, n:2 * n]
-            fwd[:, n] = edge[n:2 * n, 2 * n]
-        bel[ch, T] = fwd
+            for i in range(n):
+                for j in range(2 * n + 1):
+                    cond[ch, k, i, j] = edge[i, j]
+                for j in range(n):
+                    fwd[i, j] = edge[n + i, n + j]
+                fwd[i, n] = edge[n + i, 2 * n]
+        for i in range(n):
+            for j in range(w):
+                bel[ch, T, i, j] = fwd[i, j]
         informed[ch, T] = _solve_upper(bel[ch, T], 0, n, tmp)
-        mean[ch, T] = tmp
+        for i in range(n):
+            mean[ch, T, i] = tmp[i]
         for k in range(T - 1, -1, -1):
             # the mean by back substitution of the conditional: R_kk z_k = d - R_k,k+1 mean_{k+1}
             for i in range(n):
@@ -250,17 +265,22 @@ def chain_pass(ulam, ueta, rows):
                     cm[i, j] = cond[ch, k, i, j]
                 cm[i, n] = acc
             _solve_upper(cm, 0, n, tmp)
-            mean[ch, k] = tmp
-            # b(z_k, z_{k+1}) = p(z_k | z_{k+1}) b(z_{k+1}); eliminating z_{k+1} leaves b(z_k)
-            back[:] = 0.0
-            back[:n, :n] = cond[ch, k, :, n:2 * n]
-            back[:n, n:2 * n] = cond[ch, k, :, :n]
-            back[:n, 2 * n] = cond[ch, k, :, 2 * n]
-            back[n:, :n] = bel[ch, k + 1, :, :n]
-            back[n:, 2 * n] = bel[ch, k + 1, :, n]
+            # b(z_k, z_{k+1}) = p(z_k | z_{k+1}) b(z_{k+1}); eliminating z_{k+1} leaves b(z_k):
+            # back = [R_k,k+1 R_kk | d; belief z_{k+1} | 0]
+            for i in range(n):
+                mean[ch, k, i] = tmp[i]
+                for j in range(n):
+                    back[i, j] = cond[ch, k, i, n + j]
+                    back[i, n + j] = cond[ch, k, i, j]
+                    back[n + i, j] = bel[ch, k + 1, i, j]
+                    back[n + i, n + j] = 0.0
+                back[i, 2 * n] = cond[ch, k, i, 2 * n]
+                back[n + i, 2 * n] = bel[ch, k + 1, i, n]
             _triangularise(back, 0, 2 * n, 0, 2 * n)
-            bel[ch, k, :, :n] = back[n:, n:2 * n]
-            bel[ch, k, :, n] = back[n:, 2 * n]
+            for i in range(n):
+                for j in range(n):
+                    bel[ch, k, i, j] = back[n + i, n + j]
+                bel[ch, k, i, n] = back[n + i, 2 * n]
             informed[ch, k] = _full_rank(bel[ch, k], n)
     return mean, bel, cond, informed
 

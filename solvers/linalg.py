@@ -131,8 +131,10 @@ def _psd_solve(M, h, rtol):
     b = np.empty(D)
     dinv = np.empty(D)
     for f in range(F):
-        A[:] = M[f]
-        b[:] = h[f]
+        for i in range(D):  # element loops: numba compiles a slice assignment's checks for seconds
+            for j in range(D):
+                A[i, j] = M[f, i, j]
+            b[i] = h[f, i]
         for p in range(D):
             piv = A[p, p]
             scale = abs(M[f, p, p])

@@ -159,6 +159,13 @@ def _psd_solve(M, h, rtol):
     return x, informed, indefinite
 
 
+def c_order(*arrays: np.ndarray) -> list[np.ndarray]:
+    """The arrays C-contiguous (views and broadcasts copied, the rest as they are): a kernel's inputs
+    in one memory layout compile one signature, where numba compiles (for about a second each) one
+    per combination of layouts it meets."""
+    return [np.ascontiguousarray(a) for a in arrays]
+
+
 def add_at(target: np.ndarray, ids: np.ndarray, values: np.ndarray) -> None:
     """``target[ids] += values`` with repeated ids summed (the batched ``np.add.at``), in place.
 
@@ -207,9 +214,9 @@ def gershgorin_bound(W) -> float:
 def add_normal_equations(lam, eta, ids, J, W, rhs):
     """``lam[ids[f]] += J_f^T W_f J_f`` and ``eta[ids[f]] += J_f^T W_f rhs_f``, in place.
 
-    A unary factor 0.5 |J v - rhs|_W^2 in canonical form, added to its variable's prior. ``J``
-    (F, d, D), ``W`` (F, d, d) and ``rhs`` (F, d) may be broadcast views; ``lam`` (V, D, D) and
-    ``eta`` (V, D) views of padded arrays.
+    A unary factor 0.5 |J v - rhs|_W^2 in canonical form, added to its variable's prior: ``J``
+    (F, d, D), ``W`` (F, d, d), ``rhs`` (F, d); ``lam`` (V, Dv, Dv) and ``eta`` (V, Dv) padded
+    (Dv >= D: the top-left D x D block is written).
     """
     F, d, D = J.shape
     WJ = np.empty((d, D))

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from unigbp_bench.solvers.linalg import PRECISION_RTOL, factor_messages
+from unigbp_bench.solvers.linalg import PRECISION_RTOL, c_order, factor_messages
 
 
 @functools.lru_cache(maxsize=64)
@@ -113,7 +113,7 @@ class MessageBatch:
         ids = self.ids if ids is None else ids
         slots = self.slots if slots is None else slots
         Lp, ep = self.padded(bel_eta.shape[1])
-        factor_messages(Lp[sel], ep[sel], self.perms, ids[sel], slots[sel], self.others, bel_lam, bel_eta,
+        factor_messages(*c_order(Lp[sel], ep[sel], self.perms, ids[sel], slots[sel], self.others), bel_lam, bel_eta,
                         msg_lam, msg_eta, float(damping), PRECISION_RTOL)
 
     def slot_values(self, padded: np.ndarray) -> np.ndarray:

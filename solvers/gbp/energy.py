@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from unigbp_bench.solvers.gbp.reduced import ReducedGraph
-from unigbp_bench.solvers.linalg import factor_gradient, prior_gradient
+from unigbp_bench.solvers.linalg import c_order, factor_gradient, prior_gradient
 
 
 class Energy:
@@ -49,7 +49,7 @@ class Energy:
         g, s = np.empty_like(x), np.empty_like(x)
         prior_gradient(r.prior_lam, r.prior_eta, x, g, s)
         for eb in r.batches:
-            factor_gradient(eb.A, eb.c, eb.ids, eb.offs, x, g, s)
+            factor_gradient(*c_order(eb.A, eb.c, eb.ids, eb.offs), x, g, s)
         return np.where(r.active, g, 0.0), np.where(r.active, s, 0.0)
 
     def residual(self, means: np.ndarray) -> float:

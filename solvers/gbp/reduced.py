@@ -25,7 +25,7 @@ from unigbp_bench.graph import Graph, linearised_rows, whitened_rows
 from unigbp_bench.solvers.chain import conditional_means, psd_sqrt_batch, triangularise_batch
 from unigbp_bench.solvers.gbp.batches import AbsorbedFactor, MessageBatch
 from unigbp_bench.solvers.gbp.divergence import GBPDivergence
-from unigbp_bench.solvers.linalg import add_normal_equations, gershgorin_bound
+from unigbp_bench.solvers.linalg import add_normal_equations, c_order, gershgorin_bound
 from unigbp_bench.spec import MAX_PRECISION
 
 
@@ -125,8 +125,7 @@ class ReducedGraph:
             t = b.template
             if t.arity == 1 and t.linear:
                 J, rhs = linearised_rows(self.graph, b, x0)
-                d = t.dims[0]
-                add_normal_equations(self.unary_lam[:, :d, :d], self.unary_eta[:, :d], b.var_ids[:, 0], J, b.W, rhs)
+                add_normal_equations(self.unary_lam, self.unary_eta, *c_order(b.var_ids[:, 0], J, b.W, rhs))
 
     def absorb_leaves(self):
         """Absorb every leaf into its factor (square-root form, with the leaf's current prior) and
@@ -134,7 +133,6 @@ class ReducedGraph:
         self.prior_lam, self.prior_eta = self.unary_lam.copy(), self.unary_eta.copy()
         for ab in self.absorbed:
             b = self.graph.batches[ab.index]
-            dims = b.template.dims
             cols, dl = ab.cols, ab.dl
             F, d = ab.c.shape
             na = cols.size
@@ -163,9 +161,8 @@ class ReducedGraph:
                 A, c = np.ascontiguousarray(M[:, dl:, dl:-1]), np.ascontiguousarray(M[:, dl:, -1])
             if ab.batch is None:
                 j = ab.keep[0]
-                dk = dims[j]  # rows already whitened: W = I
-                add_normal_equations(self.prior_lam[:, :dk, :dk], self.prior_eta[:, :dk], b.var_ids[:, j], A,
-                                     np.broadcast_to(np.eye(A.shape[1]), (F, A.shape[1], A.shape[1])), c)
+                W = np.broadcast_to(np.eye(A.shape[1]), (F, A.shape[1], A.shape[1]))  # rows already whitened
+                add_normal_equations(self.prior_lam, self.prior_eta, *c_order(b.var_ids[:, j], A, W, c))
             else:
                 self.set_rows(ab.batch, A, c)
 
@@ -245,4 +242,4 @@ class ReducedGraph:
         """Write every leaf's mean into ``means`` (V, Dv) from its conditional R_ll leaf + H rest ~ d:
         R_ll^-1 (d - H mu_rest)."""
         for ab in self.absorbed:
-            conditional_means(ab.cond_R, ab.cond_d, ab.keep_ids, ab.keep_offs, means, ab.leaf_ids)
+            conditional_means(*c_order(ab.cond_R, ab.cond_d, ab.keep_ids, ab.keep_offs), means, ab.leaf_ids)

@@ -192,7 +192,7 @@ def _background(fn, threaded: bool):
 
 def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, duration: float | None = None,
               overrides=(), executor: str = "local", jobs: int = 1, scheduler: str | None = None,
-              carry: str = "past") -> dict:
+              carry: str = "past", figures: list | None = None) -> dict:
     """Run one study; returns its summary (also written to ``out/<name>/``).
 
     ``name`` is a shipped study or a spec path (:func:`study_config`); ``duration`` (s) shortens the
@@ -200,7 +200,9 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
     texts applied to the spec; ``carry`` is the GBP controller's :attr:`LoopSettings.carry` ("belief": the
     double-counting ablation, said so in ``metrics.md``). The runs (seed x controller) are independent tasks of
     :func:`unigbp_bench.executor.run_tasks` (``executor``, ``jobs``, ``scheduler``; by default one after
-    the other in this process).
+    the other in this process). ``figures``, a list: the figures are not drawn here but their
+    :func:`~unigbp_bench.studies.figures.study_figures` arguments appended to it, for the caller to draw
+    (the report draws them as parallel tasks); ``metrics.md`` names them all the same.
     """
     name, cfg, spec = study_config(name, overrides)
     if duration is not None:
@@ -274,9 +276,13 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
     summary["gbp_time_below_r_star_mean"] = gbp_team["time_below_r_star"]
     summary["two_radii"] = 2 * spec.weights.robot_radius
     summary["r_star"] = spec.weights.safety_radius
-    from unigbp_bench.studies.figures import study_figures
+    from unigbp_bench.studies.figures import figure_stems, study_figures
 
-    figs = study_figures(spec, arrays, folder, list(controllers))
+    if figures is None:
+        figs = study_figures(spec, arrays, folder, list(controllers))
+    else:
+        figures.append((spec, arrays, folder, list(controllers)))
+        figs = [folder / f"{stem}.png" for stem in figure_stems(spec, arrays, list(controllers))]
     atomic_write_text(folder / "metrics_team.csv", tables.csv_text(team))
     atomic_write_text(folder / "metrics.md", _metrics_md(name, cfg, spec, rows, team, summary, figs))
     return summary

@@ -5,14 +5,15 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from unigbp_bench import api, tables
 from unigbp_bench.cache import MISSING, cache_key, entry_path, load, write_entry
+from unigbp_bench.executor import run_tasks
 from unigbp_bench.io import atomic_write_text, printable
+from unigbp_bench.solvers.kernels import compile_kernels
 from unigbp_bench.spec import load_spec
 from unigbp_bench.studies import shipped_specs
-from unigbp_bench.studies.figures import solution_figure
+from unigbp_bench.studies.figures import solution_figure, study_figures
 
 
 def compare(spec) -> tuple[dict, object, object]:
@@ -58,6 +59,28 @@ TABLE_NOTES = (
 )
 
 
+def compare_spec(name: str, path: Path, out: Path) -> dict:
+    """The report's row of one shipped spec, with its figure ``out/<name>_trajectories.png``: solved by
+    :func:`compare`, or read from the cache when the same spec was solved before (a resumed report)."""
+    spec = load_spec(path)
+    fig = out / f"{name}_trajectories.png"
+    key = cache_key("report-compare", {"spec": spec.fingerprint()})
+    entry = entry_path(out / ".cache", f"compare-{name}", key)
+    row = load(entry, key) if fig.exists() else MISSING
+    if row is MISSING:
+        row, gbp, ref = compare(spec)
+        solution_figure(gbp, fig, overlay=ref)
+        write_entry(entry, key, row, {"what": "report-compare", "spec": name})
+    return row
+
+
+def report_task(kind: str, *args):
+    """One task of the report's tail: ``("figures", spec, arrays, folder, controllers)`` draws a study's
+    figures (:func:`~unigbp_bench.studies.figures.study_figures`), ``("compare", name, path, out)``
+    solves a shipped spec (:func:`compare_spec`)."""
+    return study_figures(*args) if kind == "figures" else compare_spec(*args)
+
+
 def _columns(rows: list[dict], keys) -> list[dict]:
     return [{k: r[k] for k in keys if k in r} for r in rows]
 
@@ -81,22 +104,17 @@ def run_report(out: Path, seeds: int = 2, **executor_options) -> int:
 
     claims = cached_claims(out, seeds, **executor_options)
     write_outputs(claims, out)
-    studies = [run_study(name, out, seeds=STUDY_SEEDS, **executor_options) for name in STUDIES]
-    rows, figs, radii = [], [], set()
+    drawing = []  # the studies' figures, drawn with the shipped specs' comparisons as parallel tasks
+    studies = [run_study(name, out, seeds=STUDY_SEEDS, figures=drawing, **executor_options) for name in STUDIES]
     specs = shipped_specs()
-    for name, path in tqdm(specs.items(), desc="report", unit="spec"):
-        spec = load_spec(path)
-        radii.update(_radii(spec))
-        fig = out / f"{name}_trajectories.png"
-        key = cache_key("report-compare", {"spec": spec.fingerprint()})
-        entry = entry_path(out / ".cache", f"compare-{name}", key)
-        row = load(entry, key) if fig.exists() else MISSING  # the same spec solved before: resume
-        if row is MISSING:
-            row, gbp, ref = compare(spec)
-            solution_figure(gbp, fig, overlay=ref)
-            write_entry(entry, key, row, {"what": "report-compare", "spec": name})
-        rows.append(row)
-        figs.append((name, fig))
+    tasks = [("figures", *job) for job in drawing] + [("compare", name, path, out) for name, path in specs.items()]
+    outcomes = run_tasks(report_task, tasks, retries=0, desc="report", setup=compile_kernels, **executor_options)
+    for task, o in zip(tasks, outcomes, strict=True):
+        if not o.ok:
+            raise RuntimeError(f"report: {task[0]} {task[1] if task[0] == 'compare' else task[3]}: {o.error}")
+    rows = [o.value for o in outcomes[len(drawing):]]
+    figs = [(name, out / f"{name}_trajectories.png") for name in specs]
+    radii = {r for path in specs.values() for r in _radii(load_spec(path))}
     atomic_write_text(out / "solve.csv", tables.csv_text(rows))
     radii = sorted(radii)
     near = {"min_distance_gbp": radii, "min_distance_gtsam": radii}

@@ -24,6 +24,10 @@ STAGES = (("T0 backend agreement", t0_claims), ("T1 estimation = RTS", t1_claims
           ("T3 the paper's graph", t3_claims), ("T4 joint gap", t4_claims),
           ("T4 in closed loop", t4_closed_loop_claims), ("T5 distributed", t5_claims))
 
+#: The order the stages are handed to an executor: T5 (about half of verify's work, 11 s of 24 on the
+#: development machine) first, so that two workers finish together instead of one running T5 alone at the end.
+SUBMIT_ORDER = (7, 0, 2, 6, 1, 3, 4, 5)
+
 
 def _stage_claims(index: int, cases: Cases) -> list[Claim]:
     """The claims of ``STAGES[index]`` (one task of the executor)."""
@@ -37,8 +41,9 @@ def run_claims(seeds: int = 2, progress: bool = True, executor: str = "local", j
     from unigbp_bench.executor import run_tasks
 
     cases = Cases(seeds)
-    outcomes = run_tasks(_stage_claims, [(i, cases) for i in range(len(STAGES))], executor=executor, jobs=jobs,
-                         scheduler=scheduler, retries=0, desc="verify", progress=progress, setup=compile_kernels)
+    ran = run_tasks(_stage_claims, [(i, cases) for i in SUBMIT_ORDER], executor=executor, jobs=jobs,
+                    scheduler=scheduler, retries=0, desc="verify", progress=progress, setup=compile_kernels)
+    outcomes = [o for _, o in sorted(zip(SUBMIT_ORDER, ran, strict=True), key=lambda pair: pair[0])]
     claims = []
     for (label, _stage), o in zip(STAGES, outcomes, strict=True):
         if not o.ok:

@@ -38,3 +38,9 @@ def test_the_walkthrough_names_every_claim_and_shows_the_figures(verify_run):
     for cid in REQUIRED:
         assert f"`{cid}`" in text
     assert "**T5, distributed GBP.**" in text
+
+
+def test_every_stage_is_submitted_once():
+    from unigbp_bench.studies.verify.run import STAGES, SUBMIT_ORDER
+
+    assert sorted(SUBMIT_ORDER) == list(range(len(STAGES))) and STAGES[SUBMIT_ORDER[0]][0] == "T5 distributed"

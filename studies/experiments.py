@@ -71,6 +71,10 @@ PAPER_TABLE_I = {
 
 STUDY_SEEDS = 5  # default noise seeds of a study (`study --seeds`, the report's studies)
 
+#: The controllers that solve a window per step (GBP, the modular stack's GTSAM planner): a study's
+#: longest runs, handed to the executor first.
+ITERATIVE = ("gbp", MODULAR)
+
 
 def equivalence_check(spec: Spec, window: int, seed: int = 0) -> dict:
     """T2 in closed loop: max |u_GBP - u_LQR| over the run with noise-free sensing, per budget."""
@@ -224,7 +228,9 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
     tasks = [(*controllers[label], s, seed, cache) for seed, label in cases]
     # the finished runs are read here; only the missing ones go to the executor (no pool for a rerun)
     stored = [stored_run(*t) for t in tasks]
-    missing = [i for i, r in enumerate(stored) if r is None]
+    # the missing ones, the iterative controllers' runs (tens of times the others') first, so that the
+    # workers do not end on one long run each
+    missing = sorted((i for i, r in enumerate(stored) if r is None), key=lambda i: cases[i][1] not in ITERATIVE)
     # exp1's noise-free T2 check runs in a thread of this process while the runs go to the executor (with
     # worker processes this process only waits for them; in this process it runs after them)
     equivalence = _background(lambda: cached(cache, "equivalence", _study_inputs(spec, s),

@@ -19,6 +19,18 @@ def test_setup_runs_once_before_worker_processes_and_never_in_process():
     assert [o.value for o in pooled] == [3, 4, 5] and calls == ["pool"]
 
 
+def test_the_workers_start_while_setup_runs():
+    """The kept pool's workers are started (importing the tasks' module) before the setup runs, so that
+    they start on the core a setup leaves idle."""
+    from unigbp_bench import executor
+
+    executor._drop_pool()
+    seen = []
+    out = run_tasks(abs, [(-1,), (-2,)], jobs=2, progress=False,
+                    setup=lambda: seen.append(len(executor._POOL["pool"]._processes)))
+    assert [o.value for o in out] == [1, 2] and seen == [2]
+
+
 def test_the_pool_is_kept_for_the_next_run_and_renewed_when_the_import_path_changes(monkeypatch, tmp_path):
     first = {o.value for o in run_tasks(os.getpid, [()] * 4, jobs=2, progress=False)}
     second = {o.value for o in run_tasks(os.getpid, [()] * 4, jobs=2, progress=False)}

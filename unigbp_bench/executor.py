@@ -22,6 +22,7 @@ that finished.
 
 from __future__ import annotations
 
+import importlib
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -142,6 +143,8 @@ def run_tasks(fn: Callable, tasks: Sequence[tuple], *, executor: str = "local", 
             return _run_inline(fn, tasks, retries, bar, weight, inline_progress)
         jobs = default_jobs() if jobs is None else jobs
         if setup is not None and (executor == "local" or scheduler is None):  # workers on this machine
+            if executor == "local":
+                _warm_pool(jobs, fn.__module__)
             setup()
         if executor == "dask":
             return _run_dask(fn, tasks, jobs, scheduler, retries, bar, weight)
@@ -204,6 +207,18 @@ def _pool(jobs: int):
         kept = _new_pool(jobs)
         _POOL.update(pool=kept, key=key)
     return kept
+
+
+def _warm_pool(jobs: int, module: str) -> None:
+    """Start the kept pool's workers now, each importing ``module`` (the tasks' own), so that they
+    start while this process runs a setup (seconds of imports each, on a core the setup leaves idle).
+    The main thread only: another thread's pool is not kept."""
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        pool = _pool(jobs)
+        for _ in range(jobs):
+            pool.submit(importlib.import_module, module)
 
 
 def _new_pool(jobs: int):

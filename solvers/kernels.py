@@ -69,8 +69,23 @@ def compile_kernels() -> float:
                        "robots": [{"start": [-0.1, 0.0, 1.0, 0.0], "goal": [1.0, 0.0]},
                                   {"start": [0.1, 0.0, -1.0, 0.0], "goal": [-1.0, 0.0]}]}, "kernels")
     graph = compile_spec(spec)
-    for schedule, damping in (("sweep", 0.0), ("cluster", 0.0), ("flood", 0.5)):
+    # flooding first: it needs no chain kernel, which compile_chain_kernels may be compiling meanwhile
+    for schedule, damping in (("flood", 0.5), ("sweep", 0.0), ("cluster", 0.0)):
         GBP(graph, schedule=schedule, damping=damping, max_iters=20).solve(raise_on_divergence=False)
     for shape in ((2, 2), (2, 2, 2)):
         linalg.add_at(np.zeros(shape), np.array([0, 0]), np.ones(shape))
     return time.perf_counter() - t0
+
+
+def compile_chain_kernels() -> None:
+    """Compile the chain kernels (the exact pass and the substitution with its factor, a third of the
+    compile) on tiny arrays of the types the engine passes: what a worker process does while
+    :func:`compile_kernels` runs in the parent, which needs them last (``run_tasks(warm=)``)."""
+    if not any(name in ("chain.chain_pass", "chain.factor_solve") for name in uncompiled()):
+        return
+    n, T1 = 2, 3
+    ulam = np.broadcast_to(np.eye(n), (1, T1, n, n)).copy()
+    rows = np.zeros((1, T1 - 1, n, 2 * n + 1))
+    rows[0, :, :, :n], rows[0, :, :, n:2 * n] = -np.eye(n), np.eye(n)
+    _, bel, cond, _ = chain.chain_pass(ulam, np.zeros((1, T1, n)), rows)
+    chain.factor_solve(cond[0], bel[0, T1 - 1], np.ones((1, T1, n)))

@@ -39,7 +39,7 @@ from unigbp_bench.control import (
 )
 from unigbp_bench.executor import Outcome, in_process, run_tasks
 from unigbp_bench.io import atomic_savez, atomic_write_text, printable
-from unigbp_bench.solvers.kernels import compile_kernels
+from unigbp_bench.solvers.kernels import compile_chain_kernels, compile_kernels
 from unigbp_bench.spec import Spec, load_spec
 from unigbp_bench.studies import tuning
 from unigbp_bench.studies.metrics import (
@@ -238,7 +238,8 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
                               threaded=not in_process(executor, jobs, len(missing))) if name == "exp1" else None
     with tqdm(total=len(missing) * K, desc=name, unit="step", disable=not progress, mininterval=1.0) as bar:
         ran = run_tasks(cached_run, [tasks[i] for i in missing], executor=executor, jobs=jobs, scheduler=scheduler,
-                        retries=0, bar=bar, weight=K, inline_progress=True, setup=compile_kernels) if missing else []
+                        retries=0, bar=bar, weight=K, inline_progress=True, setup=compile_kernels,
+                        warm=compile_chain_kernels) if missing else []
     outcomes = [Outcome(i, value=r) for i, r in enumerate(stored)]
     for i, o in zip(missing, ran, strict=True):
         outcomes[i] = o

@@ -10,7 +10,7 @@ from unigbp_bench import api, tables
 from unigbp_bench.cache import MISSING, cache_key, entry_path, load, write_entry
 from unigbp_bench.executor import run_tasks
 from unigbp_bench.io import atomic_write_text, printable
-from unigbp_bench.solvers.kernels import compile_kernels
+from unigbp_bench.solvers.kernels import compile_chain_kernels, compile_kernels
 from unigbp_bench.spec import load_spec
 from unigbp_bench.studies import shipped_specs
 from unigbp_bench.studies.figures import solution_figure, study_figures
@@ -108,7 +108,8 @@ def run_report(out: Path, seeds: int = 2, **executor_options) -> int:
     studies = [run_study(name, out, seeds=STUDY_SEEDS, figures=drawing, **executor_options) for name in STUDIES]
     specs = shipped_specs()
     tasks = [("figures", *job) for job in drawing] + [("compare", name, path, out) for name, path in specs.items()]
-    outcomes = run_tasks(report_task, tasks, retries=0, desc="report", setup=compile_kernels, **executor_options)
+    outcomes = run_tasks(report_task, tasks, retries=0, desc="report", setup=compile_kernels,
+                         warm=compile_chain_kernels, **executor_options)
     for task, o in zip(tasks, outcomes, strict=True):
         if not o.ok:
             raise RuntimeError(f"report: {task[0]} {task[1] if task[0] == 'compare' else task[3]}: {o.error}")

@@ -33,7 +33,7 @@ from unigbp_bench.cache import MISSING, cache_key, load, write_entry
 from unigbp_bench.executor import run_tasks
 from unigbp_bench.io import atomic_savefig, atomic_write_text, ensure_writable, printable
 from unigbp_bench.limits import LimitError, check_solve, check_study, check_sweep_size, default_budget
-from unigbp_bench.solvers.kernels import compile_kernels
+from unigbp_bench.solvers.kernels import compile_chain_kernels, compile_kernels
 from unigbp_bench.spec import Spec, SpecError, load_spec, parse_override
 from unigbp_bench.spec.files import key_covers
 from unigbp_bench.spec.overrides import scan
@@ -259,7 +259,8 @@ def run_sweep(spec_arg: str, grid_texts, out: Path, seeds: int = 1, what: str = 
         outcomes = run_tasks(run_task, [(tasks[i].spec, tasks[i].seed, what, tasks[i].settings, str(tasks[i].entry),
                                          tasks[i].key, tasks[i].producer(what, spec_arg)) for i in todo],
                              executor=executor, jobs=jobs, scheduler=scheduler, retries=retries, desc="sweep",
-                             progress=progress, setup=compile_kernels)
+                             progress=progress, setup=compile_kernels,
+                             warm=compile_chain_kernels)
         for i, o in zip(todo, outcomes, strict=True):
             if o.ok:
                 results[i] = o.value

@@ -39,7 +39,7 @@ from unigbp_bench import tables
 from unigbp_bench.cache import cached
 from unigbp_bench.control import EXACT, LoopSettings, run_controller
 from unigbp_bench.io import atomic_savefig, atomic_write_text
-from unigbp_bench.solvers.kernels import compile_kernels
+from unigbp_bench.solvers.kernels import compile_chain_kernels, compile_kernels
 from unigbp_bench.spec import Spec
 from unigbp_bench.studies.comms import run_metrics
 from unigbp_bench.studies.scenarios import scenario_spec
@@ -159,7 +159,8 @@ def run_team(out: Path, seeds: int = 3, max_robots: int = 32, sizes=None, scenar
     tasks = [(specs[n], c, seed, gamma, radius, iters, cache, local_relinearisation) for n, c, seed in keys]
     outcomes = run_tasks(team_run, tasks, executor=executor, jobs=jobs if jobs is not None else 1,
                          scheduler=scheduler, desc="team", progress=progress,
-                         setup=compile_kernels)
+                         setup=compile_kernels,
+                         warm=compile_chain_kernels)
     rows, failed = [], []
     for (n, c, seed), o in zip(keys, outcomes, strict=True):
         if o.ok:
@@ -202,7 +203,8 @@ def run_failures(out: Path, seeds: int = 3, gammas=FAILURE_GAMMAS, robots: int |
     tasks = [(spec, "distributed", seed, g, radius, iters, cache, False) for g, seed in keys]
     outcomes = run_tasks(team_run, tasks, executor=executor, jobs=jobs if jobs is not None else 1,
                          scheduler=scheduler, desc="team failures",
-                         progress=progress, setup=compile_kernels)
+                         progress=progress, setup=compile_kernels,
+                         warm=compile_chain_kernels)
     rows, failed = [], []
     for (g, seed), o in zip(keys, outcomes, strict=True):
         if o.ok:

@@ -58,3 +58,19 @@ def test_a_worker_killed_while_idle_or_a_pool_from_another_thread_does_not_break
         t.start()
         t.join()
     assert [[o.value for o in r] for r in out] == [[1, 2], [1, 2]]
+
+
+def test_warm_runs_in_a_worker_while_setup_runs_here(tmp_path):
+    """``warm`` runs in a worker process (it makes a folder there), ``setup`` here, the tasks after."""
+    import functools
+
+    from unigbp_bench import executor
+
+    executor._drop_pool()
+    calls, made = [], tmp_path / "warm"
+    out = run_tasks(os.getpid, [()] * 2, jobs=2, progress=False, setup=lambda: calls.append(made.exists()),
+                    warm=functools.partial(os.mkdir, str(made)))
+    deadline = time.monotonic() + 10
+    while not made.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert made.is_dir() and len(calls) == 1 and all(o.ok and o.value != os.getpid() for o in out)

@@ -100,7 +100,7 @@ def check(executor: str) -> None:
 def run_tasks(fn: Callable, tasks: Sequence[tuple], *, executor: str = "local", jobs: int | None = None,
               scheduler: str | None = None, retries: int = 1, desc: str = "tasks", progress: bool = True,
               bar: tqdm | None = None, weight: int = 1, inline_progress: bool = False,
-              setup: Callable[[], object] | None = None) -> list[Outcome]:
+              setup: Callable[[], object] | None = None, warm: Callable[[], object] | None = None) -> list[Outcome]:
     """Run ``fn(*args)`` for each ``args`` in ``tasks``; see the module docstring.
 
     Parameters
@@ -127,6 +127,9 @@ def run_tasks(fn: Callable, tasks: Sequence[tuple], *, executor: str = "local", 
         Called once in this process before worker processes on this machine start (not when the tasks
         run in this process, nor for a remote Dask scheduler): e.g. compiling the kernels every worker
         would otherwise compile at the same time.
+    warm : callable, optional
+        A module-level function one worker process runs while ``setup`` runs here (local pools only):
+        a part of the setup's work that the setup needs last (e.g. the chain kernels).
 
     Returns
     -------
@@ -144,7 +147,7 @@ def run_tasks(fn: Callable, tasks: Sequence[tuple], *, executor: str = "local", 
         jobs = default_jobs() if jobs is None else jobs
         if setup is not None and (executor == "local" or scheduler is None):  # workers on this machine
             if executor == "local":
-                _warm_pool(jobs, fn.__module__)
+                _warm_pool(jobs, fn.__module__, warm)
             setup()
         if executor == "dask":
             return _run_dask(fn, tasks, jobs, scheduler, retries, bar, weight)
@@ -209,16 +212,17 @@ def _pool(jobs: int):
     return kept
 
 
-def _warm_pool(jobs: int, module: str) -> None:
-    """Start the kept pool's workers now, each importing ``module`` (the tasks' own), so that they
-    start while this process runs a setup (seconds of imports each, on a core the setup leaves idle).
-    The main thread only: another thread's pool is not kept."""
+def _warm_pool(jobs: int, module: str, warm: Callable | None) -> None:
+    """Start the kept pool's workers now, each importing ``module`` (the tasks' own), the first also
+    running ``warm``, so that they start while this process runs a setup (seconds of imports each, on
+    a core the setup leaves idle). The main thread only: another thread's pool is not kept."""
     import threading
 
     if threading.current_thread() is threading.main_thread():
         pool = _pool(jobs)
-        for _ in range(jobs):
-            pool.submit(importlib.import_module, module)
+        for i in range(jobs):
+            pool.submit(warm if i == 0 and warm is not None else importlib.import_module,
+                        *(() if i == 0 and warm is not None else (module,)))
 
 
 def _new_pool(jobs: int):

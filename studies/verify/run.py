@@ -9,7 +9,7 @@ import dataclasses
 from pathlib import Path
 
 from unigbp_bench import tables
-from unigbp_bench.solvers.kernels import compile_kernels
+from unigbp_bench.solvers.kernels import compile_chain_kernels, compile_kernels
 from unigbp_bench.spec import load_spec
 from unigbp_bench.studies.verify.backends import t0_claims
 from unigbp_bench.studies.verify.claims import Cases, Claim
@@ -42,7 +42,8 @@ def run_claims(seeds: int = 2, progress: bool = True, executor: str = "local", j
 
     cases = Cases(seeds)
     ran = run_tasks(_stage_claims, [(i, cases) for i in SUBMIT_ORDER], executor=executor, jobs=jobs,
-                    scheduler=scheduler, retries=0, desc="verify", progress=progress, setup=compile_kernels)
+                    scheduler=scheduler, retries=0, desc="verify", progress=progress, setup=compile_kernels,
+                    warm=compile_chain_kernels)
     outcomes = [o for _, o in sorted(zip(SUBMIT_ORDER, ran, strict=True), key=lambda pair: pair[0])]
     claims = []
     for (label, _stage), o in zip(STAGES, outcomes, strict=True):

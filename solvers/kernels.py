@@ -46,7 +46,7 @@ def announce_compile(stream=None) -> bool:
     if not missing or not getattr(stream, "isatty", lambda: False)():
         return False
     print(f"compiling the GBP engine's kernels (numba, {len(missing)} functions): once per installation, "
-          "about 25 s; later runs load them", file=stream, flush=True)
+          "about 15 s; later runs load them", file=stream, flush=True)
     return True
 
 

@@ -280,16 +280,25 @@ def _distance_figure(plt, spec, arrays, controllers, col, lw, pos):
     return fig
 
 
-def study_figures(spec, arrays: dict, folder: Path, controllers) -> list[Path]:
-    """Write the study's figures into ``folder``; return their paths."""
+def study_figures_current(spec, arrays: dict, folder: Path, controllers) -> bool:
+    """Whether ``folder`` holds the study's figures drawn from these inputs by this code."""
+    return figures_up_to_date(*_study_figure_files(spec, arrays, Path(folder), controllers))
+
+
+def _study_figure_files(spec, arrays: dict, folder: Path, controllers):
+    """(paths, key file, key) of a study's figures."""
     from unigbp_bench.cache import cache_key
 
-    folder = Path(folder)
     key = cache_key("study-figures", {"spec": spec.fingerprint(), "controllers": list(controllers),
                                       "arrays": arrays_digest(arrays)})
-    stems = figure_stems(spec, arrays, controllers)
-    paths = [folder / f"{stem}.png" for stem in stems]
-    key_file = folder / ".cache" / "figures.key"
+    paths = [folder / f"{stem}.png" for stem in figure_stems(spec, arrays, controllers)]
+    return paths, folder / ".cache" / "figures.key", key
+
+
+def study_figures(spec, arrays: dict, folder: Path, controllers) -> list[Path]:
+    """Write the study's figures into ``folder``; return their paths."""
+    folder = Path(folder)
+    paths, key_file, key = _study_figure_files(spec, arrays, folder, controllers)
     if figures_up_to_date(paths, key_file, key):
         return paths
     out = []

@@ -13,7 +13,7 @@ from unigbp_bench.io import atomic_write_text, printable
 from unigbp_bench.solvers.kernels import compile_chain_kernels, compile_kernels
 from unigbp_bench.spec import load_spec
 from unigbp_bench.studies import shipped_specs
-from unigbp_bench.studies.figures import solution_figure, study_figures
+from unigbp_bench.studies.figures import solution_figure, study_figures, study_figures_current
 
 
 def compare(spec) -> tuple[dict, object, object]:
@@ -59,15 +59,25 @@ TABLE_NOTES = (
 )
 
 
+def _compare_entry(name: str, path: Path, out: Path):
+    """(spec, figure, cache entry, key) of one shipped spec's row."""
+    spec = load_spec(path)
+    key = cache_key("report-compare", {"spec": spec.fingerprint()})
+    return spec, out / f"{name}_trajectories.png", entry_path(out / ".cache", f"compare-{name}", key), key
+
+
+def stored_compare(name: str, path: Path, out: Path):
+    """The row :func:`compare_spec` stored for the same spec with this code (and its figure), or MISSING."""
+    _, fig, entry, key = _compare_entry(name, path, out)
+    return load(entry, key) if fig.exists() else MISSING
+
+
 def compare_spec(name: str, path: Path, out: Path) -> dict:
     """The report's row of one shipped spec, with its figure ``out/<name>_trajectories.png``: solved by
     :func:`compare`, or read from the cache when the same spec was solved before (a resumed report)."""
-    spec = load_spec(path)
-    fig = out / f"{name}_trajectories.png"
-    key = cache_key("report-compare", {"spec": spec.fingerprint()})
-    entry = entry_path(out / ".cache", f"compare-{name}", key)
-    row = load(entry, key) if fig.exists() else MISSING
+    row = stored_compare(name, path, out)
     if row is MISSING:
+        spec, fig, entry, key = _compare_entry(name, path, out)
         row, gbp, ref = compare(spec)
         solution_figure(gbp, fig, overlay=ref)
         write_entry(entry, key, row, {"what": "report-compare", "spec": name})
@@ -107,13 +117,18 @@ def run_report(out: Path, seeds: int = 2, **executor_options) -> int:
     drawing = []  # the studies' figures, drawn with the shipped specs' comparisons as parallel tasks
     studies = [run_study(name, out, seeds=STUDY_SEEDS, figures=drawing, **executor_options) for name in STUDIES]
     specs = shipped_specs()
-    tasks = [("figures", *job) for job in drawing] + [("compare", name, path, out) for name, path in specs.items()]
+    stored = [stored_compare(name, path, out) for name, path in specs.items()]
+    # what a rerun finds done is not handed to the executor (no pool for a rerun)
+    tasks = [("figures", *job) for job in drawing if not study_figures_current(*job)] + \
+        [("compare", name, path, out) for (name, path), row in zip(specs.items(), stored, strict=True)
+         if row is MISSING]
     outcomes = run_tasks(report_task, tasks, retries=0, desc="report", setup=compile_kernels,
-                         warm=compile_chain_kernels, **executor_options)
+                         warm=compile_chain_kernels, **executor_options) if tasks else []
     for task, o in zip(tasks, outcomes, strict=True):
         if not o.ok:
             raise RuntimeError(f"report: {task[0]} {task[1] if task[0] == 'compare' else task[3]}: {o.error}")
-    rows = [o.value for o in outcomes[len(drawing):]]
+    solved = iter(o.value for task, o in zip(tasks, outcomes, strict=True) if task[0] == "compare")
+    rows = [next(solved) if row is MISSING else row for row in stored]
     figs = [(name, out / f"{name}_trajectories.png") for name in specs]
     radii = {r for path in specs.values() for r in _radii(load_spec(path))}
     atomic_write_text(out / "solve.csv", tables.csv_text(rows))

@@ -349,7 +349,7 @@ class GBP:
                 st.lin_point = mu.copy()
                 converged, delta = True, 0.0
                 break
-            if step_now and np.all(informed) and self.relinearise(relin_fraction) == 1.0:
+            if step_now and self.relinearise(relin_fraction) == 1.0 and np.all(informed):
                 # the full step was accepted: converged if its point is first-order optimal (the
                 # residual, the rows relinearised there) and the step a pass from it would take,
                 # predicted with the last pass's factor, is below tol: the pass that would confirm

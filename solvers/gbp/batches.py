@@ -86,18 +86,19 @@ class MessageBatch:
         return self.L, self.e
 
     def padded(self, Dv: int):
-        """The joint padded to Dv per slot: (F, D, D) (a broadcast view when shared) and (F, D)."""
+        """The joint padded to Dv per slot: (F, D, D) and (F, D), C-contiguous (what the message kernel
+        takes: made once here, not at every send)."""
         if self.Lp is None:
             L, e = self.joint()
             F, k = self.ids.shape
             D = k * Dv
             if self.real.size == D:  # no padding: the joint itself
-                self.Lp, self.ep = L, e
-                return L, e
+                self.Lp, self.ep = c_order(L, e)
+                return self.Lp, self.ep
             shared = L.strides[0] == 0
             Lpad = np.zeros((1 if shared else F, D, D))
             Lpad[:, self.real[:, None], self.real[None, :]] = L[:1] if shared else L
-            self.Lp = np.broadcast_to(Lpad, (F, D, D)) if shared else Lpad
+            self.Lp = np.ascontiguousarray(np.broadcast_to(Lpad, (F, D, D))) if shared else Lpad
             self.ep = np.zeros((F, D))
             self.ep[:, self.real] = e
         return self.Lp, self.ep

@@ -68,16 +68,19 @@ def _compare_entry(name: str, path: Path, out: Path):
 
 def stored_compare(name: str, path: Path, out: Path):
     """The row :func:`compare_spec` stored for the same spec with this code (and its figure), or MISSING."""
-    _, fig, entry, key = _compare_entry(name, path, out)
+    return _stored_row(*_compare_entry(name, path, out)[1:])
+
+
+def _stored_row(fig: Path, entry: Path, key: str):
     return load(entry, key) if fig.exists() else MISSING
 
 
 def compare_spec(name: str, path: Path, out: Path) -> dict:
     """The report's row of one shipped spec, with its figure ``out/<name>_trajectories.png``: solved by
     :func:`compare`, or read from the cache when the same spec was solved before (a resumed report)."""
-    row = stored_compare(name, path, out)
+    spec, fig, entry, key = _compare_entry(name, path, out)
+    row = _stored_row(fig, entry, key)
     if row is MISSING:
-        spec, fig, entry, key = _compare_entry(name, path, out)
         row, gbp, ref = compare(spec)
         solution_figure(gbp, fig, overlay=ref)
         write_entry(entry, key, row, {"what": "report-compare", "spec": name})

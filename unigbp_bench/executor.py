@@ -220,9 +220,9 @@ def _warm_pool(jobs: int, module: str, warm: Callable | None) -> None:
 
     if threading.current_thread() is threading.main_thread():
         pool = _pool(jobs)
-        for i in range(jobs):
-            pool.submit(warm if i == 0 and warm is not None else importlib.import_module,
-                        *(() if i == 0 and warm is not None else (module,)))
+        calls = ([(warm,)] if warm is not None else []) + [(importlib.import_module, module)] * jobs
+        for call in calls[:jobs]:
+            pool.submit(*call)
 
 
 def _new_pool(jobs: int):

@@ -278,9 +278,11 @@ class Graph:
         values = np.asarray(values, dtype=np.float64)
         if values.shape != (int(self.offsets[-1]),):
             raise ValueError(f"initial values of shape {values.shape}, the graph has {int(self.offsets[-1])}")
-        o = self.offsets
-        self.init_parts = [values[o[v]:o[v + 1]].copy() for v in range(self.n_variables)]
-        self._init = None
+        v = values.copy()  # the graph's own: the blocks are views of it, and nothing writes to either
+        v.setflags(write=False)
+        o = self.offsets.tolist()  # Python ints: slicing by numpy integers costs more than the copy
+        self.init_parts = [v[a:b] for a, b in zip(o[:-1], o[1:], strict=True)]
+        self._init = v
 
     def block(self, values: np.ndarray, vid: int) -> np.ndarray:
         o = self.offsets

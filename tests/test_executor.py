@@ -19,6 +19,19 @@ def test_setup_runs_once_before_worker_processes_and_never_in_process():
     assert [o.value for o in pooled] == [3, 4, 5] and calls == ["pool"]
 
 
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_progress_counts_each_task_by_its_own_weight(jobs):
+    """``weight`` per task (a batch of studies: each run counts its own control steps): the bar ends at
+    their sum, in this process and with workers."""
+    import io
+
+    from tqdm import tqdm
+
+    with tqdm(total=3 + 5 + 7, file=io.StringIO()) as bar:
+        out = run_tasks(abs, [(-1,), (-2,), (-3,)], jobs=jobs, bar=bar, weight=[3, 5, 7])
+        assert [o.value for o in out] == [1, 2, 3] and bar.n == 15
+
+
 def test_the_workers_start_while_setup_runs():
     """The kept pool's workers are started (importing the tasks' module) before the setup runs, so that
     they start on the core a setup leaves idle."""

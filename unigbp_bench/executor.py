@@ -99,7 +99,7 @@ def check(executor: str) -> None:
 
 def run_tasks(fn: Callable, tasks: Sequence[tuple], *, executor: str = "local", jobs: int | None = None,
               scheduler: str | None = None, retries: int = 1, desc: str = "tasks", progress: bool = True,
-              bar: tqdm | None = None, weight: int = 1, inline_progress: bool = False,
+              bar: tqdm | None = None, weight: int | Sequence[int] = 1, inline_progress: bool = False,
               setup: Callable[[], object] | None = None, warm: Callable[[], object] | None = None) -> list[Outcome]:
     """Run ``fn(*args)`` for each ``args`` in ``tasks``; see the module docstring.
 
@@ -119,7 +119,9 @@ def run_tasks(fn: Callable, tasks: Sequence[tuple], *, executor: str = "local", 
     desc, progress : str, bool
         The progress bar's label; False hides it.
     bar : tqdm, optional
-        Count progress on this bar instead of a new one, ``weight`` units per finished task.
+        Count progress on this bar instead of a new one.
+    weight : int or sequence of int
+        Progress units per finished task (e.g. its control steps): one for all, or one per task.
     inline_progress : bool
         In-process only: call ``fn(*args, progress=bar)`` so ``fn`` advances ``bar`` itself (finer
         than one step per task).
@@ -137,9 +139,10 @@ def run_tasks(fn: Callable, tasks: Sequence[tuple], *, executor: str = "local", 
         One per task, in the order of ``tasks``.
     """
     check(executor)
+    weight = [weight] * len(tasks) if isinstance(weight, int) else [int(w) for w in weight]
     own = bar is None
     if own:
-        bar = tqdm(total=len(tasks) * weight, desc=printable(desc), unit="task" if weight == 1 else "step",
+        bar = tqdm(total=sum(weight), desc=printable(desc), unit="task" if set(weight) <= {1} else "step",
                    disable=not progress, mininterval=0.5)
     try:
         if in_process(executor, jobs, len(tasks)):
@@ -176,7 +179,7 @@ def _run_inline(fn, tasks, retries, bar, weight, inline_progress) -> list[Outcom
                 if attempt == retries + 1:
                     out.append(Outcome(i, error=_describe(e), attempts=attempt))
         if not (inline_progress and out[-1].ok):
-            bar.update(weight)
+            bar.update(weight[i])
     return out
 
 
@@ -271,7 +274,7 @@ def _run_pool(fn, tasks, jobs, retries, bar, weight) -> list[Outcome]:
                         continue
                     else:
                         results[i] = Outcome(i, error=_describe(e), attempts=attempts[i])
-                    bar.update(weight)
+                    bar.update(weight[i])
         except BaseException:  # Ctrl-C: do not wait for the queue (finished tasks wrote their results)
             _POOL.pop("pool", None)
             _stop(pool)
@@ -347,7 +350,7 @@ def _run_dask(fn, tasks, jobs, scheduler, retries, bar, weight) -> list[Outcome]
                 results[i] = Outcome(i, error=_describe(fut.exception()), attempts=retries + 1)
             else:
                 results[i] = Outcome(i, value=fut.result())
-            bar.update(weight)
+            bar.update(weight[i])
         return [results[i] for i in range(len(tasks))]
     finally:
         client.close()

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -208,42 +209,104 @@ def run_study(name: str, out: Path, seeds: int = 1, progress: bool = True, durat
     :func:`~unigbp_bench.studies.figures.study_figures` arguments appended to it, for the caller to draw
     (the report draws them as parallel tasks); ``metrics.md`` names them all the same.
     """
+    return run_study_batch([name], out, seeds, progress, duration, overrides, executor, jobs, scheduler, carry,
+                           figures)[0]
+
+
+@dataclasses.dataclass
+class StudyPlan:
+    """A study's runs before they run (:func:`plan_study`): its config, its (seed, controller) cases with
+    the arguments of :func:`cached_run` and the runs stored earlier, and the work its summary waits for
+    (the Optuna tuning, exp1's noise-free T2 check) as functions not yet called."""
+
+    name: str
+    cfg: dict
+    spec: Spec
+    folder: Path
+    controllers: dict  # label -> (spec, controller); dlqr-optuna is added once tuned
+    cases: list  # (seed, label), in the tables' order
+    tasks: list  # cached_run's arguments per case (None: dlqr-optuna, whose spec the tuning gives)
+    stored: list  # the stored Run per case, or None
+    seeds: int
+    overrides: tuple
+    tune: Callable | None = None
+    equivalence: Callable | None = None
+
+
+def plan_study(name: str, out: Path, seeds: int = 1, duration: float | None = None, overrides=(),
+               carry: str = "past") -> StudyPlan:
+    """The :class:`StudyPlan` of one study (see :func:`run_study` for the arguments); runs nothing."""
     name, cfg, spec = study_config(name, overrides)
     if duration is not None:
         spec = dataclasses.replace(spec, duration=duration)
     s = dataclasses.replace(cfg["settings"], carry=carry)
     cfg = {**cfg, "settings": s}
-    K = n_steps(spec)
-    ref = references(spec, K)
     folder = Path(out) / name
     cache = folder / ".cache"
     controllers = {c: (spec, c) for c in cfg["controllers"]}
-    tuned = None
+    tune = None
     if cfg.get("tune") and tuning.available():
-        tuned = cached(cache, "optuna", _study_inputs(spec, s), lambda: tuning.tune_dlqr(spec, s))
+        def tune():
+            return cached(cache, "optuna", _study_inputs(spec, s), lambda: tuning.tune_dlqr(spec, s))
+    labels = [*controllers, *(["dlqr-optuna"] if tune is not None else [])]
+    cases = [(seed, label) for seed in range(seeds) for label in labels]
+    tasks = [(*controllers[label], s, seed, cache) if label in controllers else None for seed, label in cases]
+    # the finished runs are read here; only the missing ones go to the executor (no pool for a rerun)
+    stored = [stored_run(*t) if t is not None else None for t in tasks]
+    equivalence = (lambda: cached(cache, "equivalence", _study_inputs(spec, s),
+                                  lambda: equivalence_check(spec, s.window))) if name == "exp1" else None
+    return StudyPlan(name, cfg, spec, folder, controllers, cases, tasks, stored, seeds, tuple(overrides), tune,
+                     equivalence)
+
+
+def run_study_batch(names, out: Path, seeds: int = 1, progress: bool = True, duration: float | None = None,
+                    overrides=(), executor: str = "local", jobs: int = 1, scheduler: str | None = None,
+                    carry: str = "past", figures: list | None = None) -> list[dict]:
+    """:func:`run_study` for several studies, their missing runs handed to the executor as one batch (no
+    worker waits for one study's last run before the next study's start); returns their summaries.
+
+    The iterative controllers' runs (tens of times the others') go first, so that the workers do not end
+    on one long run each. The Optuna tuning and exp1's noise-free T2 check run in a thread of this
+    process meanwhile (with worker processes this process only waits for them; in this process they
+    run after them), and the tuned dlqr's runs (a few milliseconds a step) here after them.
+    """
+    plans = [plan_study(n, out, seeds, duration, overrides, carry) for n in names]
+    missing = sorted(((p, i) for p, plan in enumerate(plans) for i, (t, r) in enumerate(zip(plan.tasks, plan.stored,
+                                                                                              strict=True))
+                      if t is not None and r is None),
+                     key=lambda pi: plans[pi[0]].cases[pi[1]][1] not in ITERATIVE)
+    threaded = not in_process(executor, jobs, len(missing))
+    waits = [(_background(plan.tune, threaded) if plan.tune else None,
+              _background(plan.equivalence, threaded) if plan.equivalence else None) for plan in plans]
+    weights = [n_steps(plans[p].spec) for p, _ in missing]
+    with tqdm(total=sum(weights), desc=", ".join(plan.name for plan in plans), unit="step", disable=not progress,
+              mininterval=1.0) as bar:
+        ran = run_tasks(cached_run, [plans[p].tasks[i] for p, i in missing], executor=executor, jobs=jobs,
+                        scheduler=scheduler, retries=0, bar=bar, weight=weights, inline_progress=True,
+                        setup=compile_kernels, warm=compile_chain_kernels) if missing else []
+    outcomes = [[Outcome(i, value=r) for i, r in enumerate(plan.stored)] for plan in plans]
+    for (p, i), o in zip(missing, ran, strict=True):
+        outcomes[p][i] = o
+    return [finish_study(plan, outs, tune, equivalence, figures)
+            for plan, outs, (tune, equivalence) in zip(plans, outcomes, waits, strict=True)]
+
+
+def finish_study(plan: StudyPlan, outcomes: list, tune=None, equivalence=None, figures: list | None = None) -> dict:
+    """A planned study's tables, arrays and figures from its runs' outcomes (one per case; the tuned dlqr's
+    are run here); ``tune`` and ``equivalence`` wait for those results. Returns the summary."""
+    name, cfg, spec, folder, seeds, overrides = plan.name, plan.cfg, plan.spec, plan.folder, plan.seeds, plan.overrides
+    s, cache = cfg["settings"], folder / ".cache"
+    K = n_steps(spec)
+    ref = references(spec, K)
+    controllers = dict(plan.controllers)
+    tuned = tune() if tune is not None else None
+    if tuned is not None:
         controllers["dlqr-optuna"] = (tuning.scaled(spec, tuned["q_scale"], tuned["r_scale"]), "dlqr")
     per = {c: [] for c in controllers}
     first = {}
-    cases = [(seed, label) for seed in range(seeds) for label in controllers]
-    tasks = [(*controllers[label], s, seed, cache) for seed, label in cases]
-    # the finished runs are read here; only the missing ones go to the executor (no pool for a rerun)
-    stored = [stored_run(*t) for t in tasks]
-    # the missing ones, the iterative controllers' runs (tens of times the others') first, so that the
-    # workers do not end on one long run each
-    missing = sorted((i for i, r in enumerate(stored) if r is None), key=lambda i: cases[i][1] not in ITERATIVE)
-    # exp1's noise-free T2 check runs in a thread of this process while the runs go to the executor (with
-    # worker processes this process only waits for them; in this process it runs after them)
-    equivalence = _background(lambda: cached(cache, "equivalence", _study_inputs(spec, s),
-                                             lambda: equivalence_check(spec, s.window)),
-                              threaded=not in_process(executor, jobs, len(missing))) if name == "exp1" else None
-    with tqdm(total=len(missing) * K, desc=name, unit="step", disable=not progress, mininterval=1.0) as bar:
-        ran = run_tasks(cached_run, [tasks[i] for i in missing], executor=executor, jobs=jobs, scheduler=scheduler,
-                        retries=0, bar=bar, weight=K, inline_progress=True, setup=compile_kernels,
-                        warm=compile_chain_kernels) if missing else []
-    outcomes = [Outcome(i, value=r) for i, r in enumerate(stored)]
-    for i, o in zip(missing, ran, strict=True):
-        outcomes[i] = o
-    for (seed, label), o in zip(cases, outcomes, strict=True):
+    for (seed, label), task, o in zip(plan.cases, plan.tasks, outcomes, strict=True):
+        if task is None:  # the tuned dlqr: its spec is known now
+            o = Outcome(0, value=cached_run(*controllers[label], s, seed, cache))
         if not o.ok:
             raise RuntimeError(f"{name}: {label}, seed {seed}: {o.error}")
         run = o.value
@@ -400,11 +463,12 @@ def run_studies(names, out: Path, seeds: int = 1, progress: bool = True, duratio
                 **options) -> int:
     """Run several studies (shipped names or spec paths); print where each wrote its tables.
 
-    Every spec is read first, so that a bad one is refused before any study runs; ``options``
-    (overrides, executor, jobs, scheduler) go to each."""
+    Every spec is read first, so that a bad one is refused before any study runs; their runs go to the
+    executor as one batch (:func:`run_study_batch`, whose keywords ``options`` are: overrides, executor,
+    jobs, scheduler, carry)."""
     for n in names:
         study_config(n, options.get("overrides", ()))
-    summaries = [run_study(n, out, seeds, progress, duration, **options) for n in names]
+    summaries = run_study_batch(names, out, seeds, progress, duration, **options)
     for sm in summaries:
         print(printable(f"{sm['study']}: wrote {Path(out) / sm['study']}/metrics.md"))
     return 0

@@ -105,3 +105,24 @@ def test_study_in_parallel_writes_the_serial_tables(tmp_path, name, rows):
         equivalence[jobs] = eq.read_text() if eq.exists() else None
     assert tables["1"] == tables["2"] and len(tables["1"]) == rows
     assert equivalence["1"] == equivalence["2"] and (equivalence["1"] is not None) == (name == "exp1")
+
+
+@pytest.mark.slow
+def test_studies_in_one_batch_write_the_tables_of_each_study_alone(tmp_path):
+    """`study exp1 exp3` hands both studies' runs to a pool of 2 as one batch: each study writes the
+    tables it writes when run alone in this process, every digit but the wall times (exp1's tuned dlqr
+    and noise-free T2 check included)."""
+    def tables(root, name):
+        rows = [{k: v for k, v in r.items() if not k.startswith("seconds_per_step")}
+                for r in csv.DictReader((root / name / "metrics.csv").open())]
+        eq = root / name / "equivalence.json"
+        return rows, eq.read_text() if eq.exists() else None
+
+    batch = tmp_path / "batch"
+    assert cli.main(["study", "exp1", "exp3", "--seeds", "1", "--duration", "1", "--jobs", "2", "--out",
+                     str(batch)]) == 0
+    for name, rows in (("exp1", 8), ("exp3", 8)):
+        alone = tmp_path / name
+        assert cli.main(["study", name, "--seeds", "1", "--duration", "1", "--jobs", "1", "--out", str(alone)]) == 0
+        assert tables(batch, name) == tables(alone, name) and len(tables(alone, name)[0]) == rows
+    assert tables(batch, "exp1")[1] is not None

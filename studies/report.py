@@ -89,9 +89,13 @@ def compare_spec(name: str, path: Path, out: Path) -> dict:
 
 def report_task(kind: str, *args):
     """One task of the report's tail: ``("figures", spec, arrays, folder, controllers)`` draws a study's
-    figures (:func:`~unigbp_bench.studies.figures.study_figures`), ``("compare", name, path, out)``
+    figures (:func:`~unigbp_bench.studies.figures.study_figures`), ``("verify-figures", claims, out)``
+    verify's (:func:`~unigbp_bench.studies.verify.outputs.draw_figures`), ``("compare", name, path, out)``
     solves a shipped spec (:func:`compare_spec`)."""
-    return study_figures(*args) if kind == "figures" else compare_spec(*args)
+    from unigbp_bench.studies.verify.outputs import draw_figures
+
+    tasks = {"figures": study_figures, "verify-figures": draw_figures, "compare": compare_spec}
+    return tasks[kind](*args)
 
 
 def _columns(rows: list[dict], keys) -> list[dict]:
@@ -112,24 +116,27 @@ def run_report(out: Path, seeds: int = 2, **executor_options) -> int:
     by default a local pool of every core) run the verify stages and each study's (seed, controller) runs
     as parallel tasks; every task is seeded, so the tables are those of a serial run but for wall times.
     """
-    from unigbp_bench.studies.experiments import STUDIES, STUDY_SEEDS, gbp_safety_line, run_study
+    from unigbp_bench.studies.experiments import STUDIES, STUDY_SEEDS, gbp_safety_line, run_study_batch
     from unigbp_bench.studies.verify import cached_claims, claim_rows, write_outputs
+    from unigbp_bench.studies.verify.outputs import figures_current
 
     claims = cached_claims(out, seeds, **executor_options)
-    write_outputs(claims, out)
+    write_outputs(claims, out, figures=False)  # its figures are drawn with the tail's tasks
     drawing = []  # the studies' figures, drawn with the shipped specs' comparisons as parallel tasks
-    studies = [run_study(name, out, seeds=STUDY_SEEDS, figures=drawing, **executor_options) for name in STUDIES]
+    studies = run_study_batch(list(STUDIES), out, seeds=STUDY_SEEDS, figures=drawing, **executor_options)
     specs = shipped_specs()
     stored = [stored_compare(name, path, out) for name, path in specs.items()]
     # what a rerun finds done is not handed to the executor (no pool for a rerun)
     tasks = [("figures", *job) for job in drawing if not study_figures_current(*job)] + \
+        ([] if figures_current(claims, out) else [("verify-figures", claims, out)]) + \
         [("compare", name, path, out) for (name, path), row in zip(specs.items(), stored, strict=True)
          if row is MISSING]
     outcomes = run_tasks(report_task, tasks, retries=0, desc="report", setup=compile_kernels,
                          warm=compile_chain_kernels, **executor_options) if tasks else []
     for task, o in zip(tasks, outcomes, strict=True):
         if not o.ok:
-            raise RuntimeError(f"report: {task[0]} {task[1] if task[0] == 'compare' else task[3]}: {o.error}")
+            where = {"compare": task[1], "figures": task[3]}.get(task[0], out)  # the spec, or the folder
+            raise RuntimeError(f"report: {task[0]} {where}: {o.error}")
     solved = iter(o.value for task, o in zip(tasks, outcomes, strict=True) if task[0] == "compare")
     rows = [next(solved) if row is MISSING else row for row in stored]
     figs = [(name, out / f"{name}_trajectories.png") for name in specs]

@@ -181,14 +181,32 @@ class NetworkExchange:
     def exchange(self, eb: MessageBatch, settings: GBPSettings) -> None:
         """One exchange of a cross batch over the network."""
         st, tr = self.state, self.transport
-        ln, pol = self.links[eb.index], tr.comms.stale_policy
+        ln = self.links[eb.index]
         ext = ln.external
+        owner = np.broadcast_to(ln.owner[:, None], ext.shape)
         # variable-to-factor messages, each computed by its variable's robot
         cur_eta = st.bel_eta[eb.ids] - st.msg_eta[eb.slots]
         cur_lam = st.bel_lam[eb.ids] - st.msg_lam[eb.slots]
+        if tr.lossless():  # every message arrives now: the owner holds them all, every robot gets its reply
+            ln.held_eta, ln.held_lam = cur_eta, cur_lam
+            tr.count_delivered(ext, ln.robot, owner, ln.nbytes)
+            ln.sent_eta, ln.sent_lam = self.owner_update(eb, ln, settings.damping)
+            st.msg_eta[eb.slots], st.msg_lam[eb.slots] = ln.sent_eta, ln.sent_lam
+            tr.count_delivered(ext, owner, ln.robot, ln.nbytes)
+        else:
+            self.exchange_over(eb, ln, owner, cur_eta, cur_lam, settings)
+        # the internal messages between the factor and its owner's own variables (one each way)
+        tr.count_internal(ln.owner, 2 * np.sum(~ext, axis=1), 2 * np.sum(np.where(ext, 0, ln.nbytes), axis=1))
+        st.sent = True
+
+    def exchange_over(self, eb: MessageBatch, ln: Link, owner: np.ndarray, cur_eta: np.ndarray,
+                      cur_lam: np.ndarray, settings: GBPSettings) -> None:
+        """The exchange's messages over a network that blacks out, drops or delays them: what arrives is
+        held, what does not is reused or zeroed (``stale_policy``)."""
+        st, tr = self.state, self.transport
+        ext, pol = ln.external, tr.comms.stale_policy
         ln.held_eta[~ext], ln.held_lam[~ext] = cur_eta[~ext], cur_lam[~ext]
         up = ext & tr.up(ln.robot, ln.owner[:, None])
-        owner = np.broadcast_to(ln.owner[:, None], ext.shape)
         tr.send(eb.index, "v2f", up, cur_eta, cur_lam, sender=ln.robot, receiver=owner, nbytes=ln.nbytes)
         got = np.zeros(ext.shape, dtype=bool)
         for mask, eta, lam in tr.deliver(eb.index, "v2f", owner, ln.nbytes):
@@ -209,9 +227,6 @@ class NetworkExchange:
         if pol == "zero":
             stale = eb.slots[ext & ~got]
             st.msg_eta[stale], st.msg_lam[stale] = 0.0, 0.0
-        # the internal messages between the factor and its owner's own variables (one each way)
-        tr.count_internal(ln.owner, 2 * np.sum(~ext, axis=1), 2 * np.sum(np.where(ext, 0, ln.nbytes), axis=1))
-        st.sent = True
 
     def owner_update(self, eb: MessageBatch, ln: Link, damping: float):
         """The engine's damped factor-to-variable update fed the owner's copies of the incoming

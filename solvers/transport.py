@@ -70,6 +70,23 @@ class Transport:
         np.add.at(self.count[0], robots, messages)
         np.add.at(self.count[1], robots, nbytes)
 
+    def lossless(self) -> bool:
+        """Whether every external message sent now arrives in this exchange: no robot blacked out, no drops,
+        no delay, nothing in flight (a perfect network: a copy of a message is the message itself)."""
+        return (not self.blackout.any() and self.comms.drop_probability == 0.0 and self.comms.delay == 0
+                and not any(self.in_flight.values()))
+
+    def count_delivered(self, slots: np.ndarray, sender: np.ndarray, receiver: np.ndarray, nbytes: np.ndarray):
+        """Count the messages of the slots ``slots`` (a mask, per slot as at :meth:`send`) as sent and received
+        at once: what :meth:`send` then :meth:`deliver` count on a :meth:`lossless` network, without carrying
+        the messages."""
+        s, r, b = sender[slots], receiver[slots], nbytes[slots]
+        np.add.at(self.count[2], s, 1)
+        np.add.at(self.count[3], s, b)
+        np.add.at(self.pair_messages, (s, r), 1)
+        np.add.at(self.count[4], r, 1)
+        np.add.at(self.count[5], r, b)
+
     def send(self, link, kind: str, up: np.ndarray, eta: np.ndarray, lam: np.ndarray, sender: np.ndarray,
              receiver: np.ndarray, nbytes: np.ndarray):
         """Put the messages of the slots ``up`` on a link; each survives a drop with 1 - drop_probability.

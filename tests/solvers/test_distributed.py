@@ -115,6 +115,31 @@ def test_message_counts_equal_the_hand_count():
     assert eng.report()["per_step_messages_external"].shape == (4, 2)
 
 
+def test_a_perfect_network_skips_carrying_the_messages_and_changes_nothing(monkeypatch):
+    """On a lossless network the exchange hands the messages over directly (``Transport.lossless``);
+    the means, every message and every counter equal those of the same solve with each message carried
+    through ``send`` and ``deliver``."""
+    from unigbp_bench.solvers.transport import Transport
+
+    spec = crossing_spec(3)
+    g = ub.compile_spec(spec)
+    runs, direct = {}, []
+    lossless = Transport.lossless
+    monkeypatch.setattr(Transport, "lossless", lambda self: direct.append(lossless(self)) or direct[-1])
+    for carried in (False, True):
+        if carried:
+            assert direct and all(direct)  # the first solve took the direct hand-over, every exchange
+            monkeypatch.setattr(Transport, "lossless", lambda self: False)
+        eng = DistributedGBP(g)
+        sol = eng.solve(max_iters=40, tol=0.0, covariances=False)
+        runs[carried] = (sol.values, eng.msg_eta.copy(), eng.msg_lam.copy(), eng.report())
+    (v0, e0, l0, r0), (v1, e1, l1, r1) = runs[False], runs[True]
+    assert np.array_equal(v0, v1) and np.array_equal(e0, e1) and np.array_equal(l0, l1)
+    assert r0["total_messages_external"] > 0
+    for key, value in r0.items():
+        assert np.array_equal(value, r1[key]), key
+
+
 @pytest.mark.parametrize("policy", ["reuse", "zero"])
 def test_a_dropped_message_is_reused_or_zeroed(policy):
     g = ub.compile_spec(crossing_spec(2))

@@ -271,10 +271,10 @@ def run_study_batch(names, out: Path, seeds: int = 1, progress: bool = True, dur
     run after them), and the tuned dlqr's runs (a few milliseconds a step) here after them.
     """
     plans = [plan_study(n, out, seeds, duration, overrides, carry) for n in names]
-    missing = sorted(((p, i) for p, plan in enumerate(plans) for i, (t, r) in enumerate(zip(plan.tasks, plan.stored,
-                                                                                              strict=True))
-                      if t is not None and r is None),
-                     key=lambda pi: plans[pi[0]].cases[pi[1]][1] not in ITERATIVE)
+    # (plan, case) of every run to compute: not stored, not waiting for the tuning
+    missing = [(p, i) for p, plan in enumerate(plans) for i, task in enumerate(plan.tasks)
+               if task is not None and plan.stored[i] is None]
+    missing.sort(key=lambda pi: plans[pi[0]].cases[pi[1]][1] not in ITERATIVE)  # stable: in order otherwise
     threaded = not in_process(executor, jobs, len(missing))
     waits = [(_background(plan.tune, threaded) if plan.tune else None,
               _background(plan.equivalence, threaded) if plan.equivalence else None) for plan in plans]

@@ -135,7 +135,7 @@ def run_report(out: Path, seeds: int = 2, **executor_options) -> int:
                          warm=compile_chain_kernels, **executor_options) if tasks else []
     for task, o in zip(tasks, outcomes, strict=True):
         if not o.ok:
-            where = {"compare": task[1], "figures": task[3]}.get(task[0], out)  # the spec, or the folder
+            where = task[1] if task[0] == "compare" else task[3] if task[0] == "figures" else out  # spec or folder
             raise RuntimeError(f"report: {task[0]} {where}: {o.error}")
     solved = iter(o.value for task, o in zip(tasks, outcomes, strict=True) if task[0] == "compare")
     rows = [next(solved) if row is MISSING else row for row in stored]

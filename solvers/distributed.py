@@ -30,7 +30,8 @@ information (``zero``).
 
 **Structure.** :class:`DistributedGBP` is the engine's chain schedule with a :class:`NetworkExchange`
 as its external step: the exchange holds each owner's copies of the messages and sends them through
-the transport.
+the transport; on a lossless network (no blackout, drop or delay: every message arrives in the exchange
+it was sent in) the copies are the messages themselves, handed over and counted without carrying them.
 
 **Counters** (the transport's). Per robot and per outer step: internal messages and bytes; external
 messages and bytes sent and received; per robot pair, external messages sent; the number of

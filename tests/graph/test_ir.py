@@ -18,6 +18,27 @@ def _chain(k=3, d=2):
     return g, ids, diff
 
 
+def test_ids_follow_added_variables_and_a_replaced_layout():
+    """``ids`` is remembered per (kind, steps) for a receding window's calls at every step: a variable added
+    afterwards, or a layout with other steps, gives the ids found again; a caller's copy can be written."""
+    import dataclasses
+
+    from unigbp_bench.graph.ir import Layout
+
+    g, ids, _ = _chain(3)
+    g.layout = Layout.of(g)
+    np.testing.assert_array_equal(g.ids("x"), [ids])
+    got = g.ids("x", [1, 2])
+    got[:] = -7  # the caller's own copy: the remembered ids stay
+    np.testing.assert_array_equal(g.ids("x", [1, 2]), [ids[1:]])
+    g.layout = dataclasses.replace(g.layout, steps={"x": (0, 1)})
+    np.testing.assert_array_equal(g.ids("x"), [ids[:2]])
+    g.layout = None
+    x3 = g.add_variable(0, "x", 3, 2)
+    np.testing.assert_array_equal(g.ids("x"), [[*ids, x3]])
+    np.testing.assert_array_equal(g.ids("x", [3]), [[x3]])
+
+
 def test_add_variable_ids_offsets_and_init():
     g = Graph()
     assert g.add_variable(0, "x", 0, 4, init=[1, 2, 3, 4]) == 0

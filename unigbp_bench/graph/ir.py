@@ -163,6 +163,7 @@ class Graph:
     _offsets: np.ndarray | None = field(default=None, repr=False)
     _init: np.ndarray | None = field(default=None, repr=False)
     _arrays: tuple | None = field(default=None, repr=False)
+    _ids: dict = field(default_factory=dict, repr=False)  # (kind, steps) -> (layout steps, robots, ids())
 
     def get_layout(self) -> Layout:
         """The graph's layout (computed from the variables for a hand-built graph)."""
@@ -171,6 +172,15 @@ class Graph:
     def ids(self, kind: str, steps=None) -> np.ndarray:
         """Variable ids of one kind as (robots, steps): -1 where a robot has no such variable."""
         lay = self.get_layout()
+        key = (kind, None if steps is None else tuple(np.asarray(steps, dtype=np.int64).ravel().tolist()))
+        hit = self._ids.get(key)
+        # a receding window asks for the same ids at every control step; its layout is replaced then, but
+        # keeps its robots and its steps (the same dict)
+        if hit is None or hit[0] is not lay.steps or hit[1] != lay.robots:
+            hit = self._ids[key] = (lay.steps, lay.robots, self._find_ids(lay, kind, steps))
+        return hit[2].copy()
+
+    def _find_ids(self, lay: Layout, kind: str, steps) -> np.ndarray:
         steps = np.asarray(lay.steps[kind] if steps is None else steps, dtype=np.int64)
         out = np.full((lay.robots, steps.size), -1, dtype=np.int64)
         sel = np.flatnonzero(np.asarray(self.kind) == kind)
@@ -190,6 +200,7 @@ class Graph:
         vid = len(self.dim)
         self._index[key] = vid
         self._offsets = self._init = self._arrays = None
+        self._ids.clear()
         self.robot.append(robot)
         self.kind.append(kind)
         self.step.append(step)

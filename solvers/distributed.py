@@ -51,7 +51,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from unigbp_bench.graph import FactorBatch, Graph, near_pairs
+from unigbp_bench.graph import Graph, near_pairs
 from unigbp_bench.settings import CommsSettings, GBPSettings
 from unigbp_bench.solvers.gbp import GBP
 from unigbp_bench.solvers.gbp.batches import MessageBatch
@@ -105,9 +105,7 @@ def within_range(graph: Graph, neighbours: np.ndarray) -> Graph:
         if keep.all():
             out.batches.append(b)
         elif keep.any():
-            params = {k: (np.asarray(v)[keep] if np.ndim(v) and np.shape(v)[0] == len(b) else v)
-                      for k, v in b.params.items()}
-            out.batches.append(FactorBatch(b.template, b.var_ids[keep], b.W[keep], params))
+            out.batches.append(b.subset(keep))
     return out
 
 

@@ -139,3 +139,5 @@ class AbsorbedFactor:
     batch: MessageBatch | None = None  # the message-passing batch on the kept slots (None: it became a prior)
     cond_R: np.ndarray = None  # (F, d_leaf, d_leaf + D_keep): [R_ll | H] of the leaf's conditional
     cond_d: np.ndarray = None  # (F, d_leaf): its right-hand side d, R_ll leaf + H rest ~ d
+    rows: tuple = None  # (A, c): the whitened rows left on the kept slots
+    absorbed_from: tuple = None  # (A, c, leaf precision, leaf eta) that cond_* and rows were made from

@@ -46,6 +46,19 @@ class ClusterSchedule(BeliefSchedule):
         super().__init__(reduced, state)
         self.chains = cluster
         self.cross = [eb for eb in reduced.batches if not eb.chain]
+        self.scatter = [self._node_slots(k, sub, eb.dims) for eb, (k, sub) in
+                        zip(self.cross, cluster.cross_placements, strict=True)]
+
+    def _node_slots(self, k: np.ndarray, sub: np.ndarray, dims: tuple) -> tuple[np.ndarray, np.ndarray]:
+        """Where a cross batch's joint goes in the stacked node unaries: flat indices into (T1, n) for
+        its eta (F, D) and into (T1, n, n) for its Lambda (F, D, D), D its slots' dimensions side by side
+        (each slot in robot ``sub``'s block of node ``k``)."""
+        ch = self.chains
+        n, nv = ch.n, ch.nv
+        rows = np.concatenate([sub[:, i, None] * nv + np.arange(d) for i, d in enumerate(dims)], axis=1)  # (F, D)
+        eta = k[:, None] * n + rows
+        lam = (k[:, None, None] * n + rows[:, :, None]) * n + rows[:, None, :]
+        return eta, lam
 
     def exact(self) -> bool:
         return not self.reduced.nonlinear
@@ -63,21 +76,16 @@ class ClusterSchedule(BeliefSchedule):
         r, ch = self.reduced, self.chains
         C, T1, q = ch.vids.shape
         nv, n = ch.nv, ch.n
-        ulam = np.zeros((C, T1, n, n))
-        ueta = np.zeros((C, T1, n))
-        for a in range(q):
-            ids = ch.vids[:, :, a]
-            ulam[:, :, a * nv:(a + 1) * nv, a * nv:(a + 1) * nv] = r.prior_lam[ids][..., :nv, :nv]
-            ueta[:, :, a * nv:(a + 1) * nv] = r.prior_eta[ids][..., :nv]
-        for eb, (k, sub) in zip(self.cross, ch.cross_placements, strict=True):
+        ulam = np.zeros((C, T1, q, nv, q, nv))
+        diag = np.arange(q)  # every robot's prior on its block of the diagonal
+        ulam[:, :, diag, :, diag, :] = np.moveaxis(r.prior_lam[ch.vids][..., :nv, :nv], 2, 0)
+        ulam = ulam.reshape(C, T1, n, n)
+        ueta = np.ascontiguousarray(r.prior_eta[ch.vids][..., :nv]).reshape(C, T1, n)
+        for eb, (at_eta, at_lam) in zip(self.cross, self.scatter, strict=True):
             L, e = eb.joint()
-            for i in range(2):
-                ri = sub[:, i, None] * nv + np.arange(nv)
-                np.add.at(ueta, (0, k[:, None], ri), e[:, i * nv:(i + 1) * nv])
-                for j in range(2):
-                    rj = sub[:, j, None] * nv + np.arange(nv)
-                    np.add.at(ulam, (0, k[:, None, None], ri[:, :, None], rj[:, None, :]),
-                              L[:, i * nv:(i + 1) * nv, j * nv:(j + 1) * nv])
+            ueta[0] += np.bincount(at_eta.ravel(), e.ravel(), ueta[0].size).reshape(T1, n)
+            ulam[0] += np.bincount(at_lam.ravel(), np.broadcast_to(L, at_lam.shape).ravel(),
+                                   ulam[0].size).reshape(T1, n, n)
         st = self.state
         x = st.lin_point.copy()
         ch.run(ulam, ueta, st)  # nothing in an iteration reads the per-robot marginals: finish()
@@ -108,6 +116,10 @@ class ClusterSchedule(BeliefSchedule):
             xf = eb.slot_values(x)
             offs = np.concatenate([[0], np.cumsum(eb.dims)])
             xs = [xf[:, offs[p]:offs[p + 1]] for p in range(len(eb.dims))]
+            live = np.flatnonzero(np.any(b.template.residual(xs, b.params) != 0.0, axis=1))
+            if live.size == 0:  # no factor with a residual (every hinge out of contact): no curvature term
+                continue
+            xs, b = [v[live] for v in xs], b.subset(live)
             terms = b.template.curvature(xs, b.params)
             if terms is None:
                 continue
@@ -116,9 +128,9 @@ class ClusterSchedule(BeliefSchedule):
             f, a = np.nonzero(c)
             w = np.zeros((f.size, n))
             for i in range(2):
-                cols = sub[f, i, None] * nv + np.arange(eb.dims[i])
+                cols = sub[live[f], i, None] * nv + np.arange(eb.dims[i])
                 np.add.at(w, (np.arange(f.size)[:, None], cols), v[f, a, offs[i]:offs[i + 1]])
-            nodes.append(k[f])
+            nodes.append(k[live[f]])
             vecs.append(w)
             coefs.append(c[f, a])
         if not nodes:

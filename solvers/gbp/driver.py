@@ -175,9 +175,19 @@ class GBP:
 
     # --- covariances ---------------------------------------------------------------------------------
     def covariance(self, vids) -> np.ndarray:
-        """Marginal covariances (len(vids), d, d) of some non-leaf variables of one dimension d, as the
-        current schedule's beliefs give them."""
-        return self.current.covariance(vids)
+        """Marginal covariances (len(vids), d, d) of some variables of one dimension d, as the current
+        schedule's beliefs give them (a leaf's from its conditional on the factor that absorbed it)."""
+        vids = np.atleast_1d(np.asarray(vids, dtype=np.int64))
+        leaf = self.reduced.is_leaf[vids]
+        if not leaf.any():
+            return self.current.covariance(vids)
+        d = int(self.reduced.vdim[vids[0]])
+        out = np.empty((vids.size, d, d))
+        if not leaf.all():
+            out[~leaf] = self.current.covariance(vids[~leaf])
+        of_leaf = self.current.leaf_covariances(vids[leaf])
+        out[leaf] = [of_leaf[v] for v in vids[leaf].tolist()]
+        return out
 
     def covariances(self) -> Covariances:
         """Marginal covariances of every variable's belief."""
@@ -284,13 +294,18 @@ class GBP:
 
     # --- the driver ------------------------------------------------------------------------
     def solve(self, covariances: bool = True, raise_on_divergence: bool = True, callback=None,
-              **overrides) -> Solution:
+              beliefs: bool = True, **overrides) -> Solution:
         """Iterate until converged (see the module docstring) or ``max_iters``.
 
         Parameters
         ----------
         covariances : bool
             Also return marginal covariances.
+        beliefs : bool
+            Leave every variable's marginal belief in the state (``bel_lam``, ``bel_eta``) at the end.
+            The ``cluster`` schedule computes them only then (the node covariances of its last pass);
+            False skips that for a caller that reads the means alone (the closed loop's windows).
+            :meth:`covariance` answers either way.
         raise_on_divergence : bool
             Raise :class:`GBPDivergence` on an indefinite belief or a growing change.
         callback : callable, optional
@@ -307,11 +322,11 @@ class GBP:
         saved = self.settings
         self.settings = saved.replace(**overrides)  # for this solve only
         try:
-            return self._solve(covariances, raise_on_divergence, callback)
+            return self._solve(covariances, raise_on_divergence, callback, beliefs)
         finally:
             self.settings = saved
 
-    def _solve(self, covariances: bool, raise_on_divergence: bool, callback) -> Solution:
+    def _solve(self, covariances: bool, raise_on_divergence: bool, callback, beliefs: bool) -> Solution:
         s, st, r = self.settings, self.state, self.reduced
         t_start = time.perf_counter()
         sched = self.schedule(s.schedule)
@@ -374,7 +389,8 @@ class GBP:
             if raise_on_divergence and it >= 10 and delta > 1e6 * scale and delta > 1e4 * min(history):
                 raise GBPDivergence(it, f"the change of the means grew to {delta:.3g}", hint)
         t_iter = time.perf_counter()
-        sched.finish()
+        if beliefs or covariances:
+            sched.finish()
         residual = self.residual()
         if converged and not residual <= s.residual_tol:
             converged = False

@@ -137,7 +137,14 @@ class ReducedGraph:
             F, d = ab.c.shape
             na = cols.size
             lam = np.ascontiguousarray(self.unary_lam[ab.leaf_ids, :dl, :dl])
-            sq = psd_sqrt_batch(lam, np.ascontiguousarray(self.unary_eta[ab.leaf_ids, :dl]))
+            eta = np.ascontiguousarray(self.unary_eta[ab.leaf_ids, :dl])
+            inputs = (ab.A, ab.c, lam, eta)
+            if ab.absorbed_from is not None and all(map(np.array_equal, ab.absorbed_from, inputs)):
+                # the same rows and leaf prior as last time (a receding window's dynamics): the same result
+                if ab.batch is None:
+                    self._add_prior_rows(b.var_ids[:, ab.keep[0]], *ab.rows)
+                continue
+            sq = psd_sqrt_batch(lam, eta)
             rhs = np.concatenate([ab.c, sq[:, :, dl]], axis=1)  # (F, d + dl)
             if ab.A.strides[0] == 0 and np.all(lam == lam[:1]):
                 # one Jacobian and one leaf precision for the whole batch: triangularise [A | I] once,
@@ -159,12 +166,17 @@ class ReducedGraph:
                 triangularise_batch(M, dl)
                 ab.cond_R, ab.cond_d = M[:, :dl, :-1].copy(), M[:, :dl, -1].copy()
                 A, c = np.ascontiguousarray(M[:, dl:, dl:-1]), np.ascontiguousarray(M[:, dl:, -1])
+            ab.rows, ab.absorbed_from = (A, c), inputs
             if ab.batch is None:
-                j = ab.keep[0]
-                W = np.broadcast_to(np.eye(A.shape[1]), (F, A.shape[1], A.shape[1]))  # rows already whitened
-                add_normal_equations(self.prior_lam, self.prior_eta, *c_order(b.var_ids[:, j], A, W, c))
+                self._add_prior_rows(b.var_ids[:, ab.keep[0]], A, c)
             else:
                 self.set_rows(ab.batch, A, c)
+
+    def _add_prior_rows(self, ids: np.ndarray, A: np.ndarray, c: np.ndarray):
+        """Add whitened unary rows A (F, d, D), c (F, d) on variables ``ids`` (F,) to the priors."""
+        F, d = c.shape
+        W = np.broadcast_to(np.eye(d), (F, d, d))  # rows already whitened
+        add_normal_equations(self.prior_lam, self.prior_eta, *c_order(ids, A, W, c))
 
     def set_rows(self, eb: MessageBatch, A: np.ndarray, c: np.ndarray):
         """Give a batch new whitened rows; the chain systems holding a chain batch's rows copy them."""

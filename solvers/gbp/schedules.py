@@ -148,11 +148,14 @@ class BeliefSchedule:
             return self.chains.pair_covariance(ab.batch)
         return self.factor_covariance(ab.batch)
 
-    def leaf_covariances(self) -> dict:
+    def leaf_covariances(self, leaves=None) -> dict:
         """{leaf id: covariance}: from the conditional R_ll leaf + H rest ~ d of the absorption,
-        R_ll^-1 (I + H Sigma_rest H^T) R_ll^-T."""
+        R_ll^-1 (I + H Sigma_rest H^T) R_ll^-T; of every leaf, or of the absorbed factors holding one
+        of ``leaves``."""
         out = {}
         for ab in self.reduced.absorbed:
+            if leaves is not None and not np.isin(ab.leaf_ids, leaves).any():
+                continue
             dl = ab.dl
             Rll, H = ab.cond_R[:, :, :dl], ab.cond_R[:, :, dl:]
             Rinv = upper_inverse(Rll)

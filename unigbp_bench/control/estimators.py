@@ -55,10 +55,11 @@ class PastMessage:
         else:
             retarget(self.graph, spec, **window)
             self.engine.refresh()
-        sol = self.engine.solve()  # a tree: exact in one pass (x_{k+1}, a leaf, from its conditional)
-        g = self.graph
-        X0, X1 = [g.id(i, "x", 0) for i in range(R)], [g.id(i, "x", 1) for i in range(R)]
-        return sol.stack("x")[:, 0], sol.cov.take(X0), sol.stack("x")[:, 1], sol.cov.take(X1)
+        self.engine.solve(covariances=False)  # a tree: exact in one pass, the chain's beliefs its marginals
+        ids = self.graph.ids("x", [0, 1]).T.reshape(-1)  # x_k of every robot, then x_{k+1}
+        mean = self.engine.means[ids, :spec.n]
+        cov = self.engine.covariance(ids)  # only the two states'; the sensor leaf's are not needed
+        return mean[:R], cov[:R], mean[R:], cov[R:]
 
 
 class KalmanBank:

@@ -17,11 +17,12 @@ def iterate(engine: GBP, settings: LoopSettings) -> int:
     """Run one half step's GBP iterations; returns how many ran.
 
     ``settings.iters`` None: to the engine's tolerance (at most its ``max_iters``); else exactly
-    ``settings.iters`` iterations (tolerance 0). No covariances are computed.
+    ``settings.iters`` iterations (tolerance 0). No covariances or marginal beliefs are computed (the
+    controllers read the means, and :meth:`GBP.covariance` where they need one).
     """
     if settings.iters is None:
-        return engine.solve(covariances=False).iterations
-    engine.solve(max_iters=settings.iters, tol=0.0, covariances=False)
+        return engine.solve(covariances=False, beliefs=False).iterations
+    engine.solve(max_iters=settings.iters, tol=0.0, covariances=False, beliefs=False)
     return settings.iters
 
 

@@ -48,6 +48,13 @@ class FactorBatch:
     def __len__(self) -> int:
         return self.var_ids.shape[0]
 
+    def subset(self, rows) -> FactorBatch:
+        """The batch of factors ``rows`` (indices or a mask of length F): their ids, precisions and
+        per-factor parameters."""
+        F = len(self)
+        params = {k: (np.asarray(v)[rows] if np.ndim(v) and np.shape(v)[0] == F else v) for k, v in self.params.items()}
+        return FactorBatch(self.template, self.var_ids[rows], self.W[rows], params)
+
     @property
     def name(self) -> str:
         return self.template.name
@@ -164,6 +171,7 @@ class Graph:
     _init: np.ndarray | None = field(default=None, repr=False)
     _arrays: tuple | None = field(default=None, repr=False)
     _ids: dict = field(default_factory=dict, repr=False)  # (kind, steps) -> (layout steps, robots, ids())
+    _parts_stale: bool = field(default=False, repr=False)  # set_init replaced _init, init_parts not yet split
 
     def get_layout(self) -> Layout:
         """The graph's layout (computed from the variables for a hand-built graph)."""
@@ -199,6 +207,7 @@ class Graph:
             raise ValueError(f"variable {key} exists already")
         vid = len(self.dim)
         self._index[key] = vid
+        self._split_init()
         self._offsets = self._init = self._arrays = None
         self._ids.clear()
         self.robot.append(robot)
@@ -233,6 +242,7 @@ class Graph:
         blocks and the (immutable) layout are shared: neither is ever changed in place. ``batches=False``
         gives the variables alone, for a caller that adds factors of its own.
         """
+        self._split_init()
         out = Graph(robot=list(self.robot), kind=list(self.kind), step=list(self.step), dim=list(self.dim),
                     init_parts=list(self.init_parts), layout=self.layout, _index=dict(self._index))
         if batches:
@@ -289,11 +299,17 @@ class Graph:
         values = np.asarray(values, dtype=np.float64)
         if values.shape != (int(self.offsets[-1]),):
             raise ValueError(f"initial values of shape {values.shape}, the graph has {int(self.offsets[-1])}")
-        v = values.copy()  # the graph's own: the blocks are views of it, and nothing writes to either
+        v = values.copy()  # the graph's own: the blocks will be views of it, and nothing writes to either
         v.setflags(write=False)
-        o = self.offsets.tolist()  # Python ints: slicing by numpy integers costs more than the copy
-        self.init_parts = [v[a:b] for a, b in zip(o[:-1], o[1:], strict=True)]
-        self._init = v
+        self._init, self._parts_stale = v, True  # split into blocks when a variable is added or copied
+
+    def _split_init(self) -> None:
+        """``init_parts`` as views of the vector :meth:`set_init` gave (a receding window sets it twice a
+        control step and reads only the vector)."""
+        if self._parts_stale:
+            o = self.offsets.tolist()  # Python ints: slicing by numpy integers costs more than the copy
+            self.init_parts = [self._init[a:b] for a, b in zip(o[:-1], o[1:], strict=True)]
+            self._parts_stale = False
 
     def block(self, values: np.ndarray, vid: int) -> np.ndarray:
         o = self.offsets

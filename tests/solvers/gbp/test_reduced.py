@@ -61,3 +61,38 @@ def test_set_prior_equals_a_graph_built_with_that_prior():
     assert sol.converged and max_dev(sol.values, exact) < 1e-12
     assert max(max_dev(sol.cov[v], S[o[v]:o[v + 1], o[v]:o[v + 1]]) for v in range(g.n_variables)) < 1e-12
     assert max_dev(sol.values, dense(g)[0]) > 1e-3, "the new prior must move the answer, or nothing is tested"
+
+
+def test_covariance_of_leaves_and_states_is_the_dense_marginal():
+    """GBP.covariance answers for leaves (u, from their conditional) as for states, the dense inverse's blocks."""
+    g, x, u = chain_graph((np.eye(2), np.array([1.0, -1.0])), [(1.0, 0.5), (2.0, 0.0), (0.5, 1.0), (1.0, -0.5)])
+    _, S = dense(g)
+    o = g.offsets
+    eng = GBP(g)
+    eng.solve(tol=1e-13, covariances=False)
+    for ids in (u, [u[2], u[0]], x):
+        got = eng.covariance(ids)
+        want = np.array([S[o[v]:o[v + 1], o[v]:o[v + 1]] for v in ids])
+        assert max_dev(got, want) < 1e-12, ids
+
+
+def test_refresh_reabsorbs_only_the_factors_whose_numbers_changed():
+    """After a refresh with one leaf prior changed, the unchanged absorbed factors keep their rows (the
+    same objects) and the engine solves as a new one built on the changed graph: the dense answer."""
+    g, x, u = chain_graph((np.eye(2), np.array([1.0, -1.0])), [(1.0, 0.5)] * 4)
+    eng = GBP(g)
+    eng.solve(tol=1e-13)
+    dyn, effort = eng.reduced.absorbed[0], g.batches[2]
+    before = dyn.rows
+    eng.refresh()  # nothing changed: nothing absorbed again
+    assert dyn.rows is before
+    effort.params["b"] = np.array([[0.5], [-3.0], [0.5], [0.5]])  # the leaf u_1's prior moves
+    eng.refresh()
+    assert dyn.rows is not before, "the leaf prior changed: the dynamics must absorb it again"
+    sol = eng.solve(tol=1e-13)
+    exact, S = dense(g)
+    o = g.offsets
+    assert sol.converged and max_dev(sol.values, exact) < 1e-12
+    assert max(max_dev(sol.cov[v], S[o[v]:o[v + 1], o[v]:o[v + 1]]) for v in range(g.n_variables)) < 1e-12
+    assert max_dev(sol.values, GBP(chain_graph((np.eye(2), np.array([1.0, -1.0])), [(1.0, 0.5)] * 4)[0])
+                   .solve(tol=1e-13).values) > 1e-3, "the new prior must move the answer, or nothing is tested"

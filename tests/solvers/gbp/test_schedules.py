@@ -198,6 +198,24 @@ def test_cluster_covariances_are_exact_on_a_loopy_graph():
     assert np.max(np.abs(var_rb / var_ref - 1)) > 1e-5
 
 
+def test_a_cluster_solve_without_beliefs_keeps_its_means_and_covariances():
+    """``beliefs=False`` skips writing the marginal beliefs (the closed loop reads means); the means and
+    GBP.covariance are the same, GTSAM's, and with ``beliefs=True`` the beliefs are those marginals."""
+    spec = ub.load_spec("exp3")
+    g0 = ub.compile_spec(spec, horizon=20)
+    g = g0.linearised(solve_gtsam(g0, spec=spec, covariances=False).values)
+    ref = solve_gtsam(g)
+    X = g.ids("x").ravel()
+    lean, full = GBP(g, schedule="cluster"), GBP(g, schedule="cluster")
+    a, b = lean.solve(covariances=False, beliefs=False), full.solve(covariances=False)
+    assert a.converged and b.converged
+    np.testing.assert_array_equal(a.values, b.values)
+    want = np.array([ref.cov[v] for v in X])
+    assert max_dev(lean.covariance(X), want) < 1e-8 and max_dev(full.covariance(X), want) < 1e-8
+    assert max_dev(np.linalg.inv(full.bel_lam[X]), want) < 1e-8
+    assert max_dev(np.linalg.inv(lean.bel_lam[X]), want) > 1e-6, "the lean solve must leave the beliefs alone"
+
+
 def test_chain_schedules_refuse_a_graph_without_chains():
     """Two non-leaf variables of one robot at one step: no chain in time; flooding still solves it."""
     g = Graph()

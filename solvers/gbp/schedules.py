@@ -153,8 +153,11 @@ class BeliefSchedule:
         R_ll^-1 (I + H Sigma_rest H^T) R_ll^-T; of every leaf, or of the absorbed factors holding one
         of ``leaves``."""
         out = {}
+        if leaves is not None:
+            asked = np.zeros(self.reduced.graph.n_variables, dtype=bool)
+            asked[leaves] = True
         for ab in self.reduced.absorbed:
-            if leaves is not None and not np.isin(ab.leaf_ids, leaves).any():
+            if leaves is not None and not asked[ab.leaf_ids].any():
                 continue
             dl = ab.dl
             Rll, H = ab.cond_R[:, :, :dl], ab.cond_R[:, :, dl:]

@@ -40,5 +40,8 @@ def whitened_rows(graph: Graph, b: FactorBatch, flat_values: np.ndarray):
         A = U @ np.concatenate(t.J, axis=1)
         return np.broadcast_to(A, (F, *A.shape)), np.asarray(b.params["b"], dtype=np.float64) @ U.T
     J, rhs = linearised_rows(graph, b, flat_values)
+    if b.W.strides[0] == 0:  # one precision for the batch (the hinge's): one factorisation
+        U = np.linalg.cholesky(b.W[0]).T
+        return U @ J, rhs @ U.T
     U = np.swapaxes(np.linalg.cholesky(b.W), 1, 2)
     return U @ J, np.einsum("fij,fj->fi", U, rhs)

@@ -33,7 +33,7 @@ from unigbp_bench.solvers.gbp.divergence import GBPDivergence
 from unigbp_bench.solvers.gbp.energy import Energy
 from unigbp_bench.solvers.gbp.reduced import ReducedGraph
 from unigbp_bench.solvers.gbp.schedules import ChainSchedule, CrossExchange, FloodSchedule, Schedule
-from unigbp_bench.solvers.gbp.window import factor_keys, transfer_map
+from unigbp_bench.solvers.gbp.window import transfer_map
 from unigbp_bench.solvers.kernels import announce_compile
 
 #: Schedule names and the one each stands for (``robots`` is the chain schedule's other name).
@@ -246,10 +246,6 @@ class GBP:
         """
         self.reduced.refresh(self.state.lin_point)
         self.state.refresh_beliefs()
-
-    def factor_keys(self, shift: int = 0) -> list:
-        """Per message-passing batch: a key per factor, (template, ((robot, kind, step - shift), ...))."""
-        return factor_keys(self.reduced, shift)
 
     def advance(self, steps: int = 1):
         """Move a receding window ``steps`` steps forward in time, in place.

@@ -1,8 +1,11 @@
 """Receding windows: where one engine's state goes in another whose window starts ``shift`` steps later.
 
-A factor is keyed by its template and its variables' (robot, kind, step - shift); a variable by
-(robot, kind, step). Factors and variables with the same key in both windows carry their messages,
-means and linearisation point over.
+A variable is keyed by (robot, kind, step); in the earlier window by (robot, kind, step - shift). A
+factor is keyed by its template and its variables' keys, slot by slot. Factors and variables with the
+same key in both windows carry their messages, means and linearisation point over. The keys are
+integer codes and the matching is a sort (:func:`transfer_map`): no Python loop over factors or
+variables, which matters where a team's window is compiled anew at every control step as its
+neighbours change (64 robots: about 20 000 factors).
 """
 
 from __future__ import annotations
@@ -12,37 +15,51 @@ import numpy as np
 from unigbp_bench.solvers.gbp.reduced import ReducedGraph
 
 
-def factor_keys(reduced: ReducedGraph, shift: int = 0) -> list:
-    """Per message-passing batch: a key per factor, (template, ((robot, kind, step - shift), ...))."""
+def variable_codes(reduced: ReducedGraph, shift: int, kinds: dict, span: int) -> np.ndarray:
+    """(V,) one integer per variable for (robot, kind, step - shift): ``kinds`` numbers the kinds,
+    ``span`` bounds step - shift + ``span // 2`` (shared by the two windows compared)."""
+    kind = np.array([kinds[k] for k in reduced.graph.kind], dtype=np.int64)
+    return (reduced.vrobot * len(kinds) + kind) * span + (reduced.vstep - shift + span // 2)
+
+
+def factor_keys(reduced: ReducedGraph, codes: np.ndarray) -> dict:
+    """Per template name: (keys (F, k) of its factors, the variable codes slot by slot; slots (F, k),
+    their message rows), over every message-passing batch of that template."""
     g = reduced.graph
-    rob, kind, step = reduced.vrobot, np.asarray(g.kind), reduced.vstep
-    out = []
+    out = {}
     for eb in reduced.batches:
-        name = g.batches[eb.index].name
-        out.append([(name, tuple(zip(rob[row].tolist(), kind[row].tolist(), (step[row] - shift).tolist(),
-                                     strict=True))) for row in eb.ids])
-    return out
+        key = (g.batches[eb.index].name, eb.ids.shape[1])
+        out.setdefault(key, []).append((codes[eb.ids], eb.slots))
+    return {key: (np.concatenate([k for k, _ in parts]), np.concatenate([s for _, s in parts]))
+            for key, parts in out.items()}
+
+
+def _match(old: np.ndarray, new: np.ndarray) -> np.ndarray:
+    """For each row of ``new`` (n, k) the row of ``old`` (m, k) equal to it, or -1 (rows are unique)."""
+    keys, inverse = np.unique(np.concatenate([old, new]), axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    at = np.full(len(keys), -1, dtype=np.int64)
+    at[inverse[:len(old)]] = np.arange(len(old))
+    return at[inverse[len(old):]]
 
 
 def transfer_map(prev: ReducedGraph, new: ReducedGraph, shift: int):
     """Where ``prev``'s state goes in ``new`` when its window started ``shift`` steps earlier: message
     slots (dst, src) of the factors present in both, and variables (new, old)."""
-    rows = {}
-    for eb, keys in zip(prev.batches, factor_keys(prev, shift), strict=True):
-        for f, key in enumerate(keys):
-            rows[key] = eb.slots[f]
-    dst, src = [], []
-    for eb, keys in zip(new.batches, factor_keys(new, 0), strict=True):
-        for f, key in enumerate(keys):
-            old = rows.get(key)
-            if old is not None:
-                dst.append(eb.slots[f])
-                src.append(old)
-    dst = np.concatenate(dst) if dst else np.zeros(0, dtype=np.int64)
-    src = np.concatenate(src) if src else np.zeros(0, dtype=np.int64)
-    pg, g = prev.graph, new.graph
-    kind = np.asarray(g.kind)
-    old = np.array([pg.id(r, k, s + shift) if pg.has(r, k, s + shift) else -1 for r, k, s in
-                    zip(new.vrobot.tolist(), kind.tolist(), new.vstep.tolist(), strict=True)], dtype=np.int64)
+    kinds = {k: i for i, k in enumerate(sorted(set(prev.graph.kind) | set(new.graph.kind)))}
+    steps = np.concatenate([prev.vstep - shift, new.vstep])
+    span = 2 * (int(np.abs(steps).max()) + 1) if steps.size else 2
+    old_codes, new_codes = variable_codes(prev, shift, kinds, span), variable_codes(new, 0, kinds, span)
+    dst, src = [np.zeros(0, dtype=np.int64)], [np.zeros(0, dtype=np.int64)]
+    old_factors = factor_keys(prev, old_codes)
+    for key, (codes, slots) in factor_keys(new, new_codes).items():
+        if key not in old_factors:
+            continue
+        old_keys, old_slots = old_factors[key]
+        at = _match(old_keys, codes)
+        hit = at >= 0
+        dst.append(slots[hit].reshape(-1))
+        src.append(old_slots[at[hit]].reshape(-1))
+    old = _match(old_codes[:, None], new_codes[:, None])
     moved = np.flatnonzero(old >= 0)
-    return dst, src, moved, old[moved]
+    return np.concatenate(dst), np.concatenate(src), moved, old[moved]

@@ -43,3 +43,41 @@ def test_advance_in_place_equals_a_new_warm_started_engine(schedule):
     np.testing.assert_allclose(a.values, b.values, atol=1e-12)
     ref = solve_gtsam(g2, spec=ub.load_spec("exp3"), covariances=False)
     np.testing.assert_allclose(a.values, ref.values, atol=1e-6)
+
+
+def _reference_map(prev, new, shift):
+    """transfer_map by dictionaries: each factor keyed by its template and its variables' (robot, kind,
+    step - shift), each variable by (robot, kind, step - shift)."""
+    def keys(red, sh):
+        g = red.graph
+        var = [(int(r), k, int(s) - sh) for r, k, s in zip(red.vrobot, g.kind, red.vstep, strict=True)]
+        out = {}
+        for eb in red.batches:
+            for ids, slots in zip(eb.ids, eb.slots, strict=True):
+                out[(g.batches[eb.index].name, tuple(var[v] for v in ids))] = slots
+        return out, {v: i for i, v in enumerate(var)}
+    (fo, vo), (fn, vn) = keys(prev, shift), keys(new, 0)
+    pairs = sorted((int(d), int(s)) for key, slots in fn.items() if key in fo
+                   for d, s in zip(slots, fo[key], strict=True))
+    moved = sorted((i, vo[v]) for v, i in vn.items() if v in vo)
+    return pairs, moved
+
+
+@pytest.mark.parametrize("formulation", ["paper", "gbpplanner"])
+@pytest.mark.parametrize("shift", [0, 1])
+def test_transfer_map_pairs_every_factor_and_variable_with_its_shifted_self(formulation, shift):
+    """Two team windows whose neighbours differ (hinges appear and go): the vectorised map is the
+    dictionary one, factor by factor and variable by variable."""
+    from unigbp_bench.solvers.distributed import neighbour_pairs
+    from unigbp_bench.solvers.gbp.window import transfer_map
+    from unigbp_bench.studies.scenarios import scenario_spec
+    spec = scenario_spec("circle-swap", 6, formulation)
+    pos = np.array([r.start[:2] for r in spec.robots])
+    a = GBP(ub.compile_spec(spec, collision_pairs=neighbour_pairs(pos, 5.0, spec.horizon))).reduced
+    b = GBP(ub.compile_spec(spec, collision_pairs=neighbour_pairs(0.7 * pos, 5.0, spec.horizon))).reduced
+    dst, src, new, old = transfer_map(a, b, shift)
+    pairs, moved = _reference_map(a, b, shift)
+    assert sorted(zip(dst.tolist(), src.tolist(), strict=True)) == pairs
+    assert list(zip(new.tolist(), old.tolist(), strict=True)) == moved
+    hinges = [eb for eb in b.batches if not eb.linear]
+    assert hinges and len(pairs) < b.n_slots, "some factors must be new, or nothing is tested"

@@ -35,10 +35,20 @@ def factor_keys(reduced: ReducedGraph, codes: np.ndarray) -> dict:
 
 
 def _match(old: np.ndarray, new: np.ndarray) -> np.ndarray:
-    """For each row of ``new`` (n, k) the row of ``old`` (m, k) equal to it, or -1 (rows are unique)."""
-    keys, inverse = np.unique(np.concatenate([old, new]), axis=0, return_inverse=True)
+    """For each row of ``new`` (n, k) the row of ``old`` (m, k) equal to it, or -1 (rows are unique;
+    entries are non-negative integers)."""
+    rows = np.concatenate([old, new])
+    base = int(rows.max()) + 1 if rows.size else 1
+    if base ** rows.shape[1] < 2 ** 62:  # one integer per row: a plain sort, far faster than unique rows
+        keys = rows @ (base ** np.arange(rows.shape[1], dtype=np.int64))
+        order = np.argsort(keys[:len(old)], kind="stable")
+        sorted_old = keys[:len(old)][order]
+        pos = np.clip(np.searchsorted(sorted_old, keys[len(old):]), 0, max(len(old) - 1, 0))
+        found = (sorted_old[pos] == keys[len(old):]) if len(old) else np.zeros(len(new), dtype=bool)
+        return np.where(found, order[pos] if len(old) else -1, -1)
+    _, inverse = np.unique(rows, axis=0, return_inverse=True)
     inverse = inverse.reshape(-1)
-    at = np.full(len(keys), -1, dtype=np.int64)
+    at = np.full(int(inverse.max()) + 1, -1, dtype=np.int64)
     at[inverse[:len(old)]] = np.arange(len(old))
     return at[inverse[len(old):]]
 

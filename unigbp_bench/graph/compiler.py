@@ -256,6 +256,5 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
             P = np.asarray(collision_pairs, dtype=np.int64).reshape(-1, 3)
             P = P[col[P[:, 2]] >= 0]
             ids = np.stack([X[P[:, 0], col[P[:, 2]]], X[P[:, 1], col[P[:, 2]]]], axis=-1)
-        W_col = np.full((len(ids), 1, 1), w.sigma_collision ** -2)
-        g.add_batch(fac.Collision(n, spec.hinge_distance()), ids, W_col)
+        g.add_batch(fac.Collision(n, spec.hinge_distance()), ids, w.sigma_collision ** -2 * np.eye(1))  # broadcast
     return g

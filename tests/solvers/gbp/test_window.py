@@ -81,3 +81,18 @@ def test_transfer_map_pairs_every_factor_and_variable_with_its_shifted_self(form
     assert list(zip(new.tolist(), old.tolist(), strict=True)) == moved
     hinges = [eb for eb in b.batches if not eb.linear]
     assert hinges and len(pairs) < b.n_slots, "some factors must be new, or nothing is tested"
+
+
+@pytest.mark.parametrize("k", [1, 2, 3])
+def test_match_finds_each_row_or_none(k):
+    """The row matching behind transfer_map, one integer key per row or (huge entries) unique rows,
+    against a search row by row."""
+    from unigbp_bench.solvers.gbp.window import _match
+    rng = np.random.default_rng(k)
+    for scale in (30, 2 ** 40):
+        for _ in range(20):
+            old = np.unique(rng.integers(0, scale, (int(rng.integers(0, 40)), k)) % 31 * (scale // 30), axis=0)
+            new = np.unique(rng.integers(0, scale, (int(rng.integers(1, 40)), k)) % 31 * (scale // 30), axis=0)
+            rng.shuffle(old)
+            want = [next((i for i, r in enumerate(old) if np.array_equal(r, q)), -1) for q in new]
+            assert _match(old, new).tolist() == want

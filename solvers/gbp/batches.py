@@ -60,6 +60,7 @@ class MessageBatch:
     e: np.ndarray = None
     Lp: np.ndarray = None
     ep: np.ndarray = None
+    quiet: np.ndarray = None  # (F,) see silent()
 
     @classmethod
     def new(cls, index: int, ids: np.ndarray, dims: tuple, linear: bool, first_slot: int, Dv: int) -> MessageBatch:
@@ -71,7 +72,14 @@ class MessageBatch:
     def set_rows(self, A: np.ndarray, c: np.ndarray):
         """Store whitened rows; the canonical and padded forms are made again when needed."""
         self.A, self.c = A, c
-        self.L = self.e = self.Lp = self.ep = None
+        self.L = self.e = self.Lp = self.ep = self.quiet = None
+
+    def silent(self) -> np.ndarray:
+        """(F,) bool: the factors whose rows are all zero (a hinge out of contact), which say nothing."""
+        if self.quiet is None:
+            self.quiet = (np.zeros(len(self.A), dtype=bool) if self.A.strides[0] == 0 and np.any(self.A[0])
+                          else ~np.any(self.A.reshape(len(self.A), -1), axis=1))
+        return self.quiet
 
     def joint(self):
         """The joint in canonical form, Lambda_f = A^T A and eta_f = A^T c (real coordinates); a
@@ -80,9 +88,11 @@ class MessageBatch:
             if self.A.strides[0] == 0:
                 A0 = self.A[0]
                 self.L, self.e = np.broadcast_to(A0.T @ A0, (len(self.A), A0.shape[1], A0.shape[1])), self.c @ A0
-            else:
-                # einsum: twice as fast as a batched matmul on the hinges' (F, 1, D) rows
-                self.L, self.e = np.einsum("fdi,fdj->fij", self.A, self.A), np.einsum("fdk,fd->fk", self.A, self.c)
+            else:  # only the factors that say something (einsum: twice a batched matmul's speed on (F, 1, D))
+                F, _, D = self.A.shape
+                live = np.flatnonzero(~self.silent())
+                A, self.L, self.e = self.A[live], np.zeros((F, D, D)), np.zeros((F, D))
+                self.L[live], self.e[live] = np.einsum("fdi,fdj->fij", A, A), np.einsum("fdk,fd->fk", A, self.c[live])
         return self.L, self.e
 
     def padded(self, Dv: int):
@@ -113,6 +123,12 @@ class MessageBatch:
         """
         ids = self.ids if ids is None else ids
         slots = self.slots if slots is None else slots
+        if isinstance(sel, slice) and sel == slice(None) and not self.linear and self.silent().any():
+            # a factor with zero rows and zero messages sends zero messages again (the kernel's own
+            # answer, exactly): compute the others only (most hinges of a team are out of contact)
+            F = len(slots)
+            heard = np.any(msg_lam[slots].reshape(F, -1), axis=1) | np.any(msg_eta[slots].reshape(F, -1), axis=1)
+            sel = np.flatnonzero(~self.silent() | heard)
         Lp, ep = self.padded(bel_eta.shape[1])
         factor_messages(*c_order(Lp[sel], ep[sel], self.perms, ids[sel], slots[sel], self.others), bel_lam, bel_eta,
                         msg_lam, msg_eta, float(damping), PRECISION_RTOL)

@@ -80,10 +80,17 @@ class Transport:
         """Count the messages of the slots ``slots`` (a mask, per slot as at :meth:`send`) as sent and received
         at once: what :meth:`send` then :meth:`deliver` count on a :meth:`lossless` network, without carrying
         the messages."""
-        s, r, b = sender[slots], receiver[slots], nbytes[slots]
+        self._count_sent(sender[slots], receiver[slots], nbytes[slots])
+        self._count_received(receiver[slots], nbytes[slots])
+
+    def _count_sent(self, s: np.ndarray, r: np.ndarray, b: np.ndarray):
+        """Messages from robots ``s`` to robots ``r`` of ``b`` bytes each, counted as sent."""
         np.add.at(self.count[2], s, 1)
         np.add.at(self.count[3], s, b)
         np.add.at(self.pair_messages, (s, r), 1)
+
+    def _count_received(self, r: np.ndarray, b: np.ndarray):
+        """Messages of ``b`` bytes each, counted as received by robots ``r``."""
         np.add.at(self.count[4], r, 1)
         np.add.at(self.count[5], r, b)
 
@@ -95,10 +102,7 @@ class Transport:
         the messages of every slot (copied)."""
         if not up.any():
             return
-        s, r, b = sender[up], receiver[up], nbytes[up]
-        np.add.at(self.count[2], s, 1)
-        np.add.at(self.count[3], s, b)
-        np.add.at(self.pair_messages, (s, r), 1)
+        self._count_sent(sender[up], receiver[up], nbytes[up])
         arrive = up.copy()
         p = self.comms.drop_probability
         if p > 0.0:
@@ -116,8 +120,7 @@ class Transport:
                 keep.append(item)
                 continue
             out.append((mask, eta, lam))
-            np.add.at(self.count[4], receiver[mask], 1)
-            np.add.at(self.count[5], receiver[mask], nbytes[mask])
+            self._count_received(receiver[mask], nbytes[mask])
         self.in_flight[link] = keep
         return out
 

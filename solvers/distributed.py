@@ -31,7 +31,8 @@ information (``zero``).
 **Structure.** :class:`DistributedGBP` is the engine's chain schedule with a :class:`NetworkExchange`
 as its external step: the exchange holds each owner's copies of the messages and sends them through
 the transport; on a lossless network (no blackout, drop or delay: every message arrives in the exchange
-it was sent in) the copies are the messages themselves, handed over and counted without carrying them.
+it was sent in) the copies are the messages themselves: the owner's update is the engine's own, and the
+messages are counted without being carried (the counts of an exchange, the same every time, made once).
 
 **Counters** (the transport's). Per robot and per outer step: internal messages and bytes; external
 messages and bytes sent and received; per robot pair, external messages sent; the number of
@@ -57,7 +58,7 @@ from unigbp_bench.solvers.gbp import GBP
 from unigbp_bench.solvers.gbp.batches import MessageBatch
 from unigbp_bench.solvers.gbp.beliefs import MessageState
 from unigbp_bench.solvers.gbp.reduced import ReducedGraph
-from unigbp_bench.solvers.transport import COUNTERS, Transport, message_bytes
+from unigbp_bench.solvers.transport import COUNTERS, Tally, Transport, message_bytes
 
 __all__ = ["COUNTERS", "DistributedGBP", "Link", "NetworkExchange", "message_bytes", "neighbour_matrix",
            "neighbour_pairs", "npz_arrays", "robot_positions", "solve_distributed", "summary_lines",
@@ -121,6 +122,9 @@ class Link:
     held_lam: np.ndarray  # (F, k, Dv, Dv)
     sent_eta: np.ndarray  # (F, k, Dv) the owner's latest factor-to-variable messages
     sent_lam: np.ndarray
+    copies: bool = True  # held_* and sent_* are current (not kept while the network is lossless)
+    internal: Tally | None = None  # the internal messages an exchange counts (made at the first)
+    delivered: Tally | None = None  # all the messages a lossless exchange counts
 
 
 class NetworkExchange:
@@ -150,15 +154,11 @@ class NetworkExchange:
                                         held_eta=np.zeros((F, k, Dv)), held_lam=np.zeros((F, k, Dv, Dv)),
                                         sent_eta=np.zeros((F, k, Dv)), sent_lam=np.zeros((F, k, Dv, Dv)))
         # a chain pass: 4 internal messages per chain factor, 2 on each of its variables
-        R = transport.n_robots
-        self.robots = np.arange(R)
-        self.chain_messages = np.zeros(R, dtype=np.int64)
-        self.chain_bytes = np.zeros(R, dtype=np.int64)
-        for eb in reduced.batches:
-            if eb.chain:
-                np.add.at(self.chain_messages, reduced.vrobot[eb.ids[:, 0]], 4)
-                np.add.at(self.chain_bytes, reduced.vrobot[eb.ids[:, 0]],
-                          2 * message_bytes(reduced.vdim[eb.ids]).sum(axis=1))
+        chain = [eb for eb in reduced.batches if eb.chain]
+        owners = np.concatenate([reduced.vrobot[eb.ids[:, 0]] for eb in chain]) if chain else np.zeros(0, np.int64)
+        nbytes = (np.concatenate([2 * message_bytes(reduced.vdim[eb.ids]).sum(axis=1) for eb in chain])
+                  if chain else np.zeros(0, np.int64))
+        self.chain_tally = transport.internal_tally(owners, np.full(owners.size, 4), nbytes)
 
     @property
     def internal_passes(self) -> int:
@@ -169,7 +169,7 @@ class NetworkExchange:
         return self.transport.comms.external_iters
 
     def after_pass(self) -> None:
-        self.transport.count_internal(self.robots, self.chain_messages, self.chain_bytes)
+        self.transport.add(self.chain_tally)
 
     def after_exchange(self) -> None:
         self.transport.end_exchange()
@@ -181,28 +181,34 @@ class NetworkExchange:
         """One exchange of a cross batch over the network."""
         st, tr = self.state, self.transport
         ln = self.links[eb.index]
-        ext = ln.external
-        owner = np.broadcast_to(ln.owner[:, None], ext.shape)
-        # variable-to-factor messages, each computed by its variable's robot
-        cur_eta = st.bel_eta[eb.ids] - st.msg_eta[eb.slots]
-        cur_lam = st.bel_lam[eb.ids] - st.msg_lam[eb.slots]
-        if tr.lossless():  # every message arrives now: the owner holds them all, every robot gets its reply
-            ln.held_eta, ln.held_lam = cur_eta, cur_lam
-            tr.count_delivered(ext, ln.robot, owner, ln.nbytes)
-            ln.sent_eta, ln.sent_lam = self.owner_update(eb, ln, settings.damping)
-            st.msg_eta[eb.slots], st.msg_lam[eb.slots] = ln.sent_eta, ln.sent_lam
-            tr.count_delivered(ext, owner, ln.robot, ln.nbytes)
-        else:
-            self.exchange_over(eb, ln, owner, cur_eta, cur_lam, settings)
-        # the internal messages between the factor and its owner's own variables (one each way)
-        tr.count_internal(ln.owner, 2 * np.sum(~ext, axis=1), 2 * np.sum(np.where(ext, 0, ln.nbytes), axis=1))
+        if ln.internal is None:  # the counts that repeat at every exchange, computed once per link
+            ext, owner = ln.external, np.broadcast_to(ln.owner[:, None], ln.external.shape)
+            # the internal messages between the factor and its owner's own variables (one each way)
+            ln.internal = tr.internal_tally(ln.owner, 2 * np.sum(~ext, axis=1),
+                                            2 * np.sum(np.where(ext, 0, ln.nbytes), axis=1))
+            ln.delivered = (tr.delivered_tally(ext, ln.robot, owner, ln.nbytes)
+                            + tr.delivered_tally(ext, owner, ln.robot, ln.nbytes) + ln.internal)
+        if tr.lossless():
+            # every message arrives now: the owner's copies are the messages themselves, so its update is
+            # the engine's own (beliefs and messages as they are), and every message is counted delivered
+            st.update(eb, settings.damping)
+            ln.copies = False
+            tr.add(ln.delivered)
+            return
+        if not ln.copies:
+            self.hold(eb, ln)
+        self.exchange_over(eb, ln, settings)
+        tr.add(ln.internal)
         st.sent = True
 
-    def exchange_over(self, eb: MessageBatch, ln: Link, owner: np.ndarray, cur_eta: np.ndarray,
-                      cur_lam: np.ndarray, settings: GBPSettings) -> None:
+    def exchange_over(self, eb: MessageBatch, ln: Link, settings: GBPSettings) -> None:
         """The exchange's messages over a network that blacks out, drops or delays them: what arrives is
         held, what does not is reused or zeroed (``stale_policy``)."""
         st, tr = self.state, self.transport
+        owner = np.broadcast_to(ln.owner[:, None], ln.external.shape)
+        # variable-to-factor messages, each computed by its variable's robot
+        cur_eta = st.bel_eta[eb.ids] - st.msg_eta[eb.slots]
+        cur_lam = st.bel_lam[eb.ids] - st.msg_lam[eb.slots]
         ext, pol = ln.external, tr.comms.stale_policy
         ln.held_eta[~ext], ln.held_lam[~ext] = cur_eta[~ext], cur_lam[~ext]
         up = ext & tr.up(ln.robot, ln.owner[:, None])
@@ -242,13 +248,23 @@ class NetworkExchange:
         return msg_eta.reshape(F, k, Dv), msg_lam.reshape(F, k, Dv, Dv)
 
     def hold_current(self, cross: list):
-        """Each owner's copies from the engine's current messages and beliefs (after a warm start)."""
-        st = self.state
+        """Each owner's copies from the engine's current messages and beliefs (after a warm start or a
+        shift); on a lossless network they are the messages themselves, made only if it stops being one."""
+        lossless = self.transport.lossless()
         for eb in cross:
             ln = self.links[eb.index]
-            ln.sent_eta, ln.sent_lam = st.msg_eta[eb.slots].copy(), st.msg_lam[eb.slots].copy()
-            ln.held_eta = st.bel_eta[eb.ids] - ln.sent_eta
-            ln.held_lam = st.bel_lam[eb.ids] - ln.sent_lam
+            if lossless:
+                ln.copies = False
+            else:
+                self.hold(eb, ln)
+
+    def hold(self, eb: MessageBatch, ln: Link):
+        """The owner's copies of one cross batch from the engine's current messages and beliefs."""
+        st = self.state
+        ln.sent_eta, ln.sent_lam = st.msg_eta[eb.slots].copy(), st.msg_lam[eb.slots].copy()
+        ln.held_eta = st.bel_eta[eb.ids] - ln.sent_eta
+        ln.held_lam = st.bel_lam[eb.ids] - ln.sent_lam
+        ln.copies = True
 
 
 class DistributedGBP(GBP):

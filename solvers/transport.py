@@ -12,6 +12,8 @@ ends is neither received nor lost.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from unigbp_bench.settings import CommsSettings
@@ -26,6 +28,28 @@ def message_bytes(d) -> np.ndarray:
     triangle of Lambda (d (d + 1) / 2), float64. ``d`` may be an array."""
     d = np.asarray(d, dtype=np.int64)
     return 8 * (d + d * (d + 1) // 2)
+
+
+@dataclass
+class Tally:
+    """Counts of some messages, not yet counted: ``count`` (len(COUNTERS), R) per counter and robot,
+    ``pairs`` (R, R) external messages from row to column (None: none). Tallies add up (``+``);
+    :meth:`Transport.add` counts one."""
+
+    count: np.ndarray
+    pairs: np.ndarray | None = None
+
+    @classmethod
+    def empty(cls, n_robots: int, pairs: bool = False) -> Tally:
+        return cls(np.zeros((len(COUNTERS), n_robots), dtype=np.int64),
+                   np.zeros((n_robots, n_robots), dtype=np.int64) if pairs else None)
+
+    def __add__(self, other: Tally) -> Tally:
+        if self.pairs is None or other.pairs is None:
+            pairs = other.pairs if self.pairs is None else self.pairs
+        else:
+            pairs = self.pairs + other.pairs
+        return Tally(self.count + other.count, None if pairs is None else pairs.copy())
 
 
 class Transport:
@@ -65,34 +89,57 @@ class Transport:
         """Whether the link between robots ``a`` and ``b`` (broadcast) is up: neither is blacked out."""
         return ~self.blackout[a] & ~self.blackout[b]
 
-    def count_internal(self, robots: np.ndarray, messages: np.ndarray, nbytes: np.ndarray):
-        """Count internal messages and bytes at ``robots`` (repeats add up)."""
-        np.add.at(self.count[0], robots, messages)
-        np.add.at(self.count[1], robots, nbytes)
-
     def lossless(self) -> bool:
         """Whether every external message sent now arrives in this exchange: no robot blacked out, no drops,
         no delay, nothing in flight (a perfect network: a copy of a message is the message itself)."""
         return (not self.blackout.any() and self.comms.drop_probability == 0.0 and self.comms.delay == 0
                 and not any(self.in_flight.values()))
 
+    def count_internal(self, robots: np.ndarray, messages: np.ndarray, nbytes: np.ndarray):
+        """Count internal messages and bytes at ``robots`` (repeats add up)."""
+        self.add(self.internal_tally(robots, messages, nbytes))
+
     def count_delivered(self, slots: np.ndarray, sender: np.ndarray, receiver: np.ndarray, nbytes: np.ndarray):
         """Count the messages of the slots ``slots`` (a mask, per slot as at :meth:`send`) as sent and received
         at once: what :meth:`send` then :meth:`deliver` count on a :meth:`lossless` network, without carrying
         the messages."""
-        self._count_sent(sender[slots], receiver[slots], nbytes[slots])
-        self._count_received(receiver[slots], nbytes[slots])
+        self.add(self.delivered_tally(slots, sender, receiver, nbytes))
 
-    def _count_sent(self, s: np.ndarray, r: np.ndarray, b: np.ndarray):
-        """Messages from robots ``s`` to robots ``r`` of ``b`` bytes each, counted as sent."""
-        np.add.at(self.count[2], s, 1)
-        np.add.at(self.count[3], s, b)
-        np.add.at(self.pair_messages, (s, r), 1)
+    def internal_tally(self, robots: np.ndarray, messages: np.ndarray, nbytes: np.ndarray) -> Tally:
+        """The counts of internal messages and bytes at ``robots`` (repeats add up), not yet counted."""
+        t = Tally.empty(self.n_robots)
+        t.count[0] = np.bincount(robots, messages, self.n_robots)
+        t.count[1] = np.bincount(robots, nbytes, self.n_robots)
+        return t
 
-    def _count_received(self, r: np.ndarray, b: np.ndarray):
-        """Messages of ``b`` bytes each, counted as received by robots ``r``."""
-        np.add.at(self.count[4], r, 1)
-        np.add.at(self.count[5], r, b)
+    def delivered_tally(self, slots: np.ndarray, sender: np.ndarray, receiver: np.ndarray,
+                        nbytes: np.ndarray) -> Tally:
+        """The counts of :meth:`count_delivered`, not yet counted: a caller that delivers the same messages
+        at every exchange computes them once and :meth:`add` s them."""
+        return self._sent_tally(sender[slots], receiver[slots], nbytes[slots]) + \
+            self._received_tally(receiver[slots], nbytes[slots])
+
+    def add(self, tally: Tally):
+        """Count a :class:`Tally` in the outer step in progress."""
+        self.count += tally.count
+        if tally.pairs is not None:
+            self.pair_messages += tally.pairs
+
+    def _sent_tally(self, s: np.ndarray, r: np.ndarray, b: np.ndarray) -> Tally:
+        """Messages from robots ``s`` to robots ``r`` of ``b`` bytes each, as sent."""
+        R = self.n_robots
+        t = Tally.empty(R, pairs=True)
+        t.count[2] = np.bincount(s, minlength=R)
+        t.count[3] = np.bincount(s, b, R)
+        t.pairs[:] = np.bincount(s * R + r, minlength=R * R).reshape(R, R)
+        return t
+
+    def _received_tally(self, r: np.ndarray, b: np.ndarray) -> Tally:
+        """Messages of ``b`` bytes each, as received by robots ``r``."""
+        t = Tally.empty(self.n_robots)
+        t.count[4] = np.bincount(r, minlength=self.n_robots)
+        t.count[5] = np.bincount(r, b, self.n_robots)
+        return t
 
     def send(self, link, kind: str, up: np.ndarray, eta: np.ndarray, lam: np.ndarray, sender: np.ndarray,
              receiver: np.ndarray, nbytes: np.ndarray):
@@ -102,7 +149,7 @@ class Transport:
         the messages of every slot (copied)."""
         if not up.any():
             return
-        self._count_sent(sender[up], receiver[up], nbytes[up])
+        self.add(self._sent_tally(sender[up], receiver[up], nbytes[up]))
         arrive = up.copy()
         p = self.comms.drop_probability
         if p > 0.0:
@@ -120,7 +167,7 @@ class Transport:
                 keep.append(item)
                 continue
             out.append((mask, eta, lam))
-            self._count_received(receiver[mask], nbytes[mask])
+            self.add(self._received_tally(receiver[mask], nbytes[mask]))
         self.in_flight[link] = keep
         return out
 

@@ -128,6 +128,22 @@ def test_collision_curvature_is_the_residuals_hessian(side, rng):
         assert np.all(s < 0), "the hinge's curvature is negative along the tangent"
 
 
+def test_collision_silent_along_a_step_is_zero_all_along_it(rng):
+    """A hinge flagged silent along a step has a zero residual at every sampled point of it; the hinges
+    that touch r* somewhere along their step are never flagged."""
+    r_star, F = 1.32, 400
+    t = fac.Collision(4, r_star)
+    xs = _pair(rng, F, rng.uniform(0.5, 4.0, F) * r_star)
+    steps = [rng.normal(scale=1.5, size=(F, 4)) for _ in range(2)]
+    silent = t.silent_along(xs, steps)
+    along = np.array([t.residual([x + a * s for x, s in zip(xs, steps, strict=True)])[:, 0]
+                      for a in np.linspace(0.0, 1.0, 201)])  # (alphas, F)
+    touches = np.any(along > 0.0, axis=0)
+    assert not np.any(silent & touches)
+    assert silent.sum() > 50 and touches.sum() > 50  # both kinds occur in this sample
+    assert not fac.start(4).silent_along([xs[0]], [steps[0]], {}).any()  # the default: none known
+
+
 def test_collision_at_zero_distance_uses_the_fallback_direction():
     t = fac.Collision(4, 1.32)
     x = np.array([[1.0, 2.0, 0.3, -0.1]])

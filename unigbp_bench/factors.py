@@ -59,6 +59,9 @@ class Template:
         The residual dimension d.
     linear : bool
         True when the Jacobians do not depend on the values.
+    silent_where_zero : bool
+        A factor whose residual is zero has zero Jacobians too (a hinge out of contact): rows at a point
+        are computed only for the factors with a residual (default False).
     """
 
     name: str
@@ -66,6 +69,7 @@ class Template:
     dims: tuple[int, ...]
     dim: int
     linear: bool
+    silent_where_zero: bool = False
 
     @property
     def arity(self) -> int:
@@ -88,6 +92,12 @@ class Template:
         Gauss-Newton keeps the first term, a Newton step both (the ``cluster`` schedule).
         """
         return None
+
+    def silent_along(self, xs: list[np.ndarray], steps: list[np.ndarray], params: dict) -> np.ndarray:
+        """(F,) bool: the factors whose residual is zero at every xs + alpha steps, alpha in [0, 1]
+        (a hinge too far from contact to reach it along the step), which a line search's energy can leave
+        out; ``xs`` and ``steps`` per slot as for :meth:`residual`. Default: none known."""
+        return np.zeros(xs[0].shape[0], dtype=bool)
 
 
 @dataclass(frozen=True, eq=False)
@@ -286,6 +296,7 @@ class Collision(Template):
     d_eps: float = 1e-12
     name: str = field(default="collision", init=False)
     linear: bool = field(default=False, init=False)
+    silent_where_zero: bool = field(default=True, init=False)
 
     @property
     def kinds(self):
@@ -319,6 +330,13 @@ class Collision(Template):
         Ji = np.zeros((F, 1, self.n))
         Ji[:, 0, :2] = g
         return [Ji, -Ji]
+
+    def silent_along(self, xs, steps, params=None):
+        """Out of contact all along the step: d(alpha) >= d(0) - alpha |s_i - s_j| (the triangle
+        inequality, s the steps' positions) stays at least r* up to alpha = 1."""
+        _, d = self._geometry(xs)
+        _, reach = self._geometry(steps)
+        return d - reach >= self.radius
 
     def curvature(self, xs, params=None):
         diff, d = self._geometry(xs)

@@ -20,10 +20,17 @@ class Energy:
     def __init__(self, reduced: ReducedGraph):
         self.reduced = reduced
 
-    def _nonlinear_residual(self, eb, xf: np.ndarray):
-        b = self.reduced.graph.batches[eb.index]
+    @staticmethod
+    def _slots(eb, xf: np.ndarray) -> list:
+        """A batch's slots' values side by side (F, D) as one array per slot."""
         offs = np.concatenate([[0], np.cumsum(eb.dims)])
-        return b.template.residual([xf[:, offs[p]:offs[p + 1]] for p in range(len(eb.dims))], b.params), b.W
+        return [xf[:, offs[p]:offs[p + 1]] for p in range(len(eb.dims))]
+
+    def _nonlinear_residual(self, eb, xf: np.ndarray, b=None):
+        """The residuals and precisions of a nonlinear batch at its slots' values ``xf`` (``b``: the IR
+        batch of those factors; default: all of the batch's)."""
+        b = self.reduced.graph.batches[eb.index] if b is None else b
+        return b.template.residual(self._slots(eb, xf), b.params), b.W
 
     def energy(self, padded: np.ndarray) -> float:
         """The energy at padded values (V, Dv)."""
@@ -79,9 +86,15 @@ class Energy:
                 As = np.einsum("fij,fj->fi", eb.A, sf)
                 gs += float(np.einsum("fi,fi->", np.einsum("fij,fj->fi", eb.A, xf) - eb.c, As))
                 sHs += float(np.einsum("fi,fi->", As, As))
-            else:
-                def energy_at(v, eb=eb):
-                    rho, W = self._nonlinear_residual(eb, v)
+            else:  # the factors that stay silent all along the step (hinges far apart) add nothing
+                b = r.graph.batches[eb.index]
+                live = np.flatnonzero(~b.template.silent_along(self._slots(eb, xf), self._slots(eb, sf), b.params))
+                if live.size == 0:
+                    continue
+                xf, sf, b = xf[live], sf[live], b.subset(live)
+
+                def energy_at(v, eb=eb, b=b):
+                    rho, W = self._nonlinear_residual(eb, v, b)
                     return 0.5 * np.einsum("fi,fij,fj->f", rho, W, rho)
 
                 nonlin.append((energy_at, xf, sf, energy_at(xf)))

@@ -20,6 +20,16 @@ def linearised_rows(graph: Graph, b: FactorBatch, flat_values: np.ndarray):
         J = np.concatenate(t.J, axis=1)
         return np.broadcast_to(J, (len(b), *J.shape)), np.asarray(b.params["b"], dtype=np.float64)
     xs = [graph.gather(flat_values, b.var_ids[:, j]) for j in range(t.arity)]
+    if t.silent_where_zero:  # rows only where there is a residual (most hinges of a team are out of contact)
+        rho = t.residual(xs, b.params)
+        live = np.flatnonzero(np.any(rho != 0.0, axis=1))
+        J = np.zeros((len(b), t.dim, sum(t.dims)))
+        rhs = np.zeros((len(b), t.dim))
+        if live.size:
+            sub = [x[live] for x in xs]
+            J[live] = np.concatenate(t.jacobians(sub, b.subset(live).params), axis=2)
+            rhs[live] = np.einsum("fdk,fk->fd", J[live], np.concatenate(sub, axis=1)) - rho[live]
+        return J, rhs
     J = np.concatenate(t.jacobians(xs, b.params), axis=2)  # (F, d, D)
     if t.linear:
         return J, np.asarray(b.params["b"], dtype=np.float64)

@@ -48,3 +48,24 @@ def test_the_gradient_with_swapped_slots_and_padding(reversed_order_graph):
     fd = energy_differences(e, x, 1e-4)
     assert np.abs(grad - fd).max() < 1e-7 * (1 + np.abs(fd).max())
     assert np.all(grad[~e.active] == 0.0) and np.all(size >= np.abs(grad))
+
+
+def test_the_line_searchs_change_is_the_energy_difference():
+    """``Energy.change`` (hinges that stay out of contact along the step left out) against the energy's
+    difference computed directly, on a planning graph with hinges in and out of contact."""
+    from unigbp_bench.graph import compile_spec
+
+    spec = random_spec(np.random.default_rng(5), robots=3, mode="planning", horizon=8)
+    e = GBP(compile_spec(spec, collisions=True))
+    rng = np.random.default_rng(0)
+    x = np.where(e.active, rng.normal(scale=1.0, size=e.means.shape), 0.0)  # robots within reach of each other
+    step = np.where(e.active, rng.normal(scale=0.3, size=e.means.shape), 0.0)
+    (eb,) = [eb for eb in e.reduced.batches if not eb.linear]
+    b = e.graph.batches[eb.index]
+    xs, ss = e.energy_of._slots(eb, eb.slot_values(x)), e.energy_of._slots(eb, eb.slot_values(step))
+    silent = b.template.silent_along(xs, ss, b.params)
+    assert 0 < silent.sum() < len(b) and np.any(b.template.residual(xs, b.params) > 0)  # both kinds
+    change = e.energy_of.change(x, step)
+    for alpha in (1.0, 0.5, 0.125, 1e-3):
+        direct = e.energy(x + alpha * step) - e.energy(x)
+        assert abs(change(alpha) - direct) <= 1e-9 * (1.0 + abs(e.energy(x)))

@@ -61,6 +61,7 @@ class MessageBatch:
     Lp: np.ndarray = None
     ep: np.ndarray = None
     quiet: np.ndarray = None  # (F,) see silent()
+    run: slice | bool | None = None  # the message rows as one slice, when consecutive (see _heard)
 
     @classmethod
     def new(cls, index: int, ids: np.ndarray, dims: tuple, linear: bool, first_slot: int, Dv: int) -> MessageBatch:
@@ -126,12 +127,25 @@ class MessageBatch:
         if isinstance(sel, slice) and sel == slice(None) and not self.linear and self.silent().any():
             # a factor with zero rows and zero messages sends zero messages again (the kernel's own
             # answer, exactly): compute the others only (most hinges of a team are out of contact)
-            F = len(slots)
-            heard = np.any(msg_lam[slots].reshape(F, -1), axis=1) | np.any(msg_eta[slots].reshape(F, -1), axis=1)
+            heard = self._heard(msg_lam, msg_eta, slots)
             sel = np.flatnonzero(~self.silent() | heard)
         Lp, ep = self.padded(bel_eta.shape[1])
         factor_messages(*c_order(Lp[sel], ep[sel], self.perms, ids[sel], slots[sel], self.others), bel_lam, bel_eta,
                         msg_lam, msg_eta, float(damping), PRECISION_RTOL)
+
+    def _heard(self, msg_lam: np.ndarray, msg_eta: np.ndarray, slots: np.ndarray) -> np.ndarray:
+        """(F,) bool: the factors with a nonzero message in some slot of ``slots``; read in place (no
+        gather) when those are the batch's own consecutive message rows."""
+        F = len(slots)
+        if self.run is None:
+            first = int(self.slots[0, 0]) if self.slots.size else 0
+            consecutive = np.array_equal(self.slots.reshape(-1), np.arange(first, first + self.slots.size))
+            self.run = slice(first, first + self.slots.size) if consecutive else False
+        if slots is self.slots and self.run:
+            lam, eta = msg_lam[self.run], msg_eta[self.run]
+        else:
+            lam, eta = msg_lam[slots], msg_eta[slots]
+        return np.any(lam.reshape(F, -1), axis=1) | np.any(eta.reshape(F, -1), axis=1)
 
     def slot_values(self, padded: np.ndarray) -> np.ndarray:
         """The values of the slots side by side, (F, D_real), from padded per-variable values (V, Dv)."""

@@ -62,6 +62,7 @@ class MessageBatch:
     ep: np.ndarray = None
     quiet: np.ndarray = None  # (F,) see silent()
     run: slice | bool | None = None  # the message rows as one slice, when consecutive (see _heard)
+    joint_buffer: tuple = None  # (L, e, live rows): the arrays joint() rewrites in place (F x D x D each time)
 
     @classmethod
     def new(cls, index: int, ids: np.ndarray, dims: tuple, linear: bool, first_slot: int, Dv: int) -> MessageBatch:
@@ -92,8 +93,13 @@ class MessageBatch:
             else:  # only the factors that say something (einsum: twice a batched matmul's speed on (F, 1, D))
                 F, _, D = self.A.shape
                 live = np.flatnonzero(~self.silent())
-                A, self.L, self.e = self.A[live], np.zeros((F, D, D)), np.zeros((F, D))
-                self.L[live], self.e[live] = np.einsum("fdi,fdj->fij", A, A), np.einsum("fdk,fd->fk", A, self.c[live])
+                if self.joint_buffer is None or self.joint_buffer[0].shape != (F, D, D):
+                    self.joint_buffer = (np.zeros((F, D, D)), np.zeros((F, D)), np.zeros(0, dtype=np.int64))
+                L, e, was = self.joint_buffer  # the last joint's arrays: only its live rows to clear
+                L[was], e[was] = 0.0, 0.0
+                A = self.A[live]
+                L[live], e[live] = np.einsum("fdi,fdj->fij", A, A), np.einsum("fdk,fd->fk", A, self.c[live])
+                self.joint_buffer, self.L, self.e = (L, e, live), L, e
         return self.L, self.e
 
     def padded(self, Dv: int):
@@ -148,8 +154,11 @@ class MessageBatch:
         return np.any(lam.reshape(F, -1), axis=1) | np.any(eta.reshape(F, -1), axis=1)
 
     def slot_values(self, padded: np.ndarray) -> np.ndarray:
-        """The values of the slots side by side, (F, D_real), from padded per-variable values (V, Dv)."""
-        return np.concatenate([padded[self.ids[:, p], :d] for p, d in enumerate(self.dims)], axis=1)
+        """The values of the slots side by side, (F, D_real), from padded per-variable values (V, Dv)
+        (``np.take``: a tenth of fancy indexing's time on a team's hinges)."""
+        F, k = self.ids.shape
+        values = np.take(padded, self.ids, axis=0).reshape(F, k * padded.shape[1])
+        return values if self.real.size == values.shape[1] else values[:, self.real]
 
 
 @dataclass

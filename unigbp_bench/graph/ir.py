@@ -319,7 +319,10 @@ class Graph:
         """Values of variables ``ids`` (all of one dimension d), shape (len(ids), d)."""
         o = self.offsets
         d = self.dim[int(ids[0])] if len(ids) else 0
-        return values[o[ids][:, None] + np.arange(d)]
+        if d == 0 or values.shape[0] < d:
+            return values[o[ids][:, None] + np.arange(d)]
+        # each variable's d values as a row of a sliding window (a view), taken by offset: no index array
+        return np.take(np.lib.stride_tricks.sliding_window_view(values, d), np.take(o, ids), axis=0)
 
     def is_tree(self) -> bool:
         """True when the factor graph (variables + factors as nodes) has no cycle."""

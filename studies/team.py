@@ -6,6 +6,10 @@
 distributed GBP on their circle of 21 robots at 10 m/s in gbpplanner's formulation, failure rate gamma
 in :data:`FAILURE_GAMMAS`, their collisions beside ours (``DIR/team/failures.md``, ``failures.csv``).
 
+**The radius sweep** (:func:`run_radii`, ``unigbp-bench study team --radii``): gbpplanner's Table 1, 30 robots
+on their circle, gamma 0, comms radius in :data:`TABLE1_RADII`, their makespan, distance and LDJ ranges beside
+ours (``DIR/team/radii.md``, ``radii.csv``).
+
 **The study.** Team sizes 8, 16, ... doubling up to ``max_robots``, ``seeds`` seeds, on one scenario,
 gamma = ``GAMMA`` and communication radius ``RADIUS`` (m); controllers per team size:
 
@@ -67,6 +71,14 @@ PUBLISHED = {
 #: Table 2's failure rates, and its collisions at each (the statement above, per gamma)
 FAILURE_GAMMAS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 PUBLISHED_FAILURE_COLLISIONS = {**dict.fromkeys(FAILURE_GAMMAS[:-1], 0.0), 0.9: 1.6}
+#: Table 2's makespans (s) at 10 m/s per gamma (as transcribed from the paper in AU-Master-Thesis/thesis)
+PUBLISHED_FAILURE_MAKESPAN = dict(zip(FAILURE_GAMMAS, (19.5, 20.3, 22.9, 25.7, 30.8, 35.6, 42.0, 51.3, 87.4, 146.9),
+                                      strict=True))
+#: Table 1's communication radii (m), and its makespan (s), distance (m) and LDJ at each (transcribed as above;
+#: their scene has obstacles, ours none)
+TABLE1_RADII = (20.0, 40.0, 60.0, 80.0)
+PUBLISHED_RADII = {20.0: (12.0, 104.0, -9.02), 40.0: (12.3, 104.5, -8.76), 60.0: (12.7, 104.0, -8.38),
+                   80.0: (14.8, 103.8, -8.47)}
 
 
 def loop_settings(controller: str, spec: Spec, gamma: float = GAMMA, radius: float = RADIUS, seed: int = 0,
@@ -184,6 +196,60 @@ def run_team(out: Path, seeds: int = 3, max_robots: int = 32, sizes=None, scenar
     return 0 if all(c["holds"] for c in claims if c["holds"] is not None) and not failed else 1
 
 
+def _published_sweep(out: Path, kind: str, values, seeds: int, robots: int, scenario: str, formulation: str,
+                     radius: float, iters: int, duration, executor: str, jobs: int | None, scheduler: str | None,
+                     progress: bool):
+    """Distributed GBP at each value of ``kind`` (``"gamma"``, the failure rate, or ``"radius"``, the comms
+    radius in m; the other one at ``radius`` / gamma 0), ``seeds`` seeds: gbpplanner's published sweeps.
+    Returns (spec, rows per run, failed runs as lines)."""
+    from unigbp_bench.executor import run_tasks
+
+    spec = scenario_spec(scenario, robots, formulation)
+    spec = spec if duration is None else dataclasses.replace(spec, duration=duration)
+    keys = [(v, seed) for v in values for seed in range(seeds)]
+    tasks = [(spec, "distributed", seed, v if kind == "gamma" else GAMMA, radius if kind == "gamma" else v, iters,
+              Path(out) / "team" / ".cache", False) for v, seed in keys]
+    outcomes = run_tasks(team_run, tasks, executor=executor, jobs=jobs if jobs is not None else 1,
+                         scheduler=scheduler, desc=f"team {kind} sweep", progress=progress, setup=compile_kernels,
+                         warm=compile_chain_kernels)
+    rows, failed = [], []
+    for (v, seed), o, task in zip(keys, outcomes, tasks, strict=True):
+        if o.ok:
+            rows.append({"scenario": scenario, "formulation": formulation, "robots": robots,
+                         "controller": "distributed", "seed": seed, "gamma": task[3], "radius": task[4], **o.value})
+        else:
+            failed.append(f"{kind} {v:g} seed {seed}: {o.error}")
+    return spec, rows, failed
+
+
+def _sweep_means(rows: list[dict], kind: str, value: float, metrics) -> dict:
+    """Means over the seeds of the runs at ``kind`` = ``value`` (makespan over the runs that reached every
+    goal, NaN where none did), with ``runs``, ``reached goals`` and the worst seed's collisions."""
+    sel = [r for r in rows if r[kind] == value]
+    mean = {m: float(np.nanmean([r[m] for r in sel])) if any(np.isfinite(r[m]) for r in sel) else math.nan
+            for m in metrics}
+    return {"runs": len(sel), "reached goals": int(sum(np.isfinite(r["makespan"]) for r in sel)), **mean,
+            "collisions_worst": max((r["collisions"] for r in sel), default=0)}
+
+
+def _write_sweep(folder: Path, name: str, rows: list[dict], title: str, setup: str, table: list[dict],
+                 failed: list[str]) -> None:
+    atomic_write_text(folder / f"{name}.csv", tables.csv_text(rows))
+    md = [f"# {title}", "", setup, "", tables.markdown(table), ""]
+    if failed:
+        md += ["## Failed runs", "", *[f"- {f}" for f in failed], ""]
+    atomic_write_text(folder / f"{name}.md", "\n".join(md))
+
+
+def _sweep_setup(spec: Spec, scenario: str, formulation: str, robots: int, iters: int, seeds: int, what: str) -> str:
+    return (f"Scenario `{scenario}` ({formulation} formulation), {robots} robots, dt = {spec.dt:g} s, window N = "
+            f"{spec.horizon} steps ({len(spec.planner.variable_steps(spec.horizon))} state variables), hinge "
+            f"distance {spec.hinge_distance():g} m, collision = closer than {2 * spec.weights.robot_radius:g} m; "
+            f"distributed GBP, {iters} outer steps per half control step; {seeds} seed(s) per {what}. "
+            f"Published: {SOURCE} (not confirmed: an independent reproduction could not reach these numbers "
+            "with the released code).")
+
+
 def run_failures(out: Path, seeds: int = 3, gammas=FAILURE_GAMMAS, robots: int | None = None,
                  scenario: str | None = None, formulation: str = "gbpplanner", radius: float = RADIUS,
                  iters: int = ITERS, duration=None, executor: str = "local", jobs: int | None = None,
@@ -191,59 +257,80 @@ def run_failures(out: Path, seeds: int = 3, gammas=FAILURE_GAMMAS, robots: int |
     """gbpplanner's Table 2 failure sweep (see the module docstring): distributed GBP, ``robots`` (default
     Table 2's 21) on ``scenario`` (default theirs, ``circle``) at each failure rate in ``gammas``, ``seeds``
     seeds; writes ``out/team/failures.md`` and ``failures.csv``. Returns 0, 1 when a run failed."""
-    from unigbp_bench.executor import run_tasks
-
     t2 = PUBLISHED["table2"]
     robots, scenario = robots or t2["robots"], scenario or t2["scenario"]
     folder = Path(out) / "team"
-    cache = folder / ".cache"
-    spec = scenario_spec(scenario, robots, formulation)
-    spec = spec if duration is None else dataclasses.replace(spec, duration=duration)
-    keys = [(g, seed) for g in gammas for seed in range(seeds)]
-    tasks = [(spec, "distributed", seed, g, radius, iters, cache, False) for g, seed in keys]
-    outcomes = run_tasks(team_run, tasks, executor=executor, jobs=jobs if jobs is not None else 1,
-                         scheduler=scheduler, desc="team failures",
-                         progress=progress, setup=compile_kernels,
-                         warm=compile_chain_kernels)
-    rows, failed = [], []
-    for (g, seed), o in zip(keys, outcomes, strict=True):
-        if o.ok:
-            rows.append({"scenario": scenario, "formulation": formulation, "robots": robots,
-                         "controller": "distributed", "seed": seed, "gamma": g, "radius": radius, **o.value})
-        else:
-            failed.append(f"gamma {g:g} seed {seed}: {o.error}")
+    spec, rows, failed = _published_sweep(out, "gamma", gammas, seeds, robots, scenario, formulation, radius, iters,
+                                          duration, executor, jobs, scheduler, progress)
     table = []
     for g in gammas:
-        sel = [r for r in rows if r["gamma"] == g]
-        if not sel:
-            continue
-        mean = {m: float(np.nanmean([r[m] for r in sel])) if any(np.isfinite(r[m]) for r in sel) else math.nan
-                for m in ("collisions", "min_distance", "makespan", "seconds_per_step")}
-        table.append({"gamma": g, "runs": len(sel), "collisions (mean)": mean["collisions"],
-                      "collisions (worst seed)": max(r["collisions"] for r in sel),
-                      "published collisions": PUBLISHED_FAILURE_COLLISIONS.get(g, "-"),
-                      "min dist (m)": mean["min_distance"],
-                      "reached goals": int(sum(np.isfinite(r["makespan"]) for r in sel)),
-                      "makespan (s)": mean["makespan"], "wall s/step": mean["seconds_per_step"]})
-    atomic_write_text(folder / "failures.csv", tables.csv_text(rows))
-    md = ["# gbpplanner's Table 2: distributed GBP as the network fails", "",
-          f"Scenario `{scenario}` ({formulation} formulation), {robots} robots, dt = {spec.dt:g} s, window N = "
-          f"{spec.horizon} steps ({len(spec.planner.variable_steps(spec.horizon))} state variables), hinge "
-          f"distance {spec.hinge_distance():g} m, collision = closer than {2 * spec.weights.robot_radius:g} m; "
-          f"comms radius {radius:g} m, {iters} outer steps per half control step; {seeds} seed(s) per failure "
-          f"rate gamma (each control step round(gamma R) robots, drawn at random, have every external link off: "
-          f"gbpplanner's failure model). Published: {SOURCE}, "
-          f"{t2['what']}: collisions {t2['collisions']} (not confirmed: an independent reproduction could not "
-          "reach these numbers with the released code).", "", tables.markdown(table), ""]
-    if failed:
-        md += ["## Failed runs", "", *[f"- {f}" for f in failed], ""]
-    atomic_write_text(folder / "failures.md", "\n".join(md))
+        m = _sweep_means(rows, "gamma", g, ("collisions", "min_distance", "makespan", "seconds_per_step"))
+        if m["runs"]:
+            table.append({"gamma": g, "runs": m["runs"], "collisions (mean)": m["collisions"],
+                          "collisions (worst seed)": m["collisions_worst"],
+                          "published collisions": PUBLISHED_FAILURE_COLLISIONS.get(g, "-"),
+                          "min dist (m)": m["min_distance"], "reached goals": m["reached goals"],
+                          "makespan (s)": m["makespan"], "published makespan": PUBLISHED_FAILURE_MAKESPAN.get(g, "-"),
+                          "wall s/step": m["seconds_per_step"]})
+    setup = (_sweep_setup(spec, scenario, formulation, robots, iters, seeds, "failure rate gamma")
+             + f" Comms radius {radius:g} m; each control step round(gamma R) robots, drawn at random, have every "
+             f"external link off (gbpplanner's failure model). {t2['what']}: collisions {t2['collisions']}.")
+    _write_sweep(folder, "failures", rows, "gbpplanner's Table 2: distributed GBP as the network fails", setup,
+                 table, failed)
     for r in table:
         print(f"team failures: gamma {r['gamma']:g}: collisions {r['collisions (mean)']:g} (worst "
               f"{r['collisions (worst seed)']}), published {r['published collisions']}")
     for f in failed:
         print(f"team failures: failed: {f}")
     print(f"team failures: wrote {folder}/failures.md")
+    return 1 if failed else 0
+
+
+def run_radii(out: Path, seeds: int = 3, radii=TABLE1_RADII, robots: int | None = None, scenario: str | None = None,
+              formulation: str = "gbpplanner", iters: int = ITERS, duration=None, executor: str = "local",
+              jobs: int | None = None, scheduler: str | None = None, progress: bool = True) -> int:
+    """gbpplanner's Table 1 radius sweep: distributed GBP, ``robots`` (default Table 1's 30) on ``scenario``
+    (default theirs, ``circle``), gamma 0, at each communication radius in ``radii`` (m), ``seeds`` seeds;
+    their makespan, distance and LDJ ranges beside ours; writes ``out/team/radii.md`` and ``radii.csv``.
+    Returns 0, 1 when a run failed."""
+    t1 = PUBLISHED["table1"]
+    robots, scenario = robots or t1["robots"], scenario or t1["scenario"]
+    folder = Path(out) / "team"
+    spec, rows, failed = _published_sweep(out, "radius", radii, seeds, robots, scenario, formulation, RADIUS, iters,
+                                          duration, executor, jobs, scheduler, progress)
+
+    def published(rad: float, i: int, m: str):
+        """Table 1's value of metric i at radius ``rad``, else its range over the radii."""
+        if rad in PUBLISHED_RADII:
+            return PUBLISHED_RADII[rad][i]
+        lo, hi = t1[m]
+        return f"{lo:g}" if lo == hi else f"{lo:g} to {hi:g}"
+
+    table = []
+    for rad in radii:
+        m = _sweep_means(rows, "radius", rad, ("makespan", "path_length", "log_dimensionless_jerk", "collisions",
+                                                "min_distance", "seconds_per_step"))
+        if m["runs"]:
+            table.append({"radius (m)": rad, "runs": m["runs"], "reached goals": m["reached goals"],
+                          "makespan (s)": m["makespan"], "published makespan": published(rad, 0, "makespan"),
+                          "distance (m)": m["path_length"], "published distance": published(rad, 1, "path_length"),
+                          "LDJ": m["log_dimensionless_jerk"],
+                          "published LDJ": published(rad, 2, "log_dimensionless_jerk"),
+                          "collisions (mean)": m["collisions"], "collisions (worst seed)": m["collisions_worst"],
+                          "min dist (m)": m["min_distance"], "wall s/step": m["seconds_per_step"]})
+    setup = (_sweep_setup(spec, scenario, formulation, robots, iters, seeds, "communication radius")
+             + f" Gamma 0. {t1['what']}, per radius as transcribed from the paper in AU-Master-Thesis/thesis; "
+             "their scene also has obstacles, which this toolkit does not model. Makespan: the time every robot is "
+             "within 0.5 m of its goal, over the runs that got there; LDJ as in team.md.")
+    _write_sweep(folder, "radii", rows, "gbpplanner's Table 1: distributed GBP against the communication radius",
+                 setup, table, failed)
+    for r in table:
+        print(f"team radii: radius {r['radius (m)']:g} m: makespan {r['makespan (s)']:.3g} s (published "
+              f"{r['published makespan']}), distance {r['distance (m)']:.4g} m (published {r['published distance']}), "
+              f"LDJ {r['LDJ']:.3g} (published {r['published LDJ']}), collisions {r['collisions (mean)']:g}")
+    for f in failed:
+        print(f"team radii: failed: {f}")
+    print(f"team radii: wrote {folder}/radii.md")
     return 1 if failed else 0
 
 

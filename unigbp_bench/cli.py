@@ -180,12 +180,14 @@ def _cmd_study(args) -> int:
         check_comms_robots(args.max_robots)
         return run_comms(ensure_writable(args.out), seeds=args.seeds or DEFAULT_SEEDS["comms"], spec=args.spec,
                          max_robots=args.max_robots)
-    if args.name == ["team"] and args.failures:
-        from unigbp_bench.studies.team import run_failures
+    if args.name == ["team"] and args.failures and args.radii:
+        raise UsageError("error: study team takes --failures or --radii, not both (run them one after the other)")
+    if args.name == ["team"] and (args.failures or args.radii):
+        from unigbp_bench.studies.team import run_failures, run_radii
 
-        return run_failures(ensure_writable(args.out), seeds=args.seeds or DEFAULT_SEEDS["comms"],
-                            formulation=args.formulation or "gbpplanner", duration=args.duration,
-                            **_executor_options(args, None))
+        return (run_failures if args.failures else run_radii)(
+            ensure_writable(args.out), seeds=args.seeds or DEFAULT_SEEDS["comms"],
+            formulation=args.formulation or "gbpplanner", duration=args.duration, **_executor_options(args, None))
     if args.name == ["team"]:
         from unigbp_bench.studies.team import run_team
 

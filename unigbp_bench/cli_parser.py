@@ -188,10 +188,14 @@ def build_parser() -> argparse.ArgumentParser:
                     help="team: the scenario (see `unigbp-bench init --help`) (default: %(default)s)")
     st.add_argument("--formulation", choices=("paper", "gbpplanner"),
                     help="team: the scenario's formulation (see `unigbp-bench init --help`) (default: paper; "
-                    "gbpplanner with --failures)")
+                    "gbpplanner with --failures and --radii)")
     st.add_argument("--failures", action="store_true",
                     help="team: gbpplanner's Table 2 failure sweep instead (21 robots on their circle, gamma 0..0.9, "
                     "by default in the gbpplanner formulation), their numbers beside ours")
+    st.add_argument("--radii", action="store_true",
+                    help="team: gbpplanner's Table 1 radius sweep instead (30 robots on their circle, comms radius "
+                    "20, 40, 60, 80 m, by default in the gbpplanner formulation), their makespan, distance and LDJ "
+                    "beside ours")
     st.add_argument("--carry", choices=("past", "belief"), default="past",
                     help="what the receding GBP controller carries into the next window: past, the message from "
                     "the past (the filtered estimate); belief, the window's belief of the next state, an "

@@ -128,3 +128,31 @@ def test_the_failure_sweep_prints_table_2_beside_ours(tmp_path, capsys):
     assert len(rows) == 1 + 2
     md = (tmp_path / "team" / "failures.md").read_text()
     assert "Table 2" in md and "Patwardhan" in md and "gbpplanner formulation" in md
+
+
+def test_the_radius_sweep_prints_table_1_beside_ours(tmp_path, capsys):
+    """Two radii on a small team cut short: one row per (radius, seed) with that radius, their ranges beside
+    ours; a radius that reaches no other robot sends no external byte, one that reaches every robot does."""
+    import csv
+
+    from unigbp_bench.studies.team import PUBLISHED, PUBLISHED_RADII, TABLE1_RADII, run_radii
+
+    assert PUBLISHED["table1"]["makespan"] == (12.0, 14.8) and set(PUBLISHED_RADII) == set(TABLE1_RADII)
+    assert min(v[0] for v in PUBLISHED_RADII.values()) == 12.0 and max(v[0] for v in PUBLISHED_RADII.values()) == 14.8
+    assert run_radii(tmp_path, seeds=1, radii=(0.5, 100.0), robots=3, scenario="circle-swap", duration=0.4,
+                     progress=False) == 0
+    out = capsys.readouterr().out
+    assert "radius 0.5 m:" in out and "radius 100 m:" in out and "(published 12 to 14.8)" in out  # no radius of theirs
+    rows = list(csv.DictReader((tmp_path / "team" / "radii.csv").read_text().splitlines()))
+    assert [float(r["radius"]) for r in rows] == [0.5, 100.0] and all(float(r["gamma"]) == 0 for r in rows)
+    bytes_ = [float(r["bytes_external_per_robot_step"]) for r in rows]
+    assert bytes_[0] == 0 and bytes_[1] > 0
+    md = (tmp_path / "team" / "radii.md").read_text()
+    assert "Table 1" in md and "Patwardhan" in md and "-9 to -8.4" in md
+
+
+def test_study_team_takes_one_published_sweep(tmp_path, capsys):
+    from unigbp_bench.cli import main
+
+    assert main(["study", "team", "--failures", "--radii", "--out", str(tmp_path)]) == 2
+    assert "--failures or --radii" in capsys.readouterr().err

@@ -95,18 +95,9 @@ class Transport:
         return (not self.blackout.any() and self.comms.drop_probability == 0.0 and self.comms.delay == 0
                 and not any(self.in_flight.values()))
 
-    def count_internal(self, robots: np.ndarray, messages: np.ndarray, nbytes: np.ndarray):
-        """Count internal messages and bytes at ``robots`` (repeats add up)."""
-        self.add(self.internal_tally(robots, messages, nbytes))
-
-    def count_delivered(self, slots: np.ndarray, sender: np.ndarray, receiver: np.ndarray, nbytes: np.ndarray):
-        """Count the messages of the slots ``slots`` (a mask, per slot as at :meth:`send`) as sent and received
-        at once: what :meth:`send` then :meth:`deliver` count on a :meth:`lossless` network, without carrying
-        the messages."""
-        self.add(self.delivered_tally(slots, sender, receiver, nbytes))
-
     def internal_tally(self, robots: np.ndarray, messages: np.ndarray, nbytes: np.ndarray) -> Tally:
-        """The counts of internal messages and bytes at ``robots`` (repeats add up), not yet counted."""
+        """The counts of internal messages and bytes at ``robots`` (repeats add up), not yet counted
+        (:meth:`add` counts them)."""
         t = Tally.empty(self.n_robots)
         t.count[0] = np.bincount(robots, messages, self.n_robots)
         t.count[1] = np.bincount(robots, nbytes, self.n_robots)
@@ -114,8 +105,10 @@ class Transport:
 
     def delivered_tally(self, slots: np.ndarray, sender: np.ndarray, receiver: np.ndarray,
                         nbytes: np.ndarray) -> Tally:
-        """The counts of :meth:`count_delivered`, not yet counted: a caller that delivers the same messages
-        at every exchange computes them once and :meth:`add` s them."""
+        """The messages of the slots ``slots`` (a mask, per slot as at :meth:`send`) as sent and received at
+        once, not yet counted: what :meth:`send` then :meth:`deliver` count on a :meth:`lossless` network,
+        without carrying the messages (a caller that delivers the same ones at every exchange computes
+        this once and :meth:`add` s it)."""
         return self._sent_tally(sender[slots], receiver[slots], nbytes[slots]) + \
             self._received_tally(receiver[slots], nbytes[slots])
 

@@ -308,12 +308,17 @@ class DistributedGBP(GBP):
 
     @property
     def comms(self) -> CommsSettings:
-        """The communication model (the transport's; may be replaced between solves)."""
+        """The communication model (the transport's; may be replaced between solves). A network that stops
+        being lossless this way starts each owner's copies from the current messages and beliefs, as a
+        :meth:`shift` does with its new network (a lossless network keeps none: they are the messages)."""
         return self.transport.comms
 
     @comms.setter
     def comms(self, value: CommsSettings):
+        was_lossless = self.transport.lossless()
         self.transport.comms = value
+        if was_lossless and not self.transport.lossless():
+            self.network.hold_current(self.cross)
 
     @property
     def links(self) -> dict:

@@ -64,7 +64,7 @@ SOURCE = "Patwardhan, Murai, Davison, RA-L 2023 (gbpplanner)"
 #: with the released code.
 PUBLISHED = {
     "table1": {"what": "Table 1: 30 robots, 100 m circle, comms radius 20-80 m", "robots": 30, "scenario": "circle",
-               "makespan": (12.0, 14.8), "path_length": (104.0, 104.0), "log_dimensionless_jerk": (-9.0, -8.4)},
+               "makespan": (12.0, 14.8), "path_length": (103.8, 104.5), "log_dimensionless_jerk": (-9.02, -8.38)},
     "table2": {"what": "Table 2: 21 robots, 10 m/s, failure rate gamma 0..0.9", "robots": 21, "scenario": "circle",
                "collisions": "0 up to gamma 0.8, 1.6 at gamma 0.9"},
 }

@@ -163,6 +163,22 @@ def test_a_dropped_message_is_reused_or_zeroed(policy):
         assert not np.any(eng.msg_lam[far]) and not np.any(eng.msg_eta[far])
 
 
+def test_a_network_that_stops_being_lossless_starts_the_owners_copies_from_now():
+    """On a lossless network the owners keep no copies (they are the messages); replacing the comms by a lossy
+    network between solves makes them from the messages and beliefs of that moment, as a shift does."""
+    g = ub.compile_spec(crossing_spec(3))
+    eng = DistributedGBP(g)
+    eng.solve(max_iters=3, tol=0.0, covariances=False)
+    eb = eng.cross[0]
+    ln = eng.links[eb.index]
+    assert not ln.copies
+    bel_eta, msg_eta = eng.bel_eta[eb.ids].copy(), eng.msg_eta[eb.slots].copy()
+    eng.comms = dataclasses.replace(eng.comms, drop_probability=0.5)
+    assert ln.copies
+    np.testing.assert_array_equal(ln.sent_eta, msg_eta)
+    np.testing.assert_array_equal(ln.held_eta, bel_eta - msg_eta)
+
+
 def test_same_seed_same_counts_other_seed_other_counts():
     g = ub.compile_spec(crossing_spec(3))
 

@@ -148,7 +148,7 @@ def test_the_radius_sweep_prints_table_1_beside_ours(tmp_path, capsys):
     bytes_ = [float(r["bytes_external_per_robot_step"]) for r in rows]
     assert bytes_[0] == 0 and bytes_[1] > 0
     md = (tmp_path / "team" / "radii.md").read_text()
-    assert "Table 1" in md and "Patwardhan" in md and "-9 to -8.4" in md
+    assert "Table 1" in md and "Patwardhan" in md and "-9.02 to -8.38" in md  # the range: no radius of theirs
 
 
 def test_study_team_takes_one_published_sweep(tmp_path, capsys):

@@ -74,7 +74,8 @@ class Energy:
     def change(self, padded: np.ndarray, step: np.ndarray):
         """``alpha -> energy(padded + alpha step) - energy(padded)``, computed as a difference (the
         quadratic part exactly as alpha g.s + alpha^2 s.H.s / 2, the nonlinear factors' residuals
-        evaluated), so that steps far below the energy's own size are still told apart."""
+        evaluated), so that steps far below the energy's own size are still told apart. For alpha in [0, 1]
+        (a line search's): the nonlinear factors that stay silent over that whole step are left out."""
         r = self.reduced
         x, s = np.where(r.active, padded, 0.0), np.where(r.active, step, 0.0)
         gs = float(np.einsum("vi,vij,vj->", s, r.prior_lam, x) - np.einsum("vi,vi->", r.prior_eta, s))

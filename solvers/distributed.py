@@ -122,9 +122,9 @@ class Link:
     held_lam: np.ndarray  # (F, k, Dv, Dv)
     sent_eta: np.ndarray  # (F, k, Dv) the owner's latest factor-to-variable messages
     sent_lam: np.ndarray
+    internal: Tally  # the internal messages an exchange counts (the same at every exchange)
+    delivered: Tally  # all the messages a lossless exchange counts
     copies: bool = True  # held_* and sent_* are current (not kept while the network is lossless)
-    internal: Tally | None = None  # the internal messages an exchange counts (made at the first)
-    delivered: Tally | None = None  # all the messages a lossless exchange counts
 
 
 class NetworkExchange:
@@ -149,10 +149,17 @@ class NetworkExchange:
             rob = reduced.vrobot[eb.ids]
             owner = rob.min(axis=1)
             F, k = eb.ids.shape
-            self.links[eb.index] = Link(owner=owner, robot=rob, external=rob != owner[:, None],
-                                        nbytes=message_bytes(reduced.vdim[eb.ids]),
+            ext, nbytes = rob != owner[:, None], message_bytes(reduced.vdim[eb.ids])
+            slot_owner = np.broadcast_to(owner[:, None], ext.shape)
+            # the internal messages between the factor and its owner's own variables (one each way)
+            internal = transport.internal_tally(owner, 2 * np.sum(~ext, axis=1),
+                                                2 * np.sum(np.where(ext, 0, nbytes), axis=1))
+            delivered = (transport.delivered_tally(ext, rob, slot_owner, nbytes)
+                         + transport.delivered_tally(ext, slot_owner, rob, nbytes) + internal)
+            self.links[eb.index] = Link(owner=owner, robot=rob, external=ext, nbytes=nbytes,
                                         held_eta=np.zeros((F, k, Dv)), held_lam=np.zeros((F, k, Dv, Dv)),
-                                        sent_eta=np.zeros((F, k, Dv)), sent_lam=np.zeros((F, k, Dv, Dv)))
+                                        sent_eta=np.zeros((F, k, Dv)), sent_lam=np.zeros((F, k, Dv, Dv)),
+                                        internal=internal, delivered=delivered)
         # a chain pass: 4 internal messages per chain factor, 2 on each of its variables
         chain = [eb for eb in reduced.batches if eb.chain]
         owners = np.concatenate([reduced.vrobot[eb.ids[:, 0]] for eb in chain]) if chain else np.zeros(0, np.int64)
@@ -181,13 +188,6 @@ class NetworkExchange:
         """One exchange of a cross batch over the network."""
         st, tr = self.state, self.transport
         ln = self.links[eb.index]
-        if ln.internal is None:  # the counts that repeat at every exchange, computed once per link
-            ext, owner = ln.external, np.broadcast_to(ln.owner[:, None], ln.external.shape)
-            # the internal messages between the factor and its owner's own variables (one each way)
-            ln.internal = tr.internal_tally(ln.owner, 2 * np.sum(~ext, axis=1),
-                                            2 * np.sum(np.where(ext, 0, ln.nbytes), axis=1))
-            ln.delivered = (tr.delivered_tally(ext, ln.robot, owner, ln.nbytes)
-                            + tr.delivered_tally(ext, owner, ln.robot, ln.nbytes) + ln.internal)
         if tr.lossless():
             # every message arrives now: the owner's copies are the messages themselves, so its update is
             # the engine's own (beliefs and messages as they are), and every message is counted delivered

@@ -7,8 +7,8 @@ distributed GBP on their circle of 21 robots at 10 m/s in gbpplanner's formulati
 in :data:`FAILURE_GAMMAS`, their collisions beside ours (``DIR/team/failures.md``, ``failures.csv``).
 
 **The radius sweep** (:func:`run_radii`, ``unigbp-bench study team --radii``): gbpplanner's Table 1, 30 robots
-on their circle, gamma 0, comms radius in :data:`TABLE1_RADII`, their makespan, distance and LDJ ranges beside
-ours (``DIR/team/radii.md``, ``radii.csv``).
+on their circle, gamma 0, comms radius in :data:`TABLE1_RADII`, their makespan, distance and LDJ beside
+ours per radius (``DIR/team/radii.md``, ``radii.csv``).
 
 **The study.** Team sizes 8, 16, ... doubling up to ``max_robots``, ``seeds`` seeds, on one scenario,
 gamma = ``GAMMA`` and communication radius ``RADIUS`` (m); controllers per team size:
@@ -222,16 +222,6 @@ def _published_sweep(out: Path, kind: str, values, seeds: int, robots: int, scen
     return spec, rows, failed
 
 
-def _sweep_means(rows: list[dict], kind: str, value: float, metrics) -> dict:
-    """Means over the seeds of the runs at ``kind`` = ``value`` (makespan over the runs that reached every
-    goal, NaN where none did), with ``runs``, ``reached goals`` and the worst seed's collisions."""
-    sel = [r for r in rows if r[kind] == value]
-    mean = {m: float(np.nanmean([r[m] for r in sel])) if any(np.isfinite(r[m]) for r in sel) else math.nan
-            for m in metrics}
-    return {"runs": len(sel), "reached goals": int(sum(np.isfinite(r["makespan"]) for r in sel)), **mean,
-            "collisions_worst": max((r["collisions"] for r in sel), default=0)}
-
-
 def _write_sweep(folder: Path, name: str, rows: list[dict], title: str, setup: str, table: list[dict],
                  failed: list[str]) -> None:
     atomic_write_text(folder / f"{name}.csv", tables.csv_text(rows))
@@ -262,16 +252,13 @@ def run_failures(out: Path, seeds: int = 3, gammas=FAILURE_GAMMAS, robots: int |
     folder = Path(out) / "team"
     spec, rows, failed = _published_sweep(out, "gamma", gammas, seeds, robots, scenario, formulation, radius, iters,
                                           duration, executor, jobs, scheduler, progress)
-    table = []
-    for g in gammas:
-        m = _sweep_means(rows, "gamma", g, ("collisions", "min_distance", "makespan", "seconds_per_step"))
-        if m["runs"]:
-            table.append({"gamma": g, "runs": m["runs"], "collisions (mean)": m["collisions"],
-                          "collisions (worst seed)": m["collisions_worst"],
-                          "published collisions": PUBLISHED_FAILURE_COLLISIONS.get(g, "-"),
-                          "min dist (m)": m["min_distance"], "reached goals": m["reached goals"],
-                          "makespan (s)": m["makespan"], "published makespan": PUBLISHED_FAILURE_MAKESPAN.get(g, "-"),
-                          "wall s/step": m["seconds_per_step"]})
+    table = [{"gamma": m["gamma"], "runs": m["runs"], "collisions (mean)": m["collisions"],
+              "collisions (worst seed)": m["collisions_worst"],
+              "published collisions": PUBLISHED_FAILURE_COLLISIONS.get(m["gamma"], "-"),
+              "min dist (m)": m["min_distance"], "reached goals": m["reached"], "makespan (s)": m["makespan"],
+              "published makespan": PUBLISHED_FAILURE_MAKESPAN.get(m["gamma"], "-"),
+              "wall s/step": m["seconds_per_step"]}
+             for m in summarise(rows, by=("gamma",))]
     setup = (_sweep_setup(spec, scenario, formulation, robots, iters, seeds, "failure rate gamma")
              + f" Comms radius {radius:g} m; each control step round(gamma R) robots, drawn at random, have every "
              f"external link off (gbpplanner's failure model). {t2['what']}: collisions {t2['collisions']}.")
@@ -291,7 +278,8 @@ def run_radii(out: Path, seeds: int = 3, radii=TABLE1_RADII, robots: int | None 
               jobs: int | None = None, scheduler: str | None = None, progress: bool = True) -> int:
     """gbpplanner's Table 1 radius sweep: distributed GBP, ``robots`` (default Table 1's 30) on ``scenario``
     (default theirs, ``circle``), gamma 0, at each communication radius in ``radii`` (m), ``seeds`` seeds;
-    their makespan, distance and LDJ ranges beside ours; writes ``out/team/radii.md`` and ``radii.csv``.
+    their makespan, distance and LDJ beside ours (per radius; their range at a radius of none of theirs);
+    writes ``out/team/radii.md`` and ``radii.csv``.
     Returns 0, 1 when a run failed."""
     t1 = PUBLISHED["table1"]
     robots, scenario = robots or t1["robots"], scenario or t1["scenario"]
@@ -306,18 +294,13 @@ def run_radii(out: Path, seeds: int = 3, radii=TABLE1_RADII, robots: int | None 
         lo, hi = t1[m]
         return f"{lo:g}" if lo == hi else f"{lo:g} to {hi:g}"
 
-    table = []
-    for rad in radii:
-        m = _sweep_means(rows, "radius", rad, ("makespan", "path_length", "log_dimensionless_jerk", "collisions",
-                                                "min_distance", "seconds_per_step"))
-        if m["runs"]:
-            table.append({"radius (m)": rad, "runs": m["runs"], "reached goals": m["reached goals"],
-                          "makespan (s)": m["makespan"], "published makespan": published(rad, 0, "makespan"),
-                          "distance (m)": m["path_length"], "published distance": published(rad, 1, "path_length"),
-                          "LDJ": m["log_dimensionless_jerk"],
-                          "published LDJ": published(rad, 2, "log_dimensionless_jerk"),
-                          "collisions (mean)": m["collisions"], "collisions (worst seed)": m["collisions_worst"],
-                          "min dist (m)": m["min_distance"], "wall s/step": m["seconds_per_step"]})
+    table = [{"radius (m)": m["radius"], "runs": m["runs"], "reached goals": m["reached"],
+              "makespan (s)": m["makespan"], "published makespan": published(m["radius"], 0, "makespan"),
+              "distance (m)": m["path_length"], "published distance": published(m["radius"], 1, "path_length"),
+              "LDJ": m["log_dimensionless_jerk"], "published LDJ": published(m["radius"], 2, "log_dimensionless_jerk"),
+              "collisions (mean)": m["collisions"], "collisions (worst seed)": m["collisions_worst"],
+              "min dist (m)": m["min_distance"], "wall s/step": m["seconds_per_step"]}
+             for m in summarise(rows, by=("radius",))]
     setup = (_sweep_setup(spec, scenario, formulation, robots, iters, seeds, "communication radius")
              + f" Gamma 0. {t1['what']}, per radius as transcribed from the paper in AU-Master-Thesis/thesis; "
              "their scene also has obstacles, which this toolkit does not model. Makespan: the time every robot is "
@@ -334,14 +317,14 @@ def run_radii(out: Path, seeds: int = 3, radii=TABLE1_RADII, robots: int | None 
     return 1 if failed else 0
 
 
-def summarise(rows: list[dict]) -> list[dict]:
-    """Means over seeds per (robots, controller); makespan over the runs that reached every goal;
-    ``collisions_worst``: the worst seed's collisions."""
-    keys = list(dict.fromkeys((r["robots"], r["controller"]) for r in rows))
+def summarise(rows: list[dict], by=("robots", "controller")) -> list[dict]:
+    """Means over seeds per value of the fields ``by``, in the rows' order; makespan over the runs that
+    reached every goal (``reached`` of them); ``collisions_worst``: the worst seed's collisions."""
+    keys = list(dict.fromkeys(tuple(r[f] for f in by) for r in rows))
     out = []
     for k in keys:
-        sel = [r for r in rows if (r["robots"], r["controller"]) == k]
-        row = {"robots": k[0], "controller": k[1], "runs": len(sel)}
+        sel = [r for r in rows if tuple(r[f] for f in by) == k]
+        row = {**dict(zip(by, k, strict=True)), "runs": len(sel)}
         for m in METRICS:
             vals = np.array([r[m] for r in sel], dtype=float)
             fin = vals[np.isfinite(vals)]

@@ -61,7 +61,7 @@ class MessageBatch:
     Lp: np.ndarray = None
     ep: np.ndarray = None
     quiet: np.ndarray = None  # (F,) see silent()
-    run: slice | bool | None = None  # the message rows as one slice, when consecutive (see _heard)
+    slot_range: slice | None = None  # ``slots`` as one slice of the message arrays (consecutive: see new())
     joint_buffer: tuple = None  # (L, e, live rows): the arrays joint() rewrites in place (F x D x D each time)
 
     @classmethod
@@ -69,7 +69,8 @@ class MessageBatch:
         """A batch on variables ``ids`` (F, k) whose message rows start at ``first_slot``."""
         F, k = ids.shape
         slots = first_slot + np.arange(F * k).reshape(F, k)
-        return cls(index, ids, slots, linear, dims, *slot_layout(dims, Dv))
+        return cls(index, ids, slots, linear, dims, *slot_layout(dims, Dv),
+                   slot_range=slice(first_slot, first_slot + F * k))
 
     def set_rows(self, A: np.ndarray, c: np.ndarray):
         """Store whitened rows; the canonical and padded forms are made again when needed."""
@@ -141,14 +142,10 @@ class MessageBatch:
 
     def _heard(self, msg_lam: np.ndarray, msg_eta: np.ndarray, slots: np.ndarray) -> np.ndarray:
         """(F,) bool: the factors with a nonzero message in some slot of ``slots``; read in place (no
-        gather) when those are the batch's own consecutive message rows."""
+        gather) when those are the batch's own message rows."""
         F = len(slots)
-        if self.run is None:
-            first = int(self.slots[0, 0]) if self.slots.size else 0
-            consecutive = np.array_equal(self.slots.reshape(-1), np.arange(first, first + self.slots.size))
-            self.run = slice(first, first + self.slots.size) if consecutive else False
-        if slots is self.slots and self.run:
-            lam, eta = msg_lam[self.run], msg_eta[self.run]
+        if slots is self.slots and self.slot_range is not None:
+            lam, eta = msg_lam[self.slot_range], msg_eta[self.slot_range]
         else:
             lam, eta = msg_lam[slots], msg_eta[slots]
         return np.any(lam.reshape(F, -1), axis=1) | np.any(eta.reshape(F, -1), axis=1)

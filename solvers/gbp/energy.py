@@ -23,8 +23,7 @@ class Energy:
     @staticmethod
     def _slots(eb, xf: np.ndarray) -> list:
         """A batch's slots' values side by side (F, D) as one array per slot."""
-        offs = np.concatenate([[0], np.cumsum(eb.dims)])
-        return [xf[:, offs[p]:offs[p + 1]] for p in range(len(eb.dims))]
+        return [xf[:, eb.offs[p]:eb.offs[p + 1]] for p in range(len(eb.dims))]
 
     def _nonlinear_residual(self, eb, xf: np.ndarray, b=None):
         """The residuals and precisions of a nonlinear batch at its slots' values ``xf`` (``b``: the IR

@@ -27,8 +27,8 @@ def linearised_rows(graph: Graph, b: FactorBatch, flat_values: np.ndarray):
         rhs = np.zeros((len(b), t.dim))
         if live.size:
             sub = [x[live] for x in xs]
-            J[live] = np.concatenate(t.jacobians(sub, b.subset(live).params), axis=2)
-            rhs[live] = np.einsum("fdk,fk->fd", J[live], np.concatenate(sub, axis=1)) - rho[live]
+            J_live = np.concatenate(t.jacobians(sub, b.subset(live).params), axis=2)
+            J[live], rhs[live] = J_live, np.einsum("fdk,fk->fd", J_live, np.concatenate(sub, axis=1)) - rho[live]
         return J, rhs
     J = np.concatenate(t.jacobians(xs, b.params), axis=2)  # (F, d, D)
     if t.linear:

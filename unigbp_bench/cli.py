@@ -168,6 +168,11 @@ def _cmd_study(args) -> int:
     from unigbp_bench.limits import check_duration, check_study
     from unigbp_bench.spec import find_spec
 
+    team_only = [flag for flag, given in (("--iters", args.iters is not None),
+                                          ("--formulation", args.formulation is not None),
+                                          ("--failures", args.failures), ("--radii", args.radii)) if given]
+    if team_only and args.name != ["team"]:
+        raise UsageError(f"error: {', '.join(team_only)} belong to study team alone (see `unigbp-bench study --help`)")
     if args.name == ["comms"]:
         from unigbp_bench.limits import check_comms_robots
         from unigbp_bench.studies.comms import run_comms
@@ -183,17 +188,18 @@ def _cmd_study(args) -> int:
     if args.name == ["team"] and args.failures and args.radii:
         raise UsageError("error: study team takes --failures or --radii, not both (run them one after the other)")
     if args.name == ["team"] and (args.failures or args.radii):
-        from unigbp_bench.studies.team import run_failures, run_radii
+        from unigbp_bench.studies.team import ITERS, run_failures, run_radii
 
         return (run_failures if args.failures else run_radii)(
             ensure_writable(args.out), seeds=args.seeds or DEFAULT_SEEDS["comms"],
-            formulation=args.formulation or "gbpplanner", duration=args.duration, **_executor_options(args, None))
+            formulation=args.formulation or "gbpplanner", duration=args.duration, iters=args.iters or ITERS,
+            **_executor_options(args, None))
     if args.name == ["team"]:
-        from unigbp_bench.studies.team import run_team
+        from unigbp_bench.studies.team import ITERS, run_team
 
         return run_team(ensure_writable(args.out), seeds=args.seeds or DEFAULT_SEEDS["comms"],
                         max_robots=args.max_robots, scenario=args.scenario, formulation=args.formulation or "paper",
-                        duration=args.duration,
+                        duration=args.duration, iters=args.iters or ITERS,
                         **_executor_options(args, None))
     if "comms" in args.name or "team" in args.name:
         raise UsageError("error: study comms and study team run on their own (their own sweeps); give one alone")

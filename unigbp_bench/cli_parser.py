@@ -196,6 +196,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="team: gbpplanner's Table 1 radius sweep instead (30 robots on their circle, comms radius "
                     "20, 40, 60, 80 m, by default in the gbpplanner formulation), their makespan, distance and LDJ "
                     "beside ours")
+    st.add_argument("--iters", type=_positive_int, metavar="K",
+                    help="team: the per-step budget, outer steps (exchange and chain pass) of distributed GBP, and "
+                    "iterations of centralised GBP, per half control step (default: 10). More closes in on the "
+                    "exact MAP's makespan and costs time per step in proportion (docs/results.md, team scale)")
     st.add_argument("--carry", choices=("past", "belief"), default="past",
                     help="what the receding GBP controller carries into the next window: past, the message from "
                     "the past (the filtered estimate); belief, the window's belief of the next state, an "

@@ -105,14 +105,20 @@ def test_study_team_writes_its_table_and_claims(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_study_team_runs_the_gbpplanner_formulation(tmp_path, capsys):
-    """--formulation gbpplanner: the runs are of gbpplanner's window (15 state variables), every controller."""
+    """--formulation gbpplanner: the runs are of gbpplanner's window (15 state variables), every controller;
+    --iters sets the GBP controllers' per-step budget (the exact MAP's Gauss-Newton steps are its own)."""
+    import csv
+
     assert main(["study", "team", "--max-robots", "4", "--seeds", "1", "--duration", "0.4", "--formulation",
-                 "gbpplanner", "--out", str(tmp_path)]) in (0, 1)
+                 "gbpplanner", "--iters", "3", "--out", str(tmp_path)]) in (0, 1)
     assert "tolerance 0: holds" in capsys.readouterr().out
-    rows = (tmp_path / "team" / "team.csv").read_text().splitlines()
-    assert len(rows) == 1 + 3 and all(",gbpplanner," in r for r in rows[1:])
-    assert "gbpplanner formulation" in (tmp_path / "team" / "team.md").read_text()
-    assert "15 state variables" in (tmp_path / "team" / "team.md").read_text()
+    rows = list(csv.DictReader((tmp_path / "team" / "team.csv").read_text().splitlines()))
+    assert len(rows) == 3 and all(r["formulation"] == "gbpplanner" for r in rows)
+    its = {r["controller"]: float(r["iterations_per_step"]) for r in rows}
+    # 3 iterations in each of 3 windows (steps 0, 1 and the last state's) over 2 control steps
+    assert its["distributed"] == its["centralised"] == 3 * 3 / 2
+    md = (tmp_path / "team" / "team.md").read_text()
+    assert "gbpplanner formulation" in md and "15 state variables" in md and "3 outer steps" in md
 
 
 def test_the_failure_sweep_prints_table_2_beside_ours(tmp_path, capsys):
@@ -156,3 +162,13 @@ def test_study_team_takes_one_published_sweep(tmp_path, capsys):
 
     assert main(["study", "team", "--failures", "--radii", "--out", str(tmp_path)]) == 2
     assert "--failures or --radii" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flag", [["--iters", "5"], ["--formulation", "paper"], ["--failures"]])
+def test_team_options_are_refused_by_the_other_studies(flag, tmp_path, capsys):
+    """A team-only option given to another study is an error, not silently ignored."""
+    from unigbp_bench.cli import main
+
+    assert main(["study", "exp1", *flag, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert flag[0] in err and "study team alone" in err and "Traceback" not in err

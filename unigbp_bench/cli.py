@@ -172,7 +172,8 @@ def _cmd_study(args) -> int:
                                           ("--formulation", args.formulation is not None),
                                           ("--failures", args.failures), ("--radii", args.radii)) if given]
     if team_only and args.name != ["team"]:
-        raise UsageError(f"error: {', '.join(team_only)} belong to study team alone (see `unigbp-bench study --help`)")
+        raise UsageError(f"error: {', '.join(team_only)} {'is' if len(team_only) == 1 else 'are'} for study team alone "
+                         "(see `unigbp-bench study --help`)")
     if args.name == ["comms"]:
         from unigbp_bench.limits import check_comms_robots
         from unigbp_bench.studies.comms import run_comms

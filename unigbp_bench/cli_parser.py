@@ -198,8 +198,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "beside ours")
     st.add_argument("--iters", type=_positive_int, metavar="K",
                     help="team: the per-step budget, outer steps (exchange and chain pass) of distributed GBP, and "
-                    "iterations of centralised GBP, per half control step (default: 10). More closes in on the "
-                    "exact MAP's makespan and costs time per step in proportion (docs/results.md, team scale)")
+                    "iterations of centralised GBP, per half control step (default: 10). More brings the makespan "
+                    "nearer the exact MAP's and costs time per step (docs/results.md, team scale)")
     st.add_argument("--carry", choices=("past", "belief"), default="past",
                     help="what the receding GBP controller carries into the next window: past, the message from "
                     "the past (the filtered estimate); belief, the window's belief of the next state, an "

@@ -171,4 +171,4 @@ def test_team_options_are_refused_by_the_other_studies(flag, tmp_path, capsys):
 
     assert main(["study", "exp1", *flag, "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
-    assert flag[0] in err and "study team alone" in err and "Traceback" not in err
+    assert flag[0] in err and "is for study team alone" in err and "Traceback" not in err

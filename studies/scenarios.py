@@ -23,7 +23,8 @@ with the names that exist.
 
 from __future__ import annotations
 
-from unigbp_bench.spec import Spec, parse_spec
+from unigbp_bench.spec import Spec
+from unigbp_bench.spec.files import spec_from_doc
 from unigbp_bench.spec.model import FORMULATIONS
 from unigbp_bench.studies.comms import DT, SETTLE, SPEED, WINDOW, circle_doc, circle_swap_doc
 
@@ -74,9 +75,10 @@ def gbpplanner_doc(doc: dict, max_speed: float, horizon: int = GBPPLANNER_HORIZO
             "model": {"formulation": "gbpplanner"}, "planner": {"max_speed": float(max_speed)}}
 
 
-def scenario_spec(name: str, robots: int, formulation: str = "paper", **params) -> Spec:
-    """:func:`scenario_doc` validated into a :class:`Spec`."""
-    return parse_spec(scenario_doc(name, robots, formulation, **params), source=f"{name}-{robots}")
+def scenario_spec(name: str, robots: int, formulation: str = "paper", overrides=(), **params) -> Spec:
+    """:func:`scenario_doc` validated into a :class:`Spec`, with the ``KEY=VALUE`` texts of ``overrides``
+    (``--set``) applied first (a bad one refused as :func:`~unigbp_bench.spec.load_spec` refuses it)."""
+    return spec_from_doc(scenario_doc(name, robots, formulation, **params), f"{name}-{robots}", overrides)
 
 
 def _toml_value(v) -> str:

@@ -149,13 +149,14 @@ def sizes_up_to(max_robots: int) -> list[int]:
 def run_team(out: Path, seeds: int = 3, max_robots: int = 32, sizes=None, scenario: str = "circle-swap",
              formulation: str = "paper", controllers=CONTROLLERS, gamma: float = GAMMA, radius: float = RADIUS,
              iters: int = ITERS, exact_max_robots: int = 32, centralised_max_robots: int = 16, duration=None,
-             local_relinearisation: bool = False,
+             local_relinearisation: bool = False, overrides=(),
              executor: str = "local", jobs: int | None = None, scheduler: str | None = None,
              progress: bool = True) -> int:
     """Run the study (see the module docstring); write ``out/team/``. Returns 0, 1 when a claim fails.
 
     ``sizes`` (default :func:`sizes_up_to` ``max_robots``) are the team sizes; ``duration`` (s) cuts every
-    run short (default: the scenario's). The runs go through :func:`unigbp_bench.executor.run_tasks`.
+    run short (default: the scenario's); ``overrides`` (``--set KEY=VALUE`` texts) change every scenario spec.
+    The runs go through :func:`unigbp_bench.executor.run_tasks`.
     """
     from unigbp_bench.executor import run_tasks
 
@@ -165,7 +166,7 @@ def run_team(out: Path, seeds: int = 3, max_robots: int = 32, sizes=None, scenar
     limit = {"exact": exact_max_robots, "centralised": centralised_max_robots}
     specs = {}
     for n in sizes:
-        sp = scenario_spec(scenario, n, formulation)
+        sp = scenario_spec(scenario, n, formulation, overrides)
         specs[n] = sp if duration is None else dataclasses.replace(sp, duration=duration)
     keys = [(n, c, seed) for n in sizes for c in controllers if n <= limit.get(c, n) for seed in range(seeds)]
     tasks = [(specs[n], c, seed, gamma, radius, iters, cache, local_relinearisation) for n, c, seed in keys]
@@ -185,7 +186,8 @@ def run_team(out: Path, seeds: int = 3, max_robots: int = 32, sizes=None, scenar
     atomic_write_text(folder / "team.csv", tables.csv_text(rows))
     fig = _figure(summary, folder, seeds)
     relin = "local (no line search)" if local_relinearisation else "with the energy line search"
-    md = _markdown(scenario, formulation, specs, summary, claims, seeds, gamma, radius, iters, fig, failed, relin)
+    md = _markdown(scenario, formulation, specs, summary, claims, seeds, gamma, radius, iters, fig, failed, relin,
+                   overrides)
     atomic_write_text(folder / "team.md", md)
     for c in claims:
         print(f"team: {c['claim']}: compared {c['compared']}; largest {c['largest']}, tolerance {c['tolerance']}: "
@@ -197,14 +199,14 @@ def run_team(out: Path, seeds: int = 3, max_robots: int = 32, sizes=None, scenar
 
 
 def _published_sweep(out: Path, kind: str, values, seeds: int, robots: int, scenario: str, formulation: str,
-                     radius: float, iters: int, duration, executor: str, jobs: int | None, scheduler: str | None,
-                     progress: bool):
+                     radius: float, iters: int, duration, overrides, executor: str, jobs: int | None,
+                     scheduler: str | None, progress: bool):
     """Distributed GBP at each value of ``kind`` (``"gamma"``, the failure rate, or ``"radius"``, the comms
     radius in m; the other one at ``radius`` / gamma 0), ``seeds`` seeds: gbpplanner's published sweeps.
     Returns (spec, rows per run, failed runs as lines)."""
     from unigbp_bench.executor import run_tasks
 
-    spec = scenario_spec(scenario, robots, formulation)
+    spec = scenario_spec(scenario, robots, formulation, overrides)
     spec = spec if duration is None else dataclasses.replace(spec, duration=duration)
     keys = [(v, seed) for v in values for seed in range(seeds)]
     tasks = [(spec, "distributed", seed, v if kind == "gamma" else GAMMA, radius if kind == "gamma" else v, iters,
@@ -231,18 +233,25 @@ def _write_sweep(folder: Path, name: str, rows: list[dict], title: str, setup: s
     atomic_write_text(folder / f"{name}.md", "\n".join(md))
 
 
-def _sweep_setup(spec: Spec, scenario: str, formulation: str, robots: int, iters: int, seeds: int, what: str) -> str:
+def _set_text(overrides) -> str:
+    """The ``--set`` overrides a table's specs were made with, as a sentence ('' when none)."""
+    return f" Spec overrides: {', '.join(f'`{t}`' for t in overrides)}." if overrides else ""
+
+
+def _sweep_setup(spec: Spec, scenario: str, formulation: str, robots: int, iters: int, seeds: int, what: str,
+                 overrides=()) -> str:
     return (f"Scenario `{scenario}` ({formulation} formulation), {robots} robots, dt = {spec.dt:g} s, window N = "
             f"{spec.horizon} steps ({len(spec.planner.variable_steps(spec.horizon))} state variables), hinge "
-            f"distance {spec.hinge_distance():g} m, collision = closer than {2 * spec.weights.robot_radius:g} m; "
-            f"distributed GBP, {iters} outer steps per half control step; {seeds} seed(s) per {what}. "
+            f"distance {spec.hinge_distance():g} m (sigma {spec.weights.sigma_collision:g}), collision = closer than "
+            f"{2 * spec.weights.robot_radius:g} m; distributed GBP, {iters} outer steps per half control step; "
+            f"{seeds} seed(s) per {what}.{_set_text(overrides)} "
             f"Published: {SOURCE} (not confirmed: an independent reproduction could not reach these numbers "
             "with the released code).")
 
 
 def run_failures(out: Path, seeds: int = 3, gammas=FAILURE_GAMMAS, robots: int | None = None,
                  scenario: str | None = None, formulation: str = "gbpplanner", radius: float = RADIUS,
-                 iters: int = ITERS, duration=None, executor: str = "local", jobs: int | None = None,
+                 iters: int = ITERS, duration=None, overrides=(), executor: str = "local", jobs: int | None = None,
                  scheduler: str | None = None, progress: bool = True) -> int:
     """gbpplanner's Table 2 failure sweep (see the module docstring): distributed GBP, ``robots`` (default
     Table 2's 21) on ``scenario`` (default theirs, ``circle``) at each failure rate in ``gammas``, ``seeds``
@@ -251,7 +260,7 @@ def run_failures(out: Path, seeds: int = 3, gammas=FAILURE_GAMMAS, robots: int |
     robots, scenario = robots or t2["robots"], scenario or t2["scenario"]
     folder = Path(out) / "team"
     spec, rows, failed = _published_sweep(out, "gamma", gammas, seeds, robots, scenario, formulation, radius, iters,
-                                          duration, executor, jobs, scheduler, progress)
+                                          duration, overrides, executor, jobs, scheduler, progress)
     table = [{"gamma": m["gamma"], "runs": m["runs"], "collisions (mean)": m["collisions"],
               "collisions (worst seed)": m["collisions_worst"],
               "published collisions": PUBLISHED_FAILURE_COLLISIONS.get(m["gamma"], "-"),
@@ -259,7 +268,7 @@ def run_failures(out: Path, seeds: int = 3, gammas=FAILURE_GAMMAS, robots: int |
               "published makespan": PUBLISHED_FAILURE_MAKESPAN.get(m["gamma"], "-"),
               "wall s/step": m["seconds_per_step"]}
              for m in summarise(rows, by=("gamma",))]
-    setup = (_sweep_setup(spec, scenario, formulation, robots, iters, seeds, "failure rate gamma")
+    setup = (_sweep_setup(spec, scenario, formulation, robots, iters, seeds, "failure rate gamma", overrides)
              + f" Comms radius {radius:g} m; each control step round(gamma R) robots, drawn at random, have every "
              f"external link off (gbpplanner's failure model). {t2['what']}: collisions {t2['collisions']}.")
     _write_sweep(folder, "failures", rows, "gbpplanner's Table 2: distributed GBP as the network fails", setup,
@@ -274,8 +283,9 @@ def run_failures(out: Path, seeds: int = 3, gammas=FAILURE_GAMMAS, robots: int |
 
 
 def run_radii(out: Path, seeds: int = 3, radii=TABLE1_RADII, robots: int | None = None, scenario: str | None = None,
-              formulation: str = "gbpplanner", iters: int = ITERS, duration=None, executor: str = "local",
-              jobs: int | None = None, scheduler: str | None = None, progress: bool = True) -> int:
+              formulation: str = "gbpplanner", iters: int = ITERS, duration=None, overrides=(),
+              executor: str = "local", jobs: int | None = None, scheduler: str | None = None,
+              progress: bool = True) -> int:
     """gbpplanner's Table 1 radius sweep: distributed GBP, ``robots`` (default Table 1's 30) on ``scenario``
     (default theirs, ``circle``), gamma 0, at each communication radius in ``radii`` (m), ``seeds`` seeds;
     their makespan, distance and LDJ beside ours (per radius; their range at a radius of none of theirs);
@@ -285,7 +295,7 @@ def run_radii(out: Path, seeds: int = 3, radii=TABLE1_RADII, robots: int | None 
     robots, scenario = robots or t1["robots"], scenario or t1["scenario"]
     folder = Path(out) / "team"
     spec, rows, failed = _published_sweep(out, "radius", radii, seeds, robots, scenario, formulation, RADIUS, iters,
-                                          duration, executor, jobs, scheduler, progress)
+                                          duration, overrides, executor, jobs, scheduler, progress)
 
     def published(rad: float, i: int, m: str):
         """Table 1's value of metric i at radius ``rad``, else its range over the radii."""
@@ -301,7 +311,7 @@ def run_radii(out: Path, seeds: int = 3, radii=TABLE1_RADII, robots: int | None 
               "collisions (mean)": m["collisions"], "collisions (worst seed)": m["collisions_worst"],
               "min dist (m)": m["min_distance"], "wall s/step": m["seconds_per_step"]}
              for m in summarise(rows, by=("radius",))]
-    setup = (_sweep_setup(spec, scenario, formulation, robots, iters, seeds, "communication radius")
+    setup = (_sweep_setup(spec, scenario, formulation, robots, iters, seeds, "communication radius", overrides)
              + f" Gamma 0. {t1['what']}, per radius as transcribed from the paper in AU-Master-Thesis/thesis; "
              "their scene also has obstacles, which this toolkit does not model. Makespan: the time every robot is "
              "within 0.5 m of its goal, over the runs that got there; LDJ as in team.md.")
@@ -393,21 +403,21 @@ def published_rows(scenario: str, summary: list[dict]) -> list[dict]:
 
 
 def _markdown(scenario, formulation, specs, summary, claims, seeds, gamma, radius, iters, fig, failed,
-              relin: str) -> str:
+              relin: str, overrides=()) -> str:
     sp = next(iter(specs.values()))
     rows = [{"robots": r["robots"], "controller": r["controller"], "runs": r["runs"], "reached goals": r["reached"],
              **{HEADERS[m]: r[m] for m in METRICS}, "collisions, worst seed": r["collisions_worst"]} for r in summary]
     md = ["# Team-scale planning: distributed GBP, centralised GBP and the exact MAP", "",
           f"Scenario `{scenario}` ({formulation} formulation), team sizes {sorted(specs)}, dt = {sp.dt:g} s, "
           f"receding window N = {sp.horizon} steps ({len(sp.planner.variable_steps(sp.horizon))} state variables), "
-          f"hinge distance {sp.hinge_distance():g} m, collision = closer "
+          f"hinge distance {sp.hinge_distance():g} m (sigma {sp.weights.sigma_collision:g}), collision = closer "
           f"than {2 * sp.weights.robot_radius:g} m. Distributed GBP: comms radius {radius:g} m, gamma {gamma:g}, "
           f"{iters} outer steps per half control step, relinearised {relin}; centralised GBP: every pair's "
           f"hinge, {iters} iterations; "
           f"exact: GTSAM's MAP of the distributed controller's windows. Means over {seeds} seed(s) (seeds 0.."
           f"{seeds - 1}: sensor noise and network faults); makespan over the runs that reached every goal "
           "(within 0.5 m). LDJ: -ln(T^3 / v_peak^2 * integral |d^2 v/dt^2|^2 dt) per robot over the run, mean "
-          "(higher is smoother). Wall time per control step on the machine that ran it.", "",
+          f"(higher is smoother). Wall time per control step on the machine that ran it.{_set_text(overrides)}", "",
           tables.markdown(rows), "", "## Claims", "",
           tables.markdown([{"claim": c["claim"], "compared": c["compared"], "largest": c["largest"],
                                   "tolerance": c["tolerance"],

@@ -194,13 +194,13 @@ def _cmd_study(args) -> int:
         return (run_failures if args.failures else run_radii)(
             ensure_writable(args.out), seeds=args.seeds or DEFAULT_SEEDS["comms"],
             formulation=args.formulation or "gbpplanner", duration=args.duration, iters=args.iters or ITERS,
-            **_executor_options(args, None))
+            overrides=args.overrides or (), **_executor_options(args, None))
     if args.name == ["team"]:
         from unigbp_bench.studies.team import ITERS, run_team
 
         return run_team(ensure_writable(args.out), seeds=args.seeds or DEFAULT_SEEDS["comms"],
                         max_robots=args.max_robots, scenario=args.scenario, formulation=args.formulation or "paper",
-                        duration=args.duration, iters=args.iters or ITERS,
+                        duration=args.duration, iters=args.iters or ITERS, overrides=args.overrides or (),
                         **_executor_options(args, None))
     if "comms" in args.name or "team" in args.name:
         raise UsageError("error: study comms and study team run on their own (their own sweeps); give one alone")

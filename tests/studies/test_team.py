@@ -146,7 +146,7 @@ def test_the_radius_sweep_prints_table_1_beside_ours(tmp_path, capsys):
     assert PUBLISHED["table1"]["makespan"] == (12.0, 14.8) and set(PUBLISHED_RADII) == set(TABLE1_RADII)
     assert min(v[0] for v in PUBLISHED_RADII.values()) == 12.0 and max(v[0] for v in PUBLISHED_RADII.values()) == 14.8
     assert run_radii(tmp_path, seeds=1, radii=(0.5, 100.0), robots=3, scenario="circle-swap", duration=0.4,
-                     progress=False) == 0
+                     overrides=("weights.sigma_collision=0.005",), progress=False) == 0
     out = capsys.readouterr().out
     assert "radius 0.5 m:" in out and "radius 100 m:" in out and "(published 12 to 14.8)" in out  # no radius of theirs
     rows = list(csv.DictReader((tmp_path / "team" / "radii.csv").read_text().splitlines()))
@@ -155,6 +155,7 @@ def test_the_radius_sweep_prints_table_1_beside_ours(tmp_path, capsys):
     assert bytes_[0] == 0 and bytes_[1] > 0
     md = (tmp_path / "team" / "radii.md").read_text()
     assert "Table 1" in md and "Patwardhan" in md and "-9.02 to -8.38" in md  # the range: no radius of theirs
+    assert "(sigma 0.005)" in md and "Spec overrides: `weights.sigma_collision=0.005`" in md
 
 
 def test_study_team_takes_one_published_sweep(tmp_path, capsys):
@@ -172,3 +173,22 @@ def test_team_options_are_refused_by_the_other_studies(flag, tmp_path, capsys):
     assert main(["study", "exp1", *flag, "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert flag[0] in err and "is for study team alone" in err and "Traceback" not in err
+
+
+def test_scenario_overrides_change_the_spec_and_a_bad_one_is_named():
+    """--set on a generated scenario: the value reaches the spec; a bad key or value is refused naming the --set."""
+    from unigbp_bench.spec import SpecError
+
+    spec = scenario_spec("circle-swap", 4, "gbpplanner", overrides=("weights.sigma_collision=0.005",))
+    assert spec.weights.sigma_collision == 0.005 and scenario_spec("circle-swap", 4).weights.sigma_collision == 0.01
+    with pytest.raises(SpecError, match=r"--set weights\.sigma_collision=-1.*sigma_collision"):
+        scenario_spec("circle-swap", 4, overrides=("weights.sigma_collision=-1",))
+
+
+def test_study_team_refuses_a_bad_set_in_one_line(tmp_path, capsys):
+    from unigbp_bench.cli import main
+
+    assert main(["study", "team", "--set", "weights.no_such_key=1", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "--set weights.no_such_key=1" in err and err.count("\n") == 1 and "Traceback" not in err
+    assert not (tmp_path / "team" / "team.md").exists()

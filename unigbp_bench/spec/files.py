@@ -170,6 +170,18 @@ def load_spec(path: str | Path, overrides=()) -> Spec:
         raise SpecError(shown, "", f"an integer with too many digits (TOML integers are 64-bit, at most "
                         f"{MAX_INTEGER})") from None
     check_integers(doc, shown)
+    return spec_from_doc(doc, shown, overrides)
+
+
+def spec_from_doc(doc: dict, shown: str, overrides=()) -> Spec:
+    """Validate a spec document (TOML's, read from ``shown``, or generated: ``init --scenario``'s) with
+    the ``KEY=VALUE`` texts of ``overrides`` (``--set``) applied.
+
+    Raises
+    ------
+    SpecError
+        As :func:`load_spec`: every error on one line, an error an override caused named after it.
+    """
     overrides = tuple(overrides or ())
     changed = apply_overrides(doc, overrides) if overrides else doc
     if overrides:

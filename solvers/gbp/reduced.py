@@ -220,9 +220,24 @@ class ReducedGraph:
 
     def same_rows_at(self, point: np.ndarray) -> bool:
         """Whether the nonlinear factors linearised at padded values ``point`` give exactly the rows they
-        have now (a hinge inactive at both points: zero rows), i.e. the same linear model."""
+        have now (a hinge inactive at both points: zero rows), i.e. the same linear model. Where every
+        factor is silent now and has no residual at ``point`` (:meth:`silent_at`), no row is computed."""
+        batches = self.nonlinear_batches()
+        if all(self.silent_at(eb, point) for eb in batches):
+            return True
         return all(np.array_equal(A, eb.A) and np.array_equal(c, eb.c)
-                   for eb, (A, c) in zip(self.nonlinear_batches(), self.rows_at(point), strict=True))
+                   for eb, (A, c) in zip(batches, self.rows_at(point), strict=True))
+
+    def silent_at(self, eb: MessageBatch, point: np.ndarray) -> bool:
+        """Whether every factor of nonlinear batch ``eb`` has zero rows now and zero rows at padded values
+        ``point``: a template whose factors without a residual have no Jacobian (``silent_where_zero``),
+        with no residual at ``point``."""
+        b = self.graph.batches[eb.index]
+        if not (b.template.silent_where_zero and eb.silent().all()):
+            return False
+        xf = eb.slot_values(point)
+        return not np.any(b.template.residual([xf[:, eb.offs[p]:eb.offs[p + 1]] for p in range(len(eb.dims))],
+                                              b.params))
 
     def nonlinear_batches(self) -> list:
         return [eb for eb in self.batches if not eb.linear]

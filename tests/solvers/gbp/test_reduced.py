@@ -96,3 +96,27 @@ def test_refresh_reabsorbs_only_the_factors_whose_numbers_changed():
     assert max(max_dev(sol.cov[v], S[o[v]:o[v + 1], o[v]:o[v + 1]]) for v in range(g.n_variables)) < 1e-12
     assert max_dev(sol.values, GBP(chain_graph((np.eye(2), np.array([1.0, -1.0])), [(1.0, 0.5)] * 4)[0])
                    .solve(tol=1e-13).values) > 1e-3, "the new prior must move the answer, or nothing is tested"
+
+
+def test_same_rows_at_compares_the_hinges_rows_and_skips_silent_ones():
+    """exp3's two robots on crossing lines (hinges at every step): linearised where they are apart, the rows
+    at another point apart are the same (no row computed there); at a point where they meet they are not.
+    Linearised where they meet, the rows there are the same and a point apart is not: the dense check."""
+    import unigbp_bench as ub
+
+    spec = ub.load_spec("exp3")
+    g = ub.compile_spec(spec, horizon=10)
+    engine = GBP(g, schedule="cluster")
+    r = engine.reduced
+    apart = r.padded(np.asarray(g.init, dtype=float))
+    meet = apart.copy()  # robot 1's positions 0.14 m from robot 0's at every step
+    for k in range(11):
+        meet[g.id(1, "x", k), :2] = apart[g.id(0, "x", k), :2] + 0.1
+    engine.relinearise_at(apart)
+    (eb,) = r.nonlinear_batches()
+    assert eb.silent().all()
+    r.last_rows = None
+    assert r.same_rows_at(apart + 1e-3) and r.last_rows is None  # silent at both points: no rows computed
+    assert not r.same_rows_at(meet)
+    engine.relinearise_at(meet)
+    assert not eb.silent().all() and r.same_rows_at(meet) and not r.same_rows_at(apart)

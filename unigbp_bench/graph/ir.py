@@ -20,6 +20,11 @@ from unigbp_bench import factors as fac
 
 KINDS = ("x", "u", "r", "y")
 
+#: :meth:`Graph.gather` of at most this many values indexes them directly (3 us for 50 variables of 4); more
+#: are taken through a sliding-window view, whose set-up costs about 30 us but which is ten times faster on
+#: a team's 16 640 hinges.
+GATHER_BY_INDEX = 1024
+
 
 @dataclass
 class FactorBatch:
@@ -319,7 +324,7 @@ class Graph:
         """Values of variables ``ids`` (all of one dimension d), shape (len(ids), d)."""
         o = self.offsets
         d = self.dim[int(ids[0])] if len(ids) else 0
-        if d == 0 or values.shape[0] < d:
+        if d == 0 or values.shape[0] < d or len(ids) * d <= GATHER_BY_INDEX:
             return values[o[ids][:, None] + np.arange(d)]
         # each variable's d values as a row of a sliding window (a view), taken by offset: no index array
         return np.take(np.lib.stride_tricks.sliding_window_view(values, d), np.take(o, ids), axis=0)

@@ -164,16 +164,70 @@ def _cmd_verify(args) -> int:
     return run_verify(ensure_writable(args.out), seeds=args.seeds, **_executor_options(args, None))
 
 
+#: ``study comms`` and ``study team``: the largest team of their team-size sweep without ``--max-robots``.
+MAX_ROBOTS = 32
+
+
+def _refuse_misplaced_study_options(args) -> None:
+    """One line for an option that the studies named would not read (instead of running without it)."""
+    team, comms = args.name == ["team"], args.name == ["comms"]
+    if ("comms" in args.name or "team" in args.name) and not (team or comms):
+        raise UsageError("error: study comms and study team run on their own (their own sweeps); give one alone")
+    given = {"--iters": args.iters is not None, "--formulation": args.formulation is not None,
+             "--failures": args.failures, "--radii": args.radii, "--scenario": args.scenario is not None,
+             "--max-robots": args.max_robots is not None, "--spec": args.spec is not None}
+    for flags, studies, ok in ((("--iters", "--formulation", "--failures", "--radii", "--scenario"), "study team",
+                                team),
+                               (("--max-robots",), "study team and study comms", team or comms),
+                               (("--spec",), "study comms", comms)):
+        wrong = [f for f in flags if given[f]]
+        if wrong and not ok:
+            raise UsageError(f"error: {', '.join(wrong)} {'is' if len(wrong) == 1 else 'are'} for {studies} alone "
+                             "(see `unigbp-bench study --help`)")
+    if team and args.carry != "past":
+        raise UsageError("error: study team takes no --carry (its controllers carry the message from the past)")
+    if team and (args.failures or args.radii) and args.max_robots is not None:
+        raise UsageError("error: --failures and --radii run their table's team (21 and 30 robots); --max-robots "
+                         "is for the team-size sweep")
+    for text in args.overrides or ():
+        if team and text.split("=", 1)[0].strip().startswith("comms"):
+            raise UsageError(f"error: --set {text}: study team sets the network itself (gamma 0, comms radius 20 m; "
+                             "--failures sweeps gamma, --radii the radius)")
+
+
+def _study_team(args, check_duration) -> int:
+    """``study team`` (or its ``--failures`` / ``--radii`` sweep): the specs, ``--set`` and ``--duration``
+    checked on the smallest team before anything is written."""
+    from unigbp_bench.studies.scenarios import scenario_spec
+    from unigbp_bench.studies.team import ITERS, PUBLISHED, run_failures, run_radii, run_team, sizes_up_to
+
+    if args.failures and args.radii:
+        raise UsageError("error: study team takes --failures or --radii, not both (run them one after the other)")
+    overrides = tuple(args.overrides or ())
+    common = dict(seeds=args.seeds or DEFAULT_SEEDS["comms"], duration=args.duration, iters=args.iters or ITERS,
+                  overrides=overrides, **_executor_options(args, None))
+    if args.failures or args.radii:
+        table = PUBLISHED["table2" if args.failures else "table1"]
+        formulation = args.formulation or "gbpplanner"
+        spec = scenario_spec(args.scenario or table["scenario"], table["robots"], formulation, overrides)
+    else:
+        max_robots, formulation = args.max_robots or MAX_ROBOTS, args.formulation or "paper"
+        spec = scenario_spec(args.scenario or "circle-swap", sizes_up_to(max_robots)[0], formulation, overrides)
+    if args.duration is not None:
+        check_duration(spec, args.duration)
+    out = ensure_writable(args.out)
+    if args.failures or args.radii:
+        return (run_failures if args.failures else run_radii)(out, scenario=args.scenario, formulation=formulation,
+                                                              **common)
+    return run_team(out, max_robots=max_robots, scenario=args.scenario or "circle-swap", formulation=formulation,
+                    **common)
+
+
 def _cmd_study(args) -> int:
     from unigbp_bench.limits import check_duration, check_study
     from unigbp_bench.spec import find_spec
 
-    team_only = [flag for flag, given in (("--iters", args.iters is not None),
-                                          ("--formulation", args.formulation is not None),
-                                          ("--failures", args.failures), ("--radii", args.radii)) if given]
-    if team_only and args.name != ["team"]:
-        raise UsageError(f"error: {', '.join(team_only)} {'is' if len(team_only) == 1 else 'are'} for study team alone "
-                         "(see `unigbp-bench study --help`)")
+    _refuse_misplaced_study_options(args)
     if args.name == ["comms"]:
         from unigbp_bench.limits import check_comms_robots
         from unigbp_bench.studies.comms import run_comms
@@ -183,27 +237,11 @@ def _cmd_study(args) -> int:
         if ignored:
             raise UsageError(f"error: study comms takes no {', '.join(ignored)} (it builds its own specs; give a "
                              "spec file with --spec instead)")
-        check_comms_robots(args.max_robots)
+        max_robots = check_comms_robots(args.max_robots or MAX_ROBOTS)
         return run_comms(ensure_writable(args.out), seeds=args.seeds or DEFAULT_SEEDS["comms"], spec=args.spec,
-                         max_robots=args.max_robots)
-    if args.name == ["team"] and args.failures and args.radii:
-        raise UsageError("error: study team takes --failures or --radii, not both (run them one after the other)")
-    if args.name == ["team"] and (args.failures or args.radii):
-        from unigbp_bench.studies.team import ITERS, run_failures, run_radii
-
-        return (run_failures if args.failures else run_radii)(
-            ensure_writable(args.out), seeds=args.seeds or DEFAULT_SEEDS["comms"],
-            formulation=args.formulation or "gbpplanner", duration=args.duration, iters=args.iters or ITERS,
-            overrides=args.overrides or (), **_executor_options(args, None))
+                         max_robots=max_robots)
     if args.name == ["team"]:
-        from unigbp_bench.studies.team import ITERS, run_team
-
-        return run_team(ensure_writable(args.out), seeds=args.seeds or DEFAULT_SEEDS["comms"],
-                        max_robots=args.max_robots, scenario=args.scenario, formulation=args.formulation or "paper",
-                        duration=args.duration, iters=args.iters or ITERS, overrides=args.overrides or (),
-                        **_executor_options(args, None))
-    if "comms" in args.name or "team" in args.name:
-        raise UsageError("error: study comms and study team run on their own (their own sweeps); give one alone")
+        return _study_team(args, check_duration)
     # a shipped study runs the shipped spec of its own name (studies.experiments.STUDIES, tested), whatever the
     # working folder holds; every spec, --set and --duration is checked before any study runs
     from unigbp_bench.studies.experiments import run_studies, study_config

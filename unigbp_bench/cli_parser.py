@@ -180,12 +180,12 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--spec", metavar="SPEC",
                     help="comms: sweep gamma and radius on this spec (default: the circle swap, gamma, radius and "
                     "team size)")
-    st.add_argument("--max-robots", type=_positive_int, default=32, metavar="R",
+    st.add_argument("--max-robots", type=_positive_int, metavar="R",
                     help="comms, team: the largest team of the team-size sweep, (comms 4, team 8), ... doubling up "
-                    "to R "
-                    "(default: %(default)s)")
-    st.add_argument("--scenario", choices=("circle", "circle-swap"), default="circle-swap",
-                    help="team: the scenario (see `unigbp-bench init --help`) (default: %(default)s)")
+                    "to R (default: 32; --failures and --radii run their table's 21 and 30 robots)")
+    st.add_argument("--scenario", choices=("circle", "circle-swap"),
+                    help="team: the scenario (see `unigbp-bench init --help`) (default: circle-swap; circle, "
+                    "gbpplanner's, with --failures and --radii)")
     st.add_argument("--formulation", choices=("paper", "gbpplanner"),
                     help="team: the scenario's formulation (see `unigbp-bench init --help`) (default: paper; "
                     "gbpplanner with --failures and --radii)")
@@ -201,7 +201,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "iterations of centralised GBP, per half control step (default: 10). More brings the makespan "
                     "nearer the exact MAP's and costs time per step (docs/results.md, team scale)")
     st.add_argument("--carry", choices=("past", "belief"), default="past",
-                    help="what the receding GBP controller carries into the next window: past, the message from "
+                    help="exp1, exp2, exp3, a spec file: what the receding GBP controller carries into the next "
+                    "window: past, the message from "
                     "the past (the filtered estimate); belief, the window's belief of the next state, an "
                     "ablation that counts the control costs again in every window (docs/model.md, section 6) "
                     "(default: %(default)s)")

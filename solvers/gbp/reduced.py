@@ -233,7 +233,7 @@ class ReducedGraph:
         ``point``: a template whose factors without a residual have no Jacobian (``silent_where_zero``),
         with no residual at ``point``."""
         b = self.graph.batches[eb.index]
-        if not (b.template.silent_where_zero and eb.silent().all()):
+        if not (b.template.silent_where_zero and eb.silent().all() and not np.any(eb.c)):
             return False
         xf = eb.slot_values(point)
         return not np.any(b.template.residual([xf[:, eb.offs[p]:eb.offs[p + 1]] for p in range(len(eb.dims))],

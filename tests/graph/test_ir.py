@@ -76,6 +76,24 @@ def test_gather_and_block():
     np.testing.assert_array_equal(g.block(values, 1), [2.0, 3, 4])
 
 
+@pytest.mark.parametrize("threshold", [0, 10**9])
+def test_gather_by_index_and_by_window_agree_with_slicing(threshold, monkeypatch):
+    """Either way of gathering (direct indexing below GATHER_BY_INDEX values, a sliding-window view above it)
+    gives each variable's values as its own slice does, for mixed dimensions and repeated ids."""
+    from unigbp_bench.graph import ir
+
+    monkeypatch.setattr(ir, "GATHER_BY_INDEX", threshold)
+    rng = np.random.default_rng(4)
+    g = Graph()
+    dims = rng.choice([2, 3, 4], size=300)
+    for s, d in enumerate(dims):
+        g.add_variable(0, "x", s, int(d))
+    values = rng.normal(size=int(dims.sum()))
+    ids = np.flatnonzero(dims == 4)
+    ids = rng.choice(ids, size=400)  # repeated and unordered
+    np.testing.assert_array_equal(g.gather(values, ids), np.stack([g.block(values, int(i)) for i in ids]))
+
+
 def test_is_tree_on_a_chain_and_a_loop():
     g, ids, diff = _chain(k=4)
     assert g.is_tree()

@@ -165,14 +165,46 @@ def test_study_team_takes_one_published_sweep(tmp_path, capsys):
     assert "--failures or --radii" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("flag", [["--iters", "5"], ["--formulation", "paper"], ["--failures"]])
-def test_team_options_are_refused_by_the_other_studies(flag, tmp_path, capsys):
-    """A team-only option given to another study is an error, not silently ignored."""
+@pytest.mark.parametrize("argv, text", [
+    (["exp1", "--iters", "5"], "--iters is for study team alone"),
+    (["exp1", "--formulation", "paper"], "--formulation is for study team alone"),
+    (["exp1", "--failures"], "--failures is for study team alone"),
+    (["exp1", "--radii"], "--radii is for study team alone"),
+    (["exp1", "--scenario", "circle"], "--scenario is for study team alone"),
+    (["exp1", "--max-robots", "4"], "--max-robots is for study team and study comms alone"),
+    (["exp1", "--spec", "exp2"], "--spec is for study comms alone"),
+    (["comms", "--iters", "3"], "--iters is for study team alone"),
+    (["team", "exp1"], "run on their own"),
+    (["team", "--carry", "belief"], "study team takes no --carry"),
+    (["team", "--radii", "--max-robots", "4"], "--max-robots is for the team-size sweep"),
+    (["team", "--set", "comms.radius=5"], "--set comms.radius=5: study team sets the network itself"),
+    (["team", "--duration", "1000000"], "--duration: 1e+06 s"),
+    (["team", "--failures", "--set", "weights.sigma_collision=-1"], "--set weights.sigma_collision=-1"),
+])
+def test_study_options_a_study_would_ignore_are_refused(argv, text, tmp_path, capsys):
+    """An option the named study would not read, or a bad --set or --duration of study team, is one line (exit 2)
+    before anything is written, not silently ignored."""
     from unigbp_bench.cli import main
 
-    assert main(["study", "exp1", *flag, "--out", str(tmp_path)]) == 2
+    out = tmp_path / "out"
+    assert main(["study", *argv, "--out", str(out)]) == 2
     err = capsys.readouterr().err
-    assert flag[0] in err and "is for study team alone" in err and "Traceback" not in err
+    assert text in err and err.count("\n") == 1 and "Traceback" not in err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("sweep", ["--failures", "--radii"])
+def test_study_team_passes_its_options_to_the_published_sweeps(sweep, tmp_path, monkeypatch):
+    """--iters, --set, --scenario, --formulation and --duration reach run_failures / run_radii."""
+    from unigbp_bench.studies import team
+
+    seen = {}
+    name = "run_failures" if sweep == "--failures" else "run_radii"
+    monkeypatch.setattr(team, name, lambda out, **kw: seen.update(kw) or 0)
+    assert main(["study", "team", sweep, "--iters", "7", "--set", "weights.sigma_collision=0.005", "--scenario",
+                 "circle-swap", "--formulation", "paper", "--duration", "2", "--out", str(tmp_path)]) == 0
+    assert seen["iters"] == 7 and seen["overrides"] == ("weights.sigma_collision=0.005",)
+    assert seen["scenario"] == "circle-swap" and seen["formulation"] == "paper" and seen["duration"] == 2.0
 
 
 def test_scenario_overrides_change_the_spec_and_a_bad_one_is_named():
@@ -188,7 +220,7 @@ def test_scenario_overrides_change_the_spec_and_a_bad_one_is_named():
 def test_study_team_refuses_a_bad_set_in_one_line(tmp_path, capsys):
     from unigbp_bench.cli import main
 
-    assert main(["study", "team", "--set", "weights.no_such_key=1", "--out", str(tmp_path)]) == 2
+    assert main(["study", "team", "--set", "weights.no_such_key=1", "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
     assert "--set weights.no_such_key=1" in err and err.count("\n") == 1 and "Traceback" not in err
-    assert not (tmp_path / "team" / "team.md").exists()
+    assert not (tmp_path / "out").exists()

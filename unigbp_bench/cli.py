@@ -237,6 +237,11 @@ def _cmd_study(args) -> int:
         if ignored:
             raise UsageError(f"error: study comms takes no {', '.join(ignored)} (it builds its own specs; give a "
                              "spec file with --spec instead)")
+        serial = [flag for flag, given in (("--jobs", args.jobs is not None), ("--executor", args.executor != "local"),
+                                           ("--scheduler", args.scheduler is not None)) if given]
+        if serial:
+            raise UsageError(f"error: study comms takes no {', '.join(serial)} (its runs are one process; study "
+                             "team runs its sizes and seeds in parallel)")
         max_robots = check_comms_robots(args.max_robots or MAX_ROBOTS)
         return run_comms(ensure_writable(args.out), seeds=args.seeds or DEFAULT_SEEDS["comms"], spec=args.spec,
                          max_robots=max_robots)

@@ -174,6 +174,7 @@ def test_study_team_takes_one_published_sweep(tmp_path, capsys):
     (["exp1", "--max-robots", "4"], "--max-robots is for study team and study comms alone"),
     (["exp1", "--spec", "exp2"], "--spec is for study comms alone"),
     (["comms", "--iters", "3"], "--iters is for study team alone"),
+    (["comms", "--jobs", "2"], "study comms takes no --jobs"),
     (["team", "exp1"], "run on their own"),
     (["team", "--carry", "belief"], "study team takes no --carry"),
     (["team", "--radii", "--max-robots", "4"], "--max-robots is for the team-size sweep"),

@@ -195,9 +195,10 @@ def _refuse_misplaced_study_options(args) -> None:
                              "--failures sweeps gamma, --radii the radius)")
 
 
-def _study_team(args, check_duration) -> int:
+def _study_team(args) -> int:
     """``study team`` (or its ``--failures`` / ``--radii`` sweep): the specs, ``--set`` and ``--duration``
     checked on the smallest team before anything is written."""
+    from unigbp_bench.limits import check_duration
     from unigbp_bench.studies.scenarios import scenario_spec
     from unigbp_bench.studies.team import ITERS, PUBLISHED, run_failures, run_radii, run_team, sizes_up_to
 
@@ -246,7 +247,7 @@ def _cmd_study(args) -> int:
         return run_comms(ensure_writable(args.out), seeds=args.seeds or DEFAULT_SEEDS["comms"], spec=args.spec,
                          max_robots=max_robots)
     if args.name == ["team"]:
-        return _study_team(args, check_duration)
+        return _study_team(args)
     # a shipped study runs the shipped spec of its own name (studies.experiments.STUDIES, tested), whatever the
     # working folder holds; every spec, --set and --duration is checked before any study runs
     from unigbp_bench.studies.experiments import run_studies, study_config

@@ -45,12 +45,19 @@ def test_the_workers_start_while_setup_runs():
 
 
 def test_the_pool_is_kept_for_the_next_run_and_renewed_when_the_import_path_changes(monkeypatch, tmp_path):
+    """The tasks of two runs run in the kept pool's workers (which of them takes a task is the pool's
+    choice: compared with its workers, not with the first run's); a changed import path gets new workers."""
+    from unigbp_bench import executor
+
     first = {o.value for o in run_tasks(os.getpid, [()] * 4, jobs=2, progress=False)}
+    pool = executor._POOL["pool"]
+    workers = set(pool._processes)
     second = {o.value for o in run_tasks(os.getpid, [()] * 4, jobs=2, progress=False)}
-    assert os.getpid() not in first and second <= first  # the same worker processes
+    assert os.getpid() not in first and first <= workers
+    assert executor._POOL["pool"] is pool and second <= workers  # the same worker processes
     monkeypatch.syspath_prepend(str(tmp_path))
     third = {o.value for o in run_tasks(os.getpid, [()] * 4, jobs=2, progress=False)}
-    assert not third & first  # new workers, which import from the new path
+    assert executor._POOL["pool"] is not pool and not third & workers  # new workers, importing from the new path
 
 
 @pytest.mark.slow

@@ -150,6 +150,11 @@ class MessageBatch:
             lam, eta = msg_lam[slots], msg_eta[slots]
         return np.any(lam.reshape(F, -1), axis=1) | np.any(eta.reshape(F, -1), axis=1)
 
+    def split(self, values: np.ndarray) -> list:
+        """The slots' values side by side (F, D_real), as :meth:`slot_values` gives them, as one array per slot
+        (what a template's ``residual`` and ``jacobians`` take)."""
+        return [values[:, self.offs[p]:self.offs[p + 1]] for p in range(len(self.dims))]
+
     def slot_values(self, padded: np.ndarray) -> np.ndarray:
         """The values of the slots side by side, (F, D_real), from padded per-variable values (V, Dv)
         (``np.take``: a tenth of fancy indexing's time on a team's hinges)."""

@@ -113,9 +113,7 @@ class ClusterSchedule(BeliefSchedule):
             b = r.graph.batches[eb.index]
             if eb.linear:
                 continue
-            xf = eb.slot_values(x)
-            offs = np.concatenate([[0], np.cumsum(eb.dims)])
-            xs = [xf[:, offs[p]:offs[p + 1]] for p in range(len(eb.dims))]
+            xs = eb.split(eb.slot_values(x))
             live = np.flatnonzero(np.any(b.template.residual(xs, b.params) != 0.0, axis=1))
             if live.size == 0:  # no factor with a residual (every hinge out of contact): no curvature term
                 continue
@@ -129,7 +127,7 @@ class ClusterSchedule(BeliefSchedule):
             w = np.zeros((f.size, n))
             for i in range(2):
                 cols = sub[live[f], i, None] * nv + np.arange(eb.dims[i])
-                np.add.at(w, (np.arange(f.size)[:, None], cols), v[f, a, offs[i]:offs[i + 1]])
+                np.add.at(w, (np.arange(f.size)[:, None], cols), v[f, a, eb.offs[i]:eb.offs[i + 1]])
             nodes.append(k[live[f]])
             vecs.append(w)
             coefs.append(c[f, a])

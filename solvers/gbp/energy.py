@@ -20,16 +20,11 @@ class Energy:
     def __init__(self, reduced: ReducedGraph):
         self.reduced = reduced
 
-    @staticmethod
-    def _slots(eb, xf: np.ndarray) -> list:
-        """A batch's slots' values side by side (F, D) as one array per slot."""
-        return [xf[:, eb.offs[p]:eb.offs[p + 1]] for p in range(len(eb.dims))]
-
     def _nonlinear_residual(self, eb, xf: np.ndarray, b=None):
         """The residuals and precisions of a nonlinear batch at its slots' values ``xf`` (``b``: the IR
         batch of those factors; default: all of the batch's)."""
         b = self.reduced.graph.batches[eb.index] if b is None else b
-        return b.template.residual(self._slots(eb, xf), b.params), b.W
+        return b.template.residual(eb.split(xf), b.params), b.W
 
     def energy(self, padded: np.ndarray) -> float:
         """The energy at padded values (V, Dv)."""
@@ -88,7 +83,7 @@ class Energy:
                 sHs += float(np.einsum("fi,fi->", As, As))
             else:  # the factors that stay silent all along the step (hinges far apart) add nothing
                 b = r.graph.batches[eb.index]
-                live = np.flatnonzero(~b.template.silent_along(self._slots(eb, xf), self._slots(eb, sf), b.params))
+                live = np.flatnonzero(~b.template.silent_along(eb.split(xf), eb.split(sf), b.params))
                 if live.size == 0:
                     continue
                 xf, sf, b = xf[live], sf[live], b.subset(live)

@@ -235,9 +235,7 @@ class ReducedGraph:
         b = self.graph.batches[eb.index]
         if not (b.template.silent_where_zero and eb.silent().all() and not np.any(eb.c)):
             return False
-        xf = eb.slot_values(point)
-        return not np.any(b.template.residual([xf[:, eb.offs[p]:eb.offs[p + 1]] for p in range(len(eb.dims))],
-                                              b.params))
+        return not np.any(b.template.residual(eb.split(eb.slot_values(point)), b.params))
 
     def nonlinear_batches(self) -> list:
         return [eb for eb in self.batches if not eb.linear]

@@ -62,7 +62,7 @@ def test_the_line_searchs_change_is_the_energy_difference():
     step = np.where(e.active, rng.normal(scale=0.3, size=e.means.shape), 0.0)
     (eb,) = [eb for eb in e.reduced.batches if not eb.linear]
     b = e.graph.batches[eb.index]
-    xs, ss = e.energy_of._slots(eb, eb.slot_values(x)), e.energy_of._slots(eb, eb.slot_values(step))
+    xs, ss = eb.split(eb.slot_values(x)), eb.split(eb.slot_values(step))
     silent = b.template.silent_along(xs, ss, b.params)
     assert 0 < silent.sum() < len(b) and np.any(b.template.residual(xs, b.params) > 0)  # both kinds
     change = e.energy_of.change(x, step)

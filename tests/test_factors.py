@@ -104,28 +104,36 @@ def test_collision_jacobian_both_sides_of_r_star(F, side, rng):
 
 
 @pytest.mark.parametrize("side", ["inside", "outside"])
-def test_collision_curvature_is_the_residuals_hessian(side, rng):
-    """The rank-one terms s v v^T against central differences of the analytic Jacobian (inside r*),
-    and no curvature outside it."""
+def test_collision_in_its_coordinates_is_the_residual_with_its_jacobian_and_hessian(side, rng):
+    """In p = P [x_i; x_j] (the relative position): h(p) is the residual, J(p) P its Jacobian, and H(p)
+    central differences of J (inside r*: negative along the tangent, zero along the normal); outside r*
+    all three vanish."""
     r_star, n, F = 1.32, 4, 6
     t = fac.Collision(n, r_star)
     lo, hi = (0.1, 0.95) if side == "inside" else (1.05, 3.0)
     xs = _pair(rng, F, rng.uniform(lo, hi, F) * r_star)
-    s, v = t.curvature(xs)
-    assert s.shape == (F, 1) and v.shape == (F, 1, 2 * n)
-    hess = s[:, 0, None, None] * v[:, 0, :, None] * v[:, 0, None, :]
-    z, eps = np.concatenate(xs, axis=1), 1e-6
-    fd = np.zeros((F, 2 * n, 2 * n))
-    for k in range(2 * n):
-        dz = np.zeros(2 * n)
-        dz[k] = eps
-        grad = [np.concatenate(t.jacobians([w[:, :n], w[:, n:]]), axis=2)[:, 0] for w in (z + dz, z - dz)]
-        fd[:, :, k] = (grad[0] - grad[1]) / (2 * eps)
-    np.testing.assert_allclose(hess, fd, atol=1e-6)
+    P = t.coordinates()
+    p = np.concatenate(xs, axis=1) @ P.T
+    np.testing.assert_array_equal(p, xs[0][:, :2] - xs[1][:, :2])
+    h, J, H = t.in_coordinates(p)
+    assert h.shape == (F, 1) and J.shape == (F, 1, 2) and H.shape == (F, 1, 2, 2)
+    np.testing.assert_allclose(h, t.residual(xs), atol=1e-15)
+    np.testing.assert_allclose(J @ P, np.concatenate(t.jacobians(xs), axis=2), atol=1e-15)
+    eps, fd = 1e-6, np.zeros((F, 2, 2))
+    for k in range(2):
+        dp = np.zeros(2)
+        dp[k] = eps
+        fd[:, :, k] = (t.in_coordinates(p + dp)[1][:, 0] - t.in_coordinates(p - dp)[1][:, 0]) / (2 * eps)
+    np.testing.assert_allclose(H[:, 0], fd, atol=1e-6)
+    d = np.linalg.norm(p, axis=1)
+    e = p / d[:, None]
+    tangent = e @ np.array([[0.0, 1.0], [-1.0, 0.0]])
     if side == "outside":
-        assert np.all(s == 0)
+        assert np.all(h == 0) and np.all(J == 0) and np.all(H == 0)
     else:
-        assert np.all(s < 0), "the hinge's curvature is negative along the tangent"
+        curv = np.einsum("fa,fab,fb->f", tangent, H[:, 0], tangent)
+        np.testing.assert_allclose(curv, -1 / (r_star * d), rtol=1e-12)  # d's curvature 1 / d, negated
+        np.testing.assert_allclose(np.einsum("fa,fab,fb->f", e, H[:, 0], e), 0.0, atol=1e-12)
 
 
 def test_collision_silent_along_a_step_is_zero_all_along_it(rng):

@@ -83,15 +83,19 @@ class Template:
         """d rho / d v_j for every slot j, each of shape (F, d, d_j)."""
         raise NotImplementedError
 
-    def curvature(self, xs: list[np.ndarray], params: dict):
-        """The residual's second derivatives as rank-one terms, or None where it has none to give.
-
-        Returns ``(s, v)``, ``s`` (F, d) and ``v`` (F, d, D) with D the slots' dimensions side by side:
-        the Hessian of component a of factor f's residual is ``s[f, a] v[f, a] v[f, a]^T``. The
-        energy 0.5 rho^T W rho then has the exact Hessian J^T W J + sum_a (W rho)_a s_a v_a v_a^T;
-        Gauss-Newton keeps the first term, a Newton step both (the ``cluster`` schedule).
-        """
+    def coordinates(self) -> np.ndarray | None:
+        """P (k, D), D the slots' dimensions side by side, when the residual depends on the slots' values
+        v only through the k coordinates p = P v (the hinge: the relative position p_i - p_j, k = 2);
+        None otherwise. :meth:`in_coordinates` then gives the residual as a function of p."""
         return None
+
+    def in_coordinates(self, p: np.ndarray, params: dict):
+        """The residual as a function of the coordinates p (F, k) of :meth:`coordinates`: rho (F, d), its
+        Jacobian d rho / d p (F, d, k) and its Hessian (F, d, k, k) (at a kink, the hinge's at contact,
+        those of the side p is on). The energy 0.5 rho^T W rho then has the exact Hessian
+        J^T W J + sum_a (W rho)_a H_a in p; Gauss-Newton keeps the first term, the ``cluster`` schedule's
+        step in these coordinates both (:mod:`~unigbp_bench.solvers.gbp.cluster`)."""
+        raise NotImplementedError
 
     def silent_along(self, xs: list[np.ndarray], steps: list[np.ndarray], params: dict) -> np.ndarray:
         """(F,) bool: the factors whose residual is zero at every xs + alpha steps, alpha in [0, 1]
@@ -281,9 +285,9 @@ class Collision(Template):
         dh/dp_i = -(p_i - p_j) / (r* d),   dh/dp_j = +(p_i - p_j) / (r* d)   (d < r*)
         dh/dp_i = dh/dp_j = 0                                                (d >= r*)
 
-    and zero on every other component. For d < r* the Hessian is rank one, along the tangent t (the
-    unit vector e = (p_i - p_j) / d turned by 90 degrees): d^2 h = -(1 / (r* d)) v v^T with
-    v = (t on p_i, -t on p_j) (:meth:`curvature`; h's curvature is d's, (I - e e^T) / d, negated).
+    and zero on every other component. h depends on the states only through p = p_i - p_j
+    (:meth:`coordinates`), and in p its Hessian is d's, negated: d^2 h / dp^2 = -(I - e e^T) / (r* d)
+    for d < r*, e = p / d, rank one along the tangent (:meth:`in_coordinates`).
     At d = 0 the direction p_i - p_j is undefined; the
     fallback is the unit vector ``fallback`` (default +x), i.e. the gradient's limit as robot i
     approaches robot j from that side: robot i is pushed along +fallback, robot j along -fallback.
@@ -310,45 +314,39 @@ class Collision(Template):
     def dim(self):
         return 1
 
-    def _geometry(self, xs):
-        diff = xs[0][:, :2] - xs[1][:, :2]
-        d = np.sqrt(np.einsum("fi,fi->f", diff, diff))
-        return diff, d
+    def coordinates(self):
+        P = np.zeros((2, 2 * self.n))
+        P[:, :2], P[:, self.n:self.n + 2] = np.eye(2), -np.eye(2)
+        return P
 
-    def residual(self, xs, params=None):
-        _, d = self._geometry(xs)
-        return np.maximum(0.0, 1.0 - d / self.radius)[:, None]
+    def in_coordinates(self, p, params=None):
+        """h, dh/dp and d^2 h/dp^2 at relative positions p = p_i - p_j (F, 2): see the class docstring."""
+        d = np.sqrt(np.einsum("fi,fi->f", p, p))
+        contact = d < self.radius
+        tiny = d < self.d_eps
+        e = np.where(tiny[:, None], np.asarray(self.fallback, dtype=np.float64), p / np.where(tiny, 1.0, d)[:, None])
+        h = np.where(contact, 1.0 - d / self.radius, 0.0)[:, None]
+        J = np.where(contact[:, None], -e / self.radius, 0.0)[:, None, :]
+        curved = contact & ~tiny  # no curvature where the direction is undefined
+        tangent = np.eye(2) - e[:, :, None] * e[:, None, :]
+        H = np.where(curved[:, None, None], -tangent / (self.radius * np.where(curved, d, 1.0))[:, None, None], 0.0)
+        return h, J, H[:, None]
+
+    def residual(self, xs, params=None):  # in_coordinates' h, without the derivatives
+        diff = xs[0][:, :2] - xs[1][:, :2]
+        return np.maximum(0.0, 1.0 - np.sqrt(np.einsum("fi,fi->f", diff, diff)) / self.radius)[:, None]
 
     def jacobians(self, xs, params=None):
-        diff, d = self._geometry(xs)
-        F = d.shape[0]
-        tiny = d < self.d_eps
-        unit = np.where(tiny[:, None], np.asarray(self.fallback, dtype=np.float64),
-                        diff / np.where(tiny, 1.0, d)[:, None])
-        active = (d < self.radius)[:, None]
-        g = np.where(active, -unit / self.radius, 0.0)  # dh/dp_i, (F, 2)
-        Ji = np.zeros((F, 1, self.n))
-        Ji[:, 0, :2] = g
-        return [Ji, -Ji]
+        J = self.in_coordinates(xs[0][:, :2] - xs[1][:, :2])[1] @ self.coordinates()  # (F, 1, 2 n)
+        return [J[:, :, :self.n], J[:, :, self.n:]]
 
     def silent_along(self, xs, steps, params=None):
         """Out of contact all along the step: d(alpha) >= d(0) - alpha |s_i - s_j| (the triangle
         inequality, s the steps' positions) stays at least r* up to alpha = 1."""
-        _, d = self._geometry(xs)
-        _, reach = self._geometry(steps)
-        return d - reach >= self.radius
-
-    def curvature(self, xs, params=None):
-        diff, d = self._geometry(xs)
-        F, n = d.shape[0], self.n
-        active = (d < self.radius) & (d >= self.d_eps)  # no curvature where the direction is undefined
-        safe = np.where(active, d, 1.0)
-        e = diff / safe[:, None]
-        v = np.zeros((F, 1, 2 * n))
-        v[:, 0, 0], v[:, 0, 1] = -e[:, 1], e[:, 0]
-        v[:, 0, n:n + 2] = -v[:, 0, :2]
-        s = np.where(active, -1.0 / (self.radius * safe), 0.0)[:, None]
-        return s, v
+        def dist(v):
+            diff = v[0][:, :2] - v[1][:, :2]
+            return np.sqrt(np.einsum("fi,fi->f", diff, diff))
+        return dist(xs) - dist(steps) >= self.radius
 
 
 def min_pair_distance(positions: np.ndarray) -> tuple[float, np.ndarray]:

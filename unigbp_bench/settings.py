@@ -112,10 +112,11 @@ class GBPSettings(_Settings):
         Fraction of the way from the linearisation point to the belief means, in (0, 1] (``cluster``
         always takes whole (Gauss-)Newton steps, 1, with backtracking).
     newton : bool
-        ``cluster``: Newton steps, the Gauss-Newton step corrected by the nonlinear factors' own
-        curvature (the hinge's, along the tangent) wherever the Hessian stays positive definite and at
-        most 8 hinges are active (else the Gauss-Newton step); the same minimum, in fewer iterations
-        where hinges are active.
+        ``cluster``: after each pass, minimise the exact energy in the hinges' coordinates (their
+        robots' relative positions, everything else eliminated with the pass's factor; Newton's method
+        on two unknowns per hinge in contact, curvature and kinks included) wherever at most 64 hinges
+        are in contact; False: the pass's Gauss-Newton step. The same minimum, in fewer iterations
+        where hinges are in contact (usually one).
     line_search : bool
         Backtracking: halve the step to a new linearisation point (up to 10 times) until the
         graph's energy does not grow; if none passes, take the smallest (Gauss-Newton's rule).
@@ -135,8 +136,8 @@ class GBPSettings(_Settings):
                                     Range(low=1))
     relin_step: float = option(0.5, "fraction of the way from the linearisation point to the belief means, (0, 1]",
                                Range(low=0.0, high=1.0, low_open=True))
-    newton: bool = option(True, "cluster: Newton steps with the hinge's curvature where the Hessian stays "
-                          "positive definite (else Gauss-Newton)")
+    newton: bool = option(True, "cluster: after each pass, minimise the exact energy in the hinges' coordinates "
+                          "(Newton's method on their relative positions); false: the Gauss-Newton step")
     line_search: bool = option(True, "accept a new linearisation point only if the energy does not grow")
     residual_tol: float = option(1e-8, "the verdict: first-order optimality (relative gradient) below this",
                                  Range(low=0.0, low_open=True))

@@ -2,18 +2,23 @@
 of the time chain), the cross factors of one step inside a node, so that one exact pass solves the
 linearised graph, loopy or not, means and covariances.
 
-Nonlinear factors by Newton steps (relinearisation steps of 1 with the driver's backtracking): the pass
-gives the Gauss-Newton step, and the factors' own curvature
-(:meth:`~unigbp_bench.factors.Template.curvature`, the hinge's: negative, rank one, along the tangent) is
-added by the Woodbury identity with the pass's own square-root factor, where the Hessian stays positive
-definite (else the Gauss-Newton step is kept; :meth:`ClusterSchedule.newton_step`). Costs (R n)^3 per
-step: for small teams.
+Nonlinear factors (the hinge) by steps in their own coordinates (relinearisation steps of 1 with the
+driver's backtracking): the pass gives the Gauss-Newton step, and since a hinge depends on its robots
+only through their relative position (:meth:`~unigbp_bench.factors.Template.coordinates`), the exact
+energy is the pass's quadratic model plus a correction in those few coordinates. Eliminating everything
+else with the pass's own square-root factor leaves a problem in two unknowns per hinge, which Newton's
+method solves to convergence (:meth:`ClusterSchedule.coordinate_step`): one pass and one small dense
+solve reach the energy's stationary point wherever the hinges in contact are few, kinks and negative
+curvature included. Costs (R n)^3 per step: for small teams.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
+from unigbp_bench.graph.ir import FactorBatch
 from unigbp_bench.settings import GBPSettings
 from unigbp_bench.solvers.chain import factor_solve
 from unigbp_bench.solvers.gbp.beliefs import MessageState
@@ -21,12 +26,110 @@ from unigbp_bench.solvers.gbp.chains import ChainSystem
 from unigbp_bench.solvers.gbp.reduced import ReducedGraph
 from unigbp_bench.solvers.gbp.schedules import BeliefSchedule
 
-#: The most curvature terms (active hinges) a Newton step of the ``cluster`` schedule takes on (each
-#: costs one more substitution along the chain); with more the Gauss-Newton step is kept.
-NEWTON_TERMS = 8
-#: A Newton step needs the capacitance matrix S of the Woodbury identity (``newton_step``) no more
-#: singular than this (smallest over largest absolute eigenvalue); else the Gauss-Newton step is kept.
-SINGULAR = 1e-12
+#: The most nonlinear factors (hinges in contact) a coordinate step of the ``cluster`` schedule takes
+#: on; with more the Gauss-Newton step is kept. Each costs k substitutions along the chain (k its
+#: coordinates) and the inner problem grows as (k m)^3: 64 hinges are 128 unknowns.
+MAX_CONTACTS = 64
+#: Eigenvalues of M below this fraction of its largest are a dependence of the coordinates (the
+#: relative positions of three robots at one step add up to zero), not a direction to move in.
+RANK_TOL = 1e-12
+#: The coordinate step's inner Newton iteration: at most this many steps; converged where the Newton
+#: step is below ``INNER_TOL`` (1 + max |s|), s in units of the coordinates' standard deviations under G.
+INNER_ITERS = 100
+INNER_TOL = 1e-10
+
+
+@dataclass
+class Coordinates:
+    """The nonlinear factors of one batch that a coordinate step takes on (see
+    :meth:`ClusterSchedule.coordinate_step`), with what it needs of them: the batch, their coordinates
+    at the linearisation point (p0 (F, k), where the residual is rho0 (F, d) and its Jacobian J0
+    (F, d, k)) and at the pass's minimum (p_gn (F, k))."""
+
+    batch: FactorBatch
+    p0: np.ndarray
+    rho0: np.ndarray
+    J0: np.ndarray
+    p_gn: np.ndarray
+
+    @classmethod
+    def at(cls, batch: FactorBatch, p0: np.ndarray, p_gn: np.ndarray) -> Coordinates:
+        rho0, J0, _ = batch.template.in_coordinates(p0, batch.params)
+        return cls(batch, p0, rho0, J0, p_gn)
+
+    def psi(self, p: np.ndarray):
+        """sum_f psi_f(p_f), its gradient (F, k) and its Hessian (F, k, k) at coordinates p (F, k): the
+        factors' energy 0.5 rho^T W rho less that of their linearisation at p0 (on the side of a kink
+        that p is on)."""
+        b = self.batch
+        rho, J, H = b.template.in_coordinates(p, b.params)
+        lin = self.rho0 + np.einsum("fak,fk->fa", self.J0, p - self.p0)
+        w_rho, w_lin = np.einsum("fab,fb->fa", b.W, rho), np.einsum("fab,fb->fa", b.W, lin)
+        value = 0.5 * (np.einsum("fa,fa->", rho, w_rho) - np.einsum("fa,fa->", lin, w_lin))
+        grad = np.einsum("fak,fa->fk", J, w_rho) - np.einsum("fak,fa->fk", self.J0, w_lin)
+        hess = (np.einsum("fak,fab,fbl->fkl", J, b.W, J) + np.einsum("fa,fakl->fkl", w_rho, H)
+                - np.einsum("fak,fab,fbl->fkl", self.J0, b.W, self.J0))
+        return value, grad, hess
+
+
+def minimise_in_coordinates(parts: list[Coordinates], L: np.ndarray) -> np.ndarray | None:
+    """Minimise F(s) = 0.5 |s|^2 + sum psi(p), p = p_gn + L s (the factors' K coordinates side by side,
+    batch by batch; L (K, r), L L^T = M); returns grad psi at the minimiser, flat (K,), or None where
+    it found none.
+
+    F is C^1 and piecewise smooth: a hinge's energy changes its formula at contact. Newton's method
+    on the piece the current point is on (the exact Hessian I + L^T (d^2 psi / dp^2) L, shifted to be
+    positive definite where it is not: the hinge's curvature is negative along the tangent), with
+    Armijo backtracking on F itself, so that a step may cross a kink; a step whose predicted decrease
+    is below F's rounding is taken whole (Newton's quadratic phase). From whichever of s = 0 (the
+    pass's minimum) and the linearisation point's coordinates has the lower F.
+    """
+    shapes = [c.p0.shape for c in parts]
+    cuts = np.cumsum([c.p0.size for c in parts])[:-1]
+    p_gn = np.concatenate([c.p_gn.ravel() for c in parts])
+    K = p_gn.size
+    blocks, start = [], 0
+    for F, k in shapes:
+        blk = start + np.arange(F)[:, None] * k + np.arange(k)  # (F, k): the factor's rows
+        blocks.append((blk[:, :, None], blk[:, None, :]))
+        start += F * k
+
+    def at(s):
+        value, grads, hess = 0.5 * s @ s, [], np.zeros((K, K))
+        pieces = np.split(p_gn + L @ s, cuts)
+        for c, p, shape, blk in zip(parts, pieces, shapes, blocks, strict=True):
+            v, g, h = c.psi(p.reshape(shape))
+            value += v
+            grads.append(g.ravel())
+            hess[blk] = h
+        g_p = np.concatenate(grads)
+        return value, s + L.T @ g_p, L.T @ hess @ L, g_p
+
+    s = np.zeros(L.shape[1])
+    from_x = np.linalg.lstsq(L, np.concatenate([c.p0.ravel() for c in parts]) - p_gn, rcond=None)[0]
+    state, other = at(s), at(from_x)
+    if other[0] < state[0]:
+        s, state = from_x, other
+    for _ in range(INNER_ITERS):
+        value, grad, curv, g_p = state
+        lam, V = np.linalg.eigh(curv + np.eye(s.size))
+        shift = 0.0 if lam[0] > 1e-12 * lam[-1] else 1e-9 * lam[-1] - 2.0 * lam[0]
+        step = -V @ ((V.T @ grad) / (lam + shift))
+        if np.abs(step).max() <= INNER_TOL * (1.0 + np.abs(s).max()):
+            return g_p
+        slope, alpha = float(grad @ step), 1.0
+        if -slope > 1e-13 * (1.0 + abs(value)):
+            for _ in range(40):
+                trial = at(s + alpha * step)
+                if trial[0] <= value + 1e-4 * alpha * slope:
+                    break
+                alpha *= 0.5
+            else:
+                return None  # no decrease along a descent direction: F's rounding, far from a minimum
+        else:
+            trial = at(s + step)
+        s, state = s + alpha * step, trial
+    return None
 
 
 class ClusterSchedule(BeliefSchedule):
@@ -90,7 +193,7 @@ class ClusterSchedule(BeliefSchedule):
         x = st.lin_point.copy()
         ch.run(ulam, ueta, st)  # nothing in an iteration reads the per-robot marginals: finish()
         if settings.newton and r.nonlinear and np.all(st.informed[ch.vids.reshape(-1)]):
-            self.newton_step(x)
+            self.coordinate_step(x)
         return st.means.copy(), st.informed.copy(), np.zeros(r.graph.n_variables, dtype=bool)
 
     def next_step(self, grad: np.ndarray) -> float:
@@ -103,76 +206,94 @@ class ClusterSchedule(BeliefSchedule):
         _, bel, cond, _ = ch.out
         return float(np.abs(factor_solve(cond[0], bel[0, T1 - 1], w)).max())
 
-    def curvature_terms(self, x: np.ndarray):
-        """The nonlinear cross factors' curvature at padded values ``x`` as rank-one terms of the
-        energy's Hessian, c_j w_j w_j^T with w_j inside one node: (node (m,), w (m, n), c (m,))."""
-        r, ch = self.reduced, self.chains
-        nv, n = ch.nv, ch.n
-        nodes, vecs, coefs = [], [], []
-        for eb, (k, sub) in zip(self.cross, ch.cross_placements, strict=True):
-            b = r.graph.batches[eb.index]
+    def _nonlinear(self):
+        """The nonlinear cross batches as (reduced batch, graph batch, nodes (F,), robot blocks (F, arity),
+        P (k, D)); None when one of them has no :meth:`~unigbp_bench.factors.Template.coordinates`."""
+        r, out = self.reduced, []
+        for eb, (k, sub) in zip(self.cross, self.chains.cross_placements, strict=True):
             if eb.linear:
                 continue
-            xs = eb.split(eb.slot_values(x))
-            live = np.flatnonzero(np.any(b.template.residual(xs, b.params) != 0.0, axis=1))
-            if live.size == 0:  # no factor with a residual (every hinge out of contact): no curvature term
-                continue
-            xs, b = [v[live] for v in xs], b.subset(live)
-            terms = b.template.curvature(xs, b.params)
-            if terms is None:
-                continue
-            sc, v = terms
-            c = np.einsum("fab,fb->fa", b.W, b.template.residual(xs, b.params)) * sc  # (F, d)
-            f, a = np.nonzero(c)
-            w = np.zeros((f.size, n))
-            for i in range(2):
-                cols = sub[live[f], i, None] * nv + np.arange(eb.dims[i])
-                np.add.at(w, (np.arange(f.size)[:, None], cols), v[f, a, eb.offs[i]:eb.offs[i + 1]])
-            nodes.append(k[live[f]])
-            vecs.append(w)
-            coefs.append(c[f, a])
-        if not nodes:
-            return np.zeros(0, dtype=np.int64), np.zeros((0, n)), np.zeros(0)
-        return np.concatenate(nodes), np.concatenate(vecs), np.concatenate(coefs)
+            b = r.graph.batches[eb.index]
+            P = b.template.coordinates()
+            if P is None:
+                return None
+            out.append((eb, b, k, sub, P))
+        return out
 
-    def newton_step(self, x: np.ndarray) -> bool:
-        """Turn the pass's Gauss-Newton step from ``x`` (the linearisation point) into a Newton step.
+    def coordinate_step(self, x: np.ndarray) -> bool:
+        """Turn the pass's Gauss-Newton step from ``x`` (the linearisation point) into the energy's
+        minimum over the nonlinear factors' coordinates.
 
-        The pass solved G delta_gn = -grad E(x), G the Gauss-Newton Hessian (the linearised graph's
-        precision). The exact Hessian is H = G + W C W^T, C = diag(c_j), W's columns w_j (one node
-        each, :meth:`curvature_terms`), and by the Woodbury identity
+        Every factor that is not linear depends on its variables only through a few coordinates
+        p_f = P_f x (the hinge: the relative position of its two robots). The pass solved the model
+        linearised at x; its minimum is x_gn and its precision G (the Gauss-Newton Hessian). The energy
+        is that model plus, for each nonlinear factor, psi_f(p_f) = e_f(p_f) - q_f(p_f): its own energy
+        0.5 rho^T W rho less the quadratic the model linearised it to (zero for a hinge out of contact
+        at x). With M = P G^-1 P^T (substitutions with the pass's own square-root factor, Z = G^-1 P^T)
+        and a square root M = L L^T (from its eigenvectors: the coordinates may be dependent), minimising
+        over the rest of x at fixed p leaves
 
-            delta = H^-1 G delta_gn = delta_gn - Z S^-1 W^T delta_gn,  Z = G^-1 W,  S = C^-1 + W^T Z,
+            F(s) = 0.5 |s|^2 + sum_f psi_f(p_f),  p = P x_gn + L s,    x = x_gn - Z grad psi(p),
 
-        Z by substitution with the pass's own square-root factor of G (:func:`~..chain.factor_solve`,
-        all terms at once). H is positive definite exactly when S has as many negative eigenvalues as
-        C (Haynsworth's inertia additivity); otherwise, when S is singular to ``SINGULAR`` relative, or
-        with more than ``NEWTON_TERMS`` terms, the Gauss-Newton step stays. The means of ``state``
-        become x + delta; returns whether they did.
+        exact, in at most as many unknowns as the factors have coordinates (two per hinge): Newton's
+        method (:func:`minimise_in_coordinates`) minimises it, from the point that ``x`` projects to or
+        from x_gn, whichever is lower, so the energy does not rise above that at ``x``. The factors taken
+        on are those with a residual at x or at x_gn, and those the new point brings into contact (then
+        solved again); with more than ``MAX_CONTACTS`` of them, a nonlinear factor without coordinates,
+        or no minimum found, the Gauss-Newton step stays.
+        The means of ``state`` become the new point; returns whether they did.
         """
-        ch, st = self.chains, self.state
-        node, w, c = self.curvature_terms(x)
-        m = c.size
-        if m == 0 or m > NEWTON_TERMS:
+        batches = self._nonlinear()
+        if not batches:
             return False
+        ch, st = self.chains, self.state
         C, T1, q = ch.vids.shape
         nv, n = ch.nv, ch.n
-        rhs = np.zeros((m, T1, n))
-        rhs[np.arange(m), node] = w
-        _, bel, cond, _ = ch.out
-        Z = factor_solve(cond[0], bel[0, T1 - 1], rhs)
-        WZ = np.einsum("an,ban->ab", w, Z[:, node])
-        S = np.diag(1.0 / c) + 0.5 * (WZ + WZ.T)
-        eig = np.linalg.eigvalsh(S)
-        if (np.count_nonzero(eig < 0.0) != np.count_nonzero(c < 0.0)
-                or np.abs(eig).min() <= SINGULAR * np.abs(eig).max()):
-            return False  # H indefinite, or so near singular that the step would be meaningless
         ids = ch.vids.reshape(-1)
-        x_node = x[ids, :nv].reshape(T1, n)
-        step = st.means[ids, :nv].reshape(T1, n) - x_node
-        y = np.linalg.solve(S, np.einsum("an,an->a", w, step[node]))
-        st.means[ids, :nv] = (x_node + step - np.einsum("a,atn->tn", y, Z)).reshape(-1, nv)
-        return True
+        x_gn = st.means.copy()
+        _, bel, cond, _ = ch.out
+
+        def coords(point):  # (p_f (F, k) of every batch) at padded values
+            return [eb.slot_values(point) @ P.T for eb, _, _, _, P in batches]
+
+        def touching(point):  # (F,) the factors with a residual at padded values, per batch
+            return [np.any(b.template.residual(eb.split(eb.slot_values(point)), b.params) != 0.0, axis=1)
+                    for eb, b, _, _, _ in batches]
+
+        at_x, at_gn = coords(x), coords(x_gn)
+        taken = [a | g for a, g in zip(touching(x), touching(x_gn), strict=True)]
+        while True:
+            sel = [np.flatnonzero(t) for t in taken]
+            m = sum(f.size for f in sel)
+            if m == 0 or m > MAX_CONTACTS:
+                return False
+            rows, parts = [], []
+            for (eb, b, k, sub, P), f, p0, p1 in zip(batches, sel, at_x, at_gn, strict=True):
+                if f.size == 0:
+                    continue
+                kk = P.shape[0]
+                w = np.zeros((f.size, kk, T1, n))  # P_f placed in its node: the rows of P
+                for i, d in enumerate(eb.dims):
+                    cols = sub[f, i, None] * nv + np.arange(d)  # (F, d)
+                    w[np.arange(f.size)[:, None, None], np.arange(kk)[None, :, None], k[f][:, None, None],
+                      cols[:, None, :]] += P[None, :, eb.offs[i]:eb.offs[i + 1]]
+                rows.append(w.reshape(-1, T1, n))
+                parts.append(Coordinates.at(b.subset(f), p0[f], p1[f]))
+            w = np.concatenate(rows)
+            Z = factor_solve(cond[0], bel[0, T1 - 1], w)
+            lam, V = np.linalg.eigh(np.einsum("atn,btn->ab", w, Z))  # M, symmetric
+            keep = lam > RANK_TOL * lam[-1]  # three robots' relative positions at a step are dependent
+            grad = minimise_in_coordinates(parts, V[:, keep] * np.sqrt(lam[keep]))
+            if grad is None:
+                return False  # no consistent sides found: the Gauss-Newton step stays
+            x_node = x_gn[ids, :nv].reshape(T1, n) - np.einsum("a,atn->tn", grad, Z)
+            point = x_gn.copy()
+            point[ids, :nv] = x_node.reshape(-1, nv)
+            new = [t & ~old for t, old in zip(touching(point), taken, strict=True)]
+            if not any(v.any() for v in new):
+                st.means = point
+                return True
+            taken = [t | v for t, v in zip(taken, new, strict=True)]
 
     def finish(self) -> None:
         """Each robot's marginal belief (canonical form) from the last stacked pass's node covariances,

@@ -240,9 +240,15 @@ def test_full_relinearisation_steps_every_few_iterations_converge(schedule, reli
     assert sol.min_distance() > 2 * spec.weights.robot_radius
 
 def test_without_line_search_a_full_step_cycles_and_is_reported():
-    """The failure the line search prevents: full steps jump between hinge active sets."""
+    """The failure the line search prevents: full Gauss-Newton steps jump between hinge active sets.
+    The cluster schedule's step in the hinges' coordinates lands on the minimum without one."""
     g = ub.compile_spec(ub.load_spec("exp3"))
     sol = solve_gbp(g, schedule="cluster", relin_step=1.0, relinearise_every=2, line_search=False,
-                    max_iters=60, covariances=False)
+                    newton=False, max_iters=60, covariances=False)
     assert not sol.converged
     assert sol.min_distance() < 1.0  # the cycling state: robots far inside r* = 1.32 m
+    step = solve_gbp(g, schedule="cluster", relin_step=1.0, relinearise_every=2, line_search=False,
+                     max_iters=60, covariances=False)
+    assert step.converged and step.residual < 1e-8 and step.iterations <= 5
+    ref = solve_gtsam(g, spec=ub.load_spec("exp3"), covariances=False)
+    assert max_dev(step.stack("x")[..., :2], ref.stack("x")[..., :2]) < 1e-5

@@ -302,48 +302,68 @@ def swap_spec(formulation="paper", horizon=8, radius=0.5, robots=2):
     return ub.parse_spec(doc, "swap")
 
 
-#: (case, spec keywords, the step a Newton iteration must take): one active hinge; gbpplanner's
+def hinges_in_contact(g, *points) -> int:
+    """How many collision factors have a residual at one of the flat ``points`` at least."""
+    touching = 0
+    for b in g.batches:
+        if b.name == "collision":
+            rho = [b.template.residual([g.gather(x, b.var_ids[:, j]) for j in range(2)]) for x in points]
+            touching += int(np.count_nonzero(np.any(np.concatenate(rho, axis=1) != 0.0, axis=1)))
+    return touching
+
+
+#: (case, spec keywords, where one cluster iteration must go): one hinge in contact; gbpplanner's
 #: formulation (its intermediate states carry no prior of their own: a node's precision is singular on
-#: its own); four hinges over four steps; an indefinite Hessian; more hinges than NEWTON_TERMS.
-NEWTON_CASES = [pytest.param("one hinge", {}, "newton", id="one hinge"),
-                pytest.param("gbpplanner", {"formulation": "gbpplanner"}, "newton", id="gbpplanner"),
-                pytest.param("four hinges", {"horizon": 16, "radius": 1.0}, "newton", id="four hinges",
-                             marks=pytest.mark.slow),
-                pytest.param("indefinite", {"radius": 0.8}, "gauss-newton", id="indefinite"),
-                pytest.param("over the cap", {"robots": 3, "horizon": 12, "radius": 1.0}, "gauss-newton",
-                             id="over the cap", marks=pytest.mark.slow)]
+#: its own); eleven hinges over eight steps; a start where the energy's Hessian is indefinite (a Newton
+#: step has no minimum to go to); three robots (their relative positions at a step are dependent);
+#: more hinges in contact than the cap (lowered to 4 for the test).
+COORDINATE_CASES = [pytest.param("one hinge", {}, "minimum", id="one hinge"),
+                    pytest.param("gbpplanner", {"formulation": "gbpplanner"}, "minimum", id="gbpplanner"),
+                    pytest.param("eleven hinges", {"horizon": 16, "radius": 1.0}, "minimum", id="eleven hinges",
+                                 marks=pytest.mark.slow),
+                    pytest.param("indefinite", {"radius": 0.8}, "minimum", id="indefinite"),
+                    pytest.param("three robots", {"robots": 3, "horizon": 12, "radius": 1.0}, "minimum",
+                                 id="three robots", marks=pytest.mark.slow),
+                    pytest.param("over the cap", {"radius": 0.8}, "gauss-newton", id="over the cap")]
 
 
-@pytest.mark.parametrize("case, keywords, expected", NEWTON_CASES)
-def test_a_cluster_step_is_the_dense_newton_or_gauss_newton_step(case, keywords, expected):
-    """Near a swap's answer (hinges active), one cluster iteration from a linearisation point moves every
-    variable by the dense Newton step (the energy's Hessian by differences of its gradient) where that
-    Hessian is positive definite and the hinges are at most NEWTON_TERMS, else by the Gauss-Newton step;
-    with ``newton=False`` always by the Gauss-Newton step."""
-    from unigbp_bench.solvers.gbp.cluster import NEWTON_TERMS
+@pytest.mark.parametrize("case, keywords, expected", COORDINATE_CASES)
+def test_one_cluster_iteration_lands_on_the_minimum_or_takes_the_gauss_newton_step(case, keywords, expected,
+                                                                                   monkeypatch):
+    """From a point near a swap's answer (hinges in contact), one cluster iteration, one pass and the
+    step in the hinges' coordinates, lands on the exact energy's minimum (relative gradient below 1e-8;
+    GTSAM's answer to its own convergence, 1e-6), where the hinges in contact are at most MAX_CONTACTS (the
+    Gauss-Newton step alone does not, nor, where the energy's Hessian there is indefinite, would a
+    Newton step); above the cap, and with ``newton=False``, it takes the Gauss-Newton step (the dense
+    solve of the linearised system)."""
+    from unigbp_bench.solvers.gbp import cluster
 
+    if case == "over the cap":
+        monkeypatch.setattr(cluster, "MAX_CONTACTS", 4)
     spec = swap_spec(**keywords)
     g = ub.compile_spec(spec)
-    answer = solve_gbp(g, schedule="cluster", covariances=False)
-    assert answer.converged and answer.min_distance() < spec.weights.safety_radius  # hinges active
-    x0 = answer.values + 0.01 * np.random.default_rng(0).normal(size=answer.values.size)
+    answer = solve_gtsam(g, spec=spec, covariances=False).values
+    assert hinges_in_contact(g, answer) > 0
+    x0 = answer + 0.01 * np.random.default_rng(0).normal(size=answer.size)
     G, rhs = g.linearised_system(x0)
-    H = energy_hessian(g, x0)
-    newton, gauss_newton = np.linalg.solve(H, rhs), np.linalg.solve(G, rhs)
-    assert max_dev(newton, gauss_newton) > 1e-3  # the curvature G lacks matters here
-    eng = GBP(g, schedule="cluster")
-    terms = eng.schedule("cluster").curvature_terms(eng.reduced.padded(x0))[2].size
-    definite = np.linalg.eigvalsh(H).min() > 0
-    assert (definite and terms <= NEWTON_TERMS) == (expected == "newton"), (case, definite, terms)
+    gauss_newton = np.linalg.solve(G, rhs)
+    assert max_dev(x0 + gauss_newton, answer) > 1e-4  # the hinges' nonlinearity matters here
+    indefinite = np.linalg.eigvalsh(energy_hessian(g, x0)).min() < 0
+    assert indefinite == (case in ("indefinite", "over the cap", "three robots")), case
+    contacts = hinges_in_contact(g, x0, x0 + gauss_newton)
+    assert (contacts <= cluster.MAX_CONTACTS) == (expected == "minimum"), (case, contacts)
     for on in (True, False):
         eng = GBP(g, schedule="cluster", newton=on)
         eng.relinearise_at(eng.reduced.padded(x0))
         eng.iterate_cluster()
         eng.reduced.recover_leaf_means(eng.means)
-        step = eng.reduced.flat(eng.means) - x0
-        reference = newton if on and expected == "newton" else gauss_newton
-        # the differenced Hessian is good to ~1e-9 here; the two steps differ by more than 1e-3
-        assert max_dev(step, reference) < 1e-7 * max(1.0, np.abs(reference).max()), (case, on)
+        got = eng.reduced.flat(eng.means)
+        if on and expected == "minimum":
+            eng.relinearise_at(eng.means.copy())
+            assert eng.residual() <= 1e-8, case  # first-order optimal: the energy's relative gradient
+            assert max_dev(got, answer) < 1e-6, case
+        else:
+            assert max_dev(got - x0, gauss_newton) < 1e-7 * max(1.0, np.abs(gauss_newton).max()), (case, on)
 
 
 @pytest.mark.parametrize("formulation", ["paper", "gbpplanner"])

@@ -118,6 +118,7 @@ def test_collision_in_its_coordinates_is_the_residual_with_its_jacobian_and_hess
     h, J, H = t.in_coordinates(p)
     assert h.shape == (F, 1) and J.shape == (F, 1, 2) and H.shape == (F, 1, 2, 2)
     np.testing.assert_allclose(h, t.residual(xs), atol=1e-15)
+    np.testing.assert_array_equal(t.in_coordinates(p, derivatives=False)[0], h)
     np.testing.assert_allclose(J @ P, np.concatenate(t.jacobians(xs), axis=2), atol=1e-15)
     eps, fd = 1e-6, np.zeros((F, 2, 2))
     for k in range(2):

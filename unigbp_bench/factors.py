@@ -89,12 +89,13 @@ class Template:
         None otherwise. :meth:`in_coordinates` then gives the residual as a function of p."""
         return None
 
-    def in_coordinates(self, p: np.ndarray, params: dict):
+    def in_coordinates(self, p: np.ndarray, params: dict, derivatives: bool = True):
         """The residual as a function of the coordinates p (F, k) of :meth:`coordinates`: rho (F, d), its
         Jacobian d rho / d p (F, d, k) and its Hessian (F, d, k, k) (at a kink, the hinge's at contact,
-        those of the side p is on). The energy 0.5 rho^T W rho then has the exact Hessian
-        J^T W J + sum_a (W rho)_a H_a in p; Gauss-Newton keeps the first term, the ``cluster`` schedule's
-        step in these coordinates both (:mod:`~unigbp_bench.solvers.gbp.cluster`)."""
+        those of the side p is on; ``derivatives`` False: rho, None, None). The energy 0.5 rho^T W rho
+        then has the exact Hessian J^T W J + sum_a (W rho)_a H_a in p; Gauss-Newton keeps the first
+        term, the ``cluster`` schedule's step in these coordinates both
+        (:mod:`~unigbp_bench.solvers.gbp.cluster`)."""
         raise NotImplementedError
 
     def silent_along(self, xs: list[np.ndarray], steps: list[np.ndarray], params: dict) -> np.ndarray:
@@ -319,9 +320,11 @@ class Collision(Template):
         P[:, :2], P[:, self.n:self.n + 2] = np.eye(2), -np.eye(2)
         return P
 
-    def in_coordinates(self, p, params=None):
+    def in_coordinates(self, p, params=None, derivatives=True):
         """h, dh/dp and d^2 h/dp^2 at relative positions p = p_i - p_j (F, 2): see the class docstring."""
         d = np.sqrt(np.einsum("fi,fi->f", p, p))
+        if not derivatives:
+            return np.maximum(0.0, 1.0 - d / self.radius)[:, None], None, None
         contact = d < self.radius
         tiny = d < self.d_eps
         e = np.where(tiny[:, None], np.asarray(self.fallback, dtype=np.float64), p / np.where(tiny, 1.0, d)[:, None])

@@ -57,15 +57,17 @@ class Coordinates:
         rho0, J0, _ = batch.template.in_coordinates(p0, batch.params)
         return cls(batch, p0, rho0, J0, p_gn)
 
-    def psi(self, p: np.ndarray):
+    def psi(self, p: np.ndarray, derivatives: bool = True):
         """sum_f psi_f(p_f), its gradient (F, k) and its Hessian (F, k, k) at coordinates p (F, k): the
         factors' energy 0.5 rho^T W rho less that of their linearisation at p0 (on the side of a kink
-        that p is on)."""
+        that p is on; ``derivatives`` False: the value, None, None)."""
         b = self.batch
-        rho, J, H = b.template.in_coordinates(p, b.params)
+        rho, J, H = b.template.in_coordinates(p, b.params, derivatives)
         lin = self.rho0 + np.einsum("fak,fk->fa", self.J0, p - self.p0)
         w_rho, w_lin = np.einsum("fab,fb->fa", b.W, rho), np.einsum("fab,fb->fa", b.W, lin)
         value = 0.5 * (np.einsum("fa,fa->", rho, w_rho) - np.einsum("fa,fa->", lin, w_lin))
+        if not derivatives:
+            return value, None, None
         grad = np.einsum("fak,fa->fk", J, w_rho) - np.einsum("fak,fa->fk", self.J0, w_lin)
         hess = (np.einsum("fak,fab,fbl->fkl", J, b.W, J) + np.einsum("fa,fakl->fkl", w_rho, H)
                 - np.einsum("fak,fab,fbl->fkl", self.J0, b.W, self.J0))
@@ -94,22 +96,25 @@ def minimise_in_coordinates(parts: list[Coordinates], L: np.ndarray) -> np.ndarr
         blocks.append((blk[:, :, None], blk[:, None, :]))
         start += F * k
 
-    def at(s):
+    def at(s, derivatives=True):  # F(s), and with derivatives its gradient and Hessian and grad psi
         value, grads, hess = 0.5 * s @ s, [], np.zeros((K, K))
         pieces = np.split(p_gn + L @ s, cuts)
         for c, p, shape, blk in zip(parts, pieces, shapes, blocks, strict=True):
-            v, g, h = c.psi(p.reshape(shape))
+            v, g, h = c.psi(p.reshape(shape), derivatives)
             value += v
-            grads.append(g.ravel())
-            hess[blk] = h
+            if derivatives:
+                grads.append(g.ravel())
+                hess[blk] = h
+        if not derivatives:
+            return value
         g_p = np.concatenate(grads)
         return value, s + L.T @ g_p, L.T @ hess @ L, g_p
 
     s = np.zeros(L.shape[1])
     from_x = np.linalg.lstsq(L, np.concatenate([c.p0.ravel() for c in parts]) - p_gn, rcond=None)[0]
-    state, other = at(s), at(from_x)
-    if other[0] < state[0]:
-        s, state = from_x, other
+    if at(from_x, False) < at(s, False):
+        s = from_x
+    state = at(s)
     for _ in range(INNER_ITERS):
         value, grad, curv, g_p = state
         lam, V = np.linalg.eigh(curv + np.eye(s.size))
@@ -120,15 +125,13 @@ def minimise_in_coordinates(parts: list[Coordinates], L: np.ndarray) -> np.ndarr
         slope, alpha = float(grad @ step), 1.0
         if -slope > 1e-13 * (1.0 + abs(value)):
             for _ in range(40):
-                trial = at(s + alpha * step)
-                if trial[0] <= value + 1e-4 * alpha * slope:
+                if at(s + alpha * step, False) <= value + 1e-4 * alpha * slope:
                     break
                 alpha *= 0.5
             else:
                 return None  # no decrease along a descent direction: F's rounding, far from a minimum
-        else:
-            trial = at(s + step)
-        s, state = s + alpha * step, trial
+        s = s + alpha * step
+        state = at(s)
     return None
 
 

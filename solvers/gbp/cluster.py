@@ -30,6 +30,9 @@ from unigbp_bench.solvers.gbp.schedules import BeliefSchedule
 #: on; with more the Gauss-Newton step is kept. Each costs k substitutions along the chain (k its
 #: coordinates) and the inner problem grows as (k m)^3: 64 hinges are 128 unknowns.
 MAX_CONTACTS = 64
+#: After this many coordinate steps in a row that found no minimum (stiff hinges, sigma_collision
+#: near 1e-4 and below, where F is nearly flat in some directions), a solve takes Gauss-Newton steps.
+GIVE_UP = 2
 #: Eigenvalues of M below this fraction of its largest are a dependence of the coordinates (the
 #: relative positions of three robots at one step add up to zero), not a direction to move in.
 RANK_TOL = 1e-12
@@ -76,8 +79,7 @@ class Coordinates:
 
 def minimise_in_coordinates(parts: list[Coordinates], L: np.ndarray) -> np.ndarray | None:
     """Minimise F(s) = 0.5 |s|^2 + sum psi(p), p = p_gn + L s (the factors' K coordinates side by side,
-    batch by batch; L (K, r), L L^T = M); returns grad psi at the minimiser, flat (K,), or None where
-    it found none.
+    batch by batch; L (K, r), L L^T = M); returns the minimiser s (r,), or None where it found none.
 
     F is C^1 and piecewise smooth: a hinge's energy changes its formula at contact. Newton's method
     on the piece the current point is on (the exact Hessian I + L^T (d^2 psi / dp^2) L, shifted to be
@@ -116,13 +118,13 @@ def minimise_in_coordinates(parts: list[Coordinates], L: np.ndarray) -> np.ndarr
         s = from_x
     state = at(s)
     for _ in range(INNER_ITERS):
-        value, grad, curv, g_p = state
+        value, grad, curv, _ = state
         lam, V = np.linalg.eigh(curv + np.eye(s.size))
-        shift = 0.0 if lam[0] > 1e-12 * lam[-1] else 1e-9 * lam[-1] - 2.0 * lam[0]
+        shift = 0.0 if lam[0] > 0.0 else 1e-12 * lam[-1] - 2.0 * lam[0]
         step = -V @ ((V.T @ grad) / (lam + shift))
-        if np.abs(step).max() <= INNER_TOL * (1.0 + np.abs(s).max()):
-            return g_p
         slope, alpha = float(grad @ step), 1.0
+        if np.abs(step).max() <= INNER_TOL * (1.0 + np.abs(s).max()) and -slope <= 1e-13 * (1.0 + abs(value)):
+            return s
         if -slope > 1e-13 * (1.0 + abs(value)):
             for _ in range(40):
                 if at(s + alpha * step, False) <= value + 1e-4 * alpha * slope:
@@ -151,6 +153,7 @@ class ClusterSchedule(BeliefSchedule):
     def __init__(self, reduced: ReducedGraph, state: MessageState, cluster: ChainSystem):
         super().__init__(reduced, state)
         self.chains = cluster
+        self.failures = 0  # coordinate steps in a row that found no minimum (see GIVE_UP)
         self.cross = [eb for eb in reduced.batches if not eb.chain]
         self.scatter = [self._node_slots(k, sub, eb.dims) for eb, (k, sub) in
                         zip(self.cross, cluster.cross_placements, strict=True)]
@@ -165,6 +168,9 @@ class ClusterSchedule(BeliefSchedule):
         eta = k[:, None] * n + rows
         lam = (k[:, None, None] * n + rows[:, :, None]) * n + rows[:, None, :]
         return eta, lam
+
+    def start(self) -> None:
+        self.failures = 0
 
     def exact(self) -> bool:
         return not self.reduced.nonlinear
@@ -236,18 +242,18 @@ class ClusterSchedule(BeliefSchedule):
         and a square root M = L L^T (from its eigenvectors: the coordinates may be dependent), minimising
         over the rest of x at fixed p leaves
 
-            F(s) = 0.5 |s|^2 + sum_f psi_f(p_f),  p = P x_gn + L s,    x = x_gn - Z grad psi(p),
+            F(s) = 0.5 |s|^2 + sum_f psi_f(p_f),  p = P x_gn + L s,    x = x_gn + Z M^+ L s
 
         exact, in at most as many unknowns as the factors have coordinates (two per hinge): Newton's
         method (:func:`minimise_in_coordinates`) minimises it, from the point that ``x`` projects to or
         from x_gn, whichever is lower, so the energy does not rise above that at ``x``. The factors taken
         on are those with a residual at x or at x_gn, and those the new point brings into contact (then
         solved again); with more than ``MAX_CONTACTS`` of them, a nonlinear factor without coordinates,
-        or no minimum found, the Gauss-Newton step stays.
-        The means of ``state`` become the new point; returns whether they did.
+        or no minimum found (and, after ``GIVE_UP`` of those in a row, for the rest of the solve), the
+        Gauss-Newton step stays. The means of ``state`` become the new point; returns whether they did.
         """
         batches = self._nonlinear()
-        if not batches:
+        if not batches or self.failures >= GIVE_UP:
             return False
         ch, st = self.chains, self.state
         C, T1, q = ch.vids.shape
@@ -286,10 +292,15 @@ class ClusterSchedule(BeliefSchedule):
             Z = factor_solve(cond[0], bel[0, T1 - 1], w)
             lam, V = np.linalg.eigh(np.einsum("atn,btn->ab", w, Z))  # M, symmetric
             keep = lam > RANK_TOL * lam[-1]  # three robots' relative positions at a step are dependent
-            grad = minimise_in_coordinates(parts, V[:, keep] * np.sqrt(lam[keep]))
-            if grad is None:
-                return False  # no consistent sides found: the Gauss-Newton step stays
-            x_node = x_gn[ids, :nv].reshape(T1, n) - np.einsum("a,atn->tn", grad, Z)
+            if not np.isfinite(lam).all() or not keep.any():
+                return False
+            s = minimise_in_coordinates(parts, V[:, keep] * np.sqrt(lam[keep]))
+            if s is None:
+                self.failures += 1  # no minimum found: the Gauss-Newton step stays
+                return False
+            self.failures = 0
+            # the x that minimises the model at the coordinates p = P x_gn + L s: x_gn + Z M^+ (p - P x_gn)
+            x_node = x_gn[ids, :nv].reshape(T1, n) + np.einsum("a,atn->tn", V[:, keep] @ (s / np.sqrt(lam[keep])), Z)
             point = x_gn.copy()
             point[ids, :nv] = x_node.reshape(-1, nv)
             new = [t & ~old for t, old in zip(touching(point), taken, strict=True)]

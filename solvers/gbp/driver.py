@@ -327,6 +327,7 @@ class GBP:
         t_start = time.perf_counter()
         sched = self.schedule(s.schedule)
         self.current = sched
+        sched.start()
         exact, relin_fraction, hint = sched.exact(), sched.relin_fraction(s), sched.hint(s)
         solves_linearised = sched.solves_linearised()
         history, converged, delta, it, stuck = [], False, np.inf, 0, 0

@@ -44,6 +44,9 @@ class Schedule(Protocol):
 
     name: str
 
+    def start(self) -> None:
+        """Before the first iteration of a solve."""
+
     def iterate(self, settings: GBPSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One iteration: (means (V, Dv), informed (V,), indefinite (V,))."""
 
@@ -92,6 +95,9 @@ class BeliefSchedule:
     def __init__(self, reduced: ReducedGraph, state: MessageState):
         self.reduced, self.state = reduced, state
         self.chains: ChainSystem | None = None  # a chain schedule's system (its pairwise beliefs)
+
+    def start(self) -> None:
+        return None
 
     def finish(self) -> None:
         return None

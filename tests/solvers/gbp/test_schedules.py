@@ -292,11 +292,13 @@ def energy_hessian(g, values, eps=1e-6):
     return 0.5 * (H + H.T)
 
 
-def swap_spec(formulation="paper", horizon=8, radius=0.5, robots=2):
+def swap_spec(formulation="paper", horizon=8, radius=0.5, robots=2, sigma_collision=None):
     doc = copy.deepcopy(SWAP)
     doc["model"] = {"formulation": formulation}
     doc["time"]["horizon"] = horizon
     doc["weights"]["safety_radius"] = radius
+    if sigma_collision is not None:
+        doc["weights"]["sigma_collision"] = sigma_collision
     if robots == 3:
         doc["robots"].append({"start": [0.0, 0.3, 0.0, -1.0], "goal": [0.0, -1.5]})
     return ub.parse_spec(doc, "swap")
@@ -364,6 +366,60 @@ def test_one_cluster_iteration_lands_on_the_minimum_or_takes_the_gauss_newton_st
             assert max_dev(got, answer) < 1e-6, case
         else:
             assert max_dev(got - x0, gauss_newton) < 1e-7 * max(1.0, np.abs(gauss_newton).max()), (case, on)
+
+
+def test_an_accepted_coordinate_step_never_raises_the_energy(monkeypatch):
+    """Far from the answer (0.5 m of noise on every value), every coordinate step that is taken lowers
+    the exact energy: its point is the model's minimum at the coordinates the inner iteration reached,
+    and it starts from the coordinates of the linearisation point or of the pass's minimum."""
+    from unigbp_bench.solvers.gbp import cluster
+
+    taken = []
+    step = cluster.ClusterSchedule.coordinate_step
+
+    def spy(self, x):
+        taken.append(step(self, x))
+        return taken[-1]
+
+    monkeypatch.setattr(cluster.ClusterSchedule, "coordinate_step", spy)
+    spec = swap_spec(radius=1.0, sigma_collision=1e-3)
+    g = ub.compile_spec(spec)
+    answer = solve_gtsam(g, spec=spec, covariances=False).values
+    accepted = 0
+    for seed in range(40):
+        x0 = answer + 0.5 * np.random.default_rng(seed).normal(size=answer.size)
+        eng = GBP(g, schedule="cluster")
+        start = eng.reduced.padded(x0)
+        eng.relinearise_at(start.copy())
+        taken.clear()
+        eng.iterate_cluster()
+        if taken == [True]:
+            accepted += 1
+            assert eng.energy(eng.means) <= eng.energy(start), seed
+    assert accepted >= 20  # most are taken
+
+
+def test_a_solve_stops_trying_coordinate_steps_that_find_no_minimum(monkeypatch):
+    """With stiff hinges (sigma_collision 1e-4) the inner problem is nearly flat in some directions and
+    its Newton iteration often finds no minimum in its steps; after GIVE_UP such failures in a row the
+    solve takes Gauss-Newton steps, and reaches the Gauss-Newton answer."""
+    from unigbp_bench.solvers.gbp import cluster
+
+    outcomes = []
+    inner = cluster.minimise_in_coordinates
+
+    def spy(parts, L):
+        outcomes.append(inner(parts, L))
+        return outcomes[-1]
+
+    monkeypatch.setattr(cluster, "minimise_in_coordinates", spy)
+    g = ub.compile_spec(swap_spec(radius=1.0, sigma_collision=1e-4))
+    sol = solve_gbp(g, schedule="cluster", covariances=False, max_iters=300)
+    failed = sum(o is None for o in outcomes)
+    assert 0 < failed <= cluster.GIVE_UP and outcomes[-1] is None  # tried, failed twice, then stopped trying
+    gn = solve_gbp(g, schedule="cluster", newton=False, covariances=False, max_iters=300)
+    assert sol.converged and gn.converged and sol.residual < 1e-8
+    assert max_dev(sol.values, gn.values) < 1e-6
 
 
 @pytest.mark.parametrize("formulation", ["paper", "gbpplanner"])

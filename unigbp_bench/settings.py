@@ -115,8 +115,9 @@ class GBPSettings(_Settings):
         ``cluster``: after each pass, minimise the exact energy in the hinges' coordinates (their
         robots' relative positions, everything else eliminated with the pass's factor; Newton's method
         on two unknowns per hinge in contact, curvature and kinks included) wherever at most 64 hinges
-        are in contact; False: the pass's Gauss-Newton step. The same minimum, in fewer iterations
-        where hinges are in contact (usually one).
+        are in contact (after two such inner solves in a row that find no minimum, as stiff hinges
+        cause, Gauss-Newton steps for the rest of the solve); False: the pass's Gauss-Newton step. The
+        same minimum, in fewer iterations where hinges are in contact (usually one).
     line_search : bool
         Backtracking: halve the step to a new linearisation point (up to 10 times) until the
         graph's energy does not grow; if none passes, take the smallest (Gauss-Newton's rule).

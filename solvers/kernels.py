@@ -52,7 +52,7 @@ def announce_compile(stream=None) -> bool:
 
 def compile_kernels() -> float:
     """Compile the kernels that have no on-disk cache yet, once, in this process: a tiny two-robot
-    window with collision hinges solved by each schedule (sweep, cluster with Newton steps, flood),
+    window with collision hinges solved by each schedule (sweep, cluster with its coordinate steps, flood),
     and the scatter-adds of the distributed schedule's later exchange rounds.
     Worker processes started afterwards load the kernels instead of each compiling them at the same
     time. Returns the seconds it took (0 when every kernel was cached)."""

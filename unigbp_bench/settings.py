@@ -110,7 +110,7 @@ class GBPSettings(_Settings):
         Nonlinear factors: move the linearisation point every this many iterations.
     relin_step : float
         Fraction of the way from the linearisation point to the belief means, in (0, 1] (``cluster``
-        always takes whole (Gauss-)Newton steps, 1, with backtracking).
+        always takes whole steps, 1, with backtracking).
     newton : bool
         ``cluster``: after each pass, minimise the exact energy in the hinges' coordinates (their
         robots' relative positions, everything else eliminated with the pass's factor; Newton's method

@@ -9,7 +9,7 @@ The engine in parts, each a module of this package:
   node), with the placement of each chain factor's rows.
 * :mod:`.beliefs`: the state iterated: messages, beliefs, means, the linearisation point.
 * :mod:`.schedules`: one object per schedule (``sweep``/``robots``, ``flood``; ``cluster`` in
-  :mod:`.cluster`, with its Newton steps) behind one protocol: iterate, the beliefs' covariances and
+  :mod:`.cluster`, with its steps in the hinges' coordinates) behind one protocol: iterate, the beliefs' covariances and
   whether they are exact.
 * :mod:`.energy`: the energy, its gradient, the residual of the verdict, the line search's change.
 * :mod:`.window`: receding windows: where one window's state goes in the next.

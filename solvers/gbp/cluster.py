@@ -311,7 +311,7 @@ class ClusterSchedule(BeliefSchedule):
 
     def finish(self) -> None:
         """Each robot's marginal belief (canonical form) from the last stacked pass's node covariances,
-        about the current means (a Newton step's, where one was taken)."""
+        about the current means (a coordinate step's, where one was taken)."""
         ch, st = self.chains, self.state
         mean = st.means[ch.vids.reshape(-1), :ch.nv]
         q, nv = ch.vids.shape[2], ch.nv

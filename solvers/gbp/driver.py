@@ -9,8 +9,9 @@ until the true energy does not grow, else the smallest is taken.
 **The verdict.** ``converged`` needs the means to settle (change and lag below ``tol``) *and* the
 first-order optimality of the energy: its gradient relative to the size of its terms (the
 componentwise backward error of the normal equations) below ``residual_tol``. An answer the
-residual contradicts is reported unconverged, with the residual. A schedule whose iteration is an
-exact Newton or Gauss-Newton step (``cluster``) judges the point a step reaches at once, with the line
+residual contradicts is reported unconverged, with the residual. A schedule whose iteration solves the
+linearised graph exactly (``cluster``: its Gauss-Newton step, or the energy's minimum in the hinges'
+coordinates from there) judges the point a step reaches at once, with the line
 search moved to the end of the iteration: settled when the step an iteration from it would take,
 predicted with the last pass's factor (:meth:`~.schedules.Schedule.next_step`), is below ``tol``; so
 an already optimal warm start costs one pass and the check (Newton's stopping rule: the predicted
@@ -332,7 +333,7 @@ class GBP:
         solves_linearised = sched.solves_linearised()
         history, converged, delta, it, stuck = [], False, np.inf, 0, 0
         scale = 1.0 + float(np.max(np.abs(st.means))) if st.means.size else 1.0
-        # a schedule whose iteration is an exact (Gauss-)Newton step moves the linearisation point at the
+        # a schedule whose iteration solves the linearised graph exactly moves the linearisation point at the
         # end of the iteration instead of the start of the next, to judge the point it accepted at once
         step_now = r.nonlinear and solves_linearised and s.relinearise_every == 1
         for it in range(1, s.max_iters + 1):

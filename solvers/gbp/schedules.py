@@ -8,7 +8,7 @@
   iteration on trees; loopy BP across robots otherwise. A robot's beliefs depend only on its own
   factors and the messages it receives: the schedule a distributed team runs.
 * :class:`~.cluster.ClusterSchedule` (``cluster``, in :mod:`.cluster`): the robots' states of one step
-  stacked into one chain node, exact on the time chain, nonlinear factors by Newton steps.
+  stacked into one chain node, exact on the time chain, nonlinear factors by steps in their own coordinates.
 * :class:`FloodSchedule` (``flood``): every factor-to-variable message from the previous beliefs, all
   at once, in canonical form (the textbook schedule and the paper's). With information-form Schur
   complements:

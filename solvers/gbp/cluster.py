@@ -98,7 +98,7 @@ def minimise_in_coordinates(parts: list[Coordinates], L: np.ndarray) -> np.ndarr
         blocks.append((blk[:, :, None], blk[:, None, :]))
         start += F * k
 
-    def at(s, derivatives=True):  # F(s), and with derivatives its gradient and Hessian and grad psi
+    def at(s, derivatives=True):  # F(s), and with derivatives its gradient and Hessian
         value, grads, hess = 0.5 * s @ s, [], np.zeros((K, K))
         pieces = np.split(p_gn + L @ s, cuts)
         for c, p, shape, blk in zip(parts, pieces, shapes, blocks, strict=True):
@@ -109,23 +109,24 @@ def minimise_in_coordinates(parts: list[Coordinates], L: np.ndarray) -> np.ndarr
                 hess[blk] = h
         if not derivatives:
             return value
-        g_p = np.concatenate(grads)
-        return value, s + L.T @ g_p, L.T @ hess @ L, g_p
+        return value, s + L.T @ np.concatenate(grads), L.T @ hess @ L
 
     s = np.zeros(L.shape[1])
-    from_x = np.linalg.lstsq(L, np.concatenate([c.p0.ravel() for c in parts]) - p_gn, rcond=None)[0]
+    # the linearisation point's coordinates: L's columns are orthogonal, L^T L diagonal
+    from_x = (L.T @ (np.concatenate([c.p0.ravel() for c in parts]) - p_gn)) / np.einsum("kr,kr->r", L, L)
     if at(from_x, False) < at(s, False):
         s = from_x
     state = at(s)
     for _ in range(INNER_ITERS):
-        value, grad, curv, _ = state
+        value, grad, curv = state
         lam, V = np.linalg.eigh(curv + np.eye(s.size))
         shift = 0.0 if lam[0] > 0.0 else 1e-12 * lam[-1] - 2.0 * lam[0]
         step = -V @ ((V.T @ grad) / (lam + shift))
         slope, alpha = float(grad @ step), 1.0
-        if np.abs(step).max() <= INNER_TOL * (1.0 + np.abs(s).max()) and -slope <= 1e-13 * (1.0 + abs(value)):
+        below_rounding = -slope <= 1e-13 * (1.0 + abs(value))  # the decrease the step predicts
+        if below_rounding and np.abs(step).max() <= INNER_TOL * (1.0 + np.abs(s).max()):
             return s
-        if -slope > 1e-13 * (1.0 + abs(value)):
+        if not below_rounding:
             for _ in range(40):
                 if at(s + alpha * step, False) <= value + 1e-4 * alpha * slope:
                     break
@@ -157,6 +158,21 @@ class ClusterSchedule(BeliefSchedule):
         self.cross = [eb for eb in reduced.batches if not eb.chain]
         self.scatter = [self._node_slots(k, sub, eb.dims) for eb, (k, sub) in
                         zip(self.cross, cluster.cross_placements, strict=True)]
+        self.coordinate_batches = self._nonlinear()  # fixed with the graph's structure
+
+    def _nonlinear(self):
+        """The nonlinear cross batches as (reduced batch, graph batch, nodes (F,), robot blocks (F, arity),
+        P (k, D)); None when one of them has no :meth:`~unigbp_bench.factors.Template.coordinates`."""
+        r, out = self.reduced, []
+        for eb, (k, sub) in zip(self.cross, self.chains.cross_placements, strict=True):
+            if eb.linear:
+                continue
+            b = r.graph.batches[eb.index]
+            P = b.template.coordinates()
+            if P is None:
+                return None
+            out.append((eb, b, k, sub, P))
+        return out
 
     def _node_slots(self, k: np.ndarray, sub: np.ndarray, dims: tuple) -> tuple[np.ndarray, np.ndarray]:
         """Where a cross batch's joint goes in the stacked node unaries: flat indices into (T1, n) for
@@ -215,20 +231,6 @@ class ClusterSchedule(BeliefSchedule):
         _, bel, cond, _ = ch.out
         return float(np.abs(factor_solve(cond[0], bel[0, T1 - 1], w)).max())
 
-    def _nonlinear(self):
-        """The nonlinear cross batches as (reduced batch, graph batch, nodes (F,), robot blocks (F, arity),
-        P (k, D)); None when one of them has no :meth:`~unigbp_bench.factors.Template.coordinates`."""
-        r, out = self.reduced, []
-        for eb, (k, sub) in zip(self.cross, self.chains.cross_placements, strict=True):
-            if eb.linear:
-                continue
-            b = r.graph.batches[eb.index]
-            P = b.template.coordinates()
-            if P is None:
-                return None
-            out.append((eb, b, k, sub, P))
-        return out
-
     def coordinate_step(self, x: np.ndarray) -> bool:
         """Turn the pass's Gauss-Newton step from ``x`` (the linearisation point) into the energy's
         minimum over the nonlinear factors' coordinates.
@@ -252,7 +254,7 @@ class ClusterSchedule(BeliefSchedule):
         or no minimum found (and, after ``GIVE_UP`` of those in a row, for the rest of the solve), the
         Gauss-Newton step stays. The means of ``state`` become the new point; returns whether they did.
         """
-        batches = self._nonlinear()
+        batches = self.coordinate_batches
         if not batches or self.failures >= GIVE_UP:
             return False
         ch, st = self.chains, self.state
@@ -265,12 +267,12 @@ class ClusterSchedule(BeliefSchedule):
         def coords(point):  # (p_f (F, k) of every batch) at padded values
             return [eb.slot_values(point) @ P.T for eb, _, _, _, P in batches]
 
-        def touching(point):  # (F,) the factors with a residual at padded values, per batch
-            return [np.any(b.template.residual(eb.split(eb.slot_values(point)), b.params) != 0.0, axis=1)
-                    for eb, b, _, _, _ in batches]
+        def touching(ps):  # (F,) the factors with a residual at coordinates ps, per batch
+            return [np.any(b.template.in_coordinates(p, b.params, derivatives=False)[0] != 0.0, axis=1)
+                    for (_, b, _, _, _), p in zip(batches, ps, strict=True)]
 
         at_x, at_gn = coords(x), coords(x_gn)
-        taken = [a | g for a, g in zip(touching(x), touching(x_gn), strict=True)]
+        taken = [a | g for a, g in zip(touching(at_x), touching(at_gn), strict=True)]
         while True:
             sel = [np.flatnonzero(t) for t in taken]
             m = sum(f.size for f in sel)
@@ -303,7 +305,7 @@ class ClusterSchedule(BeliefSchedule):
             x_node = x_gn[ids, :nv].reshape(T1, n) + np.einsum("a,atn->tn", V[:, keep] @ (s / np.sqrt(lam[keep])), Z)
             point = x_gn.copy()
             point[ids, :nv] = x_node.reshape(-1, nv)
-            new = [t & ~old for t, old in zip(touching(point), taken, strict=True)]
+            new = [t & ~old for t, old in zip(touching(coords(point)), taken, strict=True)]
             if not any(v.any() for v in new):
                 st.means = point
                 return True

@@ -110,10 +110,11 @@ def _rows(path: Path):
 def _study_cmd(out):
     exe = Path(sys.executable).with_name("unigbp-bench")
     base = [str(exe)] if exe.exists() else [sys.executable, "-m", "unigbp_bench.cli"]
-    return [*base, "study", "exp1", "--seeds", "3", "--duration", "2", "--out", str(out)]
+    # 20 s of simulated time: runs long enough (0.1-0.4 s each) that the kill lands between two of them
+    return [*base, "study", "exp1", "--seeds", "3", "--duration", "20", "--out", str(out)]
 
 
-@pytest.mark.slow  # ~30 s: three closed-loop studies in subprocesses
+@pytest.mark.slow  # ~40 s: three closed-loop studies in subprocesses
 def test_killed_study_resumes_to_the_same_tables(tmp_path):
     clean, resumed = tmp_path / "clean", tmp_path / "resumed"
     assert subprocess.run(_study_cmd(clean), capture_output=True, timeout=600).returncode == 0
@@ -121,12 +122,13 @@ def test_killed_study_resumes_to_the_same_tables(tmp_path):
                             start_new_session=True)
     cache = resumed / "exp1" / ".cache"
     deadline = time.time() + 300
-    while time.time() < deadline and len(list(cache.glob("*-seed*.json"))) < 2:
-        time.sleep(0.05)
+    while time.time() < deadline and not list(cache.glob("*-seed*.json")):
+        time.sleep(0.02)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     done_before = {p.name for p in cache.glob("*-seed*.json")}
-    assert 2 <= len(done_before) < 9, "killed mid-run"
+    every_run = {p.name for p in (clean / "exp1" / ".cache").glob("*-seed*.json")}
+    assert 1 <= len(done_before) < len(every_run), "killed mid-run"
     # at most one write in flight per worker process when the kill came is left as a temporary
     assert len(list(cache.glob(".*.tmp"))) <= (os.cpu_count() or 1)
     for f in cache.glob("*-seed*.json"):  # every finished entry is complete: its checksum holds

@@ -319,10 +319,13 @@ def test_ctrl_c_during_a_sweep_stops_cleanly(tmp_path, jobs):
 
 @pytest.mark.slow
 def test_sigkill_of_a_pool_sweep_leaves_no_worker(tmp_path):
-    p = _start(["sweep", "exp1", "--grid", "time.horizon=15000,15001,15002", "--jobs", "2", "--out",
-                str(tmp_path / "sw")], tmp_path)
-    time.sleep(10)
-    assert len(_group(p.pid)) >= 3  # the sweep, its workers and the resource tracker
+    grid = "time.horizon=" + ",".join(str(15000 + i) for i in range(8))  # ~30 s of work: killed mid-sweep
+    p = _start(["sweep", "exp1", "--grid", grid, "--jobs", "2", "--out", str(tmp_path / "sw")], tmp_path)
+    end = time.time() + 60
+    while len(_group(p.pid)) < 3 and time.time() < end and p.poll() is None:
+        time.sleep(0.2)
+    time.sleep(1)  # the workers are solving
+    assert p.poll() is None and len(_group(p.pid)) >= 3  # the sweep, its workers and the resource tracker
     os.kill(p.pid, signal.SIGKILL)
     p.wait()
     assert not _gone(p.pid), "workers outlived their parent"

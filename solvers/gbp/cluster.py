@@ -46,35 +46,50 @@ INNER_TOL = 1e-10
 class Coordinates:
     """The nonlinear factors of one batch that a coordinate step takes on (see
     :meth:`ClusterSchedule.coordinate_step`), with what it needs of them: the batch, their coordinates
-    at the linearisation point (p0 (F, k), where the residual is rho0 (F, d) and its Jacobian J0
-    (F, d, k)) and at the pass's minimum (p_gn (F, k))."""
+    at the linearisation point (p0 (F, k)) and at the pass's minimum (p_gn (F, k)), and the quadratic the
+    pass linearised their energy to, in p: q(p) = c0 + g0 . (p - p0) + 0.5 (p - p0)^T Hq (p - p0), from
+    the residual rho0 (F, d) and its Jacobian J0 (F, d, k) at p0 (c0 a number, g0 (F, k), Hq (F, k, k)).
+    ``trials`` holds the batch repeated for :meth:`values` at several points at once."""
 
     batch: FactorBatch
     p0: np.ndarray
-    rho0: np.ndarray
-    J0: np.ndarray
     p_gn: np.ndarray
+    c0: float
+    g0: np.ndarray
+    Hq: np.ndarray
+    trials: dict
 
     @classmethod
     def at(cls, batch: FactorBatch, p0: np.ndarray, p_gn: np.ndarray) -> Coordinates:
         rho0, J0, _ = batch.template.in_coordinates(p0, batch.params)
-        return cls(batch, p0, rho0, J0, p_gn)
+        w_rho0 = np.einsum("fab,fb->fa", batch.W, rho0)
+        return cls(batch, p0, p_gn, 0.5 * float(np.einsum("fa,fa->", rho0, w_rho0)),
+                   np.einsum("fak,fa->fk", J0, w_rho0), np.einsum("fak,fab,fbl->fkl", J0, batch.W, J0), {})
 
-    def psi(self, p: np.ndarray, derivatives: bool = True):
+    def psi(self, p: np.ndarray):
         """sum_f psi_f(p_f), its gradient (F, k) and its Hessian (F, k, k) at coordinates p (F, k): the
-        factors' energy 0.5 rho^T W rho less that of their linearisation at p0 (on the side of a kink
-        that p is on; ``derivatives`` False: the value, None, None)."""
+        factors' energy 0.5 rho^T W rho less the quadratic q (on the side of a kink that p is on)."""
         b = self.batch
-        rho, J, H = b.template.in_coordinates(p, b.params, derivatives)
-        lin = self.rho0 + np.einsum("fak,fk->fa", self.J0, p - self.p0)
-        w_rho, w_lin = np.einsum("fab,fb->fa", b.W, rho), np.einsum("fab,fb->fa", b.W, lin)
-        value = 0.5 * (np.einsum("fa,fa->", rho, w_rho) - np.einsum("fa,fa->", lin, w_lin))
-        if not derivatives:
-            return value, None, None
-        grad = np.einsum("fak,fa->fk", J, w_rho) - np.einsum("fak,fa->fk", self.J0, w_lin)
-        hess = (np.einsum("fak,fab,fbl->fkl", J, b.W, J) + np.einsum("fa,fakl->fkl", w_rho, H)
-                - np.einsum("fak,fab,fbl->fkl", self.J0, b.W, self.J0))
+        rho, J, H = b.template.in_coordinates(p, b.params)
+        w_rho = np.einsum("fab,fb->fa", b.W, rho)
+        dp = p - self.p0
+        Hq_dp = np.einsum("fkl,fl->fk", self.Hq, dp)
+        value = (0.5 * float(np.einsum("fa,fa->", rho, w_rho)) - self.c0
+                 - float(np.einsum("fk,fk->", self.g0 + 0.5 * Hq_dp, dp)))
+        grad = np.einsum("fak,fa->fk", J, w_rho) - self.g0 - Hq_dp
+        hess = np.einsum("fak,fab,fbl->fkl", J, b.W, J) + np.einsum("fa,fakl->fkl", w_rho, H) - self.Hq
         return value, grad, hess
+
+    def values(self, p: np.ndarray) -> np.ndarray:
+        """sum_f psi_f at each of T points p (T, F, k), (T,): one evaluation of the batch repeated T times."""
+        T, F, k = p.shape
+        if T not in self.trials:
+            self.trials[T] = self.batch.subset(np.tile(np.arange(F), T))
+        b = self.trials[T]
+        rho = b.template.in_coordinates(p.reshape(T * F, k), b.params, derivatives=False)[0].reshape(T, F, -1)
+        e = 0.5 * np.einsum("tfa,fab,tfb->t", rho, self.batch.W, rho)
+        dp = p - self.p0
+        return e - self.c0 - np.einsum("tfk,fk->t", dp, self.g0) - 0.5 * np.einsum("tfk,fkl,tfl->t", dp, self.Hq, dp)
 
 
 def minimise_in_coordinates(parts: list[Coordinates], L: np.ndarray) -> np.ndarray | None:
@@ -86,37 +101,42 @@ def minimise_in_coordinates(parts: list[Coordinates], L: np.ndarray) -> np.ndarr
     positive definite where it is not: the hinge's curvature is negative along the tangent), with
     Armijo backtracking on F itself, so that a step may cross a kink; a step whose predicted decrease
     is below F's rounding is taken whole (Newton's quadratic phase). From whichever of s = 0 (the
-    pass's minimum) and the linearisation point's coordinates has the lower F.
+    pass's minimum) and the linearisation point's coordinates has the lower F. The backtracking's
+    trial steps (1, 1/2, ... 2^-39) are evaluated together, and the first that passes is taken.
     """
-    shapes = [c.p0.shape for c in parts]
-    cuts = np.cumsum([c.p0.size for c in parts])[:-1]
+    spans, start = [], 0
+    for c in parts:
+        spans.append((start, start + c.p0.size, c.p0.shape))
+        start += c.p0.size
     p_gn = np.concatenate([c.p_gn.ravel() for c in parts])
     K = p_gn.size
-    blocks, start = [], 0
-    for F, k in shapes:
-        blk = start + np.arange(F)[:, None] * k + np.arange(k)  # (F, k): the factor's rows
+    blocks = []
+    for lo, _, (F, k) in spans:
+        blk = lo + np.arange(F)[:, None] * k + np.arange(k)  # (F, k): the factor's rows
         blocks.append((blk[:, :, None], blk[:, None, :]))
-        start += F * k
 
-    def at(s, derivatives=True):  # F(s), and with derivatives its gradient and Hessian
+    def at(s):  # F(s), its gradient and its Hessian
         value, grads, hess = 0.5 * s @ s, [], np.zeros((K, K))
-        pieces = np.split(p_gn + L @ s, cuts)
-        for c, p, shape, blk in zip(parts, pieces, shapes, blocks, strict=True):
-            v, g, h = c.psi(p.reshape(shape), derivatives)
+        p = p_gn + L @ s
+        for c, (lo, hi, shape), blk in zip(parts, spans, blocks, strict=True):
+            v, g, h = c.psi(p[lo:hi].reshape(shape))
             value += v
-            if derivatives:
-                grads.append(g.ravel())
-                hess[blk] = h
-        if not derivatives:
-            return value
+            grads.append(g.ravel())
+            hess[blk] = h
         return value, s + L.T @ np.concatenate(grads), L.T @ hess @ L
 
-    s = np.zeros(L.shape[1])
+    def values(S):  # F at each row of S (T, r)
+        p = p_gn + S @ L.T
+        return 0.5 * np.einsum("tr,tr->t", S, S) + sum(
+            c.values(p[:, lo:hi].reshape(len(S), *shape)) for c, (lo, hi, shape) in zip(parts, spans, strict=True))
+
     # the linearisation point's coordinates: L's columns are orthogonal, L^T L diagonal
     from_x = (L.T @ (np.concatenate([c.p0.ravel() for c in parts]) - p_gn)) / np.einsum("kr,kr->r", L, L)
-    if at(from_x, False) < at(s, False):
-        s = from_x
+    zero = np.zeros(L.shape[1])
+    start_at = values(np.stack([from_x, zero]))
+    s = from_x if start_at[0] < start_at[1] else zero
     state = at(s)
+    alphas = 0.5 ** np.arange(40)
     for _ in range(INNER_ITERS):
         value, grad, curv = state
         lam, V = np.linalg.eigh(curv + np.eye(s.size))
@@ -127,12 +147,10 @@ def minimise_in_coordinates(parts: list[Coordinates], L: np.ndarray) -> np.ndarr
         if below_rounding and np.abs(step).max() <= INNER_TOL * (1.0 + np.abs(s).max()):
             return s
         if not below_rounding:
-            for _ in range(40):
-                if at(s + alpha * step, False) <= value + 1e-4 * alpha * slope:
-                    break
-                alpha *= 0.5
-            else:
+            passed = np.flatnonzero(values(s + alphas[:, None] * step) <= value + 1e-4 * alphas * slope)
+            if not passed.size:
                 return None  # no decrease along a descent direction: F's rounding, far from a minimum
+            alpha = alphas[passed[0]]
         s = s + alpha * step
         state = at(s)
     return None

@@ -228,12 +228,13 @@ class GBP:
         self.reduced.relinearise_at(point)
 
     # --- changing a running graph (the closed loop) ---------------------------------------
-    def set_prior(self, vids, lam: np.ndarray, eta: np.ndarray):
+    def set_prior(self, *priors):
         """Replace the constant prior (the sum of unary linear factors) of variables ``vids``.
 
-        ``lam`` (len(vids), d, d) and ``eta`` (len(vids), d) in canonical form; beliefs follow.
+        ``priors`` are ``vids, lam, eta`` triples, one per dimension: ``lam`` (len(vids), d, d) and
+        ``eta`` (len(vids), d) in canonical form; beliefs follow.
         """
-        self.reduced.set_prior(vids, lam, eta)
+        self.reduced.set_prior(*priors)
         self.state.refresh_beliefs()
 
     def refresh(self):

@@ -61,6 +61,9 @@ class ReducedGraph:
         self.fold_unary()  # unary linear factors: a constant prior per variable (set_prior may replace it)
         self.row_listeners = []  # chain systems holding copies of the chain batches' rows (see set_rows)
         self.last_rows = None  # (padded point, its nonlinear rows): see rows_at
+        self.numbers = {}  # graph batch position -> a copy of its precisions and parameters (see refresh)
+        for bi in range(len(graph.batches)):
+            self._numbers_changed(bi)
         x0 = graph.init
         multi = [bi for bi, b in enumerate(graph.batches) if not (b.template.arity == 1 and b.template.linear)]
         uses = np.bincount(np.concatenate([graph.batches[bi].var_ids.ravel() for bi in multi] or [[]]).astype(np.int64),
@@ -102,9 +105,10 @@ class ReducedGraph:
         self.absorb_leaves()
 
     # --- set-up -------------------------------------------------------------------------------
-    def check_precisions(self):
-        """Refuse a factor precision beyond ``MAX_PRECISION`` (checked once per shared matrix)."""
-        for b in self.graph.batches:
+    def check_precisions(self, batches=None):
+        """Refuse a factor precision beyond ``MAX_PRECISION`` (checked once per shared matrix), of every
+        batch or of the graph batches at positions ``batches``."""
+        for b in self.graph.batches if batches is None else [self.graph.batches[bi] for bi in batches]:
             W = b.W[:1] if b.W.strides[0] == 0 else b.W  # one matrix broadcast to the batch: check it once
             bound = gershgorin_bound(W) if len(b) else 0.0  # >= the largest eigenvalue
             stiff = float(np.max(np.linalg.eigvalsh(W))) if bound > MAX_PRECISION else bound
@@ -139,7 +143,8 @@ class ReducedGraph:
             lam = np.ascontiguousarray(self.unary_lam[ab.leaf_ids, :dl, :dl])
             eta = np.ascontiguousarray(self.unary_eta[ab.leaf_ids, :dl])
             inputs = (ab.A, ab.c, lam, eta)
-            if ab.absorbed_from is not None and all(map(np.array_equal, ab.absorbed_from, inputs)):
+            if ab.absorbed_from is not None and all(a is b or np.array_equal(a, b)
+                                                    for a, b in zip(ab.absorbed_from, inputs, strict=True)):
                 # the same rows and leaf prior as last time (a receding window's dynamics): the same result
                 if ab.batch is None:
                     self._add_prior_rows(b.var_ids[:, ab.keep[0]], *ab.rows)
@@ -186,32 +191,51 @@ class ReducedGraph:
                 ch.place_rows(eb)
 
     # --- changing the numbers -----------------------------------------------------------------
-    def set_prior(self, vids, lam: np.ndarray, eta: np.ndarray):
-        """Replace the constant prior (the sum of unary linear factors) of variables ``vids``:
-        ``lam`` (len(vids), d, d) and ``eta`` (len(vids), d) in canonical form."""
-        vids = np.atleast_1d(np.asarray(vids, dtype=np.int64))
-        d = int(self.vdim[vids[0]])
-        self.unary_lam[vids, :d, :d] = lam
-        self.unary_eta[vids, :d] = eta
+    def set_prior(self, *priors):
+        """Replace the constant prior (the sum of unary linear factors) of some variables, given as
+        ``vids, lam, eta`` triples: ``lam`` (len(vids), d, d) and ``eta`` (len(vids), d) in canonical form,
+        d the dimension of ``vids`` (one per triple); the leaves are absorbed again once."""
+        for vids, lam, eta in zip(priors[::3], priors[1::3], priors[2::3], strict=True):
+            vids = np.atleast_1d(np.asarray(vids, dtype=np.int64))
+            d = int(self.vdim[vids[0]])
+            self.unary_lam[vids, :d, :d] = lam
+            self.unary_eta[vids, :d] = eta
         self.absorb_leaves()
 
     def refresh(self, lin_point: np.ndarray):
         """Re-read every factor's precision and parameters from the graph (same variables and factors,
         numbers changed in place): unary factors folded again, leaves re-absorbed, the other linear
-        factors' rows rebuilt, the nonlinear ones relinearised at ``lin_point`` (padded)."""
-        self.check_precisions()
+        factors' rows rebuilt where their numbers changed (a receding window's dynamics, measurement and
+        tracking factors keep theirs: only their leaves' priors move), the nonlinear ones relinearised at
+        ``lin_point`` (padded)."""
+        changed = [bi for bi in range(len(self.graph.batches)) if self._numbers_changed(bi)]
+        self.check_precisions(changed)
         self.fold_unary()
         self.last_rows = None  # the factors' numbers changed: rows kept for a point are stale
         g, x0 = self.graph, self.graph.init
         for ab in self.absorbed:
-            ab.A, ab.c = whitened_rows(g, g.batches[ab.index], x0)
+            if ab.index in changed:
+                ab.A, ab.c = whitened_rows(g, g.batches[ab.index], x0)
         absorbed = {id(ab.batch) for ab in self.absorbed if ab.batch is not None}
         for eb in self.batches:
-            if eb.linear and id(eb) not in absorbed:
+            if eb.linear and id(eb) not in absorbed and eb.index in changed:
                 self.set_rows(eb, *whitened_rows(g, g.batches[eb.index], x0))
         if self.nonlinear:
             self.relinearise_at(lin_point)
         self.absorb_leaves()
+
+    def _numbers_changed(self, bi: int) -> bool:
+        """Whether graph batch ``bi``'s precisions or parameters differ from those it had at the last
+        call (always True the first time); keeps a copy of them."""
+        b = self.graph.batches[bi]
+        W = b.W[:1] if b.W.strides[0] == 0 else b.W  # one matrix broadcast to the batch
+        now = (W, *(np.asarray(b.params[k]) for k in sorted(b.params)))
+        seen = self.numbers.get(bi)
+        if seen is not None and len(seen) == len(now) and all(
+                a.shape == c.shape and np.array_equal(a, c) for a, c in zip(seen, now, strict=True)):
+            return False
+        self.numbers[bi] = tuple(np.array(a) for a in now)
+        return True
 
     def relinearise_at(self, point: np.ndarray):
         """The nonlinear factors' rows linearised at padded values ``point`` (V, Dv)."""

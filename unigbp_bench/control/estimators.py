@@ -12,7 +12,7 @@ import numpy as np
 
 from unigbp_bench.baselines.kalman import kalman_filter, make_filter, spec_noise
 from unigbp_bench.control.plant import measured
-from unigbp_bench.graph import compile_spec, retarget
+from unigbp_bench.graph import compile_spec, sensor_precision, start_precision
 from unigbp_bench.solvers.gbp import GBP
 from unigbp_bench.spec import Spec
 
@@ -26,8 +26,12 @@ class PastMessage:
     (``dynamics_known_input``) form a two-step estimation graph per robot, with none of the window's
     control costs; the engine solves it exactly (one chain pass) and x_{k+1}'s belief there is the
     dynamics factor's message to it. In Kalman filter terms the pair is (x_k|k, P_k|k) and
-    (x_k+1|k, P_k+1|k) with process covariance sigma_dynamics^2 I. The graph is compiled once and
-    retargeted at every call (:func:`~unigbp_bench.graph.retarget`, :meth:`GBP.refresh`).
+    (x_k+1|k, P_k+1|k) with process covariance sigma_dynamics^2 I.
+
+    The graph is compiled once, with the input clamped at zero; a call gives x_k and y_k their new
+    priors (:meth:`GBP.set_prior`) and solves. The clamped input enters the dynamics factor's residual
+    x_{k+1} - A_d x_k - B_d u_k only as a translation, so the message for input u_k is the one for zero
+    moved by B_d u_k, with the same covariance.
 
     Calling it with ``prior_mean`` (R, n), ``prior_cov`` (R, n, n), ``z`` (R, m_y) (read when ``has_z``)
     and the applied input ``u`` (R, m) returns ``x_filt, P_filt, x_pred, P_pred``: (R, n), (R, n, n),
@@ -35,31 +39,29 @@ class PastMessage:
     """
 
     def __init__(self, spec: Spec):
+        R, n, m_y = spec.n_robots, spec.n, spec.m_y
         self.spec = spec
-        self.graph = self.engine = None
+        mask = np.zeros((R, 2), bool)
+        mask[:, 0] = True  # a sensor node at x_k; its prior is set at every call
+        self.graph = compile_spec(spec, horizon=1, objective=False, collisions=False,
+                                  starts=np.zeros((R, n)), measurements={"z": np.zeros((R, 2, m_y)), "mask": mask},
+                                  known_inputs=np.zeros((R, 1, spec.m)))
+        self.engine = GBP(self.graph, schedule="sweep")
+        self.X = self.graph.ids("x", [0, 1]).T.reshape(-1)  # x_k of every robot, then x_{k+1}
+        self.Y = self.graph.ids("y", [0])[:, 0]
+        self.W_sens = sensor_precision(spec)
 
     def __call__(self, prior_mean, prior_cov, z, has_z: bool, u) -> tuple:
         spec = self.spec
-        R, m_y = spec.n_robots, spec.m_y
-        zk = np.zeros((R, 2, m_y))
-        zk[:, 0] = z
-        mask = np.zeros((R, 2), bool)
-        mask[:, 0] = has_z
-        window = dict(t0=0.0, starts=prior_mean, start_cov=prior_cov, measurements={"z": zk, "mask": mask},
-                      known_inputs=np.asarray(u, dtype=np.float64).reshape(R, 1, spec.m))
-        if self.graph is None:  # a sensor node at x_k always: unmeasured, its prior says nothing
-            self.graph = compile_spec(spec, horizon=1, objective=False, collisions=False,
-                                      **dict(window, measurements={"z": zk, "mask": mask | [True, False]}))
-            retarget(self.graph, spec, **window)
-            self.engine = GBP(self.graph, schedule="sweep")
-        else:
-            retarget(self.graph, spec, **window)
-            self.engine.refresh()
+        R, n, m_y = spec.n_robots, spec.n, spec.m_y
+        W0 = start_precision(spec, prior_cov)
+        W_y = np.broadcast_to(self.W_sens if has_z else np.zeros((m_y, m_y)), (R, m_y, m_y))
+        z = np.zeros((R, m_y)) if not has_z else np.asarray(z, dtype=np.float64)
+        self.engine.set_prior(self.X[:R], W0, np.einsum("rij,rj->ri", W0, prior_mean), self.Y, W_y, z @ W_y[0])
         self.engine.solve(covariances=False)  # a tree: exact in one pass, the chain's beliefs its marginals
-        ids = self.graph.ids("x", [0, 1]).T.reshape(-1)  # x_k of every robot, then x_{k+1}
-        mean = self.engine.means[ids, :spec.n]
-        cov = self.engine.covariance(ids)  # only the two states'; the sensor leaf's are not needed
-        return mean[:R], cov[:R], mean[R:], cov[R:]
+        mean = self.engine.means[self.X, :n]
+        cov = self.engine.covariance(self.X)  # only the two states'; the sensor leaf's are not needed
+        return mean[:R], cov[:R], mean[R:] + np.asarray(u, dtype=np.float64) @ spec.B_d.T, cov[R:]
 
 
 class KalmanBank:

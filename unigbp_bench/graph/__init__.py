@@ -14,7 +14,7 @@ The package, by concern (each module imports only those above it, and the spec):
 ===============  ==============================================================================
 """
 
-from unigbp_bench.graph.compiler import compile_spec, retarget, sensor_precision
+from unigbp_bench.graph.compiler import compile_spec, retarget, sensor_precision, start_precision
 from unigbp_bench.graph.ir import KINDS, FactorBatch, Graph, Layout, Window
 from unigbp_bench.graph.neighbours import near_pairs
 from unigbp_bench.graph.rows import linearised_rows, whitened_rows
@@ -23,4 +23,4 @@ from unigbp_bench.graph.solution import Covariances, Solution
 
 __all__ = ["KINDS", "Covariances", "FactorBatch", "Graph", "Layout", "Solution", "Window", "compile_spec",
            "linearised_rows", "near_pairs", "retarget", "seed_trajectory", "sensor_precision", "shift_values",
-           "whitened_rows", "window_targets"]
+           "start_precision", "whitened_rows", "window_targets"]

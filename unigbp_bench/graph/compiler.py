@@ -13,7 +13,7 @@ from unigbp_bench.graph.seeds import window_seeds
 from unigbp_bench.spec import Spec
 
 
-def _start_precision(spec: Spec, start_cov) -> np.ndarray:
+def start_precision(spec: Spec, start_cov) -> np.ndarray:
     """The start priors' precision: sigma_start^-2 I, or each robot's ``start_cov`` (R, n, n) inverted."""
     eye = np.eye(spec.n)
     if start_cov is None:
@@ -54,7 +54,7 @@ def retarget(graph: Graph, spec: Spec, *, t0: float, starts, start_cov=None, mea
     starts = np.array(starts, dtype=np.float64)
     refs, h = window_seeds(spec, t0, starts, N)
     by = {b.name: b for b in graph.batches}
-    by["start"].W = np.broadcast_to(_start_precision(spec, start_cov), by["start"].W.shape)
+    by["start"].W = np.broadcast_to(start_precision(spec, start_cov), by["start"].W.shape)
     by["start"].params["b"] = starts
     if "horizon_prior" in by:
         by["horizon_prior"].params["b"] = h
@@ -196,7 +196,7 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
     X = np.array([[g.id(i, "x", int(k)) for k in ks] for i in range(R)])  # (R, N+1)
 
     eye = np.eye(n)
-    g.add_batch(fac.start(n), X[:, 0], _start_precision(spec, start_cov), b=starts)
+    g.add_batch(fac.start(n), X[:, 0], start_precision(spec, start_cov), b=starts)
 
     W_dyn = w.sigma_dynamics ** -2 * eye
     if cv:

@@ -1,5 +1,6 @@
-"""The engine's compiled kernels (numba, :mod:`.chain` and :mod:`.linalg`): which have no on-disk cache yet,
-and a one-line notice before the first use compiles them.
+"""The engine's compiled kernels (numba: :mod:`.chain`, :mod:`.linalg`, and the hinge's in
+:mod:`unigbp_bench.hinge`): which have no on-disk cache yet, and a one-line notice before the first use
+compiles them.
 
 numba compiles a kernel on its first call with given argument types and caches the machine code beside
 the module (``__pycache__``); a fresh installation compiles every kernel it uses once, which takes seconds,
@@ -16,6 +17,7 @@ import time
 import numpy as np
 from numba.core.registry import CPUDispatcher
 
+from unigbp_bench import hinge
 from unigbp_bench.solvers import chain, linalg
 
 _announced = False
@@ -24,7 +26,7 @@ _announced = False
 def uncompiled() -> list[str]:
     """Names of the compiled kernels with no on-disk cache index yet (numba compiles them on first use)."""
     out = []
-    for module in (chain, linalg):
+    for module in (chain, linalg, hinge):
         for name, obj in vars(module).items():
             if not isinstance(obj, CPUDispatcher) or obj.py_func.__module__ != module.__name__:
                 continue

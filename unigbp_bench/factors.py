@@ -43,6 +43,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from unigbp_bench import hinge
+
 
 class Template:
     """Base class: a residual and its Jacobians, batched over factors.
@@ -322,22 +324,15 @@ class Collision(Template):
 
     def in_coordinates(self, p, params=None, derivatives=True):
         """h, dh/dp and d^2 h/dp^2 at relative positions p = p_i - p_j (F, 2): see the class docstring."""
-        d = np.sqrt(np.einsum("fi,fi->f", p, p))
-        if not derivatives:
-            return np.maximum(0.0, 1.0 - d / self.radius)[:, None], None, None
-        contact = d < self.radius
-        tiny = d < self.d_eps
-        e = np.where(tiny[:, None], np.asarray(self.fallback, dtype=np.float64), p / np.where(tiny, 1.0, d)[:, None])
-        h = np.where(contact, 1.0 - d / self.radius, 0.0)[:, None]
-        J = np.where(contact[:, None], -e / self.radius, 0.0)[:, None, :]
-        curved = contact & ~tiny  # no curvature where the direction is undefined
-        tangent = np.eye(2) - e[:, :, None] * e[:, None, :]
-        H = np.where(curved[:, None, None], -tangent / (self.radius * np.where(curved, d, 1.0))[:, None, None], 0.0)
-        return h, J, H[:, None]
+        h, J, H = hinge.hinges(np.ascontiguousarray(p, dtype=np.float64), *self.kernel_numbers(), derivatives)
+        return (h, J, H) if derivatives else (h, None, None)
 
-    def residual(self, xs, params=None):  # in_coordinates' h, without the derivatives
-        diff = xs[0][:, :2] - xs[1][:, :2]
-        return np.maximum(0.0, 1.0 - np.sqrt(np.einsum("fi,fi->f", diff, diff)) / self.radius)[:, None]
+    def kernel_numbers(self):
+        """The arguments of :mod:`unigbp_bench.hinge`'s kernels: r*, the fallback direction, d_eps, as floats."""
+        return float(self.radius), float(self.fallback[0]), float(self.fallback[1]), float(self.d_eps)
+
+    def residual(self, xs, params=None):
+        return self.in_coordinates(xs[0][:, :2] - xs[1][:, :2], derivatives=False)[0]
 
     def jacobians(self, xs, params=None):
         J = self.in_coordinates(xs[0][:, :2] - xs[1][:, :2])[1] @ self.coordinates()  # (F, 1, 2 n)

@@ -9,16 +9,16 @@ energy is the pass's quadratic model plus a correction in those few coordinates.
 else with the pass's own square-root factor leaves a problem in two unknowns per hinge, which Newton's
 method solves to convergence (:meth:`ClusterSchedule.coordinate_step`): one pass and one small dense
 solve reach the energy's stationary point wherever the hinges in contact are few, kinks and negative
-curvature included. Costs (R n)^3 per step: for small teams.
+curvature included (the inner Newton iteration is compiled with the hinge it evaluates,
+:func:`unigbp_bench.hinge.minimise`). Costs (R n)^3 per step: for small teams.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-from unigbp_bench.graph.ir import FactorBatch
+from unigbp_bench import hinge
+from unigbp_bench.factors import Collision
 from unigbp_bench.settings import GBPSettings
 from unigbp_bench.solvers.chain import factor_solve
 from unigbp_bench.solvers.gbp.beliefs import MessageState
@@ -40,120 +40,6 @@ RANK_TOL = 1e-12
 #: step is below ``INNER_TOL`` (1 + max |s|), s in units of the coordinates' standard deviations under G.
 INNER_ITERS = 100
 INNER_TOL = 1e-10
-
-
-@dataclass
-class Coordinates:
-    """The nonlinear factors of one batch that a coordinate step takes on (see
-    :meth:`ClusterSchedule.coordinate_step`), with what it needs of them: the batch, their coordinates
-    at the linearisation point (p0 (F, k)) and at the pass's minimum (p_gn (F, k)), and the quadratic the
-    pass linearised their energy to, in p: q(p) = c0 + g0 . (p - p0) + 0.5 (p - p0)^T Hq (p - p0), from
-    the residual rho0 (F, d) and its Jacobian J0 (F, d, k) at p0 (c0 a number, g0 (F, k), Hq (F, k, k)).
-    ``trials`` holds the batch repeated for :meth:`values` at several points at once."""
-
-    batch: FactorBatch
-    p0: np.ndarray
-    p_gn: np.ndarray
-    c0: float
-    g0: np.ndarray
-    Hq: np.ndarray
-    trials: dict
-
-    @classmethod
-    def at(cls, batch: FactorBatch, p0: np.ndarray, p_gn: np.ndarray) -> Coordinates:
-        rho0, J0, _ = batch.template.in_coordinates(p0, batch.params)
-        w_rho0 = np.einsum("fab,fb->fa", batch.W, rho0)
-        return cls(batch, p0, p_gn, 0.5 * float(np.einsum("fa,fa->", rho0, w_rho0)),
-                   np.einsum("fak,fa->fk", J0, w_rho0), np.einsum("fak,fab,fbl->fkl", J0, batch.W, J0), {})
-
-    def psi(self, p: np.ndarray):
-        """sum_f psi_f(p_f), its gradient (F, k) and its Hessian (F, k, k) at coordinates p (F, k): the
-        factors' energy 0.5 rho^T W rho less the quadratic q (on the side of a kink that p is on)."""
-        b = self.batch
-        rho, J, H = b.template.in_coordinates(p, b.params)
-        w_rho = np.einsum("fab,fb->fa", b.W, rho)
-        dp = p - self.p0
-        Hq_dp = np.einsum("fkl,fl->fk", self.Hq, dp)
-        value = (0.5 * float(np.einsum("fa,fa->", rho, w_rho)) - self.c0
-                 - float(np.einsum("fk,fk->", self.g0 + 0.5 * Hq_dp, dp)))
-        grad = np.einsum("fak,fa->fk", J, w_rho) - self.g0 - Hq_dp
-        hess = np.einsum("fak,fab,fbl->fkl", J, b.W, J) + np.einsum("fa,fakl->fkl", w_rho, H) - self.Hq
-        return value, grad, hess
-
-    def values(self, p: np.ndarray) -> np.ndarray:
-        """sum_f psi_f at each of T points p (T, F, k), (T,): one evaluation of the batch repeated T times."""
-        T, F, k = p.shape
-        if T not in self.trials:
-            self.trials[T] = self.batch.subset(np.tile(np.arange(F), T))
-        b = self.trials[T]
-        rho = b.template.in_coordinates(p.reshape(T * F, k), b.params, derivatives=False)[0].reshape(T, F, -1)
-        e = 0.5 * np.einsum("tfa,fab,tfb->t", rho, self.batch.W, rho)
-        dp = p - self.p0
-        return e - self.c0 - np.einsum("tfk,fk->t", dp, self.g0) - 0.5 * np.einsum("tfk,fkl,tfl->t", dp, self.Hq, dp)
-
-
-def minimise_in_coordinates(parts: list[Coordinates], L: np.ndarray) -> np.ndarray | None:
-    """Minimise F(s) = 0.5 |s|^2 + sum psi(p), p = p_gn + L s (the factors' K coordinates side by side,
-    batch by batch; L (K, r), L L^T = M); returns the minimiser s (r,), or None where it found none.
-
-    F is C^1 and piecewise smooth: a hinge's energy changes its formula at contact. Newton's method
-    on the piece the current point is on (the exact Hessian I + L^T (d^2 psi / dp^2) L, shifted to be
-    positive definite where it is not: the hinge's curvature is negative along the tangent), with
-    Armijo backtracking on F itself, so that a step may cross a kink; a step whose predicted decrease
-    is below F's rounding is taken whole (Newton's quadratic phase). From whichever of s = 0 (the
-    pass's minimum) and the linearisation point's coordinates has the lower F. The backtracking's
-    trial steps (1, 1/2, ... 2^-39) are evaluated together, and the first that passes is taken.
-    """
-    spans, start = [], 0
-    for c in parts:
-        spans.append((start, start + c.p0.size, c.p0.shape))
-        start += c.p0.size
-    p_gn = np.concatenate([c.p_gn.ravel() for c in parts])
-    K = p_gn.size
-    blocks = []
-    for lo, _, (F, k) in spans:
-        blk = lo + np.arange(F)[:, None] * k + np.arange(k)  # (F, k): the factor's rows
-        blocks.append((blk[:, :, None], blk[:, None, :]))
-
-    def at(s):  # F(s), its gradient and its Hessian
-        value, grads, hess = 0.5 * s @ s, [], np.zeros((K, K))
-        p = p_gn + L @ s
-        for c, (lo, hi, shape), blk in zip(parts, spans, blocks, strict=True):
-            v, g, h = c.psi(p[lo:hi].reshape(shape))
-            value += v
-            grads.append(g.ravel())
-            hess[blk] = h
-        return value, s + L.T @ np.concatenate(grads), L.T @ hess @ L
-
-    def values(S):  # F at each row of S (T, r)
-        p = p_gn + S @ L.T
-        return 0.5 * np.einsum("tr,tr->t", S, S) + sum(
-            c.values(p[:, lo:hi].reshape(len(S), *shape)) for c, (lo, hi, shape) in zip(parts, spans, strict=True))
-
-    # the linearisation point's coordinates: L's columns are orthogonal, L^T L diagonal
-    from_x = (L.T @ (np.concatenate([c.p0.ravel() for c in parts]) - p_gn)) / np.einsum("kr,kr->r", L, L)
-    zero = np.zeros(L.shape[1])
-    start_at = values(np.stack([from_x, zero]))
-    s = from_x if start_at[0] < start_at[1] else zero
-    state = at(s)
-    alphas = 0.5 ** np.arange(40)
-    for _ in range(INNER_ITERS):
-        value, grad, curv = state
-        lam, V = np.linalg.eigh(curv + np.eye(s.size))
-        shift = 0.0 if lam[0] > 0.0 else 1e-12 * lam[-1] - 2.0 * lam[0]
-        step = -V @ ((V.T @ grad) / (lam + shift))
-        slope, alpha = float(grad @ step), 1.0
-        below_rounding = -slope <= 1e-13 * (1.0 + abs(value))  # the decrease the step predicts
-        if below_rounding and np.abs(step).max() <= INNER_TOL * (1.0 + np.abs(s).max()):
-            return s
-        if not below_rounding:
-            passed = np.flatnonzero(values(s + alphas[:, None] * step) <= value + 1e-4 * alphas * slope)
-            if not passed.size:
-                return None  # no decrease along a descent direction: F's rounding, far from a minimum
-            alpha = alphas[passed[0]]
-        s = s + alpha * step
-        state = at(s)
-    return None
 
 
 class ClusterSchedule(BeliefSchedule):
@@ -180,16 +66,16 @@ class ClusterSchedule(BeliefSchedule):
 
     def _nonlinear(self):
         """The nonlinear cross batches as (reduced batch, graph batch, nodes (F,), robot blocks (F, arity),
-        P (k, D)); None when one of them has no :meth:`~unigbp_bench.factors.Template.coordinates`."""
+        P (k, D)); None when one of them is not a hinge (:class:`~unigbp_bench.factors.Collision`, whose
+        coordinates :func:`~unigbp_bench.hinge.minimise` knows)."""
         r, out = self.reduced, []
         for eb, (k, sub) in zip(self.cross, self.chains.cross_placements, strict=True):
             if eb.linear:
                 continue
             b = r.graph.batches[eb.index]
-            P = b.template.coordinates()
-            if P is None:
+            if not isinstance(b.template, Collision):
                 return None
-            out.append((eb, b, k, sub, P))
+            out.append((eb, b, k, sub, b.template.coordinates()))
         return out
 
     def _node_slots(self, k: np.ndarray, sub: np.ndarray, dims: tuple) -> tuple[np.ndarray, np.ndarray]:
@@ -265,11 +151,11 @@ class ClusterSchedule(BeliefSchedule):
             F(s) = 0.5 |s|^2 + sum_f psi_f(p_f),  p = P x_gn + L s,    x = x_gn + Z M^+ L s
 
         exact, in at most as many unknowns as the factors have coordinates (two per hinge): Newton's
-        method (:func:`minimise_in_coordinates`) minimises it, from the point that ``x`` projects to or
-        from x_gn, whichever is lower, so the energy does not rise above that at ``x``. The factors taken
-        on are those with a residual at x or at x_gn, and those the new point brings into contact (then
-        solved again); with more than ``MAX_CONTACTS`` of them, a nonlinear factor without coordinates,
-        or no minimum found (and, after ``GIVE_UP`` of those in a row, for the rest of the solve), the
+        method (:func:`~unigbp_bench.hinge.minimise`, compiled) minimises it, from the point that ``x``
+        projects to or from x_gn, whichever is lower, so the energy does not rise above that at ``x``. The
+        factors taken on are those with a residual at x or at x_gn, and those the new point brings into
+        contact (then solved again); with more than ``MAX_CONTACTS`` of them, a nonlinear factor other than
+        the hinge, or no minimum found (and, after ``GIVE_UP`` of those in a row, for the rest of the solve), the
         Gauss-Newton step stays. The means of ``state`` become the new point; returns whether they did.
         """
         batches = self.coordinate_batches
@@ -296,26 +182,32 @@ class ClusterSchedule(BeliefSchedule):
             m = sum(f.size for f in sel)
             if m == 0 or m > MAX_CONTACTS:
                 return False
-            rows, parts = [], []
-            for (eb, b, k, sub, P), f, p0, p1 in zip(batches, sel, at_x, at_gn, strict=True):
+            rows, p0, p_gn, w, numbers = [], [], [], [], []
+            for (eb, b, k, sub, P), f, at_f, gn_f in zip(batches, sel, at_x, at_gn, strict=True):
                 if f.size == 0:
                     continue
                 kk = P.shape[0]
-                w = np.zeros((f.size, kk, T1, n))  # P_f placed in its node: the rows of P
+                w_f = np.zeros((f.size, kk, T1, n))  # P_f placed in its node: the rows of P
                 for i, d in enumerate(eb.dims):
                     cols = sub[f, i, None] * nv + np.arange(d)  # (F, d)
-                    w[np.arange(f.size)[:, None, None], np.arange(kk)[None, :, None], k[f][:, None, None],
-                      cols[:, None, :]] += P[None, :, eb.offs[i]:eb.offs[i + 1]]
-                rows.append(w.reshape(-1, T1, n))
-                parts.append(Coordinates.at(b.subset(f), p0[f], p1[f]))
-            w = np.concatenate(rows)
-            Z = factor_solve(cond[0], bel[0, T1 - 1], w)
-            lam, V = np.linalg.eigh(np.einsum("atn,btn->ab", w, Z))  # M, symmetric
+                    w_f[np.arange(f.size)[:, None, None], np.arange(kk)[None, :, None], k[f][:, None, None],
+                        cols[:, None, :]] += P[None, :, eb.offs[i]:eb.offs[i + 1]]
+                rows.append(w_f.reshape(-1, T1, n))
+                p0.append(at_f[f])
+                p_gn.append(gn_f[f].ravel())
+                w.append(b.W[f, 0, 0])
+                numbers.append(np.broadcast_to(b.template.kernel_numbers(), (f.size, 4)))
+            rows = np.concatenate(rows)
+            Z = factor_solve(cond[0], bel[0, T1 - 1], rows)
+            lam, V = np.linalg.eigh(np.einsum("atn,btn->ab", rows, Z))  # M, symmetric
             keep = lam > RANK_TOL * lam[-1]  # three robots' relative positions at a step are dependent
             if not np.isfinite(lam).all() or not keep.any():
                 return False
-            s = minimise_in_coordinates(parts, V[:, keep] * np.sqrt(lam[keep]))
-            if s is None:
+            radius, fx, fy, d_eps = np.ascontiguousarray(np.concatenate(numbers).T)
+            s, ok = hinge.minimise(np.ascontiguousarray(V[:, keep] * np.sqrt(lam[keep])), np.concatenate(p_gn),
+                                   np.concatenate(p0), np.concatenate(w), radius, fx, fy, d_eps, INNER_ITERS,
+                                   INNER_TOL)
+            if not ok:
                 self.failures += 1  # no minimum found: the Gauss-Newton step stays
                 return False
             self.failures = 0

@@ -403,20 +403,21 @@ def test_a_solve_stops_trying_coordinate_steps_that_find_no_minimum(monkeypatch)
     """With stiff hinges (sigma_collision 1e-4) the inner problem is nearly flat in some directions and
     its Newton iteration often finds no minimum in its steps; after GIVE_UP such failures in a row the
     solve takes Gauss-Newton steps, and reaches the Gauss-Newton answer."""
+    from unigbp_bench import hinge
     from unigbp_bench.solvers.gbp import cluster
 
     outcomes = []
-    inner = cluster.minimise_in_coordinates
+    inner = hinge.minimise
 
-    def spy(parts, L):
-        outcomes.append(inner(parts, L))
-        return outcomes[-1]
+    def spy(*args):
+        outcomes.append(inner(*args)[1])
+        return inner(*args)
 
-    monkeypatch.setattr(cluster, "minimise_in_coordinates", spy)
+    monkeypatch.setattr(hinge, "minimise", spy)
     g = ub.compile_spec(swap_spec(radius=1.0, sigma_collision=1e-4))
     sol = solve_gbp(g, schedule="cluster", covariances=False, max_iters=300)
-    failed = sum(o is None for o in outcomes)
-    assert 0 < failed <= cluster.GIVE_UP and outcomes[-1] is None  # tried, failed twice, then stopped trying
+    failed = outcomes.count(False)
+    assert 0 < failed <= cluster.GIVE_UP and not outcomes[-1]  # tried, failed twice, then stopped trying
     gn = solve_gbp(g, schedule="cluster", newton=False, covariances=False, max_iters=300)
     assert sol.converged and gn.converged and sol.residual < 1e-8
     assert max_dev(sol.values, gn.values) < 1e-6

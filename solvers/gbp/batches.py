@@ -182,3 +182,4 @@ class AbsorbedFactor:
     cond_d: np.ndarray = None  # (F, d_leaf): its right-hand side d, R_ll leaf + H rest ~ d
     rows: tuple = None  # (A, c): the whitened rows left on the kept slots
     absorbed_from: tuple = None  # (A, c, leaf precision, leaf eta) that cond_* and rows were made from
+    shared: tuple = None  # one Jacobian and one leaf precision: (A, lam, Q^T, R's rows) of its triangularisation

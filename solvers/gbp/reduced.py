@@ -61,8 +61,10 @@ class ReducedGraph:
         self.fold_unary()  # unary linear factors: a constant prior per variable (set_prior may replace it)
         self.row_listeners = []  # chain systems holding copies of the chain batches' rows (see set_rows)
         self.last_rows = None  # (padded point, its nonlinear rows): see rows_at
-        self.numbers = {}  # graph batch position -> a copy of its precisions and parameters (see refresh)
-        for bi in range(len(graph.batches)):
+        # the multi-variable linear batches (their rows are kept) -> a copy of their numbers (see refresh)
+        self.numbers = {}
+        self.rows_of = {bi for bi, b in enumerate(graph.batches) if b.template.linear and b.template.arity > 1}
+        for bi in self.rows_of:
             self._numbers_changed(bi)
         x0 = graph.init
         multi = [bi for bi, b in enumerate(graph.batches) if not (b.template.arity == 1 and b.template.linear)]
@@ -152,17 +154,21 @@ class ReducedGraph:
             sq = psd_sqrt_batch(lam, eta)
             rhs = np.concatenate([ab.c, sq[:, :, dl]], axis=1)  # (F, d + dl)
             if ab.A.strides[0] == 0 and np.all(lam == lam[:1]):
-                # one Jacobian and one leaf precision for the whole batch: triangularise [A | I] once,
-                # its identity block becomes Q^T, and every factor's right-hand side is Q^T r
-                M = np.zeros((1, d + dl, na + d + dl))
-                M[0, :d, :na] = ab.A[0][:, cols]
-                M[0, d:, :dl] = sq[0, :, :dl]
-                M[0, :, na:] = np.eye(d + dl)
-                triangularise_batch(M, dl)
-                t = rhs @ M[0, :, na:].T
-                R_top, R_red = M[0, :dl, :na], M[0, dl:, dl:na]
-                ab.cond_R, ab.cond_d = np.broadcast_to(R_top, (F, *R_top.shape)), t[:, :dl]
-                A, c = np.broadcast_to(R_red, (F, *R_red.shape)), t[:, dl:]
+                # one Jacobian and one leaf precision for the whole batch: triangularise [A | I] once
+                # (and again only when either changes), its identity block becomes Q^T, and every
+                # factor's right-hand side is Q^T r
+                if ab.shared is None or ab.shared[0] is not ab.A or not np.array_equal(ab.shared[1], lam[0]):
+                    M = np.zeros((1, d + dl, na + d + dl))
+                    M[0, :d, :na] = ab.A[0][:, cols]
+                    M[0, d:, :dl] = sq[0, :, :dl]
+                    M[0, :, na:] = np.eye(d + dl)
+                    triangularise_batch(M, dl)
+                    R_top, R_red = M[0, :dl, :na], M[0, dl:, dl:na]
+                    ab.shared = (ab.A, lam[0].copy(), M[0, :, na:].T, np.broadcast_to(R_top, (F, *R_top.shape)),
+                                 np.broadcast_to(R_red, (F, *R_red.shape)))
+                _, _, Qt, ab.cond_R, A = ab.shared
+                t = rhs @ Qt
+                ab.cond_d, c = t[:, :dl], t[:, dl:]
             else:
                 M = np.zeros((F, d + dl, na + 1))
                 M[:, :d, :na] = ab.A[:, :, cols]
@@ -208,7 +214,7 @@ class ReducedGraph:
         factors' rows rebuilt where their numbers changed (a receding window's dynamics, measurement and
         tracking factors keep theirs: only their leaves' priors move), the nonlinear ones relinearised at
         ``lin_point`` (padded)."""
-        changed = [bi for bi in range(len(self.graph.batches)) if self._numbers_changed(bi)]
+        changed = [bi for bi in range(len(self.graph.batches)) if bi not in self.rows_of or self._numbers_changed(bi)]
         self.check_precisions(changed)
         self.fold_unary()
         self.last_rows = None  # the factors' numbers changed: rows kept for a point are stale
@@ -226,7 +232,8 @@ class ReducedGraph:
 
     def _numbers_changed(self, bi: int) -> bool:
         """Whether graph batch ``bi``'s precisions or parameters differ from those it had at the last
-        call (always True the first time); keeps a copy of them."""
+        call (always True the first time); keeps a copy of them. Unary and nonlinear batches are read
+        again at every refresh (folded, relinearised) and are not asked about."""
         b = self.graph.batches[bi]
         W = b.W[:1] if b.W.strides[0] == 0 else b.W  # one matrix broadcast to the batch
         now = (W, *(np.asarray(b.params[k]) for k in sorted(b.params)))

@@ -66,11 +66,13 @@ def help_of(cls, name: str) -> str:
 
 class _Settings:
     def replace(self, **changes):
-        """A copy with ``changes`` applied; keys whose value is None are left as they are."""
+        """A copy with ``changes`` applied; keys whose value is None are left as they are (no change left:
+        the settings themselves, which are frozen)."""
         unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
         if unknown:
             raise TypeError(f"unknown {type(self).__name__} option(s): {', '.join(sorted(unknown))}")
-        return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})
+        changes = {k: v for k, v in changes.items() if v is not None}
+        return dataclasses.replace(self, **changes) if changes else self
 
     def __post_init__(self):
         """Every field against its choices, its type (an integer field takes an int) and its range."""

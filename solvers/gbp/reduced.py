@@ -61,6 +61,7 @@ class ReducedGraph:
         self.fold_unary()  # unary linear factors: a constant prior per variable (set_prior may replace it)
         self.row_listeners = []  # chain systems holding copies of the chain batches' rows (see set_rows)
         self.last_rows = None  # (padded point, its nonlinear rows): see rows_at
+        self.identities = {}  # (F, d) -> F identities d x d (see _add_prior_rows)
         # the multi-variable linear batches (their rows are kept) -> a copy of their numbers (see refresh)
         self.numbers = {}
         self.rows_of = {bi for bi, b in enumerate(graph.batches) if b.template.linear and b.template.arity > 1}
@@ -186,8 +187,9 @@ class ReducedGraph:
     def _add_prior_rows(self, ids: np.ndarray, A: np.ndarray, c: np.ndarray):
         """Add whitened unary rows A (F, d, D), c (F, d) on variables ``ids`` (F,) to the priors."""
         F, d = c.shape
-        W = np.broadcast_to(np.eye(d), (F, d, d))  # rows already whitened
-        add_normal_equations(self.prior_lam, self.prior_eta, *c_order(ids, A, W, c))
+        if (F, d) not in self.identities:  # rows already whitened: W = I, kept C-contiguous for the kernel
+            self.identities[F, d] = np.ascontiguousarray(np.broadcast_to(np.eye(d), (F, d, d)))
+        add_normal_equations(self.prior_lam, self.prior_eta, *c_order(ids, A), self.identities[F, d], *c_order(c))
 
     def set_rows(self, eb: MessageBatch, A: np.ndarray, c: np.ndarray):
         """Give a batch new whitened rows; the chain systems holding a chain batch's rows copy them."""

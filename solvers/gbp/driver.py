@@ -184,9 +184,11 @@ class GBP:
             return self.current.covariance(vids)
         d = int(self.reduced.vdim[vids[0]])
         out = np.empty((vids.size, d, d))
+        known = None
         if not leaf.all():
             out[~leaf] = self.current.covariance(vids[~leaf])
-        of_leaf = self.current.leaf_covariances(vids[leaf])
+            known = dict(zip(vids[~leaf].tolist(), out[~leaf], strict=True))  # a leaf's neighbours among them
+        of_leaf = self.current.leaf_covariances(vids[leaf], known)
         out[leaf] = [of_leaf[v] for v in vids[leaf].tolist()]
         return out
 

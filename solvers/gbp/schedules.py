@@ -145,19 +145,23 @@ class BeliefSchedule:
         cov = np.linalg.solve(M, np.broadcast_to(np.eye(M.shape[1]), M.shape))
         return 0.5 * (cov + np.swapaxes(cov, 1, 2))
 
-    def kept_covariance(self, ab: AbsorbedFactor) -> np.ndarray:
-        """The belief covariance over an absorbed factor's kept slots: one variable's marginal, or for
-        a chain factor the pairwise belief (x_k, x_{k+1}) of the last chain pass, or the factor belief."""
+    def kept_covariance(self, ab: AbsorbedFactor, known=None) -> np.ndarray:
+        """The belief covariance over an absorbed factor's kept slots: one variable's marginal (from
+        ``known``, {id: covariance}, where it holds them all), or for a chain factor the pairwise belief
+        (x_k, x_{k+1}) of the last chain pass, or the factor belief."""
         if ab.keep_ids.shape[1] == 1:
+            ids = ab.keep_ids[:, 0].tolist()
+            if known is not None and all(v in known for v in ids):
+                return np.array([known[v] for v in ids])
             return self.covariance(ab.keep_ids[:, 0])
         if self.chains is not None and ab.batch.chain:
             return self.chains.pair_covariance(ab.batch)
         return self.factor_covariance(ab.batch)
 
-    def leaf_covariances(self, leaves=None) -> dict:
+    def leaf_covariances(self, leaves=None, known=None) -> dict:
         """{leaf id: covariance}: from the conditional R_ll leaf + H rest ~ d of the absorption,
         R_ll^-1 (I + H Sigma_rest H^T) R_ll^-T; of every leaf, or of the absorbed factors holding one
-        of ``leaves``."""
+        of ``leaves`` (``known``: covariances already computed, see :meth:`kept_covariance`)."""
         out = {}
         if leaves is not None:
             asked = np.zeros(self.reduced.graph.n_variables, dtype=bool)
@@ -168,7 +172,7 @@ class BeliefSchedule:
             dl = ab.dl
             Rll, H = ab.cond_R[:, :, :dl], ab.cond_R[:, :, dl:]
             Rinv = upper_inverse(Rll)
-            S = self.kept_covariance(ab)
+            S = self.kept_covariance(ab, known)
             inner = np.eye(dl) + H @ S @ np.swapaxes(H, 1, 2)
             cov = Rinv @ inner @ np.swapaxes(Rinv, 1, 2)
             out.update(zip(ab.leaf_ids.tolist(), 0.5 * (cov + np.swapaxes(cov, 1, 2)), strict=True))

@@ -53,7 +53,8 @@ def retarget(graph: Graph, spec: Spec, *, t0: float, starts, start_cov=None, mea
     N, R, n = lay.horizon, spec.n_robots, spec.n
     starts = np.array(starts, dtype=np.float64)
     refs, h = window_seeds(spec, t0, starts, N)
-    by = {b.name: b for b in graph.batches}
+    plan = _retarget_plan(graph, spec)
+    by = plan["batches"]
     by["start"].W = np.broadcast_to(start_precision(spec, start_cov), by["start"].W.shape)
     by["start"].params["b"] = starts
     if "horizon_prior" in by:
@@ -64,30 +65,23 @@ def retarget(graph: Graph, spec: Spec, *, t0: float, starts, start_cov=None, mea
     if "dynamics_known_input" in by:
         known = np.asarray(known_inputs, dtype=np.float64).reshape(R, N, spec.m)
         by["dynamics_known_input"].params["b"] = (known @ spec.B_d.T).reshape(-1, n)
-    robot, step = graph.arrays[:2]
-    col = _columns(lay.steps["x"], N)
     init = np.array(graph.init)
-    o = graph.offsets
-    for k in ("x", "r"):
-        ids = graph.ids(k) if k in lay.steps else None
-        if ids is not None:
-            init[(o[ids][..., None] + np.arange(n)).reshape(-1)] = refs.reshape(-1)
+    for cols in plan["seeded"]:
+        init[cols] = refs.reshape(-1)
     silenced = False
     if "sensor_prior" in by:
         b = by["sensor_prior"]
-        yv = b.var_ids[:, 0]
+        ry, sy = plan["sensed"]
         z = np.asarray(measurements["z"], dtype=np.float64) if measurements is not None else None
         mask = np.zeros((R, N + 1), bool) if measurements is None else np.asarray(measurements["mask"], bool)
-        has_node = np.zeros((R, N + 1), bool)
-        has_node[robot[yv], step[yv]] = True
-        if np.any(mask & ~has_node) or np.any(mask[:, col < 0]):
+        if np.any(mask & plan["unsensed"]):
             raise ValueError("retarget: a measurement at a step without a sensor node; compile the window again")
-        on = mask[robot[yv], step[yv]]
+        on = mask[ry, sy]
         silenced = not bool(np.all(on))
         b.W = np.where(on[:, None, None], sensor_precision(spec), 0.0)
         if z is not None:
-            b.params["b"] = np.where(on[:, None], z[robot[yv], step[yv]], 0.0)
-            init[(o[yv][:, None] + np.arange(spec.m_y)).reshape(-1)] = b.params["b"].reshape(-1)
+            b.params["b"] = np.where(on[:, None], z[ry, sy], 0.0)
+            init[plan["y_cols"]] = b.params["b"].reshape(-1)
     elif measurements is not None and np.any(measurements["mask"]):
         raise ValueError("retarget: a measurement at a step without a sensor node; compile the window again")
     graph.set_init(init)
@@ -97,6 +91,32 @@ def retarget(graph: Graph, spec: Spec, *, t0: float, starts, start_cov=None, mea
     known = lay.known_inputs if known_inputs is None else copy_array(known_inputs)
     graph.layout = dataclasses.replace(lay, t0=float(t0), window=window, known_inputs=known)
     return graph
+
+
+def _retarget_plan(graph: Graph, spec: Spec) -> dict:
+    """What :func:`retarget` indexes by, which depends only on the window's variables and factors: the
+    batches by name, the columns of the seeded x and r values in the stacked vector, the (robot, step)
+    of each sensor node, the steps a measurement may not mark, and the sensor values' columns. Computed
+    once per layout of steps and list of batches (a receding window keeps both)."""
+    lay = graph.layout
+    key = (lay.steps, [id(b) for b in graph.batches])
+    if graph._retarget is not None and graph._retarget[0][0] is key[0] and graph._retarget[0][1] == key[1]:
+        return graph._retarget[1]
+    N, n = lay.horizon, spec.n
+    robot, step = graph.arrays[:2]
+    o = graph.offsets
+    plan = {"batches": {b.name: b for b in graph.batches},
+            "seeded": [(o[graph.ids(k)][..., None] + np.arange(n)).reshape(-1) for k in ("x", "r") if k in lay.steps]}
+    if "sensor_prior" in plan["batches"]:
+        yv = plan["batches"]["sensor_prior"].var_ids[:, 0]
+        has_node = np.zeros((spec.n_robots, N + 1), bool)
+        has_node[robot[yv], step[yv]] = True
+        unsensed = ~has_node
+        unsensed[:, _columns(lay.steps["x"], N) < 0] = True  # no state variable there either
+        plan.update(sensed=(robot[yv], step[yv]), unsensed=unsensed,
+                    y_cols=(o[yv][:, None] + np.arange(spec.m_y)).reshape(-1))
+    graph._retarget = (key, plan)
+    return plan
 
 
 def _columns(steps, horizon: int) -> np.ndarray:

@@ -176,6 +176,7 @@ class Graph:
     _init: np.ndarray | None = field(default=None, repr=False)
     _arrays: tuple | None = field(default=None, repr=False)
     _ids: dict = field(default_factory=dict, repr=False)  # (kind, steps) -> (layout steps, robots, ids())
+    _retarget: tuple | None = field(default=None, repr=False)  # (its key, what retarget indexes by)
     _parts_stale: bool = field(default=False, repr=False)  # set_init replaced _init, init_parts not yet split
 
     def get_layout(self) -> Layout:

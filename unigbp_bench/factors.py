@@ -40,6 +40,7 @@ the horizon prior h: where the robot would be at the end of the window going str
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -119,6 +120,13 @@ class LinearTemplate(Template):
     @property
     def dims(self) -> tuple[int, ...]:
         return tuple(Jj.shape[1] for Jj in self.J)
+
+    @cached_property
+    def J_all(self) -> np.ndarray:
+        """The slots' Jacobians side by side, (d, D) (read-only, computed once)."""
+        J = np.concatenate(self.J, axis=1)
+        J.setflags(write=False)
+        return J
 
     @property
     def dim(self) -> int:

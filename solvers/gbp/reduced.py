@@ -29,6 +29,12 @@ from unigbp_bench.solvers.linalg import add_normal_equations, c_order, gershgori
 from unigbp_bench.spec import MAX_PRECISION
 
 
+def same(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two arrays hold the same numbers in the same shape (``np.array_equal`` without its
+    conversions: the set-up compares a few small arrays at every control step)."""
+    return a is b or (a.shape == b.shape and bool((a == b).all()))
+
+
 class ReducedGraph:
     """A graph with its unary factors folded and its leaves absorbed (see the module docstring).
 
@@ -146,7 +152,7 @@ class ReducedGraph:
             lam = np.ascontiguousarray(self.unary_lam[ab.leaf_ids, :dl, :dl])
             eta = np.ascontiguousarray(self.unary_eta[ab.leaf_ids, :dl])
             inputs = (ab.A, ab.c, lam, eta)
-            if ab.absorbed_from is not None and all(a is b or np.array_equal(a, b)
+            if ab.absorbed_from is not None and all(same(a, b)
                                                     for a, b in zip(ab.absorbed_from, inputs, strict=True)):
                 # the same rows and leaf prior as last time (a receding window's dynamics): the same result
                 if ab.batch is None:
@@ -158,7 +164,7 @@ class ReducedGraph:
                 # one Jacobian and one leaf precision for the whole batch: triangularise [A | I] once
                 # (and again only when either changes), its identity block becomes Q^T, and every
                 # factor's right-hand side is Q^T r
-                if ab.shared is None or ab.shared[0] is not ab.A or not np.array_equal(ab.shared[1], lam[0]):
+                if ab.shared is None or ab.shared[0] is not ab.A or not same(ab.shared[1], lam[0]):
                     M = np.zeros((1, d + dl, na + d + dl))
                     M[0, :d, :na] = ab.A[0][:, cols]
                     M[0, d:, :dl] = sq[0, :, :dl]
@@ -241,7 +247,7 @@ class ReducedGraph:
         now = (W, *(np.asarray(b.params[k]) for k in sorted(b.params)))
         seen = self.numbers.get(bi)
         if seen is not None and len(seen) == len(now) and all(
-                a.shape == c.shape and np.array_equal(a, c) for a, c in zip(seen, now, strict=True)):
+                same(a, c) for a, c in zip(seen, now, strict=True)):
             return False
         self.numbers[bi] = tuple(np.array(a) for a in now)
         return True
@@ -258,7 +264,7 @@ class ReducedGraph:
         batches = self.nonlinear_batches()
         if all(self.silent_at(eb, point) for eb in batches):
             return True
-        return all(np.array_equal(A, eb.A) and np.array_equal(c, eb.c)
+        return all(same(A, eb.A) and same(c, eb.c)
                    for eb, (A, c) in zip(batches, self.rows_at(point), strict=True))
 
     def silent_at(self, eb: MessageBatch, point: np.ndarray) -> bool:
@@ -277,7 +283,7 @@ class ReducedGraph:
         """The nonlinear batches' whitened rows ``[(A, c), ...]`` at padded values ``point``; the last
         point's are kept, so that the verdict's check and the next relinearisation at the same point
         (Gauss-Newton's full step) evaluate them once."""
-        if self.last_rows is not None and np.array_equal(self.last_rows[0], point):
+        if self.last_rows is not None and same(self.last_rows[0], point):
             return self.last_rows[1]
         flat = self.flat(point)
         rows = [whitened_rows(self.graph, self.graph.batches[eb.index], flat) for eb in self.nonlinear_batches()]

@@ -17,7 +17,7 @@ def linearised_rows(graph: Graph, b: FactorBatch, flat_values: np.ndarray):
     """
     t = b.template
     if isinstance(t, fac.LinearTemplate):  # constant Jacobians: no values needed
-        J = np.concatenate(t.J, axis=1)
+        J = t.J_all
         return np.broadcast_to(J, (len(b), *J.shape)), np.asarray(b.params["b"], dtype=np.float64)
     xs = [graph.gather(flat_values, b.var_ids[:, j]) for j in range(t.arity)]
     if t.silent_where_zero:  # rows only where there is a residual (most hinges of a team are out of contact)
@@ -47,7 +47,7 @@ def whitened_rows(graph: Graph, b: FactorBatch, flat_values: np.ndarray):
     if t.linear and b.W.strides[0] == 0 and isinstance(t, fac.LinearTemplate):
         # one precision and constant Jacobians for the whole batch: whiten once, broadcast
         U = np.linalg.cholesky(b.W[0]).T
-        A = U @ np.concatenate(t.J, axis=1)
+        A = U @ t.J_all
         return np.broadcast_to(A, (F, *A.shape)), np.asarray(b.params["b"], dtype=np.float64) @ U.T
     J, rhs = linearised_rows(graph, b, flat_values)
     if b.W.strides[0] == 0:  # one precision for the batch (the hinge's): one factorisation

@@ -183,3 +183,8 @@ class AbsorbedFactor:
     rows: tuple = None  # (A, c): the whitened rows left on the kept slots
     absorbed_from: tuple = None  # (A, c, leaf precision, leaf eta) that cond_* and rows were made from
     shared: tuple = None  # one Jacobian and one leaf precision: (A, lam, Q^T, R's rows) of its triangularisation
+    prior_ids: np.ndarray = None  # (F,) the kept variable, C-contiguous, where there is one (a prior)
+
+    def __post_init__(self):
+        if self.keep_ids.shape[1] == 1:
+            self.prior_ids = np.ascontiguousarray(self.keep_ids[:, 0])

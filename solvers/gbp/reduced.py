@@ -62,6 +62,7 @@ class ReducedGraph:
         self.Dv = Dv = int(self.vdim.max()) if V else 1
         self.offsets = graph.offsets
         self.real = np.arange(Dv)[None, :] < self.vdim[:, None]  # (V, Dv)
+        self.padding = (~self.real).astype(float)  # the padding coordinates' unit precision
         self.unary_eta = np.zeros((V, Dv))
         self.unary_lam = np.zeros((V, Dv, Dv))
         self.fold_unary()  # unary linear factors: a constant prior per variable (set_prior may replace it)
@@ -132,7 +133,7 @@ class ReducedGraph:
         Dv = self.Dv
         self.unary_eta[:] = 0.0
         self.unary_lam[:] = 0.0
-        self.unary_lam[:, np.arange(Dv), np.arange(Dv)] = (~self.real).astype(float)
+        self.unary_lam[:, np.arange(Dv), np.arange(Dv)] = self.padding
         x0 = self.graph.init
         for b in self.graph.batches:
             t = b.template
@@ -145,7 +146,6 @@ class ReducedGraph:
         rebuild the priors: unary factors plus the absorbed factors that became unary."""
         self.prior_lam, self.prior_eta = self.unary_lam.copy(), self.unary_eta.copy()
         for ab in self.absorbed:
-            b = self.graph.batches[ab.index]
             cols, dl = ab.cols, ab.dl
             F, d = ab.c.shape
             na = cols.size
@@ -156,7 +156,7 @@ class ReducedGraph:
                                                     for a, b in zip(ab.absorbed_from, inputs, strict=True)):
                 # the same rows and leaf prior as last time (a receding window's dynamics): the same result
                 if ab.batch is None:
-                    self._add_prior_rows(b.var_ids[:, ab.keep[0]], *ab.rows)
+                    self._add_prior_rows(ab.prior_ids, *ab.rows)
                 continue
             sq = psd_sqrt_batch(lam, eta)
             rhs = np.concatenate([ab.c, sq[:, :, dl]], axis=1)  # (F, d + dl)
@@ -171,8 +171,10 @@ class ReducedGraph:
                     M[0, :, na:] = np.eye(d + dl)
                     triangularise_batch(M, dl)
                     R_top, R_red = M[0, :dl, :na], M[0, dl:, dl:na]
-                    ab.shared = (ab.A, lam[0].copy(), M[0, :, na:].T, np.broadcast_to(R_top, (F, *R_top.shape)),
-                                 np.broadcast_to(R_red, (F, *R_red.shape)))
+                    R_red = np.broadcast_to(R_red, (F, *R_red.shape))
+                    if ab.batch is None:  # rows added to the priors at every call: C-contiguous once
+                        R_red = np.ascontiguousarray(R_red)
+                    ab.shared = (ab.A, lam[0].copy(), M[0, :, na:].T, np.broadcast_to(R_top, (F, *R_top.shape)), R_red)
                 _, _, Qt, ab.cond_R, A = ab.shared
                 t = rhs @ Qt
                 ab.cond_d, c = t[:, :dl], t[:, dl:]
@@ -186,7 +188,7 @@ class ReducedGraph:
                 A, c = np.ascontiguousarray(M[:, dl:, dl:-1]), np.ascontiguousarray(M[:, dl:, -1])
             ab.rows, ab.absorbed_from = (A, c), inputs
             if ab.batch is None:
-                self._add_prior_rows(b.var_ids[:, ab.keep[0]], A, c)
+                self._add_prior_rows(ab.prior_ids, A, c)
             else:
                 self.set_rows(ab.batch, A, c)
 

@@ -332,10 +332,10 @@ class GBP:
         sched = self.schedule(s.schedule)
         self.current = sched
         sched.start()
-        exact, relin_fraction, hint = sched.exact(), sched.relin_fraction(s), sched.hint(s)
+        exact, relin_fraction = sched.exact(), sched.relin_fraction(s)
         solves_linearised = sched.solves_linearised()
         history, converged, delta, it, stuck = [], False, np.inf, 0, 0
-        scale = 1.0 + float(np.max(np.abs(st.means))) if st.means.size else 1.0
+        first = None  # the means the solve started from (the divergence test's scale)
         # a schedule whose iteration solves the linearised graph exactly moves the linearisation point at the
         # end of the iteration instead of the start of the next, to judge the point it accepted at once
         step_now = r.nonlinear and solves_linearised and s.relinearise_every == 1
@@ -343,13 +343,14 @@ class GBP:
             if r.nonlinear and it > 1 and (it - 1) % s.relinearise_every == 0 and not step_now:
                 self.relinearise(relin_fraction)
             before = st.means.copy()
+            first = before if first is None else first
             mu, informed, indefinite = sched.iterate(s)
             informed, indefinite = informed | r.is_leaf, indefinite & ~r.is_leaf
             if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(st.bel_lam))):
-                raise GBPDivergence(it, "non-finite belief", hint)
+                raise GBPDivergence(it, "non-finite belief", sched.hint(s))
             if np.any(indefinite) and raise_on_divergence:
                 raise GBPDivergence(it, f"{int(indefinite.sum())} belief precision(s) not positive "
-                                    "definite (the graph is not walk-summable under this schedule)", hint)
+                                    "definite (the graph is not walk-summable under this schedule)", sched.hint(s))
             delta = float(np.max(np.abs(mu - before)[r.active])) if r.active.any() else 0.0
             st.means = mu
             history.append(delta)
@@ -387,8 +388,9 @@ class GBP:
                     break
             else:
                 stuck = 0
-            if raise_on_divergence and it >= 10 and delta > 1e6 * scale and delta > 1e4 * min(history):
-                raise GBPDivergence(it, f"the change of the means grew to {delta:.3g}", hint)
+            if (raise_on_divergence and it >= 10 and delta > 1e4 * min(history)
+                    and delta > 1e6 * (1.0 + float(np.max(np.abs(first), initial=0.0)))):
+                raise GBPDivergence(it, f"the change of the means grew to {delta:.3g}", sched.hint(s))
         t_iter = time.perf_counter()
         if beliefs or covariances:
             sched.finish()

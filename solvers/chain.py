@@ -397,13 +397,35 @@ def psd_sqrt_batch(lam, eta):
 
 
 def upper_inverse(R: np.ndarray) -> np.ndarray:
-    """R^-1 for a batch of upper-triangular R (..., n, n) with zero rows allowed (they give zero rows).
+    """R^-1 for a batch of upper-triangular R (..., n, n) with zero rows allowed.
 
-    A zero pivot marks a direction with no information: its covariance is unbounded; callers test
-    ``informed`` first. Solved, not inverted element by element: ``np.linalg.solve`` on the batch.
+    A pivot below ``ROOT_RTOL`` times the largest marks a direction with no information: its row is
+    taken as the identity's (its covariance is unbounded; callers test ``informed`` first). Solved by
+    back substitution, one column of the identity at a time (compiled: small matrices, many calls).
     """
     n = R.shape[-1]
-    diag = np.abs(np.diagonal(R, axis1=-2, axis2=-1))
-    ok = diag > ROOT_RTOL * np.maximum(diag.max(axis=-1, keepdims=True), 1e-300)
-    Rs = np.where(ok[..., :, None], R, 0.0) + np.where(ok, 0.0, 1.0)[..., :, None] * np.eye(n)
-    return np.linalg.solve(Rs, np.broadcast_to(np.eye(n), R.shape))
+    out = _upper_inverse(np.ascontiguousarray(R, dtype=np.float64).reshape(-1, n, n))
+    return out.reshape(R.shape)
+
+
+@njit(cache=True)
+def _upper_inverse(R):
+    F, n = R.shape[0], R.shape[1]
+    out = np.zeros((F, n, n))
+    for f in range(F):
+        scale = 0.0
+        for i in range(n):
+            scale = max(scale, abs(R[f, i, i]))
+        ok = np.empty(n, dtype=np.bool_)
+        for i in range(n):
+            ok[i] = abs(R[f, i, i]) > ROOT_RTOL * max(scale, 1e-300)
+        for j in range(n):  # column j of the inverse: R x = e_j, the rows without information unit rows
+            for i in range(n - 1, -1, -1):
+                acc = 1.0 if i == j else 0.0
+                if not ok[i]:
+                    out[f, i, j] = acc
+                    continue
+                for c in range(i + 1, n):
+                    acc -= R[f, i, c] * out[f, c, j]
+                out[f, i, j] = acc / R[f, i, i]
+    return out

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from unigbp_bench.solvers.chain import chain_pass, conditional_means, psd_sqrt_batch, triangularise_batch
+from unigbp_bench.solvers.chain import chain_pass, conditional_means, psd_sqrt_batch, triangularise_batch, upper_inverse
 
 
 def dense(ulam, ueta, rows):
@@ -192,3 +192,18 @@ def test_random_rank_deficient_chains():
         node_det = det.reshape(T + 1, n).all(1)
         assert np.array_equal(informed[0], node_det), (informed[0], node_det)
     assert checked > 50
+
+
+def test_upper_inverse_against_a_dense_solve_with_a_row_without_information():
+    """R^-1 of a batch (2, 3, 4, 4) of upper-triangular factors, pivots from 1e-6 to 1e6: R R^-1 = I to
+    rounding; a zero row is taken as the identity's row (its direction carries no information)."""
+    rng = np.random.default_rng(3)
+    R = np.triu(rng.normal(size=(2, 3, 4, 4))) + 3.0 * np.eye(4)
+    R *= np.logspace(-6, 6, 4)[:, None]
+    inv = upper_inverse(R)
+    np.testing.assert_allclose(R @ inv, np.broadcast_to(np.eye(4), R.shape), atol=1e-9)
+    R[1, 2, 1, :] = 0.0
+    inv = upper_inverse(R)
+    Rs = R[1, 2].copy()
+    Rs[1, 1] = 1.0
+    np.testing.assert_allclose(inv[1, 2], np.linalg.solve(Rs, np.eye(4)), rtol=1e-12, atol=1e-12)

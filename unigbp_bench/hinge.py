@@ -1,10 +1,12 @@
 """The collision hinge in its coordinates, compiled (numba): its value and derivatives at relative
 positions (:class:`~unigbp_bench.factors.Collision` evaluates through :func:`hinges`), and the minimum of
 a sum of hinge energies plus a quadratic (:func:`minimise`, the inner problem of the ``cluster``
-schedule's coordinate step, :mod:`unigbp_bench.solvers.gbp.cluster`).
+schedule's coordinate step, :mod:`unigbp_bench.solvers.gbp.cluster`; its objective and derivatives
+compiled, :func:`objective`).
 
-Both live in this one module because numba caches a compiled function by its own source file: a
-kernel that called a hinge defined in another file would keep the old hinge after that file changed.
+The hinge and the objective that calls it live in this one module because numba caches a compiled
+function by its own source file: a kernel that called a hinge defined in another file would keep the
+old hinge after that file changed.
 
 The hinge at relative position p = p_i - p_j (d = |p|, e = p / d, r* its distance d_s):
 
@@ -55,25 +57,29 @@ def hinges(p, radius, fx, fy, d_eps, derivatives):
 
 
 @njit(cache=True)
-def _objective(s, L, p_gn, p0, w, radius, fx, fy, d_eps, derivatives, grad, hess):
+def objective(s, L, p_gn, p0, w, radius, fx, fy, d_eps, derivatives, grad, hess):
     """F(s) of :func:`minimise`; with ``derivatives``, its gradient and Hessian written into grad (r,)
-    and hess (r, r)."""
-    F = p0.shape[0]
-    p = p_gn + L @ s
-    value = 0.5 * (s @ s)
+    and hess (r, r). Loops, not matrix products: numba compiles those for seconds."""
+    F, r = p0.shape[0], s.size
+    value = 0.0
+    for i in range(r):
+        value += 0.5 * s[i] * s[i]
     if derivatives:
-        grad[:] = s
-        hess[:, :] = 0.0
-        for i in range(s.size):
-            hess[i, i] = 1.0
+        for i in range(r):
+            grad[i] = s[i]
+            for j in range(r):
+                hess[i, j] = 1.0 if i == j else 0.0
     J, H, J0, H0 = np.zeros(2), np.zeros((2, 2)), np.zeros(2), np.zeros((2, 2))
-    g, Hp = np.zeros(2), np.zeros((2, 2))
+    g, Hp, p = np.zeros(2), np.zeros((2, 2)), np.zeros(2)
     for f in range(F):
+        for a in range(2):  # p_f = p_gn,f + L_f s
+            p[a] = p_gn[2 * f + a]
+            for i in range(r):
+                p[a] += L[2 * f + a, i] * s[i]
         J[:], H[:, :], J0[:], H0[:, :] = 0.0, 0.0, 0.0, 0.0
-        h = hinge(p[2 * f], p[2 * f + 1], radius[f], fx[f], fy[f], d_eps[f], J, H)
+        h = hinge(p[0], p[1], radius[f], fx[f], fy[f], d_eps[f], J, H)
         h0 = hinge(p0[f, 0], p0[f, 1], radius[f], fx[f], fy[f], d_eps[f], J0, H0)
-        dx, dy = p[2 * f] - p0[f, 0], p[2 * f + 1] - p0[f, 1]
-        lin = h0 + J0[0] * dx + J0[1] * dy  # the hinge linearised at p0, where the pass linearised it
+        lin = h0 + J0[0] * (p[0] - p0[f, 0]) + J0[1] * (p[1] - p0[f, 1])  # linearised at p0, as the pass
         value += 0.5 * w[f] * (h * h - lin * lin)
         if not derivatives:
             continue
@@ -81,13 +87,15 @@ def _objective(s, L, p_gn, p0, w, radius, fx, fy, d_eps, derivatives, grad, hess
             g[a] = w[f] * (h * J[a] - lin * J0[a])
             for b in range(2):
                 Hp[a, b] = w[f] * (J[a] * J[b] + h * H[a, b] - J0[a] * J0[b])
-        Lf = L[2 * f:2 * f + 2]  # (2, r): this hinge's rows of L
-        grad += Lf.T @ g
-        hess += Lf.T @ Hp @ Lf
+        for i in range(r):  # grad += L_f^T g, hess += L_f^T Hp L_f
+            li0, li1 = L[2 * f, i], L[2 * f + 1, i]
+            grad[i] += li0 * g[0] + li1 * g[1]
+            u0, u1 = li0 * Hp[0, 0] + li1 * Hp[1, 0], li0 * Hp[0, 1] + li1 * Hp[1, 1]
+            for j in range(r):
+                hess[i, j] += u0 * L[2 * f, j] + u1 * L[2 * f + 1, j]
     return value
 
 
-@njit(cache=True)
 def minimise(L, p_gn, p0, w, radius, fx, fy, d_eps, max_iters, tol):
     """Minimise F(s) = 0.5 |s|^2 + sum_f psi_f(p_f) over s (r,), p = p_gn + L s (L (2F, r), p_gn (2F,):
     the F hinges' relative positions side by side), where psi_f is hinge f's energy 0.5 w_f h_f^2 less
@@ -99,32 +107,36 @@ def minimise(L, p_gn, p0, w, radius, fx, fy, d_eps, max_iters, tol):
     backtracking on F itself, so that a step may cross a kink; a step whose predicted decrease is below
     F's rounding is taken whole (Newton's quadratic phase). Converged where the step is below
     tol (1 + max |s|) with no decrease left to predict; at most ``max_iters`` steps. From whichever of
-    s = 0 (the pass's minimum) and p0's coordinates (L's columns are orthogonal) has the lower F.
+    s = 0 (the pass's minimum) and p0's coordinates (L's columns are orthogonal) has the lower F. F and
+    its derivatives are compiled (:func:`objective`); the iteration around them is NumPy (a compiled
+    eigensolver took seconds to compile for microseconds saved).
     """
     r = L.shape[1]
     grad, hess = np.zeros(r), np.zeros((r, r))
+
+    def F(s, derivatives=False):
+        return objective(s, L, p_gn, p0, w, radius, fx, fy, d_eps, derivatives, grad, hess)
+
     s = np.zeros(r)
-    from_x = (L.T @ (p0.ravel() - p_gn)) / np.sum(L * L, axis=0)
-    if (_objective(from_x, L, p_gn, p0, w, radius, fx, fy, d_eps, False, grad, hess)
-            < _objective(s, L, p_gn, p0, w, radius, fx, fy, d_eps, False, grad, hess)):
+    from_x = (L.T @ (p0.ravel() - p_gn)) / np.einsum("kr,kr->r", L, L)
+    if F(from_x) < F(s):
         s = from_x
-    value = _objective(s, L, p_gn, p0, w, radius, fx, fy, d_eps, True, grad, hess)
+    value = F(s, True)
     for _ in range(max_iters):
         lam, V = np.linalg.eigh(hess)
         shift = 0.0 if lam[0] > 0.0 else 1e-12 * lam[-1] - 2.0 * lam[0]
         step = -V @ ((V.T @ grad) / (lam + shift))
-        slope, alpha = grad @ step, 1.0
+        slope, alpha = float(grad @ step), 1.0
         below_rounding = -slope <= 1e-13 * (1.0 + abs(value))  # the decrease the step predicts
         if below_rounding and np.abs(step).max() <= tol * (1.0 + np.abs(s).max()):
             return s, True
         if not below_rounding:
             for _ in range(40):
-                if (_objective(s + alpha * step, L, p_gn, p0, w, radius, fx, fy, d_eps, False, grad, hess)
-                        <= value + 1e-4 * alpha * slope):
+                if F(s + alpha * step) <= value + 1e-4 * alpha * slope:
                     break
                 alpha *= 0.5
             else:
                 return s, False  # no decrease along a descent direction: F's rounding, far from a minimum
         s = s + alpha * step
-        value = _objective(s, L, p_gn, p0, w, radius, fx, fy, d_eps, True, grad, hess)
+        value = F(s, True)
     return s, False

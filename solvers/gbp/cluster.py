@@ -9,8 +9,8 @@ energy is the pass's quadratic model plus a correction in those few coordinates.
 else with the pass's own square-root factor leaves a problem in two unknowns per hinge, which Newton's
 method solves to convergence (:meth:`ClusterSchedule.coordinate_step`): one pass and one small dense
 solve reach the energy's stationary point wherever the hinges in contact are few, kinks and negative
-curvature included (the inner Newton iteration is compiled with the hinge it evaluates,
-:func:`unigbp_bench.hinge.minimise`). Costs (R n)^3 per step: for small teams.
+curvature included (:func:`unigbp_bench.hinge.minimise`, its objective compiled with the hinge it
+evaluates). Costs (R n)^3 per step: for small teams.
 """
 
 from __future__ import annotations
@@ -151,7 +151,7 @@ class ClusterSchedule(BeliefSchedule):
             F(s) = 0.5 |s|^2 + sum_f psi_f(p_f),  p = P x_gn + L s,    x = x_gn + Z M^+ L s
 
         exact, in at most as many unknowns as the factors have coordinates (two per hinge): Newton's
-        method (:func:`~unigbp_bench.hinge.minimise`, compiled) minimises it, from the point that ``x``
+        method (:func:`~unigbp_bench.hinge.minimise`) minimises it, from the point that ``x``
         projects to or from x_gn, whichever is lower, so the energy does not rise above that at ``x``. The
         factors taken on are those with a residual at x or at x_gn, and those the new point brings into
         contact (then solved again); with more than ``MAX_CONTACTS`` of them, a nonlinear factor other than

@@ -326,8 +326,13 @@ class Collision(Template):
         return 1
 
     def coordinates(self):
+        return self._P
+
+    @cached_property
+    def _P(self):  # p = p_i - p_j: read-only, made once
         P = np.zeros((2, 2 * self.n))
         P[:, :2], P[:, self.n:self.n + 2] = np.eye(2), -np.eye(2)
+        P.setflags(write=False)
         return P
 
     def in_coordinates(self, p, params=None, derivatives=True):

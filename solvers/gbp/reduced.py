@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from unigbp_bench import factors as fac
 from unigbp_bench.graph import Graph, linearised_rows, whitened_rows
 from unigbp_bench.solvers.chain import conditional_means, psd_sqrt_batch, triangularise_batch
 from unigbp_bench.solvers.gbp.batches import AbsorbedFactor, MessageBatch
@@ -65,6 +66,7 @@ class ReducedGraph:
         self.padding = (~self.real).astype(float)  # the padding coordinates' unit precision
         self.unary_eta = np.zeros((V, Dv))
         self.unary_lam = np.zeros((V, Dv, Dv))
+        self.unary_inputs = {}  # graph batch position -> its W, ids and the kernel's inputs (see fold_unary)
         self.fold_unary()  # unary linear factors: a constant prior per variable (set_prior may replace it)
         self.row_listeners = []  # chain systems holding copies of the chain batches' rows (see set_rows)
         self.last_rows = None  # (padded point, its nonlinear rows): see rows_at
@@ -135,11 +137,17 @@ class ReducedGraph:
         self.unary_lam[:] = 0.0
         self.unary_lam[:, np.arange(Dv), np.arange(Dv)] = self.padding
         x0 = self.graph.init
-        for b in self.graph.batches:
+        for bi, b in enumerate(self.graph.batches):
             t = b.template
             if t.arity == 1 and t.linear:
                 J, rhs = linearised_rows(self.graph, b, x0)
-                add_normal_equations(self.unary_lam, self.unary_eta, *c_order(b.var_ids[:, 0], J, b.W, rhs))
+                # the kernel's C-contiguous ids, W and (a constant template's) J, kept while the batch keeps
+                # its W (read-only: replaced, never written) and ids
+                kept = self.unary_inputs.get(bi)
+                if kept is None or kept[0] is not b.W or kept[1] is not b.var_ids or kept[4].shape != J.shape:
+                    kept = self.unary_inputs[bi] = (b.W, b.var_ids, *c_order(b.var_ids[:, 0], b.W, J))
+                J = kept[4] if isinstance(t, fac.LinearTemplate) else np.ascontiguousarray(J)
+                add_normal_equations(self.unary_lam, self.unary_eta, kept[2], J, kept[3], *c_order(rhs))
 
     def absorb_leaves(self):
         """Absorb every leaf into its factor (square-root form, with the leaf's current prior) and

@@ -178,7 +178,7 @@ class Spec:
     @property
     def m_y(self) -> int:
         """Measurement dimension."""
-        return self.sensor.shape[0]
+        return self.n if self.C is None else int(np.shape(self.C)[0])
     comms: Comms = field(default_factory=Comms)
 
     def fingerprint(self) -> str:

@@ -142,9 +142,10 @@ class ReducedGraph:
             if t.arity == 1 and t.linear:
                 J, rhs = linearised_rows(self.graph, b, x0)
                 # the kernel's C-contiguous ids, W and (a constant template's) J, kept while the batch keeps
-                # its W (read-only: replaced, never written) and ids
+                # its W and ids (a W that can be written to in place is copied again every time)
                 kept = self.unary_inputs.get(bi)
-                if kept is None or kept[0] is not b.W or kept[1] is not b.var_ids or kept[4].shape != J.shape:
+                if (kept is None or kept[0] is not b.W or b.W.flags.writeable or kept[1] is not b.var_ids
+                        or kept[4].shape != J.shape):
                     kept = self.unary_inputs[bi] = (b.W, b.var_ids, *c_order(b.var_ids[:, 0], b.W, J))
                 J = kept[4] if isinstance(t, fac.LinearTemplate) else np.ascontiguousarray(J)
                 add_normal_equations(self.unary_lam, self.unary_eta, kept[2], J, kept[3], *c_order(rhs))

@@ -120,3 +120,24 @@ def test_same_rows_at_compares_the_hinges_rows_and_skips_silent_ones():
     assert not r.same_rows_at(meet)
     engine.relinearise_at(meet)
     assert not eb.silent().all() and r.same_rows_at(meet) and not r.same_rows_at(apart)
+
+
+def test_refresh_reads_precisions_written_in_place_and_replaced():
+    """refresh keeps what it can between calls (the rows of unchanged batches, the unary kernels' inputs);
+    a precision written into a writable W in place (the x_0 prior's) and one replaced (the dynamics') are
+    both read again: the marginals are those of the dense solve of the changed graph."""
+    g, x, u = chain_graph((np.eye(2), np.array([1.0, -1.0])), [(1.0, 0.5)] * 4)
+    eng = GBP(g)
+    first = eng.solve(tol=1e-13).cov[x[-1]].copy()
+    prior, dyn = g.batches[0], g.batches[1]
+    prior.W = np.asfortranarray(np.array(prior.W))  # writable, and not C-contiguous: the kernel takes a copy
+    eng.refresh()
+    prior.W[0] = [[40.0, 3.0], [3.0, 9.0]]  # in place
+    dyn.W = np.broadcast_to(5.0 * np.eye(2), dyn.W.shape)  # replaced
+    eng.refresh()
+    sol = eng.solve(tol=1e-13)
+    exact, S = dense(g)
+    o = g.offsets
+    assert sol.converged and max_dev(sol.values, exact) < 1e-12
+    assert max(max_dev(sol.cov[v], S[o[v]:o[v + 1], o[v]:o[v + 1]]) for v in range(g.n_variables)) < 1e-12
+    assert max_dev(sol.cov[x[-1]], first) > 1e-2, "the new precisions must move the answer, or nothing is tested"

@@ -144,8 +144,7 @@ class ReducedGraph:
                 # the kernel's C-contiguous ids, W and (a constant template's) J, kept while the batch keeps
                 # its W and ids (a W that can be written to in place is copied again every time)
                 kept = self.unary_inputs.get(bi)
-                if (kept is None or kept[0] is not b.W or b.W.flags.writeable or kept[1] is not b.var_ids
-                        or kept[4].shape != J.shape):
+                if kept is None or kept[0] is not b.W or b.W.flags.writeable or kept[1] is not b.var_ids:
                     kept = self.unary_inputs[bi] = (b.W, b.var_ids, *c_order(b.var_ids[:, 0], b.W, J))
                 J = kept[4] if isinstance(t, fac.LinearTemplate) else np.ascontiguousarray(J)
                 add_normal_equations(self.unary_lam, self.unary_eta, kept[2], J, kept[3], *c_order(rhs))

@@ -253,7 +253,8 @@ def team_window(robots: int = 64, fraction: float = 0.25):
 
 def team_case(repeats: int, robots: int = 64) -> dict:
     """One control step of the team study's distributed GBP (its engine built on the window and
-    ``team.ITERS`` outer steps, as each step of the controller) against GTSAM's exact MAP of the same
+    ``team.ITERS`` outer steps of ``team.EXCHANGES`` exchanges each, as each step of the controller) against
+    GTSAM's exact MAP of the same
     window (compile + Gauss-Newton to convergence), timed in the same rounds (:func:`team_window`)."""
     from unigbp_bench.solvers.distributed import DistributedGBP
     from unigbp_bench.studies import team
@@ -273,7 +274,8 @@ def team_case(repeats: int, robots: int = 64) -> dict:
             "max_abs_deviation": _dev(sols[-1].values, refs[-1].values), "best_schedule": "robots (distributed)",
             "collision_factors": hinges, "gtsam_iterations": refs[-1].iterations,
             "gbp_min_distance": api_min_distance(sols[-1]), "gtsam_min_distance": api_min_distance(refs[-1]),
-            "targets": f"one control step, GBP ({s.iters} outer steps) / GTSAM (exact MAP) <= 0.1"}
+            "targets": f"one control step, GBP ({s.iters} outer steps, {s.comms.external_iters} exchanges each) / "
+                       "GTSAM (exact MAP) <= 0.1"}
 
 
 def api_min_distance(sol) -> float:

@@ -14,11 +14,13 @@ ours per radius (``DIR/team/radii.md``, ``radii.csv``).
 gamma = ``GAMMA`` and communication radius ``RADIUS`` (m); controllers per team size:
 
 * ``distributed``: distributed GBP (:class:`~unigbp_bench.control.gbp_distributed.DistributedRecedingGBP`),
-  ``ITERS`` outer steps per half control step (a fixed per-step budget); ``local_relinearisation``: each
+  ``ITERS`` outer steps per half control step, each one chain pass and ``EXCHANGES`` exchanges of the hinge
+  messages (a fixed per-step budget: gbpplanner's external rate at dt = 0.2 s); ``local_relinearisation``: each
   hinge relinearised at its variables' current means with no energy line search, gbpplanner's rule
   (:data:`LOCAL_RELINEARISATION`; default off: the engine's backtracking on the window's energy);
-* ``centralised``: centralised GBP on the window with every pair's hinge, the same budget
-  (:class:`~unigbp_bench.control.gbp_receding.RecedingGBP`), up to ``centralised_max_robots``;
+* ``centralised``: centralised GBP on the window with every pair's hinge, ``ITERS`` iterations of one chain
+  pass and one update of the hinge messages (:class:`~unigbp_bench.control.gbp_receding.RecedingGBP`), up to
+  ``centralised_max_robots``;
 * ``exact``: the exact MAP of the distributed controller's windows (GTSAM,
   :class:`~unigbp_bench.control.exact_receding.ExactRecedingMAP` with the same comms radius), up to
   ``exact_max_robots``. Against ``distributed``, what differs is the inference only.
@@ -50,6 +52,11 @@ from unigbp_bench.studies.scenarios import scenario_spec
 
 CONTROLLERS = ("distributed", "centralised", "exact")
 ITERS = 10  # GBP outer steps / iterations per half control step
+#: Exchanges of the hinge messages per outer step of distributed GBP (``comms.external_iters``): 2 gives
+#: gbpplanner's external rate at dt = 0.2 s (its 10 rounds of one internal and one external iteration per 0.1 s
+#: step: 100 external rounds per second; here 10 outer steps x 2 exchanges per 0.2 s). A second chain pass per
+#: outer step would change nothing (each is exact given the cross messages), so the internal count stays 1.
+EXCHANGES = 2
 RADIUS = 20.0  # m: communication radius (gbpplanner's smallest of Table 1)
 GAMMA = 0.0
 SIZES = (8, 16, 32, 64, 128)
@@ -82,12 +89,14 @@ PUBLISHED_RADII = {20.0: (12.0, 104.0, -9.02), 40.0: (12.3, 104.5, -8.76), 60.0:
 
 
 def loop_settings(controller: str, spec: Spec, gamma: float = GAMMA, radius: float = RADIUS, seed: int = 0,
-                  iters: int = ITERS) -> tuple[str, LoopSettings]:
-    """The registered controller name and loop settings of study controller ``controller``."""
+                  iters: int = ITERS, exchanges: int = EXCHANGES) -> tuple[str, LoopSettings]:
+    """The registered controller name and loop settings of study controller ``controller`` (``exchanges``:
+    the distributed controller's exchanges per outer step, :data:`EXCHANGES`)."""
     comms = dataclasses.replace(spec.comms, failure_rate=gamma, radius=radius, seed=seed)
     window = spec.horizon
     if controller == "distributed":
-        return "gbp", LoopSettings(window=window, iters=iters, comms=comms)
+        return "gbp", LoopSettings(window=window, iters=iters,
+                                   comms=dataclasses.replace(comms, external_iters=exchanges))
     if controller == "centralised":
         return "gbp", LoopSettings(window=window, iters=iters)
     if controller == "exact":
@@ -109,10 +118,10 @@ def warm_up(controller: str, spec: Spec, settings: LoopSettings) -> None:
 
 
 def team_run(spec: Spec, controller: str, seed: int, gamma: float, radius: float, iters: int,
-             cache: Path | None = None, local_relinearisation: bool = False) -> dict:
+             cache: Path | None = None, local_relinearisation: bool = False, exchanges: int = EXCHANGES) -> dict:
     """One closed-loop run's metrics (see the module docstring), cached under ``cache`` when given. Its
     wall time per control step leaves out the kernels' first compilation (:func:`warm_up`)."""
-    name, s = loop_settings(controller, spec, gamma, radius, seed, iters)
+    name, s = loop_settings(controller, spec, gamma, radius, seed, iters, exchanges)
     if controller == "distributed" and local_relinearisation:
         spec = dataclasses.replace(spec, solver=spec.solver.replace(**LOCAL_RELINEARISATION))
 
@@ -148,8 +157,8 @@ def sizes_up_to(max_robots: int) -> list[int]:
 
 def run_team(out: Path, seeds: int = 3, max_robots: int = 32, sizes=None, scenario: str = "circle-swap",
              formulation: str = "paper", controllers=CONTROLLERS, gamma: float = GAMMA, radius: float = RADIUS,
-             iters: int = ITERS, exact_max_robots: int = 32, centralised_max_robots: int = 16, duration=None,
-             local_relinearisation: bool = False, overrides=(),
+             iters: int = ITERS, exchanges: int = EXCHANGES, exact_max_robots: int = 32,
+             centralised_max_robots: int = 16, duration=None, local_relinearisation: bool = False, overrides=(),
              executor: str = "local", jobs: int | None = None, scheduler: str | None = None,
              progress: bool = True) -> int:
     """Run the study (see the module docstring); write ``out/team/``. Returns 0, 1 when a claim fails.
@@ -169,7 +178,8 @@ def run_team(out: Path, seeds: int = 3, max_robots: int = 32, sizes=None, scenar
         sp = scenario_spec(scenario, n, formulation, overrides)
         specs[n] = sp if duration is None else dataclasses.replace(sp, duration=duration)
     keys = [(n, c, seed) for n in sizes for c in controllers if n <= limit.get(c, n) for seed in range(seeds)]
-    tasks = [(specs[n], c, seed, gamma, radius, iters, cache, local_relinearisation) for n, c, seed in keys]
+    tasks = [(specs[n], c, seed, gamma, radius, iters, cache, local_relinearisation, exchanges)
+             for n, c, seed in keys]
     outcomes = run_tasks(team_run, tasks, executor=executor, jobs=jobs if jobs is not None else 1,
                          scheduler=scheduler, desc="team", progress=progress,
                          setup=compile_kernels,
@@ -186,8 +196,8 @@ def run_team(out: Path, seeds: int = 3, max_robots: int = 32, sizes=None, scenar
     atomic_write_text(folder / "team.csv", tables.csv_text(rows))
     fig = _figure(summary, folder, seeds)
     relin = "local (no line search)" if local_relinearisation else "with the energy line search"
-    md = _markdown(scenario, formulation, specs, summary, claims, seeds, gamma, radius, iters, fig, failed, relin,
-                   overrides)
+    md = _markdown(scenario, formulation, specs, summary, claims, seeds, gamma, radius, (iters, exchanges), fig,
+                   failed, relin, overrides)
     atomic_write_text(folder / "team.md", md)
     for c in claims:
         print(f"team: {c['claim']}: compared {c['compared']}; largest {c['largest']}, tolerance {c['tolerance']}: "
@@ -199,8 +209,8 @@ def run_team(out: Path, seeds: int = 3, max_robots: int = 32, sizes=None, scenar
 
 
 def _published_sweep(out: Path, kind: str, values, seeds: int, robots: int, scenario: str, formulation: str,
-                     radius: float, iters: int, duration, overrides, executor: str, jobs: int | None,
-                     scheduler: str | None, progress: bool):
+                     radius: float, iters: int, exchanges: int, duration, overrides, executor: str,
+                     jobs: int | None, scheduler: str | None, progress: bool):
     """Distributed GBP at each value of ``kind`` (``"gamma"``, the failure rate, or ``"radius"``, the comms
     radius in m; the other one at ``radius`` / gamma 0), ``seeds`` seeds: gbpplanner's published sweeps.
     Returns (spec, rows per run, failed runs as lines)."""
@@ -210,7 +220,7 @@ def _published_sweep(out: Path, kind: str, values, seeds: int, robots: int, scen
     spec = spec if duration is None else dataclasses.replace(spec, duration=duration)
     keys = [(v, seed) for v in values for seed in range(seeds)]
     tasks = [(spec, "distributed", seed, v if kind == "gamma" else GAMMA, radius if kind == "gamma" else v, iters,
-              Path(out) / "team" / ".cache", False) for v, seed in keys]
+              Path(out) / "team" / ".cache", False, exchanges) for v, seed in keys]
     outcomes = run_tasks(team_run, tasks, executor=executor, jobs=jobs if jobs is not None else 1,
                          scheduler=scheduler, desc=f"team {kind} sweep", progress=progress, setup=compile_kernels,
                          warm=compile_chain_kernels)
@@ -238,12 +248,18 @@ def _set_text(overrides) -> str:
     return f" Spec overrides: {', '.join(f'`{t}`' for t in overrides)}." if overrides else ""
 
 
-def _sweep_setup(spec: Spec, scenario: str, formulation: str, robots: int, iters: int, seeds: int, what: str,
-                 overrides=()) -> str:
+def _budget_text(iters: int, exchanges: int) -> str:
+    """The distributed controller's per-step budget, as the tables say it."""
+    return (f"{iters} outer steps per half control step (a chain pass and {exchanges} exchange"
+            f"{'s' if exchanges != 1 else ''} of the hinge messages each)")
+
+
+def _sweep_setup(spec: Spec, scenario: str, formulation: str, robots: int, iters: int, exchanges: int, seeds: int,
+                 what: str, overrides=()) -> str:
     return (f"Scenario `{scenario}` ({formulation} formulation), {robots} robots, dt = {spec.dt:g} s, window N = "
             f"{spec.horizon} steps ({len(spec.planner.variable_steps(spec.horizon))} state variables), hinge "
             f"distance {spec.hinge_distance():g} m (sigma {spec.weights.sigma_collision:g}), collision = closer than "
-            f"{2 * spec.weights.robot_radius:g} m; distributed GBP, {iters} outer steps per half control step; "
+            f"{2 * spec.weights.robot_radius:g} m; distributed GBP, {_budget_text(iters, exchanges)}; "
             f"{seeds} seed(s) per {what}.{_set_text(overrides)} "
             f"Published: {SOURCE} (not confirmed: an independent reproduction could not reach these numbers "
             "with the released code).")
@@ -251,8 +267,8 @@ def _sweep_setup(spec: Spec, scenario: str, formulation: str, robots: int, iters
 
 def run_failures(out: Path, seeds: int = 3, gammas=FAILURE_GAMMAS, robots: int | None = None,
                  scenario: str | None = None, formulation: str = "gbpplanner", radius: float = RADIUS,
-                 iters: int = ITERS, duration=None, overrides=(), executor: str = "local", jobs: int | None = None,
-                 scheduler: str | None = None, progress: bool = True) -> int:
+                 iters: int = ITERS, exchanges: int = EXCHANGES, duration=None, overrides=(), executor: str = "local",
+                 jobs: int | None = None, scheduler: str | None = None, progress: bool = True) -> int:
     """gbpplanner's Table 2 failure sweep (see the module docstring): distributed GBP, ``robots`` (default
     Table 2's 21) on ``scenario`` (default theirs, ``circle``) at each failure rate in ``gammas``, ``seeds``
     seeds; writes ``out/team/failures.md`` and ``failures.csv``. Returns 0, 1 when a run failed."""
@@ -260,7 +276,7 @@ def run_failures(out: Path, seeds: int = 3, gammas=FAILURE_GAMMAS, robots: int |
     robots, scenario = robots or t2["robots"], scenario or t2["scenario"]
     folder = Path(out) / "team"
     spec, rows, failed = _published_sweep(out, "gamma", gammas, seeds, robots, scenario, formulation, radius, iters,
-                                          duration, overrides, executor, jobs, scheduler, progress)
+                                          exchanges, duration, overrides, executor, jobs, scheduler, progress)
     table = [{"gamma": m["gamma"], "runs": m["runs"], "collisions (mean)": m["collisions"],
               "collisions (worst seed)": m["collisions_worst"],
               "published collisions": PUBLISHED_FAILURE_COLLISIONS.get(m["gamma"], "-"),
@@ -268,7 +284,8 @@ def run_failures(out: Path, seeds: int = 3, gammas=FAILURE_GAMMAS, robots: int |
               "published makespan": PUBLISHED_FAILURE_MAKESPAN.get(m["gamma"], "-"),
               "wall s/step": m["seconds_per_step"]}
              for m in summarise(rows, by=("gamma",))]
-    setup = (_sweep_setup(spec, scenario, formulation, robots, iters, seeds, "failure rate gamma", overrides)
+    setup = (_sweep_setup(spec, scenario, formulation, robots, iters, exchanges, seeds, "failure rate gamma",
+                          overrides)
              + f" Comms radius {radius:g} m; each control step round(gamma R) robots, drawn at random, have every "
              f"external link off (gbpplanner's failure model). {t2['what']}: collisions {t2['collisions']}.")
     _write_sweep(folder, "failures", rows, "gbpplanner's Table 2: distributed GBP as the network fails", setup,
@@ -283,8 +300,8 @@ def run_failures(out: Path, seeds: int = 3, gammas=FAILURE_GAMMAS, robots: int |
 
 
 def run_radii(out: Path, seeds: int = 3, radii=TABLE1_RADII, robots: int | None = None, scenario: str | None = None,
-              formulation: str = "gbpplanner", iters: int = ITERS, duration=None, overrides=(),
-              executor: str = "local", jobs: int | None = None, scheduler: str | None = None,
+              formulation: str = "gbpplanner", iters: int = ITERS, exchanges: int = EXCHANGES, duration=None,
+              overrides=(), executor: str = "local", jobs: int | None = None, scheduler: str | None = None,
               progress: bool = True) -> int:
     """gbpplanner's Table 1 radius sweep: distributed GBP, ``robots`` (default Table 1's 30) on ``scenario``
     (default theirs, ``circle``), gamma 0, at each communication radius in ``radii`` (m), ``seeds`` seeds;
@@ -295,7 +312,7 @@ def run_radii(out: Path, seeds: int = 3, radii=TABLE1_RADII, robots: int | None 
     robots, scenario = robots or t1["robots"], scenario or t1["scenario"]
     folder = Path(out) / "team"
     spec, rows, failed = _published_sweep(out, "radius", radii, seeds, robots, scenario, formulation, RADIUS, iters,
-                                          duration, overrides, executor, jobs, scheduler, progress)
+                                          exchanges, duration, overrides, executor, jobs, scheduler, progress)
 
     def published(rad: float, i: int, m: str):
         """Table 1's value of metric i at radius ``rad``, else its range over the radii."""
@@ -311,7 +328,8 @@ def run_radii(out: Path, seeds: int = 3, radii=TABLE1_RADII, robots: int | None 
               "collisions (mean)": m["collisions"], "collisions (worst seed)": m["collisions_worst"],
               "min dist (m)": m["min_distance"], "wall s/step": m["seconds_per_step"]}
              for m in summarise(rows, by=("radius",))]
-    setup = (_sweep_setup(spec, scenario, formulation, robots, iters, seeds, "communication radius", overrides)
+    setup = (_sweep_setup(spec, scenario, formulation, robots, iters, exchanges, seeds, "communication radius",
+                          overrides)
              + f" Gamma 0. {t1['what']}, per radius as transcribed from the paper in AU-Master-Thesis/thesis; "
              "their scene also has obstacles, which this toolkit does not model. Makespan: the time every robot is "
              "within 0.5 m of its goal, over the runs that got there; LDJ as in team.md.")
@@ -402,9 +420,10 @@ def published_rows(scenario: str, summary: list[dict]) -> list[dict]:
     return out
 
 
-def _markdown(scenario, formulation, specs, summary, claims, seeds, gamma, radius, iters, fig, failed,
+def _markdown(scenario, formulation, specs, summary, claims, seeds, gamma, radius, budget, fig, failed,
               relin: str, overrides=()) -> str:
-    sp = next(iter(specs.values()))
+    """team.md; ``budget``: (iters, exchanges) of the GBP controllers."""
+    sp, (iters, exchanges) = next(iter(specs.values())), budget
     rows = [{"robots": r["robots"], "controller": r["controller"], "runs": r["runs"], "reached goals": r["reached"],
              **{HEADERS[m]: r[m] for m in METRICS}, "collisions, worst seed": r["collisions_worst"]} for r in summary]
     md = ["# Team-scale planning: distributed GBP, centralised GBP and the exact MAP", "",
@@ -412,8 +431,8 @@ def _markdown(scenario, formulation, specs, summary, claims, seeds, gamma, radiu
           f"receding window N = {sp.horizon} steps ({len(sp.planner.variable_steps(sp.horizon))} state variables), "
           f"hinge distance {sp.hinge_distance():g} m (sigma {sp.weights.sigma_collision:g}), collision = closer "
           f"than {2 * sp.weights.robot_radius:g} m. Distributed GBP: comms radius {radius:g} m, gamma {gamma:g}, "
-          f"{iters} outer steps per half control step, relinearised {relin}; centralised GBP: every pair's "
-          f"hinge, {iters} iterations; "
+          f"{_budget_text(iters, exchanges)}, relinearised {relin}; centralised GBP: every pair's "
+          f"hinge, {iters} iterations (a chain pass and one update of the hinge messages each); "
           f"exact: GTSAM's MAP of the distributed controller's windows. Means over {seeds} seed(s) (seeds 0.."
           f"{seeds - 1}: sensor noise and network faults); makespan over the runs that reached every goal "
           "(within 0.5 m). LDJ: -ln(T^3 / v_peak^2 * integral |d^2 v/dt^2|^2 dt) per robot over the run, mean "

@@ -173,11 +173,12 @@ def _refuse_misplaced_study_options(args) -> None:
     team, comms = args.name == ["team"], args.name == ["comms"]
     if ("comms" in args.name or "team" in args.name) and not (team or comms):
         raise UsageError("error: study comms and study team run on their own (their own sweeps); give one alone")
-    given = {"--iters": args.iters is not None, "--formulation": args.formulation is not None,
+    given = {"--iters": args.iters is not None, "--exchanges": args.exchanges is not None,
+             "--formulation": args.formulation is not None,
              "--failures": args.failures, "--radii": args.radii, "--scenario": args.scenario is not None,
              "--max-robots": args.max_robots is not None, "--spec": args.spec is not None}
-    for flags, studies, ok in ((("--iters", "--formulation", "--failures", "--radii", "--scenario"), "study team",
-                                team),
+    for flags, studies, ok in ((("--iters", "--exchanges", "--formulation", "--failures", "--radii", "--scenario"),
+                                "study team", team),
                                (("--max-robots",), "study team and study comms", team or comms),
                                (("--spec",), "study comms", comms)):
         wrong = [f for f in flags if given[f]]
@@ -200,13 +201,13 @@ def _study_team(args) -> int:
     checked on the smallest team before anything is written."""
     from unigbp_bench.limits import check_duration
     from unigbp_bench.studies.scenarios import scenario_spec
-    from unigbp_bench.studies.team import ITERS, PUBLISHED, run_failures, run_radii, run_team, sizes_up_to
+    from unigbp_bench.studies.team import EXCHANGES, ITERS, PUBLISHED, run_failures, run_radii, run_team, sizes_up_to
 
     if args.failures and args.radii:
         raise UsageError("error: study team takes --failures or --radii, not both (run them one after the other)")
     overrides = tuple(args.overrides or ())
     common = dict(seeds=args.seeds or DEFAULT_SEEDS["comms"], duration=args.duration, iters=args.iters or ITERS,
-                  overrides=overrides, **_executor_options(args, None))
+                  exchanges=args.exchanges or EXCHANGES, overrides=overrides, **_executor_options(args, None))
     if args.failures or args.radii:
         table = PUBLISHED["table2" if args.failures else "table1"]
         formulation = args.formulation or "gbpplanner"

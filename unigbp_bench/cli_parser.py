@@ -197,9 +197,13 @@ def build_parser() -> argparse.ArgumentParser:
                     "20, 40, 60, 80 m, by default in the gbpplanner formulation), their makespan, distance and LDJ "
                     "beside ours")
     st.add_argument("--iters", type=_positive_int, metavar="K",
-                    help="team: the per-step budget, outer steps (exchange and chain pass) of distributed GBP, and "
-                    "iterations of centralised GBP, per half control step (default: 10). More brings the makespan "
-                    "nearer the exact MAP's and costs time per step (docs/results.md, team scale)")
+                    help="team: the per-step budget, outer steps (a chain pass and --exchanges exchanges) of "
+                    "distributed GBP, and iterations of centralised GBP, per half control step (default: 10). More "
+                    "brings the makespan nearer the exact MAP's and costs time per step (docs/results.md, team scale)")
+    st.add_argument("--exchanges", type=_positive_int, metavar="K",
+                    help="team: exchanges of the hinge messages per outer step of distributed GBP (default: 2, "
+                    "gbpplanner's external rate at dt = 0.2 s: 100 rounds per second). 1 is cheaper and slower "
+                    "to the goals (docs/results.md, team scale)")
     st.add_argument("--carry", choices=("past", "belief"), default="past",
                     help="exp1, exp2, exp3, a spec file: what the receding GBP controller carries into the next "
                     "window: past, the message from "

@@ -73,6 +73,22 @@ def test_init_scenario_writes_a_spec_the_loader_reads(tmp_path, capsys):
     assert "at least 2 robots" in capsys.readouterr().err
 
 
+def test_the_exchanges_per_outer_step_reach_the_network():
+    """``exchanges``: each outer step of the distributed controller sends the hinge messages that many times.
+    Three robots within the comms radius keep the same hinges, so twice the exchanges are exactly twice the
+    external bytes per robot and step (the transport's count); the centralised controller has no network."""
+    from dataclasses import replace
+
+    from unigbp_bench.studies.team import loop_settings, team_run
+
+    spec = replace(scenario_spec("circle-swap", 3, "gbpplanner"), duration=0.4)
+    assert loop_settings("distributed", spec, exchanges=3)[1].comms.external_iters == 3
+    assert loop_settings("centralised", spec, exchanges=3)[1].comms is None
+    one, two = (team_run(spec, "distributed", 0, 0.0, 20.0, 2, exchanges=k) for k in (1, 2))
+    assert one["bytes_external_per_robot_step"] > 0
+    assert two["bytes_external_per_robot_step"] == 2 * one["bytes_external_per_robot_step"]
+
+
 def test_slope_is_the_power_law_exponent():
     n = np.array([8, 16, 32, 64, 128])
     assert math.isclose(slope(n, 0.003 * n ** 1.5), 1.5, rel_tol=1e-12)
@@ -174,6 +190,8 @@ def test_study_team_takes_one_published_sweep(tmp_path, capsys):
     (["exp1", "--max-robots", "4"], "--max-robots is for study team and study comms alone"),
     (["exp1", "--spec", "exp2"], "--spec is for study comms alone"),
     (["comms", "--iters", "3"], "--iters is for study team alone"),
+    (["comms", "--exchanges", "3"], "--exchanges is for study team alone"),
+    (["team", "--exchanges", "0"], "--exchanges"),
     (["comms", "--jobs", "2"], "study comms takes no --jobs"),
     (["team", "exp1"], "run on their own"),
     (["team", "--carry", "belief"], "study team takes no --carry"),
@@ -196,15 +214,15 @@ def test_study_options_a_study_would_ignore_are_refused(argv, text, tmp_path, ca
 
 @pytest.mark.parametrize("sweep", ["--failures", "--radii"])
 def test_study_team_passes_its_options_to_the_published_sweeps(sweep, tmp_path, monkeypatch):
-    """--iters, --set, --scenario, --formulation and --duration reach run_failures / run_radii."""
+    """--iters, --exchanges, --set, --scenario, --formulation and --duration reach run_failures / run_radii."""
     from unigbp_bench.studies import team
 
     seen = {}
     name = "run_failures" if sweep == "--failures" else "run_radii"
     monkeypatch.setattr(team, name, lambda out, **kw: seen.update(kw) or 0)
-    assert main(["study", "team", sweep, "--iters", "7", "--set", "weights.sigma_collision=0.005", "--scenario",
-                 "circle-swap", "--formulation", "paper", "--duration", "2", "--out", str(tmp_path)]) == 0
-    assert seen["iters"] == 7 and seen["overrides"] == ("weights.sigma_collision=0.005",)
+    assert main(["study", "team", sweep, "--iters", "7", "--exchanges", "3", "--set", "weights.sigma_collision=0.005",
+                 "--scenario", "circle-swap", "--formulation", "paper", "--duration", "2", "--out", str(tmp_path)]) == 0
+    assert seen["iters"] == 7 and seen["exchanges"] == 3 and seen["overrides"] == ("weights.sigma_collision=0.005",)
     assert seen["scenario"] == "circle-swap" and seen["formulation"] == "paper" and seen["duration"] == 2.0
 
 

@@ -184,14 +184,19 @@ class NetworkExchange:
     def end_iteration(self) -> None:
         self.transport.end_step()
 
-    def exchange(self, eb: MessageBatch, settings: GBPSettings) -> None:
-        """One exchange of a cross batch over the network."""
+    def changes(self, eb: MessageBatch, sending) -> np.ndarray | slice:
+        """The factors that send (lossless) or every factor (a lossy network writes what arrives)."""
+        return sending if self.transport.lossless() else slice(None)
+
+    def exchange(self, eb: MessageBatch, settings: GBPSettings, sel=slice(None)) -> None:
+        """One exchange of a cross batch over the network (``sel``: the factors that send on a lossless
+        network; a lossy one sends them all)."""
         st, tr = self.state, self.transport
         ln = self.links[eb.index]
         if tr.lossless():
             # every message arrives now: the owner's copies are the messages themselves, so its update is
             # the engine's own (beliefs and messages as they are), and every message is counted delivered
-            st.update(eb, settings.damping)
+            st.update(eb, settings.damping, sel=sel)
             ln.copies = False
             tr.add(ln.delivered)
             return

@@ -131,14 +131,22 @@ class MessageBatch:
         """
         ids = self.ids if ids is None else ids
         slots = self.slots if slots is None else slots
-        if isinstance(sel, slice) and sel == slice(None) and not self.linear and self.silent().any():
-            # a factor with zero rows and zero messages sends zero messages again (the kernel's own
-            # answer, exactly): compute the others only (most hinges of a team are out of contact)
-            heard = self._heard(msg_lam, msg_eta, slots)
-            sel = np.flatnonzero(~self.silent() | heard)
+        if isinstance(sel, slice) and sel == slice(None):
+            sel = self.sending(msg_lam, msg_eta, slots)
         Lp, ep = self.padded(bel_eta.shape[1])
         factor_messages(*c_order(Lp[sel], ep[sel], self.perms, ids[sel], slots[sel], self.others), bel_lam, bel_eta,
                         msg_lam, msg_eta, float(damping), PRECISION_RTOL)
+
+    def sending(self, msg_lam: np.ndarray, msg_eta: np.ndarray, slots: np.ndarray | None = None):
+        """The factors whose messages a send can change, as an index for ``send(sel=...)``: every one
+        (``slice(None)``), or, where some factors say nothing (a hinge out of contact), the others and those
+        still holding a message in ``slots`` (default: the batch's own rows). A factor with zero rows and zero
+        messages sends zero messages again, the kernel's own answer exactly, so it is left out (most hinges
+        of a team are out of contact)."""
+        if self.linear or not self.silent().any():
+            return slice(None)
+        heard = self._heard(msg_lam, msg_eta, self.slots if slots is None else slots)
+        return np.flatnonzero(~self.silent() | heard)
 
     def _heard(self, msg_lam: np.ndarray, msg_eta: np.ndarray, slots: np.ndarray) -> np.ndarray:
         """(F,) bool: the factors with a nonzero message in some slot of ``slots``; read in place (no

@@ -216,8 +216,12 @@ class CrossExchange(Protocol):
     internal_passes: int  # chain passes per iteration; the cross factors' messages follow the last
     exchanges: int  # rounds of cross messages per iteration
 
-    def exchange(self, eb: MessageBatch, settings: GBPSettings) -> None:
-        """New messages of one cross batch."""
+    def changes(self, eb: MessageBatch, sending) -> np.ndarray | slice:
+        """The factors of ``eb`` whose messages an exchange can write, given the factors whose messages a
+        send can change (``sending``, :meth:`MessageBatch.sending`)."""
+
+    def exchange(self, eb: MessageBatch, settings: GBPSettings, sel=slice(None)) -> None:
+        """New messages of one cross batch (``sel``: the factors that send, what :meth:`changes` gave)."""
 
     def after_pass(self) -> None:
         """A chain pass is done."""
@@ -238,8 +242,11 @@ class LocalExchange:
     def __init__(self, state: MessageState):
         self.state = state
 
-    def exchange(self, eb: MessageBatch, settings: GBPSettings) -> None:
-        self.state.update(eb, settings.damping)
+    def changes(self, eb: MessageBatch, sending) -> np.ndarray | slice:
+        return sending
+
+    def exchange(self, eb: MessageBatch, settings: GBPSettings, sel=slice(None)) -> None:
+        self.state.update(eb, settings.damping, sel=sel)
 
     def after_pass(self) -> None:
         return None
@@ -297,17 +304,18 @@ class ChainSchedule(BeliefSchedule):
             ex.after_pass()
         self.chain_pass()
         ex.after_pass()
-        # the cross messages the beliefs hold, for the later rounds
-        seen = [(st.msg_eta[eb.slots], st.msg_lam[eb.slots]) for eb in self.cross] if ex.exchanges > 1 else []
         for round_ in range(ex.exchanges):
-            if round_:  # the beliefs take the latest cross messages in
-                for i, eb in enumerate(self.cross):
-                    eta, lam = st.msg_eta[eb.slots], st.msg_lam[eb.slots]
-                    add_at(st.bel_eta, eb.ids, (eta - seen[i][0]).reshape(-1, Dv))
-                    add_at(st.bel_lam, eb.ids, (lam - seen[i][1]).reshape(-1, Dv, Dv))
-                    seen[i] = eta, lam
+            later = round_ < ex.exchanges - 1
+            written = []  # (batch, the factors it may write, their messages before)
             for eb in self.cross:
-                ex.exchange(eb, settings)
+                sel = ex.changes(eb, eb.sending(st.msg_lam, st.msg_eta))
+                if later:
+                    written.append((eb, sel, st.msg_eta[eb.slots[sel]], st.msg_lam[eb.slots[sel]]))
+                ex.exchange(eb, settings, sel)
             ex.after_exchange()
+            for eb, sel, eta, lam in written:  # the beliefs take the new cross messages in, for the next round
+                slots = eb.slots[sel]
+                add_at(st.bel_eta, eb.ids[sel], (st.msg_eta[slots] - eta).reshape(-1, Dv))
+                add_at(st.bel_lam, eb.ids[sel], (st.msg_lam[slots] - lam).reshape(-1, Dv, Dv))
         ex.end_iteration()
         return st.means.copy(), st.informed.copy(), np.zeros(self.reduced.graph.n_variables, dtype=bool)

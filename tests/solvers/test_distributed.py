@@ -115,13 +115,15 @@ def test_message_counts_equal_the_hand_count():
     assert eng.report()["per_step_messages_external"].shape == (4, 2)
 
 
-def test_a_perfect_network_skips_carrying_the_messages_and_changes_nothing(monkeypatch):
-    """On a lossless network the exchange hands the messages over directly (``Transport.lossless``);
-    the means, every message and every counter equal those of the same solve with each message carried
-    through ``send`` and ``deliver``."""
+@pytest.mark.parametrize("exchanges", [1, 2])
+def test_a_perfect_network_skips_carrying_the_messages_and_changes_nothing(exchanges, monkeypatch):
+    """On a lossless network the exchange hands the messages over directly (``Transport.lossless``), and
+    only the hinges that can say something send (a second exchange's beliefs take in theirs alone); the
+    means, every message and every counter equal those of the same solve with each message of every hinge
+    carried through ``send`` and ``deliver``."""
     from unigbp_bench.solvers.transport import Transport
 
-    spec = crossing_spec(3)
+    spec = crossing_spec(3, external_iters=exchanges)
     g = ub.compile_spec(spec)
     runs, direct = {}, []
     lossless = Transport.lossless
@@ -130,8 +132,9 @@ def test_a_perfect_network_skips_carrying_the_messages_and_changes_nothing(monke
         if carried:
             assert direct and all(direct)  # the first solve took the direct hand-over, every exchange
             monkeypatch.setattr(Transport, "lossless", lambda self: False)
-        eng = DistributedGBP(g)
+        eng = DistributedGBP(g, comms=spec.comms)
         sol = eng.solve(max_iters=40, tol=0.0, covariances=False)
+        assert any(eb.silent().any() and not eb.silent().all() for eb in eng.cross)  # some hinges out of contact
         runs[carried] = (sol.values, eng.msg_eta.copy(), eng.msg_lam.copy(), eng.report())
     (v0, e0, l0, r0), (v1, e1, l1, r1) = runs[False], runs[True]
     assert np.array_equal(v0, v1) and np.array_equal(e0, e1) and np.array_equal(l0, l1)

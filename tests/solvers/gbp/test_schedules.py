@@ -468,3 +468,33 @@ def test_a_cluster_solve_stops_where_the_next_step_would_be_below_tol():
     assert max_dev(again.values, sol.values) < tol
     ref = solve_gtsam(g, spec=spec)
     assert max_dev(sol.values, ref.values) < 1e-6
+
+
+def test_a_second_exchange_reads_the_first_exchanges_messages_in_its_beliefs():
+    """Two exchanges per iteration of the chain schedule: the second's beliefs are the chain pass's plus
+    every change the first made to the cross messages (summed here over every slot by ``np.add.at``),
+    though only the hinges that can say something sent (exp3: some hinges out of contact)."""
+    from unigbp_bench.solvers.gbp.schedules import LocalExchange
+
+    calls = []
+
+    class Twice(LocalExchange):
+        exchanges = 2
+
+        def exchange(self, eb, settings, sel=slice(None)):
+            st = self.state
+            before = (st.bel_eta.copy(), st.bel_lam.copy(), st.msg_eta.copy(), st.msg_lam.copy())
+            super().exchange(eb, settings, sel)
+            calls.append((eb, *before, st.msg_eta.copy(), st.msg_lam.copy()))
+
+    eng = GBP(ub.compile_spec(ub.load_spec("exp3")), schedule="sweep", exchange=lambda r, st: Twice(st))
+    assert len(eng.cross) == 1 and eng.cross[0].silent().any() and not eng.cross[0].silent().all()
+    eng.solve(max_iters=3, tol=0.0, covariances=False, raise_on_divergence=False)
+    assert len(calls) == 6
+    for first, second in zip(calls[::2], calls[1::2], strict=True):
+        eb, bel_eta, bel_lam, eta0, lam0, eta1, lam1 = first
+        np.add.at(bel_eta, eb.ids.ravel(), (eta1 - eta0)[eb.slots.ravel()])
+        np.add.at(bel_lam, eb.ids.ravel(), (lam1 - lam0)[eb.slots.ravel()])
+        assert np.abs(eta1 - eta0).max() > 0  # the first exchange changed messages
+        assert max_dev(second[1], bel_eta) <= 1e-12 * np.abs(bel_eta).max()
+        assert max_dev(second[2], bel_lam) <= 1e-12 * np.abs(bel_lam).max()

@@ -76,6 +76,7 @@ def compile_kernels() -> float:
         GBP(graph, schedule=schedule, damping=damping, max_iters=20).solve(raise_on_divergence=False)
     for shape in ((2, 2), (2, 2, 2)):
         linalg.add_at(np.zeros(shape), np.array([0, 0]), np.ones(shape))
+    linalg.nonzero_rows(np.zeros((1, 2)), np.zeros((1, 2)))  # a hinge out of contact may not occur above
     return time.perf_counter() - t0
 
 

@@ -182,6 +182,29 @@ def add_at(target: np.ndarray, ids: np.ndarray, values: np.ndarray) -> None:
         _add_rows3(target, ids, values)
 
 
+def nonzero_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(F,) bool: the rows of ``a`` (F, ...) or ``b`` (F, ...) with some nonzero entry; each row's scan
+    stops at its first one (``np.any`` over a row reads all of it, and makes a temporary of bools)."""
+    F = a.shape[0]
+    return _nonzero_rows(*c_order(a.reshape(F, -1), b.reshape(F, -1)))
+
+
+@njit(cache=True)
+def _nonzero_rows(a, b):
+    out = np.zeros(a.shape[0], dtype=np.bool_)
+    for f in range(a.shape[0]):
+        for i in range(a.shape[1]):
+            if a[f, i] != 0.0:
+                out[f] = True
+                break
+        if not out[f]:
+            for i in range(b.shape[1]):
+                if b[f, i] != 0.0:
+                    out[f] = True
+                    break
+    return out
+
+
 @njit(cache=True)
 def _add_rows2(target, ids, values):
     for f in range(ids.size):

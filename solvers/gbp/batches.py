@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from unigbp_bench.solvers.linalg import PRECISION_RTOL, c_order, factor_messages
+from unigbp_bench.solvers.linalg import PRECISION_RTOL, c_order, factor_messages, nonzero_rows
 
 
 @functools.lru_cache(maxsize=64)
@@ -156,7 +156,7 @@ class MessageBatch:
             lam, eta = msg_lam[self.slot_range], msg_eta[self.slot_range]
         else:
             lam, eta = msg_lam[slots], msg_eta[slots]
-        return np.any(lam.reshape(F, -1), axis=1) | np.any(eta.reshape(F, -1), axis=1)
+        return nonzero_rows(lam.reshape(F, -1), eta.reshape(F, -1))
 
     def split(self, values: np.ndarray) -> list:
         """The slots' values side by side (F, D_real), as :meth:`slot_values` gives them, as one array per slot

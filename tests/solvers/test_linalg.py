@@ -9,6 +9,7 @@ from unigbp_bench.solvers.linalg import (
     factor_gradient,
     factor_messages,
     gershgorin_bound,
+    nonzero_rows,
     prior_gradient,
     psd_solve,
 )
@@ -220,3 +221,15 @@ def test_add_at_into_strided_and_fortran_targets():
     assert np.allclose(T3, e3, atol=1e-15)
     add_at(T3, np.array([], dtype=np.int64), vals[:0])  # nothing to add
     assert np.allclose(T3, e3, atol=1e-15)
+
+
+def test_nonzero_rows_is_numpys_any_over_both_arrays():
+    """Rows with a nonzero (tiny, negative, NaN) anywhere in either array; -0.0 counts as zero, as in np.any."""
+    rng = np.random.default_rng(0)
+    a = np.where(rng.random((200, 2, 4, 4)) < 0.01, rng.standard_normal((200, 2, 4, 4)), 0.0)
+    b = np.where(rng.random((200, 2, 4)) < 0.01, rng.standard_normal((200, 2, 4)), 0.0)
+    a[0, 1, 3, 3], b[1, 0, 0], a[2, 0, 0, 1], a[3, 0, 0, 0] = 1e-300, -5.0, np.nan, -0.0
+    got = nonzero_rows(a.reshape(200, -1), b[:, ::-1].reshape(200, -1))  # a non-contiguous b
+    want = np.any(a.reshape(200, -1), axis=1) | np.any(b.reshape(200, -1), axis=1)
+    assert got.dtype == bool and got[:3].all() and 0 < got.sum() < 200
+    np.testing.assert_array_equal(got, want)

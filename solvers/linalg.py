@@ -206,6 +206,34 @@ def _nonzero_rows(a, b):
 
 
 @njit(cache=True)
+def sum_messages(slots, var, msg_lam, msg_eta, lam, eta):
+    """``lam[var[t]] += msg_lam[slots[t]]`` and likewise ``eta``, t = 0, 1, ... in order, a message that is
+    all zeros skipped (it adds nothing): the messages' sum per variable, in place."""
+    D = msg_eta.shape[1]
+    for t in range(slots.size):
+        s = slots[t]
+        nonzero = False
+        for i in range(D):
+            if msg_eta[s, i] != 0.0:
+                nonzero = True
+                break
+        if not nonzero:
+            for i in range(D):
+                for j in range(D):
+                    if msg_lam[s, i, j] != 0.0:
+                        nonzero = True
+                        break
+                if nonzero:
+                    break
+        if nonzero:
+            v = var[t]
+            for i in range(D):
+                eta[v, i] += msg_eta[s, i]
+                for j in range(D):
+                    lam[v, i, j] += msg_lam[s, i, j]
+
+
+@njit(cache=True)
 def _add_rows2(target, ids, values):
     for f in range(ids.size):
         for i in range(values.shape[1]):

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
 
 from unigbp_bench.solvers.gbp.batches import MessageBatch
 from unigbp_bench.solvers.gbp.reduced import ReducedGraph
-from unigbp_bench.solvers.linalg import PRECISION_RTOL, psd_solve
+from unigbp_bench.solvers.linalg import PRECISION_RTOL, psd_solve, sum_messages
 
 
 class MessageState:
@@ -38,31 +37,32 @@ class MessageState:
         self.lin_point = self.means.copy()
         self.informed = np.zeros(V, dtype=bool)
         self.bel_lam, self.bel_eta = reduced.prior_lam.copy(), reduced.prior_eta.copy()
-        self.incidence = {}  # cross_only -> (V, S) sparse incidence of message slots on variables
+        self.incoming = {}  # cross_only -> (slots, their variables): the messages a belief sums
 
-    def slot_incidence(self, cross_only: bool = False):
-        """(V, S) sparse incidence of message slots on variables (all slots, or the cross factors')."""
-        if cross_only not in self.incidence:
+    def slot_variables(self, cross_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """The message slots a belief sums (every factor's, or the cross factors'), ascending, and the
+        variable of each."""
+        if cross_only not in self.incoming:
             r = self.reduced
-            slot_var = np.zeros(r.n_slots, dtype=np.int64)
-            use = np.zeros(r.n_slots)
+            slot_var = np.full(r.n_slots, -1, dtype=np.int64)
             for eb in r.batches:
-                slot_var[eb.slots.ravel()] = eb.ids.ravel()
-                use[eb.slots.ravel()] = 0.0 if (cross_only and eb.chain) else 1.0
-            self.incidence[cross_only] = sp.csr_matrix((use, (slot_var, np.arange(r.n_slots))),
-                                                       shape=(r.graph.n_variables, r.n_slots))
-        return self.incidence[cross_only]
+                if not (cross_only and eb.chain):
+                    slot_var[eb.slots.ravel()] = eb.ids.ravel()
+            slots = np.flatnonzero(slot_var >= 0)
+            self.incoming[cross_only] = slots, slot_var[slots]
+        return self.incoming[cross_only]
 
     def refresh_beliefs(self, cross_only: bool = False):
-        """Beliefs = priors + the incoming messages (of every factor, or of the cross factors only)."""
+        """Beliefs = priors + the incoming messages (of every factor, or of the cross factors only), each
+        belief's messages summed in slot order (compiled; a zero message, a hinge out of contact, skipped)."""
         r = self.reduced
-        S, Dv = r.n_slots, r.Dv
         if not self.sent:
             self.bel_lam, self.bel_eta = r.prior_lam.copy(), r.prior_eta.copy()
             return
-        inc = self.slot_incidence(cross_only)
-        self.bel_lam = r.prior_lam + (inc @ self.msg_lam.reshape(S, Dv * Dv)).reshape(-1, Dv, Dv)
-        self.bel_eta = r.prior_eta + inc @ self.msg_eta
+        slots, var = self.slot_variables(cross_only)
+        lam, eta = np.zeros_like(r.prior_lam), np.zeros_like(r.prior_eta)
+        sum_messages(slots, var, self.msg_lam, self.msg_eta, lam, eta)
+        self.bel_lam, self.bel_eta = r.prior_lam + lam, r.prior_eta + eta
 
     def update(self, eb: MessageBatch, damping: float, sel=slice(None)):
         """New damped messages of the factors ``sel`` of a batch to all their slots."""

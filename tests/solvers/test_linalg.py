@@ -233,3 +233,24 @@ def test_nonzero_rows_is_numpys_any_over_both_arrays():
     want = np.any(a.reshape(200, -1), axis=1) | np.any(b.reshape(200, -1), axis=1)
     assert got.dtype == bool and got[:3].all() and 0 < got.sum() < 200
     np.testing.assert_array_equal(got, want)
+
+
+def test_sum_messages_is_add_at_over_the_slots_given():
+    """Per variable, the sum of the messages of the slots given (np.add.at), zero messages skipped alike."""
+    from unigbp_bench.solvers.linalg import sum_messages
+
+    rng = np.random.default_rng(1)
+    S, V, D = 60, 7, 4
+    msg_lam, msg_eta = rng.standard_normal((S, D, D)), rng.standard_normal((S, D))
+    msg_lam[::3], msg_eta[::3] = 0.0, 0.0  # messages of hinges out of contact
+    msg_eta[1::6] = 0.0  # a message with a precision and no information vector still counts
+    slots = np.sort(rng.choice(S, 40, replace=False))
+    var = rng.integers(0, V, slots.size)
+    lam, eta = np.zeros((V, D, D)), np.zeros((V, D))
+    sum_messages(slots, var, msg_lam, msg_eta, lam, eta)
+    want_lam, want_eta = np.zeros((V, D, D)), np.zeros((V, D))
+    np.add.at(want_lam, var, msg_lam[slots])
+    np.add.at(want_eta, var, msg_eta[slots])
+    np.testing.assert_allclose(lam, want_lam, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(eta, want_eta, rtol=0, atol=1e-13)
+    assert np.abs(want_lam).max() > 0

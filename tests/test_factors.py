@@ -177,3 +177,30 @@ def test_min_pair_distance_closed_form():
     dmin, per_step = fac.min_pair_distance(pos)
     np.testing.assert_allclose(per_step, [3.0, 1.0])
     assert dmin == 1.0
+
+
+def test_the_hinges_compiled_rows_and_silence_are_the_generic_ones():
+    """Collision.rows_in_place (read from padded values) against whitened_rows (gathered, generic): the same
+    Jacobian rows, right-hand sides to rounding; silent_along_in_place equal to silent_along."""
+    from unigbp_bench.graph import compile_spec
+    from unigbp_bench.graph.rows import whitened_rows
+    from unigbp_bench.solvers.gbp import GBP
+    from unigbp_bench.studies.scenarios import scenario_spec
+
+    g = compile_spec(scenario_spec("circle-swap", 6, "gbpplanner"))
+    r = GBP(g, schedule="sweep").reduced
+    rng = np.random.default_rng(0)
+    x = r.padded(g.init) + 0.3 * rng.standard_normal((g.n_variables, r.Dv))
+    step = 0.5 * rng.standard_normal(x.shape)
+    (eb,) = r.nonlinear_batches()
+    b = g.batches[eb.index]
+    A, c = b.template.rows_in_place(x, eb.ids, b.W[0], b.params)
+    A_ref, c_ref = whitened_rows(g, b, r.flat(x))
+    live = np.any(A_ref.reshape(len(b), -1) != 0.0, axis=1)
+    assert 0 < live.sum() < len(b)  # some hinges in contact, some not
+    np.testing.assert_array_equal(A, A_ref)
+    np.testing.assert_allclose(c, c_ref, rtol=1e-14, atol=1e-14 * np.abs(c_ref).max())
+    silent = b.template.silent_along_in_place(x, step, eb.ids, b.params)
+    ref = b.template.silent_along(eb.split(eb.slot_values(x)), eb.split(eb.slot_values(step)), b.params)
+    assert 0 < silent.sum() < len(b)
+    np.testing.assert_array_equal(silent, ref)

@@ -107,6 +107,17 @@ class Template:
         out; ``xs`` and ``steps`` per slot as for :meth:`residual`. Default: none known."""
         return np.zeros(xs[0].shape[0], dtype=bool)
 
+    def rows_in_place(self, point: np.ndarray, ids: np.ndarray, W: np.ndarray, params: dict):
+        """The whitened rows (A, c) of :func:`~unigbp_bench.graph.rows.whitened_rows` for factors on the
+        variables ``ids`` (F, k) with one precision ``W`` (d, d), read from padded values ``point``
+        (V, Dv) in place: a compiled path that gathers nothing. Default None: no such path."""
+        return None
+
+    def silent_along_in_place(self, x: np.ndarray, step: np.ndarray, ids: np.ndarray, params: dict):
+        """:meth:`silent_along` from padded values and steps (V, Dv) and the factors' variables ``ids``
+        (F, k), read in place. Default None: no such path."""
+        return None
+
 
 @dataclass(frozen=True, eq=False)
 class LinearTemplate(Template):
@@ -358,6 +369,19 @@ class Collision(Template):
             diff = v[0][:, :2] - v[1][:, :2]
             return np.sqrt(np.einsum("fi,fi->f", diff, diff))
         return dist(xs) - dist(steps) >= self.radius
+
+    def rows_in_place(self, point, ids, W, params=None):
+        """The rows by :func:`unigbp_bench.hinge.hinge_rows` (W: the hinge's 1 x 1 precision)."""
+        return hinge.hinge_rows(*_c(point, ids), self.n, float(np.sqrt(W[0, 0])), *self.kernel_numbers())
+
+    def silent_along_in_place(self, x, step, ids, params=None):
+        """:meth:`silent_along` by :func:`unigbp_bench.hinge.hinges_silent_along`."""
+        return hinge.hinges_silent_along(*_c(x, step, ids), float(self.radius))
+
+
+def _c(*arrays):
+    """The arrays C-contiguous (what a compiled kernel takes: one signature)."""
+    return [np.ascontiguousarray(a) for a in arrays]
 
 
 def min_pair_distance(positions: np.ndarray) -> tuple[float, np.ndarray]:

@@ -57,6 +57,39 @@ def hinges(p, radius, fx, fy, d_eps, derivatives):
 
 
 @njit(cache=True)
+def hinge_rows(point, ids, n, u, radius, fx, fy, d_eps):
+    """The whitened rows of F hinges on (x_i, x_j), ``ids`` (F, 2), linearised at padded values ``point``
+    (V, Dv), position first: A (F, 1, 2 n) = u dh/dv and c (F, 1) = u (dh/dv v - h), zero out of contact
+    (u: the square root of the hinge's precision). What the generic linearisation gives, read in place."""
+    F = ids.shape[0]
+    A, c = np.zeros((F, 1, 2 * n)), np.zeros((F, 1))
+    J, H = np.zeros(2), np.zeros((2, 2))
+    for f in range(F):
+        i, j = ids[f, 0], ids[f, 1]
+        J[0], J[1] = 0.0, 0.0
+        h = hinge(point[i, 0] - point[j, 0], point[i, 1] - point[j, 1], radius, fx, fy, d_eps, J, H)
+        if h != 0.0:
+            A[f, 0, 0], A[f, 0, 1], A[f, 0, n], A[f, 0, n + 1] = u * J[0], u * J[1], u * -J[0], u * -J[1]
+            rhs = J[0] * point[i, 0] + J[1] * point[i, 1] + -J[0] * point[j, 0] + -J[1] * point[j, 1]
+            c[f, 0] = u * (rhs - h)
+    return A, c
+
+
+@njit(cache=True)
+def hinges_silent_along(x, step, ids, radius):
+    """(F,) bool: the hinges on ``ids`` (F, 2) out of contact all along x + alpha step, alpha in [0, 1]
+    (padded values (V, Dv), position first): d(0) - |s_i - s_j| >= r*, the triangle inequality."""
+    F = ids.shape[0]
+    out = np.zeros(F, dtype=np.bool_)
+    for f in range(F):
+        i, j = ids[f, 0], ids[f, 1]
+        dx, dy = x[i, 0] - x[j, 0], x[i, 1] - x[j, 1]
+        sx, sy = step[i, 0] - step[j, 0], step[i, 1] - step[j, 1]
+        out[f] = np.sqrt(dx * dx + dy * dy) - np.sqrt(sx * sx + sy * sy) >= radius
+    return out
+
+
+@njit(cache=True)
 def objective(s, L, p_gn, p0, w, radius, fx, fy, d_eps, derivatives, grad, hess):
     """F(s) of :func:`minimise`; with ``derivatives``, its gradient and Hessian written into grad (r,)
     and hess (r, r). Loops, not matrix products: numba compiles those for seconds."""

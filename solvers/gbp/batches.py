@@ -163,11 +163,13 @@ class MessageBatch:
         (what a template's ``residual`` and ``jacobians`` take)."""
         return [values[:, self.offs[p]:self.offs[p + 1]] for p in range(len(self.dims))]
 
-    def slot_values(self, padded: np.ndarray) -> np.ndarray:
+    def slot_values(self, padded: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
         """The values of the slots side by side, (F, D_real), from padded per-variable values (V, Dv)
-        (``np.take``: a tenth of fancy indexing's time on a team's hinges)."""
-        F, k = self.ids.shape
-        values = np.take(padded, self.ids, axis=0).reshape(F, k * padded.shape[1])
+        (``np.take``: a tenth of fancy indexing's time on a team's hinges); of the factors ``rows`` alone
+        when given."""
+        ids = self.ids if rows is None else self.ids[rows]
+        F, k = ids.shape
+        values = np.take(padded, ids, axis=0).reshape(F, k * padded.shape[1])
         return values if self.real.size == values.shape[1] else values[:, self.real]
 
 

@@ -76,17 +76,21 @@ class Energy:
         sHs = float(np.einsum("vi,vij,vj->", s, r.prior_lam, s))
         nonlin = []
         for eb in r.batches:
-            xf, sf = eb.slot_values(x), eb.slot_values(s)
             if eb.linear:
+                xf, sf = eb.slot_values(x), eb.slot_values(s)
                 As = np.einsum("fij,fj->fi", eb.A, sf)
                 gs += float(np.einsum("fi,fi->", np.einsum("fij,fj->fi", eb.A, xf) - eb.c, As))
                 sHs += float(np.einsum("fi,fi->", As, As))
             else:  # the factors that stay silent all along the step (hinges far apart) add nothing
                 b = r.graph.batches[eb.index]
-                live = np.flatnonzero(~b.template.silent_along(eb.split(xf), eb.split(sf), b.params))
+                silent = b.template.silent_along_in_place(x, s, eb.ids, b.params)
+                if silent is None:
+                    xf, sf = eb.slot_values(x), eb.slot_values(s)
+                    silent = b.template.silent_along(eb.split(xf), eb.split(sf), b.params)
+                live = np.flatnonzero(~silent)
                 if live.size == 0:
                     continue
-                xf, sf, b = xf[live], sf[live], b.subset(live)
+                xf, sf, b = eb.slot_values(x, live), eb.slot_values(s, live), b.subset(live)
 
                 def energy_at(v, eb=eb, b=b):
                     rho, W = self._nonlinear_residual(eb, v, b)

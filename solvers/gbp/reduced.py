@@ -295,8 +295,15 @@ class ReducedGraph:
         (Gauss-Newton's full step) evaluate them once."""
         if self.last_rows is not None and same(self.last_rows[0], point):
             return self.last_rows[1]
-        flat = self.flat(point)
-        rows = [whitened_rows(self.graph, self.graph.batches[eb.index], flat) for eb in self.nonlinear_batches()]
+        flat, rows = None, []
+        for eb in self.nonlinear_batches():
+            b = self.graph.batches[eb.index]
+            # a template's compiled path on the padded values (one precision for the batch), else the generic one
+            AC = b.template.rows_in_place(point, eb.ids, b.W[0], b.params) if b.W.strides[0] == 0 else None
+            if AC is None:
+                flat = self.flat(point) if flat is None else flat
+                AC = whitened_rows(self.graph, b, flat)
+            rows.append(AC)
         self.last_rows = (point.copy(), rows)
         return rows
 

@@ -199,12 +199,15 @@ def _refuse_misplaced_study_options(args) -> None:
 def _study_team(args) -> int:
     """``study team`` (or its ``--failures`` / ``--radii`` sweep): the specs, ``--set`` and ``--duration``
     checked on the smallest team before anything is written."""
-    from unigbp_bench.limits import check_duration
+    from unigbp_bench.limits import MAX_INNER_ITERS, check_duration
     from unigbp_bench.studies.scenarios import scenario_spec
     from unigbp_bench.studies.team import EXCHANGES, ITERS, PUBLISHED, run_failures, run_radii, run_team, sizes_up_to
 
     if args.failures and args.radii:
         raise UsageError("error: study team takes --failures or --radii, not both (run them one after the other)")
+    if args.exchanges is not None and args.exchanges > MAX_INNER_ITERS:
+        raise UsageError(f"error: --exchanges: at most {MAX_INNER_ITERS} per outer step, got {args.exchanges} "
+                         "(each outer step repeats them)")
     overrides = tuple(args.overrides or ())
     common = dict(seeds=args.seeds or DEFAULT_SEEDS["comms"], duration=args.duration, iters=args.iters or ITERS,
                   exchanges=args.exchanges or EXCHANGES, overrides=overrides, **_executor_options(args, None))

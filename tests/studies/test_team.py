@@ -192,6 +192,7 @@ def test_study_team_takes_one_published_sweep(tmp_path, capsys):
     (["comms", "--iters", "3"], "--iters is for study team alone"),
     (["comms", "--exchanges", "3"], "--exchanges is for study team alone"),
     (["team", "--exchanges", "0"], "--exchanges"),
+    (["team", "--exchanges", "1001"], "--exchanges: at most 1000 per outer step"),
     (["comms", "--jobs", "2"], "study comms takes no --jobs"),
     (["team", "exp1"], "run on their own"),
     (["team", "--carry", "belief"], "study team takes no --carry"),

@@ -254,8 +254,8 @@ def team_window(robots: int = 64, fraction: float = 0.25):
 def team_case(repeats: int, robots: int = 64) -> dict:
     """One control step of the team study's distributed GBP (its engine built on the window and
     ``team.ITERS`` outer steps of ``team.EXCHANGES`` exchanges each, as each step of the controller) against
-    GTSAM's exact MAP of the same
-    window (compile + Gauss-Newton to convergence), timed in the same rounds (:func:`team_window`)."""
+    GTSAM's exact MAP of the same window (compile + Gauss-Newton to convergence), timed in the same rounds
+    (:func:`team_window`)."""
     from unigbp_bench.solvers.distributed import DistributedGBP
     from unigbp_bench.studies import team
 

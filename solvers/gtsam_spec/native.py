@@ -46,6 +46,29 @@ def plan_seed(spec: Spec, robot: int, t0: float, start: np.ndarray, horizon: int
     return out
 
 
+def discretised(spec: Spec) -> tuple[np.ndarray, np.ndarray]:
+    """(A_d, B_d) of the spec's continuous A, B at its dt, computed here (docs/model.md section 1): forward
+    Euler I + dt A, dt B; or the zero-order hold by its power series, B_d = sum_k A^k dt^(k+1) / (k+1)! B and
+    A_d = I + A (that sum without B), exact for the double integrator (A^2 = 0) after two terms."""
+    A, B, dt = np.asarray(spec.A, dtype=np.float64), np.asarray(spec.B, dtype=np.float64), float(spec.dt)
+    n = A.shape[0]
+    if spec.discretisation == "euler":
+        return np.eye(n) + dt * A, dt * B
+    if np.abs(dt * A).sum(axis=0).max() > 10.0:  # the series would lose digits: the matrix exponential
+        from scipy.linalg import expm
+        M = np.zeros((n + B.shape[1],) * 2)
+        M[:n, :n], M[:n, n:] = A, B
+        E = expm(dt * M)
+        return E[:n, :n], E[:n, n:]
+    phi, term = np.zeros((n, n)), dt * np.eye(n)  # phi = sum_k A^k dt^(k+1) / (k+1)!
+    for k in range(1, 200):
+        phi += term
+        term = term @ A * (dt / (k + 1))
+        if np.abs(term).max() <= 1e-17 * np.abs(phi).max():  # zero for a nilpotent A (the double integrator)
+            break
+    return np.eye(n) + A @ phi, phi @ B
+
+
 def hinge_radius(spec: Spec) -> float:
     """d_s (m) of docs/model.md section 3: r* (``weights.safety_radius``), or 2.2 robot radii when
     ``planner.hinge_distance = "robot_radius"``."""
@@ -196,8 +219,7 @@ def build_frame(spec: Spec, N: int, *, has_u: bool, objective: bool, mask, hard_
     zero = gtsam.Values()
     for k, d in dims.items():
         zero.insert(k, np.zeros(d))
-    A_d = np.eye(n) + spec.dt * np.asarray(spec.A, dtype=np.float64)  # forward Euler, docs/model.md section 1
-    B_d = spec.dt * np.asarray(spec.B, dtype=np.float64)
+    A_d, B_d = discretised(spec)
     return Frame(spec, N, n, m, planning, has_u, objective, hard_dynamics, A_d, B_d, X, U, Rk, Y, keys, dims, zero,
                  steps=steps, column=column, cv=cv)
 

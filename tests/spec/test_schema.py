@@ -1,6 +1,7 @@
 """Spec loading: the shipped specs load; every malformed-spec rule is refused on one line naming the key."""
 
 import copy
+import dataclasses
 import subprocess
 import sys
 import tomllib
@@ -44,6 +45,27 @@ def test_defaults_and_discretisation():
     np.testing.assert_allclose(s.A_d, A_d)
     np.testing.assert_allclose(s.B_d, 0.1 * np.vstack([np.zeros((2, 2)), np.eye(2)]))
     assert s.solver.schedule == "sweep" and s.solver.tol == 1e-9
+
+
+def test_the_zero_order_hold_is_the_exact_discretisation():
+    """model.discretisation = "zoh": the double integrator's B_d = [dt^2/2 I; dt I] (A_d Euler's); a first-order
+    lag dx/dt = -a x + u gives exp(-a dt) and (1 - exp(-a dt)) / a; the default (Euler) hashes as before."""
+    doc = exp1_doc()
+    euler = parse_spec(doc, "x.toml")
+    doc["model"] = {**doc.get("model", {}), "discretisation": "zoh"}
+    zoh = parse_spec(doc, "x.toml")
+    np.testing.assert_array_equal(zoh.A_d, euler.A_d)
+    np.testing.assert_allclose(zoh.B_d, np.vstack([0.005 * np.eye(2), 0.1 * np.eye(2)]), rtol=0, atol=1e-15)
+    assert zoh.fingerprint() != euler.fingerprint()
+    doc["model"]["discretisation"] = "euler"
+    assert parse_spec(doc, "x.toml").fingerprint() == euler.fingerprint()
+    a, dt = 3.0, 0.1
+    lag = dataclasses.replace(euler, A=np.array([[-a, 0.0], [0.0, -a]]), B=np.eye(2), discretisation="zoh")
+    np.testing.assert_allclose(lag.A_d, np.exp(-a * dt) * np.eye(2), rtol=1e-14)
+    np.testing.assert_allclose(lag.B_d, (1 - np.exp(-a * dt)) / a * np.eye(2), rtol=1e-14)
+    doc["model"]["discretisation"] = "tustin"
+    with pytest.raises(SpecError, match="model.discretisation"):
+        parse_spec(doc, "x.toml")
 
 
 def test_references_follow_model_section_4():

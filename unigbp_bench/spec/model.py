@@ -9,6 +9,7 @@ the starter spec and the docs test read them from here.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -22,6 +23,7 @@ DYNAMICS = ("input", "constant_velocity")
 HINGE_DISTANCES = ("safety_radius", "robot_radius")
 HINGE_PER_RADIUS = 2.2  # d_s = 2.2 r: twice the robot radius plus a 0.2 r margin (gbpplanner's rule)
 MODEL_TYPES = ("double_integrator", "linear")
+DISCRETISATIONS = ("euler", "zoh")  # model.discretisation: forward Euler (the paper's eq. 18) or zero-order hold
 SENSORS = ("position",)
 MIN_SIGMA = 1e-6  # precision <= 1e12: beyond it float64 message passing loses the weak directions
 MAX_PRECISION = MIN_SIGMA ** -2
@@ -169,6 +171,7 @@ class Spec:
     C: np.ndarray | None = None  # (m_y, n) measurement matrix; None: the identity (every state measured)
     measurement_period: int = 1  # closed loop and T1: a measurement every k steps, none in between
     planner: Planner = field(default_factory=Planner)  # the window's formulation (the paper's by default)
+    discretisation: str = "euler"  # model.discretisation: how A, B become A_d, B_d (DISCRETISATIONS)
 
     @property
     def sensor(self) -> np.ndarray:
@@ -198,6 +201,8 @@ class Spec:
         doc = plain(self)
         if self.planner == Planner():  # the paper's formulation hashes as before the planner keys existed
             del doc["planner"]
+        if self.discretisation == "euler":  # likewise the default discretisation
+            del doc["discretisation"]
         return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
     @property
@@ -221,10 +226,24 @@ class Spec:
 
     @property
     def A_d(self) -> np.ndarray:
-        """Forward-Euler discrete state matrix I + dt A (paper eq. 18)."""
-        return np.eye(self.n) + self.dt * self.A
+        """The discrete state matrix: forward Euler I + dt A (paper eq. 18), or with ``discretisation =
+        "zoh"`` the exact exp(dt A)."""
+        return np.eye(self.n) + self.dt * self.A if self.discretisation == "euler" else self._zoh[0]
 
     @property
     def B_d(self) -> np.ndarray:
-        """Forward-Euler discrete input matrix dt B."""
-        return self.dt * self.B
+        """The discrete input matrix: forward Euler dt B, or with ``discretisation = "zoh"`` the input held
+        over the step, integral_0^dt exp(s A) ds B (the double integrator: [dt^2 / 2 I; dt I], so that the
+        input moves the position within the step)."""
+        return self.dt * self.B if self.discretisation == "euler" else self._zoh[1]
+
+    @functools.cached_property
+    def _zoh(self) -> tuple[np.ndarray, np.ndarray]:
+        """(A_d, B_d) of the zero-order hold: the blocks of exp(dt [[A, B], [0, 0]]) (Van Loan)."""
+        from scipy.linalg import expm
+
+        n, m = self.n, self.m
+        M = np.zeros((n + m, n + m))
+        M[:n, :n], M[:n, n:] = self.A, self.B
+        E = expm(self.dt * M)
+        return frozen(E[:n, :n].copy()), frozen(E[:n, n:].copy())

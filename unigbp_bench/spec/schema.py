@@ -26,6 +26,7 @@ from unigbp_bench.settings import CommsSettings, GBPSettings
 from unigbp_bench.spec.checker import Checker, fmt_values, kind_of
 from unigbp_bench.spec.library import DEFAULTS, GBPPLANNER, default_robot_radius, double_integrator, growing_gaps
 from unigbp_bench.spec.model import (
+    DISCRETISATIONS,
     DYNAMICS,
     FORMULATIONS,
     HINGE_DISTANCES,
@@ -48,7 +49,7 @@ MAX_NESTING = 10  # tables / arrays inside each other (a spec needs 5: robots[i]
 
 _TOP = {"name", "mode", "collisions", "time", "model", "weights", "noise", "solver", "robots", "comms", "planner"}
 _TIME = {"dt", "horizon", "duration", "measurement_period", "gaps"}
-_MODEL = {"type", "A", "B", "C", "sensor", "formulation"}
+_MODEL = {"type", "A", "B", "C", "sensor", "formulation", "discretisation"}
 _PLANNER = {f.name for f in dataclasses.fields(Planner)} - {"formulation", "gaps"}
 _WEIGHTS = {f.name for f in dataclasses.fields(Weights)}
 _NOISE = {f.name for f in dataclasses.fields(Noise)}
@@ -108,7 +109,9 @@ def parse_spec(doc: dict, source: str = "<spec>") -> Spec:
     mode = c.choice(doc, "mode", MODES)
     time = c.table(doc, "time", _TIME, required=True)
     dt, horizon, duration = _time(c, time)
-    A, B, C = _model(c, c.table(doc, "model", _MODEL))
+    model = c.table(doc, "model", _MODEL)
+    A, B, C = _model(c, model)
+    discretisation = c.choice(model, "model.discretisation", DISCRETISATIONS, default="euler")
     n, m = B.shape
     m_y = n if C is None else C.shape[0]
     period = c.integer(time, "time.measurement_period", default=1, minimum=1)
@@ -122,7 +125,7 @@ def parse_spec(doc: dict, source: str = "<spec>") -> Spec:
     return Spec(name=name, mode=mode, dt=dt, horizon=horizon, duration=duration, A=frozen(A),
                 B=frozen(B), weights=weights, noise=noise, robots=robots, collisions=collisions,
                 solver=solver, source=source, C=None if C is None else frozen(C), measurement_period=period,
-                comms=_settings(c, doc, "comms", CommsSettings), planner=planner)
+                comms=_settings(c, doc, "comms", CommsSettings), planner=planner, discretisation=discretisation)
 
 
 def _name(c: Checker, doc: dict, source: str) -> str:

@@ -57,3 +57,23 @@ def test_hinge_at_coincident_positions_pushes_along_plus_x():
     h, g = gtsam_spec.hinge(np.zeros((1, 2)), np.zeros((1, 2)), 2.0)
     assert h[0] == 1.0
     np.testing.assert_array_equal(g, [[-0.5, 0.0]])  # dh/dp_i = -(+x) / r*: h falls as robot i moves along +x
+
+
+def test_the_independent_discretisation_is_the_specs():
+    """native.discretised (the hold's power series, or Euler) against Spec.A_d / B_d (Van Loan's matrix
+    exponential): the double integrator, a rotation (A not nilpotent: the series' many terms) and Euler."""
+    import dataclasses
+
+    from unigbp_bench.solvers.gtsam_spec.native import discretised
+    from unigbp_bench.spec import load_spec
+
+    spec = load_spec("exp1")
+    w = 2.0
+    rotation = dataclasses.replace(spec, A=np.array([[0.0, w, 0.0, 0.0], [-w, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0],
+                                                     [0.0, 0.0, 0.0, 0.0]]), discretisation="zoh")
+    for s in (spec, dataclasses.replace(spec, discretisation="zoh"), rotation):
+        A_d, B_d = discretised(s)
+        np.testing.assert_allclose(A_d, s.A_d, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(B_d, s.B_d, rtol=0, atol=1e-14)
+    c, sn = np.cos(w * spec.dt), np.sin(w * spec.dt)
+    np.testing.assert_allclose(discretised(rotation)[0][:2, :2], [[c, sn], [-sn, c]], rtol=0, atol=1e-15)

@@ -82,3 +82,18 @@ def test_initial_is_checked_and_only_for_gtsam():
     a = ub.solve(lin, spec=lin_spec, solver="gtsam", covariances=False)
     b = ub.solve(lin, spec=lin_spec, solver="gtsam", covariances=False, initial=np.ones(lin.offsets[-1]))
     np.testing.assert_allclose(a.values, b.values, atol=1e-10)
+
+
+@pytest.mark.parametrize("name", ["exp1", "exp3"])
+def test_a_zero_order_hold_spec_is_solved_alike_by_both_compilations(name):
+    """model.discretisation = "zoh": GBP on the IR (Spec.B_d) and GTSAM on its own factors (native's series)
+    give the same MAP, which is not Euler's."""
+    spec = ub.load_spec(name)
+    zoh = dataclasses.replace(spec, discretisation="zoh")
+    g = ub.compile_spec(zoh)
+    gbp = solve_gbp(g, covariances=False)
+    ref = gtsam_spec.solve_gtsam(g, spec=zoh, covariances=False)
+    euler = gtsam_spec.solve_gtsam(ub.compile_spec(spec), spec=spec, covariances=False)
+    assert ref.solver == "gtsam"  # the independent compilation
+    assert np.abs(gbp.stack("x") - ref.stack("x")).max() < 1e-6
+    assert np.abs(ref.stack("x") - euler.stack("x")).max() > 1e-3

@@ -63,6 +63,12 @@ def test_the_zero_order_hold_is_the_exact_discretisation():
     lag = dataclasses.replace(euler, A=np.array([[-a, 0.0], [0.0, -a]]), B=np.eye(2), discretisation="zoh")
     np.testing.assert_allclose(lag.A_d, np.exp(-a * dt) * np.eye(2), rtol=1e-14)
     np.testing.assert_allclose(lag.B_d, (1 - np.exp(-a * dt)) / a * np.eye(2), rtol=1e-14)
+    from unigbp_bench.studies.scenarios import scenario_doc
+
+    team = scenario_doc("circle-swap", 4, "gbpplanner")  # gbpplanner's robots follow their plans: the hold
+    assert parse_spec(team, "x.toml").discretisation == "zoh"
+    team["model"]["discretisation"] = "euler"
+    assert parse_spec(team, "x.toml").discretisation == "euler"
     doc["model"]["discretisation"] = "tustin"
     with pytest.raises(SpecError, match="model.discretisation"):
         parse_spec(doc, "x.toml")

@@ -111,7 +111,9 @@ def parse_spec(doc: dict, source: str = "<spec>") -> Spec:
     dt, horizon, duration = _time(c, time)
     model = c.table(doc, "model", _MODEL)
     A, B, C = _model(c, model)
-    discretisation = c.choice(model, "model.discretisation", DISCRETISATIONS, default="euler")
+    # gbpplanner's robots move along their plan: its formulation's plant is the hold, which can (section 1)
+    gbpplanner = model.get("formulation") == "gbpplanner"
+    discretisation = c.choice(model, "model.discretisation", DISCRETISATIONS, default="zoh" if gbpplanner else "euler")
     n, m = B.shape
     m_y = n if C is None else C.shape[0]
     period = c.integer(time, "time.measurement_period", default=1, minimum=1)

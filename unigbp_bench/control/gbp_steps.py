@@ -53,6 +53,7 @@ def state_only(spec: Spec) -> Spec:
 
 def planned_input(spec: Spec, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
     """The input (R, m) of a window without input variables (constant-velocity dynamics): the least-squares
-    u with A_d x_0 + B_d u nearest the plan's x_1, u = pinv(B_d) (x_1 - A_d x_0) per robot (the double
-    integrator: the planned change of velocity over dt, divided by dt). ``x0``, ``x1`` are (R, n)."""
+    u with A_d x_0 + B_d u nearest the plan's x_1, u = pinv(B_d) (x_1 - A_d x_0) per robot (the Euler double
+    integrator: the planned change of velocity, divided by dt; with the zero-order hold the input also moves
+    the position, and the least squares weighs both). ``x0``, ``x1`` are (R, n)."""
     return (np.asarray(x1) - np.asarray(x0) @ spec.A_d.T) @ np.linalg.pinv(spec.B_d).T

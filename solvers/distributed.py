@@ -184,9 +184,12 @@ class NetworkExchange:
     def end_iteration(self) -> None:
         self.transport.end_step()
 
-    def changes(self, eb: MessageBatch, sending) -> np.ndarray | slice:
-        """The factors that send (lossless) or every factor (a lossy network writes what arrives)."""
-        return sending if self.transport.lossless() else slice(None)
+    def changes(self, eb: MessageBatch) -> np.ndarray | slice:
+        """The factors that send (lossless: :meth:`MessageBatch.sending`) or every factor (a lossy network
+        writes what arrives; nothing to scan for)."""
+        if not self.transport.lossless():
+            return slice(None)
+        return eb.sending(self.state.msg_lam, self.state.msg_eta)
 
     def exchange(self, eb: MessageBatch, settings: GBPSettings, sel=slice(None)) -> None:
         """One exchange of a cross batch over the network (``sel``: the factors that send on a lossless

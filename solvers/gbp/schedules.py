@@ -216,9 +216,9 @@ class CrossExchange(Protocol):
     internal_passes: int  # chain passes per iteration; the cross factors' messages follow the last
     exchanges: int  # rounds of cross messages per iteration
 
-    def changes(self, eb: MessageBatch, sending) -> np.ndarray | slice:
-        """The factors of ``eb`` whose messages an exchange can write, given the factors whose messages a
-        send can change (``sending``, :meth:`MessageBatch.sending`)."""
+    def changes(self, eb: MessageBatch) -> np.ndarray | slice:
+        """The factors of ``eb`` whose messages an exchange can write (at most those a send can change,
+        :meth:`MessageBatch.sending`), what :meth:`exchange` then takes as ``sel``."""
 
     def exchange(self, eb: MessageBatch, settings: GBPSettings, sel=slice(None)) -> None:
         """New messages of one cross batch (``sel``: the factors that send, what :meth:`changes` gave)."""
@@ -242,8 +242,8 @@ class LocalExchange:
     def __init__(self, state: MessageState):
         self.state = state
 
-    def changes(self, eb: MessageBatch, sending) -> np.ndarray | slice:
-        return sending
+    def changes(self, eb: MessageBatch) -> np.ndarray | slice:
+        return eb.sending(self.state.msg_lam, self.state.msg_eta)
 
     def exchange(self, eb: MessageBatch, settings: GBPSettings, sel=slice(None)) -> None:
         self.state.update(eb, settings.damping, sel=sel)
@@ -308,7 +308,7 @@ class ChainSchedule(BeliefSchedule):
             later = round_ < ex.exchanges - 1
             written = []  # (batch, the factors it may write, their messages before)
             for eb in self.cross:
-                sel = ex.changes(eb, eb.sending(st.msg_lam, st.msg_eta))
+                sel = ex.changes(eb)
                 if later:
                     written.append((eb, sel, st.msg_eta[eb.slots[sel]], st.msg_lam[eb.slots[sel]]))
                 ex.exchange(eb, settings, sel)

@@ -111,9 +111,6 @@ def parse_spec(doc: dict, source: str = "<spec>") -> Spec:
     dt, horizon, duration = _time(c, time)
     model = c.table(doc, "model", _MODEL)
     A, B, C = _model(c, model)
-    # gbpplanner's robots move along their plan: its formulation's plant is the hold, which can (section 1)
-    gbpplanner = model.get("formulation") == "gbpplanner"
-    discretisation = c.choice(model, "model.discretisation", DISCRETISATIONS, default="zoh" if gbpplanner else "euler")
     n, m = B.shape
     m_y = n if C is None else C.shape[0]
     period = c.integer(time, "time.measurement_period", default=1, minimum=1)
@@ -124,6 +121,9 @@ def parse_spec(doc: dict, source: str = "<spec>") -> Spec:
     collisions = _collisions(c, doc, mode, len(robots), n)
     planner = _planner(c, doc, time, horizon, mode, robots, "type" not in doc.get("model", {}) or
                        doc["model"]["type"] == "double_integrator")
+    # gbpplanner's robots move along their plans: its formulation's plant is the hold, which can (model.md 1)
+    discretisation = c.choice(model, "model.discretisation", DISCRETISATIONS,
+                              default="zoh" if planner.formulation == "gbpplanner" else "euler")
     return Spec(name=name, mode=mode, dt=dt, horizon=horizon, duration=duration, A=frozen(A),
                 B=frozen(B), weights=weights, noise=noise, robots=robots, collisions=collisions,
                 solver=solver, source=source, C=None if C is None else frozen(C), measurement_period=period,

@@ -189,7 +189,7 @@ class NetworkExchange:
         writes what arrives; nothing to scan for)."""
         if not self.transport.lossless():
             return slice(None)
-        return eb.sending(self.state.msg_lam, self.state.msg_eta)
+        return self.state.sending(eb)
 
     def exchange(self, eb: MessageBatch, settings: GBPSettings, sel=slice(None)) -> None:
         """One exchange of a cross batch over the network (``sel``: the factors that send on a lossless
@@ -240,6 +240,7 @@ class NetworkExchange:
         if pol == "zero":
             stale = eb.slots[ext & ~got]
             st.msg_eta[stale], st.msg_lam[stale] = 0.0, 0.0
+        st.messages_written()
 
     def owner_update(self, eb: MessageBatch, ln: Link, damping: float):
         """The engine's damped factor-to-variable update fed the owner's copies of the incoming

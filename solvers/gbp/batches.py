@@ -145,17 +145,19 @@ class MessageBatch:
         of a team are out of contact)."""
         if self.linear or not self.silent().any():
             return slice(None)
-        heard = self._heard(msg_lam, msg_eta, self.slots if slots is None else slots)
+        heard = self.heard(msg_lam, msg_eta, self.slots if slots is None else slots)
         return np.flatnonzero(~self.silent() | heard)
 
-    def _heard(self, msg_lam: np.ndarray, msg_eta: np.ndarray, slots: np.ndarray) -> np.ndarray:
-        """(F,) bool: the factors with a nonzero message in some slot of ``slots``; read in place (no
-        gather) when those are the batch's own message rows."""
+    def heard(self, msg_lam: np.ndarray, msg_eta: np.ndarray, slots: np.ndarray) -> np.ndarray:
+        """(len(slots),) bool: the factors with a nonzero message in some slot of their row of ``slots``
+        (F', k); read in place (no gather) when those are the batch's own message rows."""
         F = len(slots)
         if slots is self.slots and self.slot_range is not None:
             lam, eta = msg_lam[self.slot_range], msg_eta[self.slot_range]
         else:
             lam, eta = msg_lam[slots], msg_eta[slots]
+        if F == 0:
+            return np.zeros(0, dtype=bool)
         return nonzero_rows(lam.reshape(F, -1), eta.reshape(F, -1))
 
     def split(self, values: np.ndarray) -> list:

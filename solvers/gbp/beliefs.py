@@ -25,6 +25,10 @@ class MessageState:
         The last chain pass determined the variable.
     sent : bool
         Some message has been sent (before that, beliefs are the priors).
+    holders : dict
+        Per batch index, (F,) bool: the factors of a batch with silent factors (a team's hinges) that hold
+        a nonzero message in their own slots, while known (see :meth:`holding`). Whoever writes the message
+        arrays other than through :meth:`update` calls :meth:`messages_written`.
     """
 
     def __init__(self, reduced: ReducedGraph):
@@ -37,24 +41,55 @@ class MessageState:
         self.lin_point = self.means.copy()
         self.informed = np.zeros(V, dtype=bool)
         self.bel_lam, self.bel_eta = reduced.prior_lam.copy(), reduced.prior_eta.copy()
-        self.incoming = {}  # cross_only -> (slots, their variables): the messages a belief sums
+        self.holders: dict[int, np.ndarray] = {}
+
+    def messages_written(self):
+        """The message arrays were written other than by :meth:`update` (a shift, a warm start, a lossy
+        network): what :meth:`holding` knows is forgotten."""
+        self.holders.clear()
+
+    def sparse(self, eb: MessageBatch) -> bool:
+        """Whether some factor of batch ``eb`` says nothing (a hinge out of contact): then only those that
+        say something or still hold a message are sent (:meth:`sending`) and summed."""
+        return not eb.linear and bool(eb.silent().any())
+
+    def holding(self, eb: MessageBatch) -> np.ndarray:
+        """(F,) bool: the factors of ``eb`` with a nonzero message in their own slots (scanned once after the
+        arrays were written, then kept by :meth:`update`)."""
+        held = self.holders.get(eb.index)
+        if held is None:
+            held = self.holders[eb.index] = eb.heard(self.msg_lam, self.msg_eta, eb.slots)
+        return held
+
+    def sending(self, eb: MessageBatch) -> np.ndarray | slice:
+        """The factors whose messages a send can change (:meth:`MessageBatch.sending`), from what
+        :meth:`holding` knows."""
+        if not self.sparse(eb):
+            return slice(None)
+        return np.flatnonzero(~eb.silent() | self.holding(eb))
 
     def slot_variables(self, cross_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """The message slots a belief sums (every factor's, or the cross factors'), ascending, and the
-        variable of each."""
-        if cross_only not in self.incoming:
-            r = self.reduced
-            slot_var = np.full(r.n_slots, -1, dtype=np.int64)
-            for eb in r.batches:
-                if not (cross_only and eb.chain):
-                    slot_var[eb.slots.ravel()] = eb.ids.ravel()
-            slots = np.flatnonzero(slot_var >= 0)
-            self.incoming[cross_only] = slots, slot_var[slots]
-        return self.incoming[cross_only]
+        variable of each: of a sparse batch (:meth:`sparse`), those of the factors holding a message."""
+        slots, var = [], []
+        for eb in self.reduced.batches:  # the batches' slot ranges are consecutive, in this order
+            if cross_only and eb.chain:
+                continue
+            if self.sparse(eb):
+                held = np.flatnonzero(self.holding(eb))
+                slots.append(eb.slots[held].ravel())
+                var.append(eb.ids[held].ravel())
+            else:
+                slots.append(eb.slots.ravel())
+                var.append(eb.ids.ravel())
+        if not slots:
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        return np.ascontiguousarray(np.concatenate(slots)), np.ascontiguousarray(np.concatenate(var))
 
     def refresh_beliefs(self, cross_only: bool = False):
         """Beliefs = priors + the incoming messages (of every factor, or of the cross factors only), each
-        belief's messages summed in slot order (compiled; a zero message, a hinge out of contact, skipped)."""
+        belief's messages summed in slot order (compiled; a zero message, a hinge out of contact, skipped:
+        of a sparse batch only the factors holding one are read)."""
         r = self.reduced
         if not self.sent:
             self.bel_lam, self.bel_eta = r.prior_lam.copy(), r.prior_eta.copy()
@@ -65,9 +100,18 @@ class MessageState:
         self.bel_lam, self.bel_eta = r.prior_lam + lam, r.prior_eta + eta
 
     def update(self, eb: MessageBatch, damping: float, sel=slice(None)):
-        """New damped messages of the factors ``sel`` of a batch to all their slots."""
+        """New damped messages of the factors ``sel`` of a batch to all their slots (default: those that
+        can change, :meth:`sending`); :meth:`holding` follows them."""
+        if isinstance(sel, slice) and sel == slice(None):
+            sel = self.sending(eb)
         eb.send(self.bel_lam, self.bel_eta, self.msg_lam, self.msg_eta, damping, sel=sel)
         self.sent = True
+        held = self.holders.get(eb.index)
+        if held is not None:
+            if isinstance(sel, slice):
+                del self.holders[eb.index]
+            else:
+                held[sel] = eb.heard(self.msg_lam, self.msg_eta, eb.slots[sel])
 
     def belief_means(self):
         """(means (V, Dv), informed (V,), indefinite (V,)) of the current beliefs."""

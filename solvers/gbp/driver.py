@@ -268,6 +268,7 @@ class GBP:
         st.msg_eta[:] = 0.0
         st.msg_lam[:] = 0.0
         st.msg_eta[dst], st.msg_lam[dst] = msg_eta, msg_lam
+        st.messages_written()
         start = self.reduced.padded(self.graph.init)
         start[new], lin = st.means[old], start.copy()
         lin[new] = st.lin_point[old]
@@ -286,6 +287,7 @@ class GBP:
             st.msg_eta[dst] = ps.msg_eta[src]
             st.msg_lam[dst] = ps.msg_lam[src]
             st.sent = True
+            st.messages_written()
         if new.size:
             st.means[new] = ps.means[old]
             st.lin_point[new] = ps.lin_point[old]

@@ -243,7 +243,7 @@ class LocalExchange:
         self.state = state
 
     def changes(self, eb: MessageBatch) -> np.ndarray | slice:
-        return eb.sending(self.state.msg_lam, self.state.msg_eta)
+        return self.state.sending(eb)
 
     def exchange(self, eb: MessageBatch, settings: GBPSettings, sel=slice(None)) -> None:
         self.state.update(eb, settings.damping, sel=sel)

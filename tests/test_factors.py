@@ -180,8 +180,9 @@ def test_min_pair_distance_closed_form():
 
 
 def test_the_hinges_compiled_rows_and_silence_are_the_generic_ones():
-    """Collision.rows_in_place (read from padded values) against whitened_rows (gathered, generic): the same
-    Jacobian rows, right-hand sides to rounding; silent_along_in_place equal to silent_along."""
+    """Collision.rows_in_place (read from padded values, compact: the hinges in contact alone) against
+    whitened_rows (gathered, generic, every hinge): the same hinges with nonzero rows, the same Jacobian rows,
+    right-hand sides to rounding; silent_along_in_place equal to silent_along."""
     from unigbp_bench.graph import compile_spec
     from unigbp_bench.graph.rows import whitened_rows
     from unigbp_bench.solvers.gbp import GBP
@@ -194,12 +195,14 @@ def test_the_hinges_compiled_rows_and_silence_are_the_generic_ones():
     step = 0.5 * rng.standard_normal(x.shape)
     (eb,) = r.nonlinear_batches()
     b = g.batches[eb.index]
-    A, c = b.template.rows_in_place(x, eb.ids, b.W[0], b.params)
+    A, c, live = b.template.rows_in_place(x, eb.ids, b.W[0], b.params)
     A_ref, c_ref = whitened_rows(g, b, r.flat(x))
-    live = np.any(A_ref.reshape(len(b), -1) != 0.0, axis=1)
-    assert 0 < live.sum() < len(b)  # some hinges in contact, some not
-    np.testing.assert_array_equal(A, A_ref)
-    np.testing.assert_allclose(c, c_ref, rtol=1e-14, atol=1e-14 * np.abs(c_ref).max())
+    contact = np.any(A_ref.reshape(len(b), -1) != 0.0, axis=1)
+    assert 0 < contact.sum() < len(b)  # some hinges in contact, some not
+    np.testing.assert_array_equal(live, np.flatnonzero(contact))
+    assert not np.any(c_ref[~contact])
+    np.testing.assert_array_equal(A, A_ref[live])
+    np.testing.assert_allclose(c, c_ref[live], rtol=1e-14, atol=1e-14 * np.abs(c_ref).max())
     silent = b.template.silent_along_in_place(x, step, eb.ids, b.params)
     ref = b.template.silent_along(eb.split(eb.slot_values(x)), eb.split(eb.slot_values(step)), b.params)
     assert 0 < silent.sum() < len(b)

@@ -108,9 +108,10 @@ class Template:
         return np.zeros(xs[0].shape[0], dtype=bool)
 
     def rows_in_place(self, point: np.ndarray, ids: np.ndarray, W: np.ndarray, params: dict):
-        """The whitened rows (A, c) of :func:`~unigbp_bench.graph.rows.whitened_rows` for factors on the
-        variables ``ids`` (F, k) with one precision ``W`` (d, d), read from padded values ``point``
-        (V, Dv) in place: a compiled path that gathers nothing. Default None: no such path."""
+        """The whitened rows of :func:`~unigbp_bench.graph.rows.whitened_rows` for factors on the variables
+        ``ids`` (F, k) with one precision ``W`` (d, d), read from padded values ``point`` (V, Dv) in place (a
+        compiled path that gathers nothing), compact: (A, c, live), the rows (m, d, D) and (m, d) of the
+        factors ``live`` (m,) alone (ascending), every other factor's rows zero. Default None: no such path."""
         return None
 
     def silent_along_in_place(self, x: np.ndarray, step: np.ndarray, ids: np.ndarray, params: dict):
@@ -371,8 +372,10 @@ class Collision(Template):
         return dist(xs) - dist(steps) >= self.radius
 
     def rows_in_place(self, point, ids, W, params=None):
-        """The rows by :func:`unigbp_bench.hinge.hinge_rows` (W: the hinge's 1 x 1 precision)."""
-        return hinge.hinge_rows(*_c(point, ids), self.n, float(np.sqrt(W[0, 0])), *self.kernel_numbers())
+        """The rows of the hinges in contact, by :func:`unigbp_bench.hinge.hinge_rows` (W: the hinge's 1 x 1
+        precision)."""
+        live, A, c = hinge.hinge_rows(*_c(point, ids), self.n, float(np.sqrt(W[0, 0])), *self.kernel_numbers())
+        return A, c, live
 
     def silent_along_in_place(self, x, step, ids, params=None):
         """:meth:`silent_along` by :func:`unigbp_bench.hinge.hinges_silent_along`."""

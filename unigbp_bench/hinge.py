@@ -58,21 +58,29 @@ def hinges(p, radius, fx, fy, d_eps, derivatives):
 
 @njit(cache=True)
 def hinge_rows(point, ids, n, u, radius, fx, fy, d_eps):
-    """The whitened rows of F hinges on (x_i, x_j), ``ids`` (F, 2), linearised at padded values ``point``
-    (V, Dv), position first: A (F, 1, 2 n) = u dh/dv and c (F, 1) = u (dh/dv v - h), zero out of contact
-    (u: the square root of the hinge's precision). What the generic linearisation gives, read in place."""
+    """The whitened rows of the hinges in contact among F hinges on (x_i, x_j), ``ids`` (F, 2), linearised at
+    padded values ``point`` (V, Dv), position first: ``live`` (m,), the hinges in contact (ascending), and
+    their rows A (m, 1, 2 n) = u dh/dv and c (m, 1) = u (dh/dv v - h); the others' rows are zero (u: the
+    square root of the hinge's precision). What the generic linearisation gives, read in place; nothing of
+    size F but the contact mask is made (a team's hinges are mostly out of contact)."""
     F = ids.shape[0]
-    A, c = np.zeros((F, 1, 2 * n)), np.zeros((F, 1))
-    J, H = np.zeros(2), np.zeros((2, 2))
+    contact = np.zeros(F, dtype=np.bool_)
     for f in range(F):
         i, j = ids[f, 0], ids[f, 1]
+        dx, dy = point[i, 0] - point[j, 0], point[i, 1] - point[j, 1]
+        contact[f] = np.sqrt(dx * dx + dy * dy) < radius
+    live = np.flatnonzero(contact)
+    m = live.size
+    A, c = np.zeros((m, 1, 2 * n)), np.zeros((m, 1))
+    J, H = np.zeros(2), np.zeros((2, 2))
+    for t in range(m):
+        i, j = ids[live[t], 0], ids[live[t], 1]
         J[0], J[1] = 0.0, 0.0
         h = hinge(point[i, 0] - point[j, 0], point[i, 1] - point[j, 1], radius, fx, fy, d_eps, J, H)
-        if h != 0.0:
-            A[f, 0, 0], A[f, 0, 1], A[f, 0, n], A[f, 0, n + 1] = u * J[0], u * J[1], u * -J[0], u * -J[1]
-            rhs = J[0] * point[i, 0] + J[1] * point[i, 1] + -J[0] * point[j, 0] + -J[1] * point[j, 1]
-            c[f, 0] = u * (rhs - h)
-    return A, c
+        A[t, 0, 0], A[t, 0, 1], A[t, 0, n], A[t, 0, n + 1] = u * J[0], u * J[1], u * -J[0], u * -J[1]
+        rhs = J[0] * point[i, 0] + J[1] * point[i, 1] + -J[0] * point[j, 0] + -J[1] * point[j, 1]
+        c[t, 0] = u * (rhs - h)
+    return live, A, c
 
 
 @njit(cache=True)

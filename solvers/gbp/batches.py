@@ -37,11 +37,13 @@ def slot_layout(dims: tuple, Dv: int):
 class MessageBatch:
     """One message-passing factor batch (two or more slots once its leaf is absorbed).
 
-    ``A``, ``c``: whitened rows at the current linearisation; :meth:`joint` is ``L = A^T A``,
-    ``e = A^T c``, the joint in canonical form. For flooding, :meth:`padded` is the joint padded to
-    Dv per slot, (F, D, D) (one matrix broadcast when the batch shares it) and (F, D); ``perms[j]``
-    orders its coordinates with the other slots first (``others[j]``) and j last, and eliminating
-    the first (k - 1) Dv of them gives the message to j.
+    ``A``, ``c``: whitened rows at the current linearisation, (F, d, D_real) and (F, d); :meth:`joint` is
+    ``L = A^T A``, ``e = A^T c``, the joint in canonical form. A nonlinear batch whose factors are mostly
+    silent (a team's hinges, most out of contact) keeps only the rows of the factors ``live`` that say
+    something (:meth:`set_rows` with ``live``); ``A`` and ``c`` are then made from them when asked for.
+    For flooding, :meth:`padded` is the joint padded to Dv per slot, (F, D, D) (one matrix broadcast when
+    the batch shares it) and (F, D); ``perms[j]`` orders its coordinates with the other slots first
+    (``others[j]``) and j last, and eliminating the first (k - 1) Dv of them gives the message to j.
     """
 
     index: int  # position in graph.batches
@@ -54,15 +56,14 @@ class MessageBatch:
     others: np.ndarray  # (k, k - 1)
     offs: np.ndarray  # (k + 1,) slot p's columns in the real coordinates: offs[p] .. offs[p + 1]
     chain: bool = False  # a pairwise factor between consecutive nodes of a robot's chain
-    A: np.ndarray = None
-    c: np.ndarray = None
+    rows: tuple = None  # (A, c, live): every factor's rows (live None), or those of the factors ``live`` alone
+    full: tuple = None  # (A, c) of every factor, made from compact rows when asked for
     L: np.ndarray = None
     e: np.ndarray = None
     Lp: np.ndarray = None
     ep: np.ndarray = None
     quiet: np.ndarray = None  # (F,) see silent()
     slot_range: slice | None = None  # ``slots`` as one slice of the message arrays (consecutive: see new())
-    joint_buffer: tuple = None  # (L, e, live rows): the arrays joint() rewrites in place (F x D x D each time)
 
     @classmethod
     def new(cls, index: int, ids: np.ndarray, dims: tuple, linear: bool, first_slot: int, Dv: int) -> MessageBatch:
@@ -72,54 +73,104 @@ class MessageBatch:
         return cls(index, ids, slots, linear, dims, *slot_layout(dims, Dv),
                    slot_range=slice(first_slot, first_slot + F * k))
 
-    def set_rows(self, A: np.ndarray, c: np.ndarray):
-        """Store whitened rows; the canonical and padded forms are made again when needed."""
-        self.A, self.c = A, c
+    def set_rows(self, A: np.ndarray, c: np.ndarray, live: np.ndarray | None = None):
+        """Store whitened rows: of every factor, or (``live`` (n,), ascending) of those factors alone, the
+        others' rows zero; the canonical and padded forms are made again when needed."""
+        self.rows, self.full = (A, c, live), None
         self.L = self.e = self.Lp = self.ep = self.quiet = None
+
+    @property
+    def A(self) -> np.ndarray:
+        """(F, d, D_real) every factor's whitened Jacobian rows."""
+        return self._full()[0]
+
+    @property
+    def c(self) -> np.ndarray:
+        """(F, d) every factor's right-hand side."""
+        return self._full()[1]
+
+    def _full(self) -> tuple:
+        A, c, live = self.rows
+        if live is None:
+            return A, c
+        if self.full is None:
+            F = len(self.ids)
+            fA, fc = np.zeros((F, *A.shape[1:])), np.zeros((F, *c.shape[1:]))
+            fA[live], fc[live] = A, c
+            self.full = fA, fc
+        return self.full
+
+    def live_rows(self) -> tuple:
+        """(A, c, ids): the rows of the factors that may say something and their variables (every factor,
+        or the ``live`` ones of compact rows)."""
+        A, c, live = self.rows
+        return (A, c, self.ids) if live is None else (A, c, self.ids[live])
+
+    def rows_of(self, sel: np.ndarray) -> tuple:
+        """(A, c) of the factors ``sel`` (an index array), from compact rows without making every factor's."""
+        A, c, live = self.rows
+        if live is None:
+            return A[sel], c[sel]
+        pos = np.minimum(np.searchsorted(live, sel), max(live.size - 1, 0))
+        hit = np.flatnonzero(live[pos] == sel) if live.size else np.zeros(0, dtype=np.int64)
+        As, cs = np.zeros((len(sel), *A.shape[1:])), np.zeros((len(sel), *c.shape[1:]))
+        As[hit], cs[hit] = A[pos[hit]], c[pos[hit]]
+        return As, cs
 
     def silent(self) -> np.ndarray:
         """(F,) bool: the factors whose rows are all zero (a hinge out of contact), which say nothing."""
         if self.quiet is None:
-            self.quiet = (np.zeros(len(self.A), dtype=bool) if self.A.strides[0] == 0 and np.any(self.A[0])
-                          else ~np.any(self.A.reshape(len(self.A), -1), axis=1))
+            A, _, live = self.rows
+            if live is not None:
+                self.quiet = np.ones(len(self.ids), dtype=bool)
+                self.quiet[live] = False
+            elif A.strides[0] == 0 and np.any(A[0]):
+                self.quiet = np.zeros(len(A), dtype=bool)
+            else:
+                self.quiet = ~np.any(A.reshape(len(A), -1), axis=1)
         return self.quiet
 
     def joint(self):
         """The joint in canonical form, Lambda_f = A^T A and eta_f = A^T c (real coordinates); a
         broadcast view of one matrix when the batch shares its rows' Jacobian (stride 0)."""
         if self.L is None:
-            if self.A.strides[0] == 0:
-                A0 = self.A[0]
-                self.L, self.e = np.broadcast_to(A0.T @ A0, (len(self.A), A0.shape[1], A0.shape[1])), self.c @ A0
+            A = self.rows[0]
+            if self.rows[2] is None and A.strides[0] == 0:
+                A0 = A[0]
+                self.L, self.e = np.broadcast_to(A0.T @ A0, (len(A), A0.shape[1], A0.shape[1])), self.c @ A0
             else:  # only the factors that say something (einsum: twice a batched matmul's speed on (F, 1, D))
-                F, _, D = self.A.shape
+                F, D = len(self.ids), self.real.size
                 live = np.flatnonzero(~self.silent())
-                if self.joint_buffer is None or self.joint_buffer[0].shape != (F, D, D):
-                    self.joint_buffer = (np.zeros((F, D, D)), np.zeros((F, D)), np.zeros(0, dtype=np.int64))
-                L, e, was = self.joint_buffer  # the last joint's arrays: only its live rows to clear
-                L[was], e[was] = 0.0, 0.0
-                A = self.A[live]
-                L[live], e[live] = np.einsum("fdi,fdj->fij", A, A), np.einsum("fdk,fd->fk", A, self.c[live])
-                self.joint_buffer, self.L, self.e = (L, e, live), L, e
+                self.L, self.e = np.zeros((F, D, D)), np.zeros((F, D))
+                self.L[live], self.e[live] = self._canonical(*self.rows_of(live))
         return self.L, self.e
 
-    def padded(self, Dv: int):
+    @staticmethod
+    def _canonical(A: np.ndarray, c: np.ndarray) -> tuple:
+        return np.einsum("fdi,fdj->fij", A, A), np.einsum("fdk,fd->fk", A, c)
+
+    def padded(self, Dv: int, sel=slice(None)):
         """The joint padded to Dv per slot: (F, D, D) and (F, D), C-contiguous (what the message kernel
-        takes: made once here, not at every send)."""
+        takes: made once here, not at every send); of the factors ``sel`` alone (an index array) from their
+        rows, where the batch does not share one Jacobian (a team's hinges: the few that send)."""
+        if not (isinstance(sel, slice) or self.rows[0].strides[0] == 0):
+            L, e = self._canonical(*self.rows_of(sel))
+            return self._pad(L, e, Dv)
         if self.Lp is None:
-            L, e = self.joint()
-            F, k = self.ids.shape
-            D = k * Dv
-            if self.real.size == D:  # no padding: the joint itself
-                self.Lp, self.ep = c_order(L, e)
-                return self.Lp, self.ep
-            shared = L.strides[0] == 0
-            Lpad = np.zeros((1 if shared else F, D, D))
-            Lpad[:, self.real[:, None], self.real[None, :]] = L[:1] if shared else L
-            self.Lp = np.ascontiguousarray(np.broadcast_to(Lpad, (F, D, D))) if shared else Lpad
-            self.ep = np.zeros((F, D))
-            self.ep[:, self.real] = e
-        return self.Lp, self.ep
+            self.Lp, self.ep = self._pad(*self.joint(), Dv)
+        return self.Lp[sel], self.ep[sel]
+
+    def _pad(self, L: np.ndarray, e: np.ndarray, Dv: int) -> tuple:
+        F, k = len(L), len(self.dims)
+        D = k * Dv
+        if self.real.size == D:  # no padding: the joint itself
+            return c_order(L, e)
+        shared = L.strides[0] == 0
+        Lpad = np.zeros((1 if shared else F, D, D))
+        Lpad[:, self.real[:, None], self.real[None, :]] = L[:1] if shared else L
+        ep = np.zeros((F, D))
+        ep[:, self.real] = e
+        return (np.ascontiguousarray(np.broadcast_to(Lpad, (F, D, D))) if shared else Lpad), ep
 
     def send(self, bel_lam, bel_eta, msg_lam, msg_eta, damping: float, ids=None, slots=None, sel=slice(None)):
         """New damped messages of the factors ``sel`` to all their slots, written into ``msg_*``
@@ -133,8 +184,8 @@ class MessageBatch:
         slots = self.slots if slots is None else slots
         if isinstance(sel, slice) and sel == slice(None):
             sel = self.sending(msg_lam, msg_eta, slots)
-        Lp, ep = self.padded(bel_eta.shape[1])
-        factor_messages(*c_order(Lp[sel], ep[sel], self.perms, ids[sel], slots[sel], self.others), bel_lam, bel_eta,
+        Lp, ep = self.padded(bel_eta.shape[1], sel)
+        factor_messages(*c_order(Lp, ep, self.perms, ids[sel], slots[sel], self.others), bel_lam, bel_eta,
                         msg_lam, msg_eta, float(damping), PRECISION_RTOL)
 
     def sending(self, msg_lam: np.ndarray, msg_eta: np.ndarray, slots: np.ndarray | None = None):

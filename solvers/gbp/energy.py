@@ -49,8 +49,8 @@ class Energy:
         x = np.where(r.active, padded, 0.0)
         g, s = np.empty_like(x), np.empty_like(x)
         prior_gradient(r.prior_lam, r.prior_eta, x, g, s)
-        for eb in r.batches:
-            factor_gradient(*c_order(eb.A, eb.c, eb.ids, eb.offs), x, g, s)
+        for eb in r.batches:  # of a batch with compact rows, the factors that have some (zero rows add nothing)
+            factor_gradient(*c_order(*eb.live_rows(), eb.offs), x, g, s)
         return np.where(r.active, g, 0.0), np.where(r.active, s, 0.0)
 
     def residual(self, means: np.ndarray) -> float:

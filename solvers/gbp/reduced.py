@@ -36,6 +36,16 @@ def same(a: np.ndarray, b: np.ndarray) -> bool:
     return a is b or (a.shape == b.shape and bool((a == b).all()))
 
 
+def same_rows(rows: tuple, eb: MessageBatch) -> bool:
+    """Whether rows (A, c, live) (:meth:`ReducedGraph.rows_at`) are exactly batch ``eb``'s."""
+    (A, c, live), (A0, c0, live0) = rows, eb.rows
+    if (live is None) != (live0 is None):  # one compact, one not: every factor's rows compared
+        full = MessageBatch(eb.index, eb.ids, eb.slots, eb.linear, eb.dims, eb.real, eb.perms, eb.others, eb.offs)
+        full.set_rows(A, c, live)
+        return same(full.A, eb.A) and same(full.c, eb.c)
+    return (live is None or same(live, live0)) and same(A, A0) and same(c, c0)
+
+
 class ReducedGraph:
     """A graph with its unary factors folded and its leaves absorbed (see the module docstring).
 
@@ -207,9 +217,10 @@ class ReducedGraph:
             self.identities[F, d] = np.ascontiguousarray(np.broadcast_to(np.eye(d), (F, d, d)))
         add_normal_equations(self.prior_lam, self.prior_eta, *c_order(ids, A), self.identities[F, d], *c_order(c))
 
-    def set_rows(self, eb: MessageBatch, A: np.ndarray, c: np.ndarray):
-        """Give a batch new whitened rows; the chain systems holding a chain batch's rows copy them."""
-        eb.set_rows(A, c)
+    def set_rows(self, eb: MessageBatch, A: np.ndarray, c: np.ndarray, live: np.ndarray | None = None):
+        """Give a batch new whitened rows (see :meth:`MessageBatch.set_rows`); the chain systems holding a
+        chain batch's rows copy them."""
+        eb.set_rows(A, c, live)
         if eb.chain:
             for ch in self.row_listeners:
                 ch.place_rows(eb)
@@ -264,8 +275,8 @@ class ReducedGraph:
 
     def relinearise_at(self, point: np.ndarray):
         """The nonlinear factors' rows linearised at padded values ``point`` (V, Dv)."""
-        for eb, (A, c) in zip(self.nonlinear_batches(), self.rows_at(point), strict=True):
-            self.set_rows(eb, A, c)
+        for eb, rows in zip(self.nonlinear_batches(), self.rows_at(point), strict=True):
+            self.set_rows(eb, *rows)
 
     def same_rows_at(self, point: np.ndarray) -> bool:
         """Whether the nonlinear factors linearised at padded values ``point`` give exactly the rows they
@@ -274,15 +285,14 @@ class ReducedGraph:
         batches = self.nonlinear_batches()
         if all(self.silent_at(eb, point) for eb in batches):
             return True
-        return all(same(A, eb.A) and same(c, eb.c)
-                   for eb, (A, c) in zip(batches, self.rows_at(point), strict=True))
+        return all(same_rows(rows, eb) for eb, rows in zip(batches, self.rows_at(point), strict=True))
 
     def silent_at(self, eb: MessageBatch, point: np.ndarray) -> bool:
         """Whether every factor of nonlinear batch ``eb`` has zero rows now and zero rows at padded values
         ``point``: a template whose factors without a residual have no Jacobian (``silent_where_zero``),
         with no residual at ``point``."""
         b = self.graph.batches[eb.index]
-        if not (b.template.silent_where_zero and eb.silent().all() and not np.any(eb.c)):
+        if not (b.template.silent_where_zero and eb.silent().all() and not np.any(eb.live_rows()[1])):
             return False
         return not np.any(b.template.residual(eb.split(eb.slot_values(point)), b.params))
 
@@ -290,7 +300,8 @@ class ReducedGraph:
         return [eb for eb in self.batches if not eb.linear]
 
     def rows_at(self, point: np.ndarray) -> list:
-        """The nonlinear batches' whitened rows ``[(A, c), ...]`` at padded values ``point``; the last
+        """The nonlinear batches' whitened rows ``[(A, c, live), ...]`` at padded values ``point`` (as
+        :meth:`MessageBatch.set_rows` takes them: ``live`` None, every factor's; else compact); the last
         point's are kept, so that the verdict's check and the next relinearisation at the same point
         (Gauss-Newton's full step) evaluate them once."""
         if self.last_rows is not None and same(self.last_rows[0], point):
@@ -302,7 +313,7 @@ class ReducedGraph:
             AC = b.template.rows_in_place(point, eb.ids, b.W[0], b.params) if b.W.strides[0] == 0 else None
             if AC is None:
                 flat = self.flat(point) if flat is None else flat
-                AC = whitened_rows(self.graph, b, flat)
+                AC = (*whitened_rows(self.graph, b, flat), None)
             rows.append(AC)
         self.last_rows = (point.copy(), rows)
         return rows

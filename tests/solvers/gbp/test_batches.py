@@ -33,7 +33,7 @@ def test_joint_of_silent_and_live_hinges_is_their_rows_product():
 
 
 def test_joint_after_the_hinges_in_contact_change_is_the_new_rows_product():
-    """The joint's arrays are rewritten in place when the rows change: relinearised where other hinges are in
+    """The joint is made again when the rows change: relinearised where other hinges are in
     contact, it equals the new rows' product, with nothing left of the old contacts."""
     eng, eb = _hinge_batch()
     before = eb.silent().copy()
@@ -90,3 +90,74 @@ def test_send_skips_only_what_would_stay_zero():
     np.testing.assert_array_equal(skipped[0], full[0])
     np.testing.assert_array_equal(skipped[1], full[1])
     assert np.any(full[0][eb.slots[quiet[0]]]) and not np.any(full[0][eb.slots[quiet[1:]]])
+
+
+def _full_rows_twin(eng, eb):
+    """A batch with eb's layout and every factor's rows by the generic linearisation (no compact rows)."""
+    from unigbp_bench.graph.rows import whitened_rows
+    from unigbp_bench.solvers.gbp.batches import MessageBatch
+
+    twin = MessageBatch(eb.index, eb.ids, eb.slots, eb.linear, eb.dims, eb.real, eb.perms, eb.others, eb.offs)
+    twin.set_rows(*whitened_rows(eng.graph, eng.graph.batches[eb.index], eng.reduced.flat(eng.lin_point)))
+    return twin
+
+
+def test_compact_rows_are_every_factors_rows():
+    """A hinge batch relinearised by the compiled path keeps the rows of the hinges in contact alone; its
+    every-factor rows, silence, rows of a selection and padded joint of a selection equal those of the same
+    batch linearised generically (every factor's rows; right-hand sides to rounding)."""
+    eng, eb = _hinge_batch()
+    A, c, live = eb.rows
+    assert live is not None and 0 < live.size < len(eb.ids) and len(A) == live.size
+    twin = _full_rows_twin(eng, eb)
+    np.testing.assert_array_equal(eb.silent(), twin.silent())
+    np.testing.assert_array_equal(eb.A, twin.A)
+    np.testing.assert_allclose(eb.c, twin.c, rtol=1e-14, atol=1e-14 * np.abs(twin.c).max())
+    sel = np.sort(np.random.default_rng(1).choice(len(eb.ids), size=len(eb.ids) // 2, replace=False))
+    for mine, ref in zip(eb.rows_of(sel), (twin.A[sel], twin.c[sel]), strict=True):
+        np.testing.assert_allclose(mine, ref, rtol=1e-14, atol=1e-14 * np.abs(twin.c).max())
+    Lp, ep = eb.padded(eng.Dv, sel)
+    Lt, et = twin.padded(eng.Dv)
+    np.testing.assert_array_equal(Lp, Lt[sel])
+    np.testing.assert_allclose(ep, et[sel], rtol=1e-13, atol=1e-13 * np.abs(et).max())
+    A_live, c_live, ids = eb.live_rows()
+    np.testing.assert_array_equal(ids, eb.ids[live])
+    np.testing.assert_array_equal(A_live, twin.A[live])
+
+
+def test_same_rows_compares_compact_with_every_factors_rows():
+    """same_rows: compact rows and the same rows of every factor are the same; one hinge moved is not."""
+    from unigbp_bench.solvers.gbp.reduced import same_rows
+
+    eng, eb = _hinge_batch()
+    A, c, live = eb.rows
+    full = (eb.A.copy(), eb.c.copy(), None)
+    assert same_rows(full, eb) and same_rows((A, c, live), eb)
+    moved = full[0].copy()
+    moved[live[0], 0, 0] += 1e-12
+    assert not same_rows((moved, full[1], None), eb)
+
+
+def test_the_state_follows_which_hinges_hold_a_message():
+    """MessageState.holding, kept by the sends of a distributed solve, equals a fresh scan of the message
+    arrays after every iteration, and the beliefs summed from it equal those summed over every slot."""
+    from unigbp_bench.solvers.distributed import DistributedGBP
+
+    eng, _ = _hinge_batch()
+    dist = DistributedGBP(eng.graph)
+    dist.relinearise_at(eng.lin_point)  # half the hinges in contact
+    st = dist.state
+    for _ in range(6):
+        dist.solve(max_iters=1, tol=0.0, covariances=False, raise_on_divergence=False)
+        for eb in dist.cross:
+            if st.sparse(eb):
+                np.testing.assert_array_equal(st.holding(eb), eb.heard(st.msg_lam, st.msg_eta, eb.slots))
+    assert any(st.sparse(eb) and st.holding(eb).any() and not st.holding(eb).all() for eb in dist.cross)
+    st.refresh_beliefs()
+    lam, eta = dist.prior_lam.copy(), dist.prior_eta.copy()
+    for eb in dist.batches:  # every slot, zeros included, in slot order
+        for f, p in np.ndindex(eb.slots.shape):
+            lam[eb.ids[f, p]] += st.msg_lam[eb.slots[f, p]]
+            eta[eb.ids[f, p]] += st.msg_eta[eb.slots[f, p]]
+    np.testing.assert_allclose(st.bel_lam, lam, rtol=1e-12, atol=1e-12 * np.abs(lam).max())
+    np.testing.assert_allclose(st.bel_eta, eta, rtol=1e-12, atol=1e-12 * np.abs(eta).max())

@@ -118,13 +118,20 @@ class Link:
     robot: np.ndarray  # (F, k) robot of each slot's variable
     external: np.ndarray  # (F, k) the slot's variable belongs to another robot than the owner
     nbytes: np.ndarray  # (F, k) bytes of a message on the slot's variable
-    held_eta: np.ndarray  # (F, k, Dv) the owner's copy of each slot's variable-to-factor message
-    held_lam: np.ndarray  # (F, k, Dv, Dv)
-    sent_eta: np.ndarray  # (F, k, Dv) the owner's latest factor-to-variable messages
-    sent_lam: np.ndarray
     internal: Tally  # the internal messages an exchange counts (the same at every exchange)
     delivered: Tally  # all the messages a lossless exchange counts
+    held_eta: np.ndarray = None  # (F, k, Dv) the owner's copy of each slot's variable-to-factor message
+    held_lam: np.ndarray = None  # (F, k, Dv, Dv)
+    sent_eta: np.ndarray = None  # (F, k, Dv) the owner's latest factor-to-variable messages
+    sent_lam: np.ndarray = None
     copies: bool = True  # held_* and sent_* are current (not kept while the network is lossless)
+
+    def start_copies(self, Dv: int):
+        """A new link's copies: nothing received, nothing sent (zeros; made on a lossy network's first use)."""
+        if self.held_eta is None:
+            F, k = self.external.shape
+            self.held_eta, self.held_lam = np.zeros((F, k, Dv)), np.zeros((F, k, Dv, Dv))
+            self.sent_eta, self.sent_lam = np.zeros((F, k, Dv)), np.zeros((F, k, Dv, Dv))
 
 
 class NetworkExchange:
@@ -141,14 +148,13 @@ class NetworkExchange:
 
     def __init__(self, reduced: ReducedGraph, state: MessageState, transport: Transport):
         self.state, self.transport, self.Dv = state, transport, reduced.Dv
-        Dv = reduced.Dv
         self.links: dict[int, Link] = {}
         for eb in reduced.batches:
             if eb.chain:
                 continue
             rob = reduced.vrobot[eb.ids]
-            owner = rob.min(axis=1)
-            F, k = eb.ids.shape
+            # the lower robot of each factor (a pair: elementwise, a tenth of a reduction's time on a team's hinges)
+            owner = np.minimum(rob[:, 0], rob[:, 1]) if rob.shape[1] == 2 else rob.min(axis=1)
             ext, nbytes = rob != owner[:, None], message_bytes(reduced.vdim[eb.ids])
             slot_owner = np.broadcast_to(owner[:, None], ext.shape)
             # the internal messages between the factor and its owner's own variables (one each way)
@@ -156,10 +162,8 @@ class NetworkExchange:
                                                 2 * np.sum(np.where(ext, 0, nbytes), axis=1))
             delivered = (transport.delivered_tally(ext, rob, slot_owner, nbytes)
                          + transport.delivered_tally(ext, slot_owner, rob, nbytes) + internal)
-            self.links[eb.index] = Link(owner=owner, robot=rob, external=ext, nbytes=nbytes,
-                                        held_eta=np.zeros((F, k, Dv)), held_lam=np.zeros((F, k, Dv, Dv)),
-                                        sent_eta=np.zeros((F, k, Dv)), sent_lam=np.zeros((F, k, Dv, Dv)),
-                                        internal=internal, delivered=delivered)
+            self.links[eb.index] = Link(owner=owner, robot=rob, external=ext, nbytes=nbytes, internal=internal,
+                                        delivered=delivered)
         # a chain pass: 4 internal messages per chain factor, 2 on each of its variables
         chain = [eb for eb in reduced.batches if eb.chain]
         owners = np.concatenate([reduced.vrobot[eb.ids[:, 0]] for eb in chain]) if chain else np.zeros(0, np.int64)
@@ -205,6 +209,7 @@ class NetworkExchange:
             return
         if not ln.copies:
             self.hold(eb, ln)
+        ln.start_copies(self.Dv)
         self.exchange_over(eb, ln, settings)
         tr.add(ln.internal)
         st.sent = True

@@ -279,10 +279,12 @@ class GBP:
         """Start from a previous window's state, ``shift`` steps earlier (receding horizon).
 
         Messages of factors present in both windows, and the means and linearisation point of
-        shared variables, are copied; the rest start empty / at the graph's initial values.
+        shared variables, are copied; the rest start empty / at the graph's initial values. Of a batch
+        with silent factors (a team's hinges) only those holding a message are looked for.
         """
-        dst, src, new, old = transfer_map(prev.reduced, self.reduced, shift)
         st, ps = self.state, prev.state
+        held = {eb.index: np.flatnonzero(ps.holding(eb)) for eb in prev.reduced.batches if ps.sparse(eb)}
+        dst, src, new, old = transfer_map(prev.reduced, self.reduced, shift, held)
         if dst.size:
             st.msg_eta[dst] = ps.msg_eta[src]
             st.msg_lam[dst] = ps.msg_lam[src]

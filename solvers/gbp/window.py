@@ -22,14 +22,17 @@ def variable_codes(reduced: ReducedGraph, shift: int, kinds: dict, span: int) ->
     return (reduced.vrobot * len(kinds) + kind) * span + (reduced.vstep - shift + span // 2)
 
 
-def factor_keys(reduced: ReducedGraph, codes: np.ndarray) -> dict:
+def factor_keys(reduced: ReducedGraph, codes: np.ndarray, only: dict | None = None) -> dict:
     """Per template name: (keys (F, k) of its factors, the variable codes slot by slot; slots (F, k),
-    their message rows), over every message-passing batch of that template."""
+    their message rows), over every message-passing batch of that template (of a batch in ``only``,
+    {batch index: factor rows}, those factors alone)."""
     g = reduced.graph
     out = {}
     for eb in reduced.batches:
         key = (g.batches[eb.index].name, eb.ids.shape[1])
-        out.setdefault(key, []).append((codes[eb.ids], eb.slots))
+        rows = None if only is None else only.get(eb.index)
+        ids, slots = (eb.ids, eb.slots) if rows is None else (eb.ids[rows], eb.slots[rows])
+        out.setdefault(key, []).append((codes[ids], slots))
     return {key: (np.concatenate([k for k, _ in parts]), np.concatenate([s for _, s in parts]))
             for key, parts in out.items()}
 
@@ -53,15 +56,17 @@ def _match(old: np.ndarray, new: np.ndarray) -> np.ndarray:
     return at[inverse[len(old):]]
 
 
-def transfer_map(prev: ReducedGraph, new: ReducedGraph, shift: int):
+def transfer_map(prev: ReducedGraph, new: ReducedGraph, shift: int, carried: dict | None = None):
     """Where ``prev``'s state goes in ``new`` when its window started ``shift`` steps earlier: message
-    slots (dst, src) of the factors present in both, and variables (new, old)."""
+    slots (dst, src) of the factors present in both, and variables (new, old). ``carried``, {batch index
+    of ``prev``: factor rows}, names the only factors of those batches whose messages are wanted (a team's
+    hinges that hold one: the others' are zero, as a new window's are)."""
     kinds = {k: i for i, k in enumerate(sorted(set(prev.graph.kind) | set(new.graph.kind)))}
     steps = np.concatenate([prev.vstep - shift, new.vstep])
     span = 2 * (int(np.abs(steps).max()) + 1) if steps.size else 2
     old_codes, new_codes = variable_codes(prev, shift, kinds, span), variable_codes(new, 0, kinds, span)
     dst, src = [np.zeros(0, dtype=np.int64)], [np.zeros(0, dtype=np.int64)]
-    old_factors = factor_keys(prev, old_codes)
+    old_factors = factor_keys(prev, old_codes, carried)
     for key, (codes, slots) in factor_keys(new, new_codes).items():
         if key not in old_factors:
             continue

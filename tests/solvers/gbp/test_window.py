@@ -96,3 +96,31 @@ def test_match_finds_each_row_or_none(k):
             rng.shuffle(old)
             want = [next((i for i, r in enumerate(old) if np.array_equal(r, q)), -1) for q in new]
             assert _match(old, new).tolist() == want
+
+
+def test_a_warm_start_carries_the_messages_the_full_map_would():
+    """A team window warm-started from one whose hinges partly hold messages (the map built for those alone)
+    holds exactly the messages, means and linearisation point of a copy along the map of every factor."""
+    import dataclasses
+
+    from unigbp_bench.solvers.distributed import DistributedGBP, neighbour_pairs
+    from unigbp_bench.solvers.gbp.window import transfer_map
+    from unigbp_bench.studies.scenarios import scenario_spec
+    spec = scenario_spec("circle-swap", 6, "gbpplanner")
+    pos = np.array([r.start[:2] for r in spec.robots])
+    spec = dataclasses.replace(spec, robots=[dataclasses.replace(r, start=np.r_[0.25 * r.start[:2], r.start[2:]])
+                                             for r in spec.robots])  # robots close together: hinges in contact
+    prev = DistributedGBP(ub.compile_spec(spec, collision_pairs=neighbour_pairs(0.25 * pos, 20.0, spec.horizon)))
+    prev.solve(max_iters=4, tol=0.0, covariances=False, raise_on_divergence=False)
+    (eb,) = [b for b in prev.cross if not b.linear]
+    held = prev.state.holding(eb)
+    assert held.any() and not held.all(), "some hinges must hold messages and some not"
+    new = DistributedGBP(ub.compile_spec(spec, collision_pairs=neighbour_pairs(0.2 * pos, 20.0, spec.horizon)))
+    new.warm_start(prev, shift=1)
+    dst, src, v_new, v_old = transfer_map(prev.reduced, new.reduced, 1)
+    msg_eta, msg_lam = np.zeros_like(new.msg_eta), np.zeros_like(new.msg_lam)
+    msg_eta[dst], msg_lam[dst] = prev.msg_eta[src], prev.msg_lam[src]
+    np.testing.assert_array_equal(new.msg_eta, msg_eta)
+    np.testing.assert_array_equal(new.msg_lam, msg_lam)
+    np.testing.assert_array_equal(new.means[v_new], prev.means[v_old])
+    np.testing.assert_array_equal(new.lin_point[v_new], prev.lin_point[v_old])

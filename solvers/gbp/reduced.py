@@ -118,12 +118,14 @@ class ReducedGraph:
             n_slots += eb.slots.size
             if ab is not None:
                 ab.batch = eb
-            else:
+            elif t.linear:
                 eb.set_rows(*whitened_rows(graph, b, x0))
             self.batches.append(eb)
         self.n_slots = n_slots
         self.active = self.real & ~self.is_leaf[:, None]  # coordinates the messages determine
         self.prior_lam, self.prior_eta = self.unary_lam.copy(), self.unary_eta.copy()
+        if self.nonlinear:  # linearised at the initial values (a template's compiled rows where it has them)
+            self.relinearise_at(self.padded(x0))
         self.absorb_leaves()
 
     # --- set-up -------------------------------------------------------------------------------

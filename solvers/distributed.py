@@ -58,6 +58,7 @@ from unigbp_bench.solvers.gbp import GBP
 from unigbp_bench.solvers.gbp.batches import MessageBatch
 from unigbp_bench.solvers.gbp.beliefs import MessageState
 from unigbp_bench.solvers.gbp.reduced import ReducedGraph
+from unigbp_bench.solvers.gbp.window import match_rows, transfer_map
 from unigbp_bench.solvers.transport import COUNTERS, Tally, Transport, message_bytes
 
 __all__ = ["COUNTERS", "DistributedGBP", "Link", "NetworkExchange", "message_bytes", "neighbour_matrix",
@@ -147,29 +148,28 @@ class NetworkExchange:
     """
 
     def __init__(self, reduced: ReducedGraph, state: MessageState, transport: Transport):
-        self.state, self.transport, self.Dv = state, transport, reduced.Dv
-        self.links: dict[int, Link] = {}
-        for eb in reduced.batches:
-            if eb.chain:
-                continue
-            rob = reduced.vrobot[eb.ids]
-            # the lower robot of each factor (a pair: elementwise, a tenth of a reduction's time on a team's hinges)
-            owner = np.minimum(rob[:, 0], rob[:, 1]) if rob.shape[1] == 2 else rob.min(axis=1)
-            ext, nbytes = rob != owner[:, None], message_bytes(reduced.vdim[eb.ids])
-            slot_owner = np.broadcast_to(owner[:, None], ext.shape)
-            # the internal messages between the factor and its owner's own variables (one each way)
-            internal = transport.internal_tally(owner, 2 * np.sum(~ext, axis=1),
-                                                2 * np.sum(np.where(ext, 0, nbytes), axis=1))
-            delivered = (transport.delivered_tally(ext, rob, slot_owner, nbytes)
-                         + transport.delivered_tally(ext, slot_owner, rob, nbytes) + internal)
-            self.links[eb.index] = Link(owner=owner, robot=rob, external=ext, nbytes=nbytes, internal=internal,
-                                        delivered=delivered)
+        self.state, self.transport, self.Dv, self.reduced = state, transport, reduced.Dv, reduced
+        self.links: dict[int, Link] = {eb.index: self.link(eb) for eb in reduced.batches if not eb.chain}
         # a chain pass: 4 internal messages per chain factor, 2 on each of its variables
         chain = [eb for eb in reduced.batches if eb.chain]
         owners = np.concatenate([reduced.vrobot[eb.ids[:, 0]] for eb in chain]) if chain else np.zeros(0, np.int64)
         nbytes = (np.concatenate([2 * message_bytes(reduced.vdim[eb.ids]).sum(axis=1) for eb in chain])
                   if chain else np.zeros(0, np.int64))
         self.chain_tally = transport.internal_tally(owners, np.full(owners.size, 4), nbytes)
+
+    def link(self, eb: MessageBatch) -> Link:
+        """A cross batch's :class:`Link`: each factor's owner, its slots' robots, and its counts."""
+        r, transport = self.reduced, self.transport
+        rob = r.vrobot[eb.ids]
+        # the lower robot of each factor (a pair: elementwise, a tenth of a reduction's time on a team's hinges)
+        owner = np.minimum(rob[:, 0], rob[:, 1]) if rob.shape[1] == 2 else rob.min(axis=1)
+        ext, nbytes = rob != owner[:, None], message_bytes(r.vdim[eb.ids])
+        slot_owner = np.broadcast_to(owner[:, None], ext.shape)
+        # the internal messages between the factor and its owner's own variables (one each way)
+        internal = transport.internal_tally(owner, 2 * np.sum(~ext, axis=1), 2 * np.sum(np.where(ext, 0, nbytes), axis=1))
+        delivered = (transport.delivered_tally(ext, rob, slot_owner, nbytes)
+                     + transport.delivered_tally(ext, slot_owner, rob, nbytes) + internal)
+        return Link(owner=owner, robot=rob, external=ext, nbytes=nbytes, internal=internal, delivered=delivered)
 
     @property
     def internal_passes(self) -> int:
@@ -349,27 +349,73 @@ class DistributedGBP(GBP):
         super().warm_start(prev, shift)
         self.network.hold_current(self.cross)
 
-    def shift(self, graph: Graph, step: int, positions=None, steps: int = 1) -> None:
-        """Move the window ``steps`` steps forward in place, for control step ``step``, with the same
-        neighbours: ``graph`` is the graph this engine was built on, its numbers already rewritten
-        (:func:`unigbp_bench.graph.retarget`); the network's transport is drawn anew for ``step`` (its
-        blackouts and drops; a message still in flight is lost); messages, means and linearisation points
-        move ``steps`` steps earlier (:meth:`GBP.advance`), and each owner's copies follow them.
+    def shift(self, graph: Graph, step: int, positions=None, steps: int = 1, collisions=None) -> None:
+        """Move the window ``steps`` steps forward in place, for control step ``step``: ``graph`` is the
+        graph this engine was built on, its numbers already rewritten (:func:`unigbp_bench.graph.retarget`);
+        the network's transport is drawn anew for ``step`` (its blackouts and drops; a message still in
+        flight is lost); messages, means and linearisation points move ``steps`` steps earlier (as
+        :meth:`GBP.advance` moves them), and each owner's copies follow them.
+
+        With other neighbours, ``collisions`` (F', 2) are the variables of the window's new collision
+        factors (:func:`unigbp_bench.graph.collision_rewired`): the hinge batch takes them in place, the
+        hinges of pairs in both windows keeping their messages (moved ``steps`` on), the new ones starting
+        empty, those of pairs out of range gone; nothing is compiled again. What a new engine warm-started
+        from this one would hold (:meth:`warm_start`; tested).
 
         Raises
         ------
         ValueError
-            When ``graph`` has other factors than this engine's (neighbours changed: build a new engine).
+            When ``graph`` has other factors than this engine's, or ``collisions`` is given to an engine
+            whose window has no collision factors (build a new engine).
         """
         if len(graph.batches) != len(self.graph.batches) or any(
                 a is not b for a, b in zip(graph.batches, self.graph.batches, strict=True)):
-            raise ValueError("the window's factors changed (other neighbours): build a new engine")
+            raise ValueError("the window's factors changed: build a new engine")
         self.graph.set_init(np.array(graph.init))
         if positions is not None:
             self.positions = np.asarray(positions, dtype=np.float64)
         self.transport = self.network.transport = Transport(self.comms, self.n_robots, step)
-        self.advance(steps)
+        hinges = [eb for eb in self.cross if self.graph.batches[eb.index].name == "collision"]
+        if collisions is None and not hinges:
+            self.advance(steps)
+        else:
+            if not hinges:
+                raise ValueError("the window has no collision factors to rewire: build a new engine")
+            eb = hinges[0]
+            self.rewire(eb, eb.ids if collisions is None else np.asarray(collisions, dtype=np.int64), steps)
+            self.neighbours = neighbour_matrix(self.positions, self.comms.radius)
         self.network.hold_current(self.cross)
+
+    def rewire(self, eb: MessageBatch, ids: np.ndarray, steps: int):
+        """The window moved ``steps`` on with hinge batch ``eb`` (the last: its slots end the message arrays)
+        on the variables ``ids`` (F', 2): the other factors' messages along their shift map (made once), the
+        hinges' from the old hinges holding one whose pair is in both windows; then :meth:`refresh`."""
+        r, st = self.reduced, self.state
+        first, (F, k) = eb.slot_range.start, ids.shape
+        if eb.slot_range.stop != r.n_slots:
+            raise ValueError("the hinge batch must be the window's last")
+        if ("fixed", steps) not in self.shift_maps:  # the factors other than the hinges never change
+            dst, src, new, old = transfer_map(r, r, steps)
+            keep = dst < first
+            self.shift_maps["fixed", steps] = dst[keep], src[keep], new, old
+        dst, src, new, old = self.shift_maps["fixed", steps]
+        held = np.flatnonzero(st.holding(eb))
+        moved = np.full(r.graph.n_variables, -1, dtype=np.int64)
+        moved[old] = new
+        to = moved[eb.ids[held]]  # each old hinge holding a message, on its variables moved ``steps`` on
+        ok = np.all(to >= 0, axis=1)
+        at = match_rows(ids, to[ok])  # its row among the new hinges, or -1
+        slots = first + np.arange(F * k).reshape(F, k)
+        found = at >= 0
+        self.move_state(np.concatenate([dst, slots[at[found]].ravel()]),
+                        np.concatenate([src, eb.slots[held[ok][found]].ravel()]), new, old, first + F * k)
+        b = self.graph.batches[eb.index]
+        b.var_ids, b.W = ids, np.broadcast_to(b.W[0], (F, *b.W.shape[1:]))
+        eb.ids, eb.slots, eb.slot_range = ids, slots, slice(first, first + F * k)
+        eb.set_rows(*eb.rows_of(np.zeros(0, dtype=np.int64)), np.zeros(0, dtype=np.int64))  # relinearised below
+        r.n_slots, r.last_rows = first + F * k, None
+        self.network.links[eb.index] = self.network.link(eb)
+        self.refresh()
 
     def report(self) -> dict:
         """The transport's counters (see :meth:`~unigbp_bench.solvers.transport.Transport.report`) with

@@ -262,18 +262,24 @@ class GBP:
         """
         if steps not in self.shift_maps:
             self.shift_maps[steps] = transfer_map(self.reduced, self.reduced, steps)
-        dst, src, new, old = self.shift_maps[steps]
+        self.move_state(*self.shift_maps[steps])
+        self.refresh()
+
+    def move_state(self, dst: np.ndarray, src: np.ndarray, new: np.ndarray, old: np.ndarray,
+                   n_slots: int | None = None):
+        """The messages of slots ``src`` moved to slots ``dst`` (every other message zero; ``n_slots``: the
+        message arrays' new length, default the same), the means and linearisation points of variables
+        ``old`` to ``new`` (every other at the graph's initial values); :meth:`refresh` then follows."""
         st = self.state
-        msg_eta, msg_lam = st.msg_eta[src], st.msg_lam[src]
-        st.msg_eta[:] = 0.0
-        st.msg_lam[:] = 0.0
-        st.msg_eta[dst], st.msg_lam[dst] = msg_eta, msg_lam
+        S = len(st.msg_eta) if n_slots is None else n_slots
+        msg_eta, msg_lam = np.zeros((S, self.Dv)), np.zeros((S, self.Dv, self.Dv))
+        msg_eta[dst], msg_lam[dst] = st.msg_eta[src], st.msg_lam[src]
+        st.msg_eta, st.msg_lam = msg_eta, msg_lam
         st.messages_written()
         start = self.reduced.padded(self.graph.init)
         start[new], lin = st.means[old], start.copy()
         lin[new] = st.lin_point[old]
         st.means, st.lin_point = start, lin
-        self.refresh()
 
     def warm_start(self, prev: GBP, shift: int = 1):
         """Start from a previous window's state, ``shift`` steps earlier (receding horizon).

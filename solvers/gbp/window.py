@@ -37,7 +37,7 @@ def factor_keys(reduced: ReducedGraph, codes: np.ndarray, only: dict | None = No
             for key, parts in out.items()}
 
 
-def _match(old: np.ndarray, new: np.ndarray) -> np.ndarray:
+def match_rows(old: np.ndarray, new: np.ndarray) -> np.ndarray:
     """For each row of ``new`` (n, k) the row of ``old`` (m, k) equal to it, or -1 (rows are unique;
     entries are non-negative integers)."""
     rows = np.concatenate([old, new])
@@ -71,10 +71,10 @@ def transfer_map(prev: ReducedGraph, new: ReducedGraph, shift: int, carried: dic
         if key not in old_factors:
             continue
         old_keys, old_slots = old_factors[key]
-        at = _match(old_keys, codes)
+        at = match_rows(old_keys, codes)
         hit = at >= 0
         dst.append(slots[hit].reshape(-1))
         src.append(old_slots[at[hit]].reshape(-1))
-    old = _match(old_codes[:, None], new_codes[:, None])
+    old = match_rows(old_codes[:, None], new_codes[:, None])
     moved = np.flatnonzero(old >= 0)
     return np.concatenate(dst), np.concatenate(src), moved, old[moved]

@@ -44,6 +44,12 @@ def test_compile_spec_planning_counts_and_collision_pairs():
     col = next(b for b in some.batches if b.name == "collision")
     assert {(some.robot[a], some.robot[b], some.step[a]) for a, b in col.var_ids} == {(0, 2, 4), (1, 2, 1)}
     assert "collision" not in _counts(ub.compile_spec(spec, collisions=False))
+    # the variables another window's pairs would give this one, and its window naming them
+    ids = ub.graph.collision_rewired(g, [[0, 2, 4], [1, 2, 1]])
+    np.testing.assert_array_equal(ids, col.var_ids)
+    np.testing.assert_array_equal(g.layout.window.collision_pairs, [[0, 2, 4], [1, 2, 1]])
+    with pytest.raises(ValueError, match="collision factors"):
+        ub.graph.collision_rewired(ub.compile_spec(spec, collisions=False), [[0, 1, 1]])
 
 
 @pytest.mark.parametrize("name", ["exp1", "exp3"])

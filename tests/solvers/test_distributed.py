@@ -240,3 +240,44 @@ def test_more_iterations_per_outer_step_count_and_reach_the_same_fixed_point():
     np.testing.assert_array_equal(rep2["per_step_messages_internal"][:, 1], 2 * 4 * 20)
     np.testing.assert_array_equal(rep2["per_step_messages_internal"][:, 0], 2 * 4 * 20 + 3 * 2 * 20)
     assert rep1["per_step_messages_external"][0].tolist() == [20, 20]
+
+
+@pytest.mark.parametrize("formulation, steps", [("paper", 1), ("gbpplanner", 0)])
+def test_a_window_rewired_to_new_neighbours_holds_what_a_new_warm_started_engine_would(formulation, steps):
+    """A team window shifted in place with other neighbours (its hinges rewired: some pairs stay, some come,
+    some go) holds exactly the messages, means and linearisation point of a new engine compiled for the new
+    pairs and warm-started from the old one, its beliefs to rounding, and both solve to the same answer."""
+    from unigbp_bench.graph import collision_rewired, retarget
+    from unigbp_bench.solvers.distributed import neighbour_pairs
+    from unigbp_bench.studies.scenarios import scenario_spec
+
+    spec = scenario_spec("circle-swap", 6, formulation)
+    N, dt = spec.horizon, spec.dt
+    starts = np.array([r.start for r in spec.robots])  # 3 m apart on a circle, planned through its centre
+    comms = CommsSettings(radius=3.2)
+    pairs = neighbour_pairs(starts[:, :2], comms.radius, N)
+    moved = starts.copy()
+    moved[0, :2] = [0.0, 1.0]  # robot 0 nearer robot 2, out of robot 5's range
+    new_pairs = neighbour_pairs(moved[:, :2], comms.radius, N)
+    old_set, new_set = ({tuple(p) for p in P.tolist()} for P in (pairs, new_pairs))
+    assert old_set - new_set and new_set - old_set and old_set & new_set, "pairs must stay, come and go"
+    g = ub.compile_spec(spec, horizon=N, starts=starts, collision_pairs=pairs)
+    eng = DistributedGBP(g, comms=comms, positions=starts[:, :2])
+    eng.solve(max_iters=5, tol=0.0, covariances=False, raise_on_divergence=False)
+    (eb,) = [b for b in eng.cross if not b.linear]
+    assert eng.state.holding(eb).any()
+    t0 = steps * dt
+    fresh = DistributedGBP(ub.compile_spec(spec, t0=t0, horizon=N, starts=moved, collision_pairs=new_pairs),
+                           comms=comms, positions=moved[:, :2], step=1)
+    fresh.warm_start(eng, shift=steps)
+    retarget(g, spec, t0=t0, starts=moved)
+    eng.shift(g, 1, moved[:, :2], steps=steps, collisions=collision_rewired(g, new_pairs))
+    assert np.array_equal(g.batches[-1].var_ids, fresh.graph.batches[-1].var_ids)
+    for name in ("msg_eta", "msg_lam", "means", "lin_point"):
+        assert np.array_equal(getattr(eng, name), getattr(fresh, name)), name
+    np.testing.assert_allclose(eng.bel_lam, fresh.bel_lam, rtol=1e-12, atol=1e-12 * np.abs(fresh.bel_lam).max())
+    np.testing.assert_array_equal(eng.report()["neighbours"], fresh.report()["neighbours"])
+    a = eng.solve(max_iters=5, tol=0.0, covariances=False, raise_on_divergence=False)
+    b = fresh.solve(max_iters=5, tol=0.0, covariances=False, raise_on_divergence=False)
+    np.testing.assert_allclose(a.values, b.values, rtol=1e-9, atol=1e-9)
+    assert eng.report()["total_bytes_external"] == fresh.report()["total_bytes_external"]

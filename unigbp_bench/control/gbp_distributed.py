@@ -2,15 +2,16 @@
 
 Each control step the neighbours are found from the robots' true positions (k-d tree,
 ``comms.radius``) and the window has collision factors between neighbours only: they appear and
-disappear as robots come in and out of range. With the same neighbours as the step before, the window
-shifts in place (retargeted, its messages, means and linearisation points moved one step, its network
-drawn anew for this step: :meth:`~unigbp_bench.solvers.distributed.DistributedGBP.shift`); when they
-changed, the window is compiled anew, as a new :class:`~unigbp_bench.solvers.distributed.DistributedGBP`
-(its blackouts drawn for that step), and warm-started from the previous window shifted by one step: the
-hinges of pairs still in range keep their messages, those of new pairs start empty, those of pairs out of
-range go. A window with gaps shifts by none (gbpplanner's rule, the centralised controller's ``shift``). A
-message still in flight (``comms.delay``) when the window moves is lost. Estimation, carry and the
-action are the centralised controller's (:class:`~unigbp_bench.control.gbp_receding.RecedingGBP`).
+disappear as robots come in and out of range. The window shifts in place at every step (retargeted, its
+messages, means and linearisation points moved one step, its network drawn anew for this step:
+:meth:`~unigbp_bench.solvers.distributed.DistributedGBP.shift`); when the neighbours changed, its hinge
+batch takes the new pairs' factors in place: the hinges of pairs still in range keep their messages,
+those of new pairs start empty, those of pairs out of range go, and nothing is compiled again. Only the
+first window (or one after a step without any neighbours) is compiled and a new
+:class:`~unigbp_bench.solvers.distributed.DistributedGBP` built, warm-started from the previous one where
+there is one. A window with gaps shifts by none (gbpplanner's rule, the centralised controller's
+``shift``). A message still in flight (``comms.delay``) when the window moves is lost. Estimation, carry
+and the action are the centralised controller's (:class:`~unigbp_bench.control.gbp_receding.RecedingGBP`).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import numpy as np
 
 from unigbp_bench.control.gbp_receding import RecedingGBP
 from unigbp_bench.control.loop import LoopSettings, Observation
-from unigbp_bench.graph import Graph, compile_spec, retarget
+from unigbp_bench.graph import Graph, collision_rewired, compile_spec, retarget
 from unigbp_bench.solvers.distributed import DistributedGBP, neighbour_pairs
 from unigbp_bench.spec import Spec
 
@@ -34,6 +35,10 @@ def neighbour_window(spec: Spec, settings: LoopSettings, positions: np.ndarray) 
     if not spec.collisions or spec.n_robots < 2:
         return None
     return neighbour_pairs(positions, settings.comms.radius, settings.window)
+
+
+def _any(pairs: np.ndarray | None) -> bool:
+    return pairs is not None and len(pairs) > 0
 
 
 def _same(a: np.ndarray | None, b: np.ndarray | None) -> bool:
@@ -57,16 +62,20 @@ class DistributedRecedingGBP(RecedingGBP):
 
     def next_window(self, obs: Observation, window: dict) -> tuple[Graph, DistributedGBP]:
         """Step ``obs.k``'s window with collision factors between the robots within ``comms.radius``
-        of each other now (every step of the window): with the same neighbours as the previous step, the
-        previous window shifted in place (:meth:`DistributedGBP.shift`); else compiled anew and
-        warm-started from the previous one; either way its new last step seeded by :meth:`extend_plan`."""
+        of each other now (every step of the window): the previous window shifted in place
+        (:meth:`DistributedGBP.shift`), its hinges rewired when the neighbours changed; compiled anew and
+        warm-started from the previous one where either has no hinge; either way its new last step seeded
+        by :meth:`extend_plan`."""
         spec, s = self.spec, self.settings
         pairs = neighbour_window(spec, s, obs.positions)
-        if self.engine is not None and _same(pairs, self.pairs):
+        same = _same(pairs, self.pairs)
+        if self.engine is not None and (same or (_any(pairs) and _any(self.pairs))):
             retarget(self.graph, spec, **window)
             if self.shift == 1:
                 self.extend_plan(self.graph)
-            self.engine.shift(self.graph, obs.k, obs.positions, steps=self.shift)
+            collisions = None if same else collision_rewired(self.graph, pairs)
+            self.pairs = pairs
+            self.engine.shift(self.graph, obs.k, obs.positions, steps=self.shift, collisions=collisions)
             return self.graph, self.engine
         self.pairs = pairs
         g = compile_spec(spec, horizon=s.window, collision_pairs=pairs, **window)

@@ -269,12 +269,32 @@ def compile_spec(spec: Spec, *, t0: float = 0.0, starts=None, horizon: int | Non
                         b=np.zeros((len(Y), m_y)))
 
     if collide and R > 1:
-        if collision_pairs is None:
-            i, j = np.triu_indices(R, 1)
-            ids = np.stack([X[i][:, 1:], X[j][:, 1:]], axis=-1).reshape(-1, 2)
-        else:
-            P = np.asarray(collision_pairs, dtype=np.int64).reshape(-1, 3)
-            P = P[col[P[:, 2]] >= 0]
-            ids = np.stack([X[P[:, 0], col[P[:, 2]]], X[P[:, 1], col[P[:, 2]]]], axis=-1)
+        ids = _collision_ids(X, col, collision_pairs)
         g.add_batch(fac.Collision(n, spec.hinge_distance()), ids, w.sigma_collision ** -2 * np.eye(1))  # broadcast
     return g
+
+
+def _collision_ids(X: np.ndarray, col: np.ndarray, pairs) -> np.ndarray:
+    """The collision factors' variables (F, 2): (x_i,k, x_j,k) of every pair i < j at every state variable
+    after the first (``pairs`` None), or of the rows (i, j, k) of ``pairs`` whose step k has one. ``X``
+    (R, steps): the state variables; ``col``: each step's column in ``X`` (-1: none)."""
+    if pairs is None:
+        i, j = np.triu_indices(X.shape[0], 1)
+        return np.stack([X[i][:, 1:], X[j][:, 1:]], axis=-1).reshape(-1, 2)
+    P = np.asarray(pairs, dtype=np.int64).reshape(-1, 3)
+    P = P[col[P[:, 2]] >= 0]
+    return np.stack([X[P[:, 0], col[P[:, 2]]], X[P[:, 1], col[P[:, 2]]]], axis=-1)
+
+
+def collision_rewired(graph: Graph, pairs) -> np.ndarray:
+    """The variables (F, 2) of the collision factors that ``compile_spec(..., collision_pairs=pairs)`` would
+    give the window ``graph`` (compiled by it with collision factors), in its order; its
+    ``layout.window`` then names ``pairs``. The factors themselves are not changed: the engine holding
+    the window swaps them (:meth:`~unigbp_bench.solvers.distributed.DistributedGBP.shift`)."""
+    lay = graph.get_layout()
+    if not any(b.name == "collision" for b in graph.batches) or "x" not in lay.steps:
+        raise ValueError("collision_rewired needs a window compiled by compile_spec with collision factors")
+    if lay.window is not None:
+        graph.layout = dataclasses.replace(lay, window=dataclasses.replace(
+            lay.window, collision_pairs=np.array(pairs, dtype=np.int64)))
+    return _collision_ids(graph.ids("x"), _columns(lay.steps["x"], lay.horizon), pairs)

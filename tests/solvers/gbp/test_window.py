@@ -87,7 +87,7 @@ def test_transfer_map_pairs_every_factor_and_variable_with_its_shifted_self(form
 def test_match_finds_each_row_or_none(k):
     """The row matching behind transfer_map, one integer key per row or (huge entries) unique rows,
     against a search row by row."""
-    from unigbp_bench.solvers.gbp.window import _match
+    from unigbp_bench.solvers.gbp.window import match_rows
     rng = np.random.default_rng(k)
     for scale in (30, 2 ** 40):
         for _ in range(20):
@@ -95,7 +95,7 @@ def test_match_finds_each_row_or_none(k):
             new = np.unique(rng.integers(0, scale, (int(rng.integers(1, 40)), k)) % 31 * (scale // 30), axis=0)
             rng.shuffle(old)
             want = [next((i for i, r in enumerate(old) if np.array_equal(r, q)), -1) for q in new]
-            assert _match(old, new).tolist() == want
+            assert match_rows(old, new).tolist() == want
 
 
 def test_a_warm_start_carries_the_messages_the_full_map_would():

@@ -166,7 +166,8 @@ class NetworkExchange:
         ext, nbytes = rob != owner[:, None], message_bytes(r.vdim[eb.ids])
         slot_owner = np.broadcast_to(owner[:, None], ext.shape)
         # the internal messages between the factor and its owner's own variables (one each way)
-        internal = transport.internal_tally(owner, 2 * np.sum(~ext, axis=1), 2 * np.sum(np.where(ext, 0, nbytes), axis=1))
+        internal = transport.internal_tally(owner, 2 * np.sum(~ext, axis=1),
+                                            2 * np.sum(np.where(ext, 0, nbytes), axis=1))
         delivered = (transport.delivered_tally(ext, rob, slot_owner, nbytes)
                      + transport.delivered_tally(ext, slot_owner, rob, nbytes) + internal)
         return Link(owner=owner, robot=rob, external=ext, nbytes=nbytes, internal=internal, delivered=delivered)

@@ -415,6 +415,10 @@ class DistributedGBP(GBP):
         eb.ids, eb.slots, eb.slot_range = ids, slots, slice(first, first + F * k)
         eb.set_rows(*eb.rows_of(np.zeros(0, dtype=np.int64)), np.zeros(0, dtype=np.int64))  # relinearised below
         r.n_slots, r.last_rows = first + F * k, None
+        carried = np.zeros(F, dtype=bool)  # the new hinges holding a message: those carried over, if nonzero
+        carried[at[found]] = True
+        carried[carried] = eb.heard(st.msg_lam, st.msg_eta, slots[carried])
+        st.holders[eb.index] = carried
         self.network.links[eb.index] = self.network.link(eb)
         self.refresh()
 

@@ -23,7 +23,7 @@ window, or ``positions``) are at most ``radius`` apart, found with a k-d tree
 (:func:`unigbp_bench.graph.near_pairs`); factors between robots that are not neighbours are removed
 from the graph for this control step (gbpplanner creates and deletes them as robots move), so no
 message ever passes between them. Failures (gamma), drops and delays are the
-:class:`~unigbp_bench.solvers.transport.Transport`'s, one per engine (one engine = one control step):
+:class:`~unigbp_bench.solvers.transport.Transport`'s, one per control step (drawn anew at each shift):
 nothing is sent or received on a blacked-out robot's links. ``stale_policy``: a receiver that got
 nothing in an exchange keeps the last message it received (``reuse``, gbpplanner) or uses none, zero
 information (``zero``).

@@ -320,6 +320,7 @@ class DistributedGBP(GBP):
         super().__init__(within_range(graph, self.neighbours), settings, exchange=lambda r, st: self.network,
                          **overrides)
         self.network = NetworkExchange(self.reduced, self.state, self.transport)
+        self.fixed_maps = {}  # steps -> the shift map of every factor but the hinges (see rewire)
 
     @property
     def comms(self) -> CommsSettings:
@@ -395,11 +396,11 @@ class DistributedGBP(GBP):
         first, (F, k) = eb.slot_range.start, ids.shape
         if eb.slot_range.stop != r.n_slots:
             raise ValueError("the hinge batch must be the window's last")
-        if ("fixed", steps) not in self.shift_maps:  # the factors other than the hinges never change
+        if steps not in self.fixed_maps:  # the factors other than the hinges never change
             dst, src, new, old = transfer_map(r, r, steps)
             keep = dst < first
-            self.shift_maps["fixed", steps] = dst[keep], src[keep], new, old
-        dst, src, new, old = self.shift_maps["fixed", steps]
+            self.fixed_maps[steps] = dst[keep], src[keep], new, old
+        dst, src, new, old = self.fixed_maps[steps]
         held = np.flatnonzero(st.holding(eb))
         moved = np.full(r.graph.n_variables, -1, dtype=np.int64)
         moved[old] = new
@@ -415,6 +416,7 @@ class DistributedGBP(GBP):
         eb.ids, eb.slots, eb.slot_range = ids, slots, slice(first, first + F * k)
         eb.set_rows(*eb.rows_of(np.zeros(0, dtype=np.int64)), np.zeros(0, dtype=np.int64))  # relinearised below
         r.n_slots, r.last_rows = first + F * k, None
+        self.shift_maps.clear()  # advance()'s maps knew the old hinges
         carried = np.zeros(F, dtype=bool)  # the new hinges holding a message: those carried over, if nonzero
         carried[at[found]] = True
         carried[carried] = eb.heard(st.msg_lam, st.msg_eta, slots[carried])

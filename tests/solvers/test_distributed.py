@@ -264,6 +264,7 @@ def test_a_window_rewired_to_new_neighbours_holds_what_a_new_warm_started_engine
     g = ub.compile_spec(spec, horizon=N, starts=starts, collision_pairs=pairs)
     eng = DistributedGBP(g, comms=comms, positions=starts[:, :2])
     eng.solve(max_iters=5, tol=0.0, covariances=False, raise_on_divergence=False)
+    eng.advance(0)  # a shift map of the old hinges, which the rewiring must forget
     (eb,) = [b for b in eng.cross if not b.linear]
     assert eng.state.holding(eb).any()
     t0 = steps * dt
@@ -277,6 +278,9 @@ def test_a_window_rewired_to_new_neighbours_holds_what_a_new_warm_started_engine
         assert np.array_equal(getattr(eng, name), getattr(fresh, name)), name
     np.testing.assert_allclose(eng.bel_lam, fresh.bel_lam, rtol=1e-12, atol=1e-12 * np.abs(fresh.bel_lam).max())
     np.testing.assert_array_equal(eng.report()["neighbours"], fresh.report()["neighbours"])
+    eng.advance(0)
+    fresh.advance(0)
+    assert np.array_equal(eng.msg_lam, fresh.msg_lam) and np.array_equal(eng.lin_point, fresh.lin_point)
     a = eng.solve(max_iters=5, tol=0.0, covariances=False, raise_on_divergence=False)
     b = fresh.solve(max_iters=5, tol=0.0, covariances=False, raise_on_divergence=False)
     np.testing.assert_allclose(a.values, b.values, rtol=1e-9, atol=1e-9)

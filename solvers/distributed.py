@@ -364,38 +364,51 @@ class DistributedGBP(GBP):
         empty, those of pairs out of range gone; nothing is compiled again. What a new engine warm-started
         from this one would hold (:meth:`warm_start`; tested).
 
+        ``positions`` (R, 2), the robots' positions now, give :meth:`report`'s neighbour counts (default:
+        the last ones given).
+
         Raises
         ------
         ValueError
-            When ``graph`` has other factors than this engine's, or ``collisions`` is given to an engine
-            whose window has no collision factors (build a new engine).
+            Before anything moves, when ``graph`` has other factors than this engine's, or for a rewiring
+            (``collisions`` given, or collision factors in the window) whose window has no collision factors
+            as its last batch, whose ``collisions`` is empty (no neighbours), or whose hinges have more than
+            one precision: build a new engine.
         """
         if len(graph.batches) != len(self.graph.batches) or any(
                 a is not b for a, b in zip(graph.batches, self.graph.batches, strict=True)):
             raise ValueError("the window's factors changed: build a new engine")
+        hinges = [eb for eb in self.cross if self.graph.batches[eb.index].name == "collision"]
+        if hinges or collisions is not None:  # what rewiring needs, checked before anything moves
+            eb = hinges[0] if hinges else None
+            ids = None if collisions is None else np.asarray(collisions, dtype=np.int64).reshape(-1, 2)
+            W = self.graph.batches[eb.index].W if eb is not None else None
+            if eb is None or eb.slot_range.stop != self.reduced.n_slots:
+                raise ValueError("the window has no collision factors to rewire, or they are not its last batch: "
+                                 "build a new engine")
+            if ids is not None and len(ids) == 0:
+                raise ValueError("no collision factors left (no neighbours): build a new engine")
+            if not (W.strides[0] == 0 or np.all(W == W[:1])):
+                raise ValueError("the collision factors have more than one precision: build a new engine")
         self.graph.set_init(np.array(graph.init))
+        self.graph.layout = graph.layout  # the window's (retargeted, its collision pairs named)
         if positions is not None:
             self.positions = np.asarray(positions, dtype=np.float64)
         self.transport = self.network.transport = Transport(self.comms, self.n_robots, step)
-        hinges = [eb for eb in self.cross if self.graph.batches[eb.index].name == "collision"]
-        if collisions is None and not hinges:
+        if not hinges:
             self.advance(steps)
         else:
-            if not hinges:
-                raise ValueError("the window has no collision factors to rewire: build a new engine")
-            eb = hinges[0]
-            self.rewire(eb, eb.ids if collisions is None else np.asarray(collisions, dtype=np.int64), steps)
+            self._rewire(eb, eb.ids if ids is None else ids, steps)
             self.neighbours = neighbour_matrix(self.positions, self.comms.radius)
         self.network.hold_current(self.cross)
 
-    def rewire(self, eb: MessageBatch, ids: np.ndarray, steps: int):
-        """The window moved ``steps`` on with hinge batch ``eb`` (the last: its slots end the message arrays)
-        on the variables ``ids`` (F', 2): the other factors' messages along their shift map (made once), the
-        hinges' from the old hinges holding one whose pair is in both windows; then :meth:`refresh`."""
+    def _rewire(self, eb: MessageBatch, ids: np.ndarray, steps: int):
+        """:meth:`shift`'s move with hinge batch ``eb`` (the last: its slots end the message arrays) on the
+        variables ``ids`` (F', 2): the other factors' messages along their shift map (made once), the hinges'
+        from the old hinges holding one whose pair is in both windows; then :meth:`refresh` (each owner's
+        copies are :meth:`shift`'s to make)."""
         r, st = self.reduced, self.state
         first, (F, k) = eb.slot_range.start, ids.shape
-        if eb.slot_range.stop != r.n_slots:
-            raise ValueError("the hinge batch must be the window's last")
         if steps not in self.fixed_maps:  # the factors other than the hinges never change
             dst, src, new, old = transfer_map(r, r, steps)
             keep = dst < first
@@ -416,7 +429,9 @@ class DistributedGBP(GBP):
         eb.ids, eb.slots, eb.slot_range = ids, slots, slice(first, first + F * k)
         eb.set_rows(*eb.rows_of(np.zeros(0, dtype=np.int64)), np.zeros(0, dtype=np.int64))  # relinearised below
         r.n_slots, r.last_rows = first + F * k, None
-        self.shift_maps.clear()  # advance()'s maps knew the old hinges
+        self.shift_maps.clear()  # advance()'s maps knew the old hinges, the cluster schedule their count
+        if self.schedules.pop("cluster", None) is self.current:
+            self.current = self.schedules["flood"]
         carried = np.zeros(F, dtype=bool)  # the new hinges holding a message: those carried over, if nonzero
         carried[at[found]] = True
         carried[carried] = eb.heard(st.msg_lam, st.msg_eta, slots[carried])

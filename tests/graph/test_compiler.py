@@ -48,6 +48,8 @@ def test_compile_spec_planning_counts_and_collision_pairs():
     ids = ub.graph.collision_rewired(g, [[0, 2, 4], [1, 2, 1]])
     np.testing.assert_array_equal(ids, col.var_ids)
     np.testing.assert_array_equal(g.layout.window.collision_pairs, [[0, 2, 4], [1, 2, 1]])
+    np.testing.assert_array_equal(ub.graph.collision_rewired(some, None), g.batches[-1].var_ids)  # None: every pair
+    assert some.layout.window.collision_pairs is None
     with pytest.raises(ValueError, match="collision factors"):
         ub.graph.collision_rewired(ub.compile_spec(spec, collisions=False), [[0, 1, 1]])
 

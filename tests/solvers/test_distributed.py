@@ -264,7 +264,8 @@ def test_a_window_rewired_to_new_neighbours_holds_what_a_new_warm_started_engine
     g = ub.compile_spec(spec, horizon=N, starts=starts, collision_pairs=pairs)
     eng = DistributedGBP(g, comms=comms, positions=starts[:, :2])
     eng.solve(max_iters=5, tol=0.0, covariances=False, raise_on_divergence=False)
-    eng.advance(0)  # a shift map of the old hinges, which the rewiring must forget
+    eng.advance(0)  # a shift map and a cluster schedule of the old hinges, which the rewiring must forget
+    eng.schedule("cluster")
     (eb,) = [b for b in eng.cross if not b.linear]
     assert eng.state.holding(eb).any()
     t0 = steps * dt
@@ -281,6 +282,14 @@ def test_a_window_rewired_to_new_neighbours_holds_what_a_new_warm_started_engine
     eng.advance(0)
     fresh.advance(0)
     assert np.array_equal(eng.msg_lam, fresh.msg_lam) and np.array_equal(eng.lin_point, fresh.lin_point)
+    a, b = (e.solve(schedule="cluster", max_iters=2, tol=0.0, covariances=False, raise_on_divergence=False)
+            for e in (eng, fresh))
+    np.testing.assert_allclose(a.values, b.values, rtol=1e-9, atol=1e-9)
+    transport, msg_lam = eng.transport, eng.msg_lam.copy()
+    with pytest.raises(ValueError, match="no collision factors left"):  # refused before anything moves
+        eng.shift(g, 2, moved[:, :2], steps=steps, collisions=np.zeros((0, 2), dtype=np.int64))
+    assert eng.transport is transport and np.array_equal(eng.msg_lam, msg_lam)
+    assert eng.graph.layout is g.layout and np.array_equal(g.layout.window.collision_pairs, new_pairs)
     a = eng.solve(max_iters=5, tol=0.0, covariances=False, raise_on_divergence=False)
     b = fresh.solve(max_iters=5, tol=0.0, covariances=False, raise_on_divergence=False)
     np.testing.assert_allclose(a.values, b.values, rtol=1e-9, atol=1e-9)

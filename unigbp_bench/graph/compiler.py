@@ -296,5 +296,5 @@ def collision_rewired(graph: Graph, pairs) -> np.ndarray:
         raise ValueError("collision_rewired needs a window compiled by compile_spec with collision factors")
     if lay.window is not None:
         graph.layout = dataclasses.replace(lay, window=dataclasses.replace(
-            lay.window, collision_pairs=np.array(pairs, dtype=np.int64)))
+            lay.window, collision_pairs=None if pairs is None else np.array(pairs, dtype=np.int64)))
     return _collision_ids(graph.ids("x"), _columns(lay.steps["x"], lay.horizon), pairs)

@@ -379,13 +379,13 @@ class DistributedGBP(GBP):
                 a is not b for a, b in zip(graph.batches, self.graph.batches, strict=True)):
             raise ValueError("the window's factors changed: build a new engine")
         hinges = [eb for eb in self.cross if self.graph.batches[eb.index].name == "collision"]
-        if hinges or collisions is not None:  # what rewiring needs, checked before anything moves
-            eb = hinges[0] if hinges else None
-            ids = None if collisions is None else np.asarray(collisions, dtype=np.int64).reshape(-1, 2)
-            W = self.graph.batches[eb.index].W if eb is not None else None
-            if eb is None or eb.slot_range.stop != self.reduced.n_slots:
+        ids = None if collisions is None else np.asarray(collisions, dtype=np.int64).reshape(-1, 2)
+        if hinges or ids is not None:  # what rewiring needs, checked before anything moves
+            if not hinges or hinges[0].slot_range.stop != self.reduced.n_slots:
                 raise ValueError("the window has no collision factors to rewire, or they are not its last batch: "
                                  "build a new engine")
+            eb = hinges[0]
+            W = self.graph.batches[eb.index].W
             if ids is not None and len(ids) == 0:
                 raise ValueError("no collision factors left (no neighbours): build a new engine")
             if not (W.strides[0] == 0 or np.all(W == W[:1])):

@@ -188,15 +188,22 @@ class MessageBatch:
         factor_messages(*c_order(Lp, ep, self.perms, ids[sel], slots[sel], self.others), bel_lam, bel_eta,
                         msg_lam, msg_eta, float(damping), PRECISION_RTOL)
 
-    def sending(self, msg_lam: np.ndarray, msg_eta: np.ndarray, slots: np.ndarray | None = None):
+    def sparse(self) -> bool:
+        """Whether some factor says nothing (a nonlinear batch with a hinge out of contact): then only the
+        others and those still holding a message are sent (:meth:`sending`) and summed."""
+        return not self.linear and bool(self.silent().any())
+
+    def sending(self, msg_lam: np.ndarray, msg_eta: np.ndarray, slots: np.ndarray | None = None,
+                heard: np.ndarray | None = None):
         """The factors whose messages a send can change, as an index for ``send(sel=...)``: every one
-        (``slice(None)``), or, where some factors say nothing (a hinge out of contact), the others and those
-        still holding a message in ``slots`` (default: the batch's own rows). A factor with zero rows and zero
-        messages sends zero messages again, the kernel's own answer exactly, so it is left out (most hinges
-        of a team are out of contact)."""
-        if self.linear or not self.silent().any():
+        (``slice(None)``), or, in a :meth:`sparse` batch, the factors that say something and those still
+        holding a message in ``slots`` (default: the batch's own rows; ``heard``, (F,) bool: that scan's
+        answer where the caller knows it). A factor with zero rows and zero messages sends zero messages
+        again, the kernel's own answer exactly, so it is left out (most hinges of a team are out of contact)."""
+        if not self.sparse():
             return slice(None)
-        heard = self.heard(msg_lam, msg_eta, self.slots if slots is None else slots)
+        if heard is None:
+            heard = self.heard(msg_lam, msg_eta, self.slots if slots is None else slots)
         return np.flatnonzero(~self.silent() | heard)
 
     def heard(self, msg_lam: np.ndarray, msg_eta: np.ndarray, slots: np.ndarray) -> np.ndarray:

@@ -48,11 +48,6 @@ class MessageState:
         network): what :meth:`holding` knows is forgotten."""
         self.holders.clear()
 
-    def sparse(self, eb: MessageBatch) -> bool:
-        """Whether some factor of batch ``eb`` says nothing (a hinge out of contact): then only those that
-        say something or still hold a message are sent (:meth:`sending`) and summed."""
-        return not eb.linear and bool(eb.silent().any())
-
     def holding(self, eb: MessageBatch) -> np.ndarray:
         """(F,) bool: the factors of ``eb`` with a nonzero message in their own slots (scanned once after the
         arrays were written, then kept by :meth:`update`)."""
@@ -64,18 +59,17 @@ class MessageState:
     def sending(self, eb: MessageBatch) -> np.ndarray | slice:
         """The factors whose messages a send can change (:meth:`MessageBatch.sending`), from what
         :meth:`holding` knows."""
-        if not self.sparse(eb):
-            return slice(None)
-        return np.flatnonzero(~eb.silent() | self.holding(eb))
+        return eb.sending(self.msg_lam, self.msg_eta, heard=self.holding(eb) if eb.sparse() else None)
 
     def slot_variables(self, cross_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """The message slots a belief sums (every factor's, or the cross factors'), ascending, and the
-        variable of each: of a sparse batch (:meth:`sparse`), those of the factors holding a message."""
+        variable of each: of a sparse batch (:meth:`MessageBatch.sparse`), those of the factors holding a
+        message."""
         slots, var = [], []
         for eb in self.reduced.batches:  # the batches' slot ranges are consecutive, in this order
             if cross_only and eb.chain:
                 continue
-            if self.sparse(eb):
+            if eb.sparse():
                 held = np.flatnonzero(self.holding(eb))
                 slots.append(eb.slots[held].ravel())
                 var.append(eb.ids[held].ravel())

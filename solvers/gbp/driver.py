@@ -269,7 +269,7 @@ class GBP:
                    n_slots: int | None = None):
         """The messages of slots ``src`` moved to slots ``dst`` (every other message zero; ``n_slots``: the
         message arrays' new length, default the same), the means and linearisation points of variables
-        ``old`` to ``new`` (every other at the graph's initial values); :meth:`refresh` then follows."""
+        ``old`` to ``new`` (every other at the graph's initial values); the caller then calls :meth:`refresh`."""
         st = self.state
         S = len(st.msg_eta) if n_slots is None else n_slots
         msg_eta, msg_lam = np.zeros((S, self.Dv)), np.zeros((S, self.Dv, self.Dv))
@@ -289,7 +289,7 @@ class GBP:
         with silent factors (a team's hinges) only those holding a message are looked for.
         """
         st, ps = self.state, prev.state
-        held = {eb.index: np.flatnonzero(ps.holding(eb)) for eb in prev.reduced.batches if ps.sparse(eb)}
+        held = {eb.index: np.flatnonzero(ps.holding(eb)) for eb in prev.reduced.batches if eb.sparse()}
         dst, src, new, old = transfer_map(prev.reduced, self.reduced, shift, held)
         if dst.size:
             st.msg_eta[dst] = ps.msg_eta[src]

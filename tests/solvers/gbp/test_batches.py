@@ -150,9 +150,9 @@ def test_the_state_follows_which_hinges_hold_a_message():
     for _ in range(6):
         dist.solve(max_iters=1, tol=0.0, covariances=False, raise_on_divergence=False)
         for eb in dist.cross:
-            if st.sparse(eb):
+            if eb.sparse():
                 np.testing.assert_array_equal(st.holding(eb), eb.heard(st.msg_lam, st.msg_eta, eb.slots))
-    assert any(st.sparse(eb) and st.holding(eb).any() and not st.holding(eb).all() for eb in dist.cross)
+    assert any(eb.sparse() and st.holding(eb).any() and not st.holding(eb).all() for eb in dist.cross)
     st.refresh_beliefs()
     lam, eta = dist.prior_lam.copy(), dist.prior_eta.copy()
     for eb in dist.batches:  # every slot, zeros included, in slot order
